@@ -1,0 +1,871 @@
+"""Environments, scripted behaviour policies and offline datasets for STAIRS-Former.
+
+The paper (ICLR 2026, appendix "Dataset Properties" and the task tables of appendix "Detail
+descriptions of Task") trains on the ODIS datasets of SMAC and evaluates on seen and unseen maps of
+three StarCraft task sets, plus cooperative navigation (CN).  This module gives the trainer, with
+one interface for every simulator (the trainer never branches on it):
+
+* ``TASK_SETS`` / ``get_task``: the task sets and one :class:`Task` per map.  A task knows how to cut
+  an agent's observation into tokens -- own, other agents, entities (enemies or landmarks) -- and the
+  global state into ally / entity vectors for the mixer, and it runs batched episodes.
+* three adapters: **SMAX** (jaxmarl, the embedded StarCraft stand-in, default), **SMAC** (the real
+  StarCraft II, decomposition of the ODIS files; needs ``smac``), **MPE** cooperative navigation.
+* scripted behaviour policies (expert, medium, medium-replay) replacing the paper's QMIX policies.
+* datasets in the ODIS/PyMARL HDF5 layout: generation (cached, deterministic, atomic), loading,
+  and the dataset-properties table.
+
+CLI: ``python envs.py --task-set marine_easy --quality medium --data-dir data``.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import functools
+import io
+import os
+import re
+import tempfile
+import time
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+QUALITIES = ("expert", "medium", "medium-expert", "medium-replay")
+ENVS = ("smax", "smac", "mpe")
+DATA_KEYS = ("obs", "state", "actions", "actions_onehot", "avail_actions", "reward", "terminated", "filled")
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSet:
+    name: str
+    train: tuple[str, ...]
+    eval: tuple[str, ...]
+    env: str  # default simulator
+
+
+TASK_SETS: dict[str, TaskSet] = {
+    "marine_easy": TaskSet("marine_easy", ("3m", "5m", "10m"), tuple(f"{n}m" for n in range(3, 13)), "smax"),
+    "marine_hard": TaskSet(
+        "marine_hard", ("3m", "5m_vs_6m", "9m_vs_10m"),
+        ("3m", "4m", "5m", "10m", "12m", "5m_vs_6m", "7m_vs_8m", "8m_vs_9m", "9m_vs_10m", "10m_vs_11m",
+         "10m_vs_12m", "13m_vs_15m"), "smax"),
+    "stalker_zealot": TaskSet(
+        "stalker_zealot", ("2s3z", "2s4z", "3s5z"),
+        tuple(f"{s}s{z}z" for s in range(1, 5) for z in range(3, 6)) + ("4s6z",), "smax"),
+    "cn": TaskSet("cn", ("cn-2", "cn-4"), ("cn-2", "cn-3", "cn-4", "cn-5"), "mpe"),
+}
+CN_QUALITIES = ("expert", "medium")
+
+
+def _choice(value, valid, what: str):
+    """Return ``value`` if it is one of ``valid``, else raise a ValueError listing the valid ones."""
+    if value not in valid:
+        raise ValueError(f"unknown {what} {value!r}; valid: {', '.join(map(str, valid))}")
+    return value
+
+
+def _starcraft_units(name: str) -> tuple[list[str], list[str]]:
+    """Unit lists (allies, enemies) of a map name: ``3m``, ``5m_vs_6m``, ``2s3z``."""
+    if m := re.fullmatch(r"(\d+)m(?:_vs_(\d+)m)?", name):
+        return ["marine"] * int(m[1]), ["marine"] * int(m[2] or m[1])
+    m = re.fullmatch(r"(\d+)s(\d+)z", name)
+    units = ["stalker"] * int(m[1]) + ["zealot"] * int(m[2])
+    return units, list(units)
+
+
+def _gather(x, idx: np.ndarray):
+    """``x[..., idx]`` for numpy arrays and torch tensors alike."""
+    if isinstance(x, np.ndarray):
+        return x[..., idx]
+    import torch
+    return x[..., torch.as_tensor(idx, device=x.device)]
+
+
+# ----------------------------------------------------------------------------------------------
+# Tasks
+# ----------------------------------------------------------------------------------------------
+class Task:
+    """One map / scenario.  Subclasses set the sizes and index maps; :meth:`rollout` is shared.
+
+    Token layout (the paper's entity tokens): ``own_idx`` [d_own], ``oa_idx`` [N-1, d_oa] (other
+    agents in index order, skipping self), ``en_idx`` [K_e, d_en] (entity j is row j and, when
+    ``entity_actions``, the target of action ``n_base_actions + j``).
+    """
+
+    name: str
+    env: str
+    n_agents: int
+    n_entities: int
+    n_base_actions: int
+    entity_actions: bool
+    obs_dim: int
+    state_dim: int
+    episode_limit: int
+    own_idx: np.ndarray
+    oa_idx: np.ndarray
+    en_idx: np.ndarray
+    d_state_ally: int
+    d_state_en: int
+
+    @property
+    def n_actions(self) -> int:
+        return self.n_base_actions + (self.n_entities if self.entity_actions else 0)
+
+    @property
+    def d_own(self) -> int:
+        return self.own_idx.shape[0]
+
+    @property
+    def d_oa(self) -> int:
+        return self.oa_idx.shape[1]
+
+    @property
+    def d_en(self) -> int:
+        return self.en_idx.shape[1]
+
+    def split_obs(self, obs):
+        """obs [..., obs_dim] -> own [..., d_own], oa [..., N-1, d_oa], en [..., K_e, d_en] (pure gather)."""
+        return _gather(obs, self.own_idx), _gather(obs, self.oa_idx), _gather(obs, self.en_idx)
+
+    def split_state(self, state):
+        raise NotImplementedError
+
+    def _simulator(self, n_envs: int) -> "_Simulator":
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, N={self.n_agents}, K_e={self.n_entities}, A={self.n_actions})"
+
+    def rollout(self, policy: "Policy", n_episodes: int, seed: int, progress: bool = True, n_envs: int = 32):
+        """Run ``n_episodes`` episodes, ``n_envs`` at a time, and record them in the ODIS layout.
+
+        Returns ``(episodes, stats)``.  ``episodes`` has the keys of :data:`DATA_KEYS`, each
+        ``[E, T+1, ...]`` with T the longest episode: step t < len holds the transition taken at t
+        (filled=1); index len holds the observation, state and available actions after the last
+        step (filled=0) so a timed-out episode can bootstrap; everything later is zero.
+        ``terminated`` is 1 only on a true end (win or loss), never on a timeout.  ``stats`` has the
+        mean return, win rate (CN: success rate) and length, plus the per-episode arrays.
+        Episode e uses the simulator seed ``(seed, e)``; same seed and n_envs give identical arrays.
+        """
+        from tqdm import tqdm
+
+        sim = self._simulator(min(n_envs, n_episodes))
+        batches, returns, wins, lengths = [], [], [], []
+        bar = tqdm(total=n_episodes, desc=f"{self.env}:{self.name}", unit="ep", disable=not progress, leave=False)
+        for first in range(0, n_episodes, sim.n_envs):
+            ids = np.arange(first, first + sim.n_envs)
+            policy.reset(sim.n_envs)
+            batch, ret, won, length = _run_batch(self, sim, policy, seed, ids)
+            keep = ids < n_episodes
+            batches.append({k: v[keep] for k, v in batch.items()})
+            returns.append(ret[keep]), wins.append(won[keep]), lengths.append(length[keep])
+            bar.update(int(keep.sum()))
+        bar.close()
+        sim.close()
+        episodes = _concat(batches)
+        returns, wins, lengths = np.concatenate(returns), np.concatenate(wins), np.concatenate(lengths)
+        stats = {"return": float(returns.mean()), "win_rate": float(wins.mean()), "length": float(lengths.mean()),
+                 "episodes": int(len(returns)), "returns": returns, "wins": wins, "lengths": lengths}
+        return episodes, stats
+
+
+class _Simulator(Protocol):
+    """Batched simulator used by :meth:`Task.rollout` (numpy in, numpy out)."""
+    n_envs: int
+
+    def reset(self, seed: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+    # -> obs [E,N,D], state [E,S], avail [E,N,A]
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]: ...
+    # -> obs, state, avail, reward [E], done [E], ended [E] (true end, not timeout), won [E]
+
+    def close(self) -> None: ...
+
+
+def _run_batch(task: Task, sim: _Simulator, policy: "Policy", seed: int, ids: np.ndarray):
+    """One lock-step batch of episodes; steps only until the longest one ends (no fixed padding)."""
+    E, N, A = sim.n_envs, task.n_agents, task.n_actions
+    obs, state, avail = sim.reset(seed, ids)
+    rec = {k: [] for k in ("obs", "state", "avail_actions", "actions", "reward", "terminated")}
+    active = np.ones(E, bool)
+    length = np.zeros(E, np.int64)
+    ret = np.zeros(E, np.float64)
+    won = np.zeros(E, bool)
+    t = 0
+    while active.any() and t < task.episode_limit:
+        actions = np.asarray(policy.act(obs, state, avail, t, active.copy()), np.int64)
+        chosen = np.take_along_axis(avail, actions[..., None], -1)[..., 0]
+        if not (chosen[active] > 0).all():
+            raise RuntimeError(f"{task.name}: policy chose an unavailable action at step {t}")
+        rec["obs"].append(obs), rec["state"].append(state), rec["avail_actions"].append(avail)
+        obs, state, avail, reward, done, ended, win = sim.step(actions)
+        rec["actions"].append(actions), rec["reward"].append(np.where(active, reward, 0.0))
+        rec["terminated"].append(active & ended)
+        ret += np.where(active, reward, 0.0)
+        t += 1
+        finished = active & (done | (t >= task.episode_limit))
+        length[finished], won[finished] = t, win[finished]
+        active &= ~finished
+    rec["obs"].append(obs), rec["state"].append(state), rec["avail_actions"].append(avail)
+    steps = np.arange(t + 1)[None, :]
+    real = steps < length[:, None]                     # [E, T+1] transitions t < len
+    upto = steps <= length[:, None]                    # observations t <= len
+    stack = {k: np.stack(v, 1) for k, v in rec.items()}
+    pad1 = lambda x: np.concatenate([x, np.zeros_like(x[:, :1])], 1)   # actions etc. have T entries
+    actions = np.where(real[..., None], pad1(stack["actions"]), 0)
+    batch = {
+        "obs": np.where(upto[..., None, None], stack["obs"], 0).astype(np.float32),
+        "state": np.where(upto[..., None], stack["state"], 0).astype(np.float32),
+        "actions": actions[..., None].astype(np.int64),
+        "actions_onehot": (np.eye(A, dtype=np.float32)[actions] * real[..., None, None]).astype(np.float32),
+        "avail_actions": np.where(upto[..., None, None], stack["avail_actions"], 0).astype(np.int32),
+        "reward": (pad1(stack["reward"]) * real)[..., None].astype(np.float32),
+        "terminated": (pad1(stack["terminated"]) & real)[..., None].astype(np.uint8),
+        "filled": real[..., None].astype(np.int64),
+    }
+    return batch, ret, won, length
+
+
+def _concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Concatenate episode dicts along episodes, zero-padding time to the longest (filled=0 there)."""
+    T = max(p["filled"].shape[1] for p in parts)
+    out = {}
+    for k in DATA_KEYS:
+        arrs = [p[k] for p in parts]
+        arrs = [np.pad(a, [(0, 0), (0, T - a.shape[1])] + [(0, 0)] * (a.ndim - 2)) for a in arrs]
+        out[k] = np.concatenate(arrs, 0)
+    return out
+
+
+# ---- StarCraft: SMAX and SMAC ----------------------------------------------------------------
+# SMAX unit constants (jaxmarl 0.2.0 smax_env.SMAX defaults; a test checks they match), by type id.
+SMAX_TYPES = ("marine", "marauder", "stalker", "zealot", "zergling", "hydralisk")
+SMAX_UNITS = {
+    "attack": np.array([9.0, 10.0, 13.0, 8.0, 5.0, 12.0]),
+    "range": np.array([5.0, 6.0, 6.0, 2.0, 2.0, 5.0]),
+    "sight": np.array([9.0, 10.0, 10.0, 9.0, 8.0, 9.0]),
+    "health": np.array([45.0, 125.0, 160.0, 150.0, 35.0, 80.0]),
+    "cooldown": np.array([0.61, 1.07, 1.87, 0.86, 0.5, 0.59]),
+}
+SMAX_MAP_SIZE = 32.0
+SMAX_REWARD_SCALE = 10.0  # SMAX's return is at most 2 (damage 1 + win 1); x10 puts it on SMAC's 0-20 scale
+
+
+class SmaxTask(Task):
+    """A StarCraft map in SMAX (jaxmarl ``HeuristicEnemySMAX``: allies learn, enemies scripted).
+
+    Observation of ally i (stored as-is): other allies (13 features each, index order skipping i),
+    enemies 0..K-1 (13 each: health, dx/sight, dy/sight, last move x/y, last attack, cooldown,
+    6 type bits; zeros when unseen or dead), own features (10: health, x/32, y/32, cooldown,
+    6 type bits).  Actions: 0-3 moves (+y, +x, -y, -x), 4 stop, 5+j attack enemy j.
+    State (12 per unit): [health, x, y, cooldown (s), 6 type bits] of every unit (allies, then
+    enemies) followed by the team ids and type ids of all units; :meth:`split_state` gathers the
+    12 values of each unit and rescales x, y by 1/32 and clips the cooldown at 0 (SMAX lets it run
+    negative), the only arithmetic.  Rewards are scaled by ``SMAX_REWARD_SCALE``.
+    """
+
+    env = "smax"
+    n_base_actions = 5
+    entity_actions = True
+    episode_limit = 100
+    d_state_ally = d_state_en = 12
+
+    def __init__(self, name: str):
+        allies, enemies = _starcraft_units(name)
+        self.name, self.n_agents, self.n_entities = name, len(allies), len(enemies)
+        self.unit_types = np.array([SMAX_TYPES.index(u) for u in allies + enemies], np.uint8)
+        N, K, M = self.n_agents, self.n_entities, self.n_agents + self.n_entities
+        self.obs_dim = 13 * (N - 1) + 13 * K + 10
+        self.state_dim = 12 * M
+        self.oa_idx = np.arange(13 * (N - 1)).reshape(N - 1, 13)
+        self.en_idx = 13 * (N - 1) + np.arange(13 * K).reshape(K, 13)
+        self.own_idx = np.arange(self.obs_dim - 10, self.obs_dim)
+        unit = np.arange(M)[:, None]
+        self._state_idx = np.concatenate([10 * unit + np.arange(10), 10 * M + unit, 11 * M + unit], 1)
+
+    def split_state(self, state):
+        units = _gather(state, self._state_idx)                     # [..., M, 12]
+        scale = np.ones(12, np.float32)
+        scale[1:3] = 1.0 / SMAX_MAP_SIZE
+        lower = np.full(12, -np.inf, np.float32)
+        lower[3] = 0.0
+        if isinstance(units, np.ndarray):
+            units = np.maximum(units * scale, lower)
+        else:
+            import torch
+            units = torch.maximum(units * torch.as_tensor(scale, device=units.device),
+                                  torch.as_tensor(lower, device=units.device))
+        return units[..., : self.n_agents, :], units[..., self.n_agents:, :]
+
+    def _simulator(self, n_envs: int):
+        return _SmaxSimulator(self, n_envs)
+
+
+def _jax():
+    """Import jax + jaxmarl on first use (silencing jaxmarl's import prints), with a persistent
+    compilation cache in ``$STAIRS_JAX_CACHE`` (default ``~/.cache/stairs/jax``)."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        import jax
+        import jaxmarl
+    if not getattr(_jax, "configured", False):
+        cache = os.environ.get("STAIRS_JAX_CACHE", str(Path.home() / ".cache" / "stairs" / "jax"))
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        _jax.configured = True
+    return jax, jaxmarl
+
+
+@functools.lru_cache(maxsize=None)
+def _smax_functions(name: str):
+    """jit(vmap(.)) reset and step for one map, compiled once per batch shape."""
+    jax, jaxmarl = _jax()
+    import jax.numpy as jnp
+    from jaxmarl.environments.smax import Scenario
+
+    task = get_task(name, "smax")
+    N = task.n_agents
+    scenario = Scenario(jnp.asarray(task.unit_types), N, task.n_entities, False, False)
+    env = jaxmarl.make("HeuristicEnemySMAX", scenario=scenario)
+
+    def view(obs, state):
+        avail = env.get_avail_actions(state)
+        return (jnp.stack([obs[a] for a in env.agents]), obs["world_state"],
+                jnp.stack([avail[a] for a in env.agents]).astype(jnp.int32))
+
+    def reset(key):
+        obs, state = env.reset(key)
+        return view(obs, state), state
+
+    def step(key, state, actions):
+        obs, state, reward, dones, _ = env.step_env(key, state, {a: actions[i] for i, a in enumerate(env.agents)})
+        alive = state.state.unit_alive
+        ally_alive, enemy_alive = alive[:N].any(), alive[N:].any()
+        won = ally_alive & ~enemy_alive
+        ended = ~ally_alive | ~enemy_alive
+        return view(obs, state) + (reward[env.agents[0]] * SMAX_REWARD_SCALE, dones["__all__"], ended, won), state
+
+    keys = lambda seed, ids, t: jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), i), t))(ids)
+    return jax, jax.jit(jax.vmap(reset)), jax.jit(jax.vmap(step)), jax.jit(keys)
+
+
+class _SmaxSimulator:
+    def __init__(self, task: SmaxTask, n_envs: int):
+        self.n_envs = n_envs
+        self.jax, self._reset, self._step, self._keys = _smax_functions(task.name)
+
+    def reset(self, seed, ids):
+        self.seed, self.ids, self.t = seed, self.jax.numpy.asarray(ids), 0
+        view, self.state = self._reset(self._keys(seed, self.ids, 0))
+        return tuple(np.array(x) for x in self.jax.device_get(view))
+
+    def step(self, actions):
+        self.t += 1
+        out, self.state = self._step(self._keys(self.seed, self.ids, self.t), self.state, actions.astype(np.int32))
+        return tuple(np.array(x) for x in self.jax.device_get(out))
+
+    def close(self):
+        pass
+
+
+# SMAC episode limits of the maps shipped with smac (smac_maps.py); other maps (the ODIS extra
+# maps) take theirs from the simulator once StarCraft II runs.
+SMAC_LIMITS = {"3m": 60, "8m": 120, "25m": 150, "5m_vs_6m": 70, "8m_vs_9m": 120, "10m_vs_11m": 150,
+               "27m_vs_30m": 180, "2s3z": 120, "3s5z": 150}
+SMAC_INSTALL = ("the SMAC adapter needs the real StarCraft II: `pip install pysc2 "
+                "git+https://github.com/oxwhirl/smac.git`, StarCraft II (4.10) with the SMAC maps, and "
+                "SC2PATH pointing at it; or use env='smax', the embedded stand-in")
+
+
+class SmacTask(Task):
+    """A map of the real SMAC (StarCraft II), with the observation layout of the ODIS files
+    (SPEC-NOTES sec. 3): ``[move 4 | K_e enemies x nf | N-1 allies x nf | own]``, nf = 5 for marines
+    (visible/available, distance, rel x, rel y, health), 8 on stalker-zealot maps (+ shield, 2 type
+    bits), own = health (+ shield, type bits).  Own token = move feats + own feats.  Actions: 0 no-op,
+    1 stop, 2-5 moves, 6+j attack enemy j.
+
+    State: ``[N x ally (health, cooldown, rel x, rel y [, shield, types]) | K_e x enemy (health,
+    rel x, rel y [, shield, types]) | N x n_actions last actions]``.  The last-action one-hots depend
+    on K_e, so :meth:`split_state` folds them into set-wide sizes: an ally gets its 6 non-attack
+    bits plus one "attacked" bit (the sum of its attack bits); enemy j gets the number of allies that
+    attacked it (a sum).  Those two sums are the only arithmetic; who attacked whom is dropped.
+    Decomposition and loading need nothing installed; only :meth:`rollout` needs StarCraft II.
+    """
+
+    env = "smac"
+    n_base_actions = 6
+    entity_actions = True
+
+    def __init__(self, name: str):
+        allies, enemies = _starcraft_units(name)
+        self.name, self.n_agents, self.n_entities = name, len(allies), len(enemies)
+        N, K = self.n_agents, self.n_entities
+        extra = 0 if set(allies + enemies) == {"marine"} else 3      # shield + 2 unit-type bits
+        nf, own = 5 + extra, 1 + extra
+        self.obs_dim = 4 + K * nf + (N - 1) * nf + own
+        self.en_idx = 4 + np.arange(K * nf).reshape(K, nf)
+        self.oa_idx = 4 + K * nf + np.arange((N - 1) * nf).reshape(N - 1, nf)
+        self.own_idx = np.concatenate([np.arange(4), np.arange(self.obs_dim - own, self.obs_dim)])
+        self._ally_f, self._en_f = 4 + extra, 3 + extra
+        self.state_dim = N * self._ally_f + K * self._en_f + N * self.n_actions
+        self.d_state_ally, self.d_state_en = self._ally_f + 7, self._en_f + 1
+        self.episode_limit = SMAC_LIMITS.get(name, 0)  # 0: unknown until the simulator runs
+
+    def split_state(self, state):
+        N, K, A, B = self.n_agents, self.n_entities, self.n_actions, self.n_base_actions
+        a_end = N * self._ally_f
+        e_end = a_end + K * self._en_f
+        ally = _gather(state, np.arange(a_end).reshape(N, self._ally_f))
+        enemy = _gather(state, a_end + np.arange(K * self._en_f).reshape(K, self._en_f))
+        last = _gather(state, e_end + np.arange(N * A).reshape(N, A))   # [..., N, A]
+        attacked = last[..., B:]                                         # [..., N, K]
+        cat = np.concatenate if isinstance(state, np.ndarray) else __import__("torch").cat
+        ally = cat([ally, last[..., :B], attacked.sum(-1, keepdims=True)], -1)
+        enemy = cat([enemy, attacked.sum(-2)[..., None]], -1)
+        return ally, enemy
+
+    def _simulator(self, n_envs: int):
+        return _SmacSimulator(self, n_envs)
+
+
+class _SmacSimulator:
+    """Sequential StarCraft II instances behind the batched interface."""
+
+    def __init__(self, task: SmacTask, n_envs: int):
+        try:
+            from smac.env import StarCraft2Env
+        except ImportError as e:
+            raise RuntimeError(f"{task.name}: {SMAC_INSTALL} ({e})") from e
+        self.task, self.n_envs = task, n_envs
+        self.envs = [StarCraft2Env(map_name=task.name) for _ in range(n_envs)]
+        task.episode_limit = self.envs[0].episode_limit
+        self.done = np.zeros(n_envs, bool)
+
+    def _view(self):
+        return (np.stack([np.stack(e.get_obs()) for e in self.envs]).astype(np.float32),
+                np.stack([e.get_state() for e in self.envs]).astype(np.float32),
+                np.stack([np.array(e.get_avail_actions()) for e in self.envs]).astype(np.int32))
+
+    def reset(self, seed, ids):
+        for env, i in zip(self.envs, ids):
+            env._seed = int(seed * 1_000_003 + i) % 2**31  # smac seeds the game at launch
+            env.reset()
+        self.done[:] = False
+        return self._view()
+
+    def step(self, actions):
+        out = np.zeros((4, self.n_envs))
+        for k, env in enumerate(self.envs):
+            if not self.done[k]:
+                reward, terminated, info = env.step(actions[k].tolist())
+                timeout = bool(info.get("episode_limit", False))
+                out[:, k] = reward, terminated, terminated and not timeout, info.get("battle_won", False)
+                self.done[k] |= bool(terminated)
+        obs, state, avail = self._view()
+        return obs, state, avail, out[0], out[1] > 0, out[2] > 0, out[3] > 0
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+# ---- MPE cooperative navigation ---------------------------------------------------------------
+class MpeTask(Task):
+    """cn-N: ``mpe2.simple_spread_v3`` with N agents and N landmarks, 25 steps, discrete actions
+    (0 no-op, 1 -x, 2 +x, 3 -y, 4 +y), reward = mean of the agents' rewards (local_ratio 0.5).
+
+    Observation (6N): own velocity, own position, landmarks minus own position (N x 2), other agents
+    minus own position (N-1 x 2), their communication (N-1 x 2, always 0).  Tokens: own = velocity +
+    position (4); landmark j = its relative position (2); other agent k = its relative position and
+    its communication slot (4).  State = ``env.state()`` (all agents' observations concatenated);
+    :meth:`split_state` gives agent i its own velocity and position (4, gathered) and landmark j its
+    absolute position (2: agent 0's relative position plus agent 0's position, the one sum).
+    A "win" is a success: every landmark has an agent within 0.1 at the end of the episode.
+    """
+
+    env = "mpe"
+    n_base_actions = 5
+    entity_actions = False
+    episode_limit = 25
+    d_state_ally, d_state_en = 4, 2
+
+    def __init__(self, name: str):
+        N = int(name.split("-")[1])
+        self.name, self.n_agents, self.n_entities = name, N, N
+        self.obs_dim, self.state_dim = 6 * N, 6 * N * N
+        self.own_idx = np.arange(4)
+        self.en_idx = 4 + np.arange(2 * N).reshape(N, 2)
+        k = np.arange(N - 1)[:, None]
+        self.oa_idx = np.concatenate([4 + 2 * N + 2 * k + np.arange(2), 4 * N + 2 + 2 * k + np.arange(2)], 1)
+
+    def split_state(self, state):
+        N = self.n_agents
+        ally = _gather(state, 6 * N * np.arange(N)[:, None] + np.arange(4))
+        landmarks = _gather(state, self.en_idx) + _gather(state, np.array([2, 3]))[..., None, :]
+        return ally, landmarks
+
+    def make_env(self):
+        from mpe2 import simple_spread_v3
+        return simple_spread_v3.parallel_env(N=self.n_agents, max_cycles=self.episode_limit,
+                                             continuous_actions=False, local_ratio=0.5)
+
+    def _simulator(self, n_envs: int):
+        return _MpeSimulator(self, n_envs)
+
+
+def cn_success(task: MpeTask, obs: np.ndarray) -> np.ndarray:
+    """obs [E, N, obs_dim] -> [E] bool: every landmark within 0.1 of some agent."""
+    _, _, landmarks = task.split_obs(obs)                        # [E, N(agents), K, 2] relative
+    return (np.linalg.norm(landmarks, axis=-1).min(1) < 0.1).all(-1)
+
+
+class _MpeSimulator:
+    """A list of PettingZoo parallel envs stepped in lock-step (pure-Python physics)."""
+
+    def __init__(self, task: MpeTask, n_envs: int):
+        self.task, self.n_envs = task, n_envs
+        self.envs = [task.make_env() for _ in range(n_envs)]
+        self.agents = self.envs[0].possible_agents
+
+    def _view(self, obs_dicts):
+        obs = np.stack([np.stack([o[a] for a in self.agents]) for o in obs_dicts]).astype(np.float32)
+        state = np.stack([env.state() for env in self.envs]).astype(np.float32)
+        return obs, state, np.ones((self.n_envs, self.task.n_agents, self.task.n_actions), np.int32)
+
+    def reset(self, seed, ids):
+        self.last = [env.reset(seed=int(seed * 1_000_003 + i) % 2**31)[0] for env, i in zip(self.envs, ids)]
+        return self._view(self.last)
+
+    def step(self, actions):
+        reward, done = np.zeros(self.n_envs), np.zeros(self.n_envs, bool)
+        for k, env in enumerate(self.envs):
+            if env.agents:
+                obs, rew, term, trunc, _ = env.step({a: int(actions[k, i]) for i, a in enumerate(self.agents)})
+                self.last[k] = obs
+                reward[k] = np.mean([rew[a] for a in self.agents])
+                done[k] = all(term[a] or trunc[a] for a in self.agents)
+        obs, state, avail = self._view(self.last)
+        return obs, state, avail, reward, done, np.zeros(self.n_envs, bool), cn_success(self.task, obs)
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+@functools.lru_cache(maxsize=None)
+def _make_task(name: str, env: str) -> Task:
+    return {"smax": SmaxTask, "smac": SmacTask, "mpe": MpeTask}[env](name)
+
+
+def get_task(name: str, env: str = "smax") -> Task:
+    """The task ``name`` in simulator ``env`` (smax / smac for StarCraft maps, mpe for cn-N)."""
+    _choice(env, ENVS, "env")
+    sets = [s for s in TASK_SETS.values() if (s.env == "mpe") == (env == "mpe")]
+    valid = sorted({t for s in sets for t in s.train + s.eval})
+    return _make_task(_choice(name, valid, f"{env} task"), env)
+
+
+# ----------------------------------------------------------------------------------------------
+# Behaviour policies
+# ----------------------------------------------------------------------------------------------
+class Policy(Protocol):
+    def reset(self, n_envs: int) -> None: ...
+
+    def act(self, obs: np.ndarray, state: np.ndarray, avail: np.ndarray, t: int, active: np.ndarray) -> np.ndarray: ...
+
+
+MOVES = np.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])  # SMAX actions 0-3
+
+
+class SmaxExpert:
+    """Scripted StarCraft micro on SMAX, from the global state (it is a behaviour policy):
+
+    * focus fire: each ally, in index order, attacks the enemy in range with the lowest
+      HP / (1 + damage per second already assigned to it), ties by distance; an enemy leaves the
+      choice once the allies firing this step already kill it (overkill check);
+    * retreat: an ally below ``retreat_hp`` that is threatened and cannot fire this step moves
+      away from the nearby enemies (avoiding the walls, which kill in SMAX);
+    * approach as a group: allies with no target walk towards the enemy nearest to their
+      centroid; before contact, allies ahead of the group wait for the others.
+    """
+
+    def __init__(self, task: SmaxTask, retreat_hp: float):
+        self.task, self.retreat_hp = task, retreat_hp
+
+    def reset(self, n_envs: int) -> None:
+        pass
+
+    def act(self, obs, state, avail, t, active):
+        N, K = self.task.n_agents, self.task.n_entities
+        E, M = state.shape[0], N + K
+        u = state[:, : 10 * M].reshape(E, M, 10)
+        frac, pos, cd, kind = u[..., 0], u[..., 1:3], u[..., 3], self.task.unit_types[None, :].repeat(E, 0)
+        alive = frac > 0
+        hp = frac * SMAX_UNITS["health"][kind]
+        dmg, dps = SMAX_UNITS["attack"][kind[:, :N]], SMAX_UNITS["attack"][kind[:, :N]] / SMAX_UNITS["cooldown"][kind[:, :N]]
+        ready = cd[:, :N] < 0.5                                    # fires within this 0.5 s step
+        in_range = avail[:, :, 5:] > 0                             # [E, N, K]
+        dist = np.linalg.norm(pos[:, :N, None] - pos[:, None, N:], axis=-1)
+        hp_en = hp[:, N:]
+        planned_dmg, planned_dps = np.zeros((E, K)), np.zeros((E, K))
+        actions = np.full((E, N), 4)
+        rows = np.arange(E)
+        for i in range(N):
+            fresh = in_range[:, i] & (planned_dmg < hp_en)
+            cand = np.where(fresh.any(1, keepdims=True), fresh, in_range[:, i])
+            score = np.where(cand, hp_en / (1.0 + planned_dps) + 1e-3 * dist[:, i], np.inf)
+            j = score.argmin(1)
+            has = cand.any(1)
+            actions[has, i] = 5 + j[has]
+            planned_dps[rows[has], j[has]] += dps[has, i]
+            planned_dmg[rows[has], j[has]] += np.where(ready[has, i], dmg[has, i], 0.0)
+
+        # approach: target = enemy nearest to the centroid of the living allies
+        a_alive, e_alive = alive[:, :N], alive[:, N:]
+        centroid = (pos[:, :N] * a_alive[..., None]).sum(1) / np.maximum(a_alive.sum(1), 1)[:, None]
+        d_en = np.where(e_alive, np.linalg.norm(pos[:, N:] - centroid[:, None], axis=-1), np.inf)
+        target = pos[rows, N + d_en.argmin(1)]                     # [E, 2]
+        to_target = target[:, None] - pos[:, :N]
+        gap = np.linalg.norm(to_target, axis=-1)
+        mean_gap = (gap * a_alive).sum(1) / np.maximum(a_alive.sum(1), 1)
+        engaged = in_range.any((1, 2))
+        wait = ~engaged[:, None] & (gap < mean_gap[:, None] - 1.0)
+        move = np.where(wait, 4, self._direction(pos[:, :N], to_target))
+        idle = ~in_range.any(2)
+        actions = np.where(idle, move, actions)
+
+        # retreat of damaged, threatened allies that cannot shoot this step
+        reach = SMAX_UNITS["range"][kind[:, N:]][:, None, :] + 1.0
+        threat = (dist < reach) & e_alive[:, None, :]
+        flee = a_alive & (frac[:, :N] < self.retreat_hp) & ~ready & threat.any(2)
+        away = ((pos[:, :N, None] - pos[:, None, N:]) / np.maximum(dist, 1e-3)[..., None] * threat[..., None]).sum(2)
+        actions = np.where(flee, self._direction(pos[:, :N], away), actions)
+        return np.where(np.take_along_axis(avail, actions[..., None], -1)[..., 0] > 0, actions, 4)
+
+    @staticmethod
+    def _direction(pos, vec):
+        """The move (0-3) best aligned with ``vec`` that keeps 1.5 units off the walls."""
+        score = vec @ MOVES.T                                          # [E, N, 4]
+        ahead = pos[..., None, :] + 1.5 * MOVES
+        safe = ((ahead > 1.0) & (ahead < SMAX_MAP_SIZE - 1.0)).all(-1)
+        return np.where(safe, score, -np.inf).argmax(-1)
+
+
+class CnExpert:
+    """Cooperative navigation: optimal agent-landmark assignment (Hungarian, on distances, from
+    agent 0's observation) and steering: the action whose 3-step prediction of the MPE dynamics
+    (velocity damping 0.25, force 5, dt 0.1) ends closest to the assigned landmark."""
+
+    ACC = np.array([[0.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])
+
+    def __init__(self, task: MpeTask):
+        self.task = task
+
+    def reset(self, n_envs: int) -> None:
+        pass
+
+    def act(self, obs, state, avail, t, active):
+        from scipy.optimize import linear_sum_assignment
+
+        N = self.task.n_agents
+        vel, pos = obs[..., 0:2], obs[..., 2:4]                        # [E, N, 2]
+        landmarks = obs[:, 0, 4:4 + 2 * N].reshape(-1, N, 2) + pos[:, :1]
+        cost = np.linalg.norm(pos[:, :, None] - landmarks[:, None], axis=-1)
+        goal = np.stack([landmarks[e, linear_sum_assignment(c)[1]] for e, c in enumerate(cost)])
+        new_vel = 0.75 * vel[..., None, :] + 0.5 * self.ACC             # [E, N, 5, 2]
+        ahead = pos[..., None, :] + 0.1 * vel[..., None, :] + 0.175 * new_vel
+        return np.linalg.norm(ahead - goal[..., None, :], axis=-1).argmin(-1)
+
+
+class EpsilonPolicy:
+    """An expert mixed with uniformly random available actions: each agent acts randomly with
+    probability eps(episode index); ``eps`` maps the indices of the episodes started at ``reset``
+    to their epsilon (a constant for medium, a decreasing schedule for medium-replay)."""
+
+    def __init__(self, expert, eps, seed: int):
+        self.expert, self.eps, self.rng, self.started = expert, eps, np.random.default_rng(seed), 0
+
+    def reset(self, n_envs: int) -> None:
+        self.expert.reset(n_envs)
+        self.episode_eps = self.eps(np.arange(self.started, self.started + n_envs))
+        self.started += n_envs
+
+    def act(self, obs, state, avail, t, active):
+        E, N, A = avail.shape
+        actions = self.expert.act(obs, state, avail, t, active) if (self.episode_eps < 1).any() else np.zeros((E, N), int)
+        random = (self.rng.random((E, N, A)) * (avail > 0)).argmax(-1)
+        explore = self.rng.random((E, N)) < self.episode_eps[:, None]
+        return np.where(explore, random, actions)
+
+
+# Medium epsilon per task: tuned so medium wins about half as often as expert (paper, appendix
+# "Dataset Properties": 3m 0.54, 5m 0.74, 10m 0.54 for a 0.99 expert).
+MEDIUM_EPS = {"marine": 0.15, "stalker_zealot": 0.3, "cn": 0.3}
+REPLAY_EPISODES = 2000
+
+
+def _family(task: Task) -> str:
+    if task.env == "mpe":
+        return "cn"
+    return "marine" if task.name.endswith("m") else "stalker_zealot"
+
+
+def behaviour_policy(task: Task, quality: str, seed: int) -> Policy:
+    """Scripted stand-ins for the paper's QMIX behaviour policies (appendix "Dataset Properties").
+
+    expert: :class:`SmaxExpert` (StarCraft) or :class:`CnExpert` (CN).  medium: the expert with
+    ``MEDIUM_EPS`` random actions.  medium-replay emulates the replay buffer of the medium policy
+    during training: a stream of episodes whose epsilon falls linearly from 1.0 (untrained) at the
+    first episode to the medium epsilon at the last of ``REPLAY_EPISODES`` (the default dataset
+    size; the paper's buffers hold 571-32,607 episodes).  "random" is eps = 1 (for tests).
+    medium-expert is not a policy but the union of the expert and medium datasets.
+    """
+    _choice(quality, ("expert", "medium", "medium-replay", "random"), "behaviour quality")
+    if task.env == "mpe":
+        expert = CnExpert(task)
+    else:
+        expert = SmaxExpert(task, retreat_hp=0.5 if _family(task) == "marine" else 0.3)
+    if quality == "expert":
+        return expert
+    eps = MEDIUM_EPS[_family(task)]
+    schedule = {
+        "medium": lambda ids: np.full(len(ids), eps),
+        "random": lambda ids: np.ones(len(ids)),
+        "medium-replay": lambda ids: 1.0 - (1.0 - eps) * np.minimum(ids / (REPLAY_EPISODES - 1), 1.0),
+    }[quality]
+    return EpsilonPolicy(expert, schedule, seed)
+
+
+# ----------------------------------------------------------------------------------------------
+# Datasets (ODIS / PyMARL HDF5 layout)
+# ----------------------------------------------------------------------------------------------
+def save_dataset(path, episodes: dict, attrs: dict | None = None) -> None:
+    """Write ``episodes`` (the keys of :data:`DATA_KEYS`) as gzip HDF5, atomically: into a temp
+    file in the same folder, then ``os.replace``; a failure leaves no partial file behind.
+    ``attrs`` (metadata such as per-episode wins) go to the file's HDF5 attributes."""
+    import h5py
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            for k in DATA_KEYS:
+                f.create_dataset(k, data=np.asarray(episodes[k]), compression="gzip")
+            for k, v in (attrs or {}).items():
+                f.attrs[k] = v
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
+    """Read an ODIS-layout file.  With ``task``, refuse a file whose observation size, agent count,
+    action count or state size differs from the task's (ValueError naming both shapes)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        for k in DATA_KEYS:
+            if k not in f:
+                raise KeyError(f"{path}: dataset has no key {k!r} (needs {', '.join(DATA_KEYS)})")
+        data = {k: f[k][()] for k in DATA_KEYS}
+    E, T1 = data["filled"].shape[:2]
+    for k, v in data.items():
+        if v.shape[:2] != (E, T1):
+            raise ValueError(f"{path}: {k} has shape {v.shape}, expected [episodes, time] = {(E, T1)} like 'filled'")
+    if task is not None:
+        N, D, A = task.n_agents, task.obs_dim, task.n_actions
+        expected = {"obs": (E, T1, N, D), "state": (E, T1, task.state_dim), "avail_actions": (E, T1, N, A),
+                    "actions_onehot": (E, T1, N, A), "actions": (E, T1, N, 1)}
+        for k, shape in expected.items():
+            if data[k].shape != shape:
+                raise ValueError(f"{path}: {k} has shape {data[k].shape} but task {task.name} ({task.env}) needs "
+                                 f"{shape} (n_agents={N}, obs_dim={D}, n_actions={A}, state_dim={task.state_dim})")
+    return data
+
+
+def read_attrs(path) -> dict:
+    """The metadata :func:`save_dataset` stored (empty for the ODIS files)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return dict(f.attrs)
+
+
+def dataset_path(data_dir, task_name: str, quality: str, env: str) -> Path:
+    """``<data_dir>/<env>/<task>/<quality>/part_0.h5`` (the ODIS layout under an env folder)."""
+    _choice(env, ENVS, "env"), _choice(quality, QUALITIES, "quality")
+    return Path(data_dir) / env / task_name / quality / "part_0.h5"
+
+
+def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, seed: int = 0,
+                   progress: bool = True) -> Path:
+    """Path of the dataset, generating it first if the file is missing (else it is reused).
+
+    expert / medium / medium-replay: ``n_episodes`` episodes of :func:`behaviour_policy`, seed
+    ``seed + 1000 * QUALITIES.index(quality)`` (distinct episodes per quality).  medium-expert:
+    the union of the expert and medium files (2 x n_episodes), as in the paper.
+    """
+    valid = CN_QUALITIES if task.env == "mpe" else QUALITIES
+    path = dataset_path(data_dir, task.name, _choice(quality, valid, f"quality for {task.env}"), task.env)
+    if path.exists():
+        return path
+    start = time.perf_counter()
+    if quality == "medium-expert":
+        parts = [ensure_dataset(data_dir, task, q, n_episodes, seed, progress) for q in ("expert", "medium")]
+        episodes = _concat([load_dataset(p, task) for p in parts])
+        wins = np.concatenate([read_attrs(p)["wins"] for p in parts])
+        seconds = sum(float(read_attrs(p)["generation_seconds"]) for p in parts)
+    else:
+        q_seed = seed + 1000 * QUALITIES.index(quality)
+        policy = behaviour_policy(task, quality, q_seed)
+        episodes, stats = task.rollout(policy, n_episodes, q_seed, progress=progress,
+                                       n_envs=256 if task.env == "smax" else 32)
+        wins, seconds = stats["wins"], time.perf_counter() - start
+    save_dataset(path, episodes, {"task": task.name, "env": task.env, "quality": quality, "seed": seed,
+                                  "wins": wins.astype(np.uint8), "generation_seconds": seconds})
+    return path
+
+
+def dataset_properties(episodes: dict, wins: np.ndarray | None = None) -> dict:
+    """Trajectories, mean return, win rate (NaN without ``wins``: the arrays alone do not say who
+    won) and mean length, as in the paper's table of dataset properties."""
+    filled = episodes["filled"][..., 0]
+    returns = (episodes["reward"][..., 0] * filled).sum(1)
+    return {"trajectories": int(filled.shape[0]), "return": float(returns.mean()),
+            "win_rate": float(np.mean(wins)) if wins is not None else float("nan"),
+            "length": float(filled.sum(1).mean())}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description="Generate (cached) the training datasets of a task set and "
+                                                 "print their properties (paper, appendix 'Dataset Properties').")
+    parser.add_argument("--task-set", required=True, choices=sorted(TASK_SETS))
+    parser.add_argument("--quality", nargs="+", default=["medium"], choices=QUALITIES)
+    parser.add_argument("--data-dir", default="data")
+    parser.add_argument("--env", choices=ENVS, help="simulator (default: the task set's)")
+    parser.add_argument("--episodes", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    task_set = TASK_SETS[args.task_set]
+    env = args.env or task_set.env
+    rows = []
+    for name in task_set.train:
+        task = get_task(name, env)
+        for quality in args.quality:
+            path = ensure_dataset(args.data_dir, task, quality, args.episodes, args.seed)
+            attrs = read_attrs(path)
+            props = dataset_properties(load_dataset(path, task), attrs.get("wins"))
+            rows.append((name, quality, props, float(attrs.get("generation_seconds", float("nan")))))
+    print(f"\n{'Task':<12}{'Quality':<15}{'# Trajectories':>15}{'Average return':>16}{'Average win rate':>18}"
+          f"{'Mean length':>13}{'Gen. seconds':>14}")
+    for name, quality, p, seconds in rows:
+        print(f"{name:<12}{quality:<15}{p['trajectories']:>15}{p['return']:>16.2f}{p['win_rate']:>18.2f}"
+              f"{p['length']:>13.1f}{seconds:>14.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,557 @@
+"""STAIRS-Former: the model, the Qatten mixer and the TD + BC loss, in one importable file.
+
+Reference implementation of "STAIRS-Former: Spatio-Temporal Attention with Interleaved Recursive
+Structure Transformer for Offline Multi-task Multi-agent RL" (ICLR 2026). Equations are cited as
+in `paper/stairs-former.tex`: eq. (2) entity embeddings, eq. (3) recursive spatial update, eq. (4)
+hierarchical temporal update, eq. (5) dual FFN, §3.3 token dropout, §3.4 Qatten + TD3+BC loss.
+Only torch and the standard library are imported; there is no I/O in this module.
+
+Legend of tensor dimensions (used in every shape comment)
+    B   episodes in a batch               T1  time steps stored per episode (T real + 1 bootstrap)
+    N   agents                            R   rows processed together = active episodes x N
+    Ka  other-agent tokens (usually N-1)  Ke  environment-entity tokens (enemies / landmarks)
+    K   entity tokens = 1 + Ka + Ke       L   sequence length = K + number of history tokens (2, or 1)
+    D   embed dim (64)                    H   attention heads; Dh = D / H
+    A   actions = n_base_actions + Ke (entity actions) or n_base_actions
+    d_own, d_oa, d_en                     raw feature sizes of the three token types
+    d_sa, d_se                            raw feature sizes of ally / enemy state entities (mixer)
+
+Configurations (`make_config(algo, public_code=False, **sizes)`)
+    "stairs"       the paper (Appendix Table "Hyper-parameters"): D=64, 1 head, M=2, nu=(2,1),
+                   T_H=3, p_drop=0.1, tau=1, lambda=1, gamma=0.99, Adam 5e-4.
+    Table 4 ablations: "wo_temporal" (no h_H token, no GRU: one history token as in UPDeT),
+                   "wo_spatial" (M=1, nu=(1,)), "wo_dropout" (p_drop=0), "wo_st" (both),
+                   "wo_std" (all three = UPDeT-like transformer with the STAIRS loss),
+                   "wo_dual_ffn" (one shared FFN for entity and history tokens, eq. 5 off).
+    "updet-m"      the UPDeT-m baseline: one transformer layer, single history token read back
+                   from the output, shared FFN, no token dropout, Qatten mixer, and the public
+                   code's conservative loss 5 * [Q_tot(s, argmax a) - Q_tot(s, a_data)] instead of BC.
+
+Where the authors' public code differs from the paper (SPEC-NOTES §2); each is a named option,
+all switched on together by `public_code=True`:
+    (a) `one_step_grad`: the first recursion of layer 1 runs under no_grad (HRM-style one-step
+        gradient), and `out_proj` adds a Linear(D, D) before the Q head.          [eq. 3, f_O]
+    (b) `T_H = 5` (the shipped `high_step`) instead of 3.                            [eq. 4]
+    (c) `gru_before_spatial`: the GRU runs before the spatial pass on h_L_{t-1} and its output is
+        the h_H token of the same step; it also fires at t = 0 (on zeros).           [eq. 4]
+    (d) `dropout_mode="attn_mask"`: a dropped token is masked as key *and* query (keep_i*keep_j,
+        large negative fill, so its own row attends uniformly) and its entity action stays in the
+        action set; the paper's "remove" drops the token as if it were absent.      [§3.3]
+    (e) `bc_masked=False`: the BC cross-entropy is not masked to available actions (padded steps
+        are still excluded here: counting them would only rescale by padding).        [§3.4]
+    (f) the public code mixes with ODIS's "mt_qattn" (a QMIX hypernetwork over attention-pooled
+        state entities). Not reproduced: this file implements the Qatten mixer the paper names
+        for both settings, so the public-code parameter count differs (see README).   [§3.4]
+    (g) 30,000 updates in total across the training tasks (10,000 per task) - a trainer option.
+    `double_q`: the public code takes the TD target's argmax from a no-dropout online pass
+        (double Q); the paper writes a plain max over the target network.            [§3.4]
+
+Why the BC term is a cross-entropy: the paper writes the regulariser as -lambda/N sum_i Q_i(a_i).
+That term is unbounded below for a Q-network (adding a constant to every Q_i(.) lowers the loss
+forever, only the TD term pushes back), so it is not well-posed on its own; TD3+BC for discrete
+actions is usually written, and the public code implements it, as the cross-entropy of
+softmax(Q_i) against the dataset action, which is bounded and shift-invariant. That is used here.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import NamedTuple
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+ALGOS = ("stairs", "wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std", "wo_dual_ffn", "updet-m")
+
+
+@dataclass(frozen=True)
+class StairsConfig:
+    """Everything that defines a model and its loss. Defaults are the paper's (Appendix table)."""
+    # -- task-set sizes (feature sizes of tokens and state entities; identical across a task set)
+    d_own: int
+    d_oa: int
+    d_en: int
+    n_base_actions: int            # actions read from the own token (moves, stop, no-op)
+    entity_actions: bool = True    # action n_base + j acts on entity token j (UPDeT head)
+    d_state_ally: int = 0          # mixer inputs; 0 = no mixer needed (model-only use)
+    d_state_en: int = 0
+    # -- Spatial-Former (eq. 3, 5)
+    embed_dim: int = 64
+    n_heads: int = 1
+    ffn_mult: int = 4              # FFN hidden = ffn_mult * embed_dim
+    nu: tuple[int, ...] = (2, 1)   # recursions per layer; M = len(nu)
+    dual_ffn: bool = True          # eq. 5: disjoint FFN_obs / FFN_his
+    tau: float = 1.0               # attention temperature (Appendix "Attention Sharpening")
+    # -- temporal module (eq. 4)
+    temporal: bool = True          # False: no h_H token and no GRU (w/o Temporal, UPDeT)
+    T_H: int = 3
+    # -- token dropout (§3.3)
+    p_drop: float = 0.1
+    dropout_mode: str = "remove"   # "remove" (paper) | "attn_mask" (public code, d)
+    # -- mixer (§3.4, Qatten)
+    mixer_heads: int = 4
+    mixer_dim: int = 64
+    # -- loss (§3.4)
+    gamma: float = 0.99
+    lam: float = 1.0               # weight of the regulariser (BC; 5 for the conservative term)
+    regulariser: str = "bc"        # "bc" (paper) | "conservative" (UPDeT-m)
+    bc_masked: bool = True         # (e) mask unavailable actions out of the BC softmax
+    double_q: bool = False         # argmax from a no-dropout online pass
+    lr: float = 5e-4
+    # -- public-code architecture options (a), (c)
+    one_step_grad: bool = False
+    out_proj: bool = False
+    gru_before_spatial: bool = False
+
+    def __post_init__(self):
+        def need(cond, msg):
+            if not cond:
+                raise ValueError(msg)
+        for name in ("d_own", "d_oa", "d_en", "n_base_actions", "embed_dim", "n_heads", "ffn_mult"):
+            need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1,
+                 f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        need(self.embed_dim % self.n_heads == 0,
+             f"embed_dim ({self.embed_dim}) must be divisible by n_heads ({self.n_heads})")
+        need(len(self.nu) >= 1 and all(isinstance(v, int) and v >= 1 for v in self.nu),
+             f"nu must be a non-empty tuple of integers >= 1 (recursions per layer), got {self.nu!r}")
+        need(isinstance(self.T_H, int) and self.T_H >= 1, f"T_H must be an integer >= 1, got {self.T_H!r}")
+        need(0.0 <= self.p_drop < 1.0, f"p_drop must be in [0, 1), got {self.p_drop!r}")
+        need(self.tau > 0, f"tau (attention temperature) must be > 0, got {self.tau!r}")
+        need(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma!r}")
+        need(self.dropout_mode in ("remove", "attn_mask"),
+             f"dropout_mode must be 'remove' or 'attn_mask', got {self.dropout_mode!r}")
+        need(self.regulariser in ("bc", "conservative"),
+             f"regulariser must be 'bc' or 'conservative', got {self.regulariser!r}")
+
+    @property
+    def n_his(self) -> int:
+        """Number of history tokens: 2 (h_L, h_H) or 1 (h_L only, w/o Temporal / UPDeT)."""
+        return 2 if self.temporal else 1
+
+
+def make_config(algo: str = "stairs", public_code: bool = False, **kw) -> StairsConfig:
+    """The paper's configuration, a Table-4 ablation or UPDeT-m; `public_code` applies SPEC-NOTES §2 (a)-(e).
+
+    `kw` gives the task-set sizes (d_own, d_oa, d_en, n_base_actions, ...) and any override.
+    """
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
+    ablate = {
+        "stairs": {},
+        "wo_temporal": dict(temporal=False),
+        "wo_spatial": dict(nu=(1,)),
+        "wo_dropout": dict(p_drop=0.0),
+        "wo_st": dict(temporal=False, nu=(1,)),
+        "wo_std": dict(temporal=False, nu=(1,), p_drop=0.0),
+        "wo_dual_ffn": dict(dual_ffn=False),
+        "updet-m": dict(temporal=False, nu=(1,), p_drop=0.0, dual_ffn=False,
+                        regulariser="conservative", lam=5.0),
+    }[algo]
+    public = dict(one_step_grad=True, out_proj=True, T_H=5, gru_before_spatial=True,
+                  dropout_mode="attn_mask", bc_masked=False, double_q=True) if public_code else {}
+    return StairsConfig(**{**public, **ablate, **kw})
+
+
+# ----------------------------------------------------------------------------------------------
+# Spatial-Former layer f(.; theta_l): attention + dual FFN (eq. 3, 5)
+
+
+class FFN(nn.Sequential):
+    """Position-wise two-layer FFN, D -> ffn_mult*D -> D."""
+    def __init__(self, d: int, mult: int):
+        super().__init__(nn.Linear(d, mult * d), nn.ReLU(), nn.Linear(mult * d, d))
+
+
+class SpatialLayer(nn.Module):
+    """One transformer layer f(.; theta_l) (post-norm as in UPDeT) with the dual FFN of eq. (5).
+
+    x = LN1(z + Attn(z));  out = LN2(x + [FFN_obs(x_obs), FFN_his(x_his)]).
+    """
+    def __init__(self, cfg: StairsConfig):
+        super().__init__()
+        D = cfg.embed_dim
+        self.H, self.scale = cfg.n_heads, 1.0 / (cfg.tau * math.sqrt(D // cfg.n_heads))
+        self.qkv, self.proj = nn.Linear(D, 3 * D), nn.Linear(D, D)
+        self.ln1, self.ln2 = nn.LayerNorm(D), nn.LayerNorm(D)
+        self.ffn_obs = FFN(D, cfg.ffn_mult)
+        self.ffn_his = FFN(D, cfg.ffn_mult) if cfg.dual_ffn else None
+        self.n_his = cfg.n_his
+
+    def forward(self, z: torch.Tensor, bias: torch.Tensor | None, want_attn: bool = False):
+        """z [R, L, D]; bias [R, 1, L, L] or [R, 1, 1, L] additive attention bias (or None)."""
+        R, L, D = z.shape
+        qkv = self.qkv(z).view(R, L, 3, self.H, D // self.H).permute(2, 0, 3, 1, 4)  # [3, R, H, L, Dh]
+        scores = (qkv[0] @ qkv[1].transpose(-1, -2)) * self.scale                    # [R, H, L, L]
+        if bias is not None:
+            scores = scores + bias
+        attn = scores.softmax(-1)                                                       # [R, H, L, L]
+        y = (attn @ qkv[2]).transpose(1, 2).reshape(R, L, D)                            # [R, H, L, Dh] -> [R, L, D]
+        x = self.ln1(z + self.proj(y))
+        if self.ffn_his is None:
+            f = self.ffn_obs(x)
+        else:  # eq. (5): entity tokens and history tokens through disjoint FFNs
+            f = torch.cat([self.ffn_obs(x[:, :-self.n_his]), self.ffn_his(x[:, -self.n_his:])], 1)
+        return self.ln2(x + f), (attn if want_attn else None)
+
+
+# ----------------------------------------------------------------------------------------------
+# Token dropout (§3.3) as a pure function
+
+
+def token_keep_mask(shape: tuple[int, ...], n_oa: int, n_en: int, p: float,
+                    target_entity: torch.Tensor | None = None,
+                    generator: torch.Generator | None = None, device=None) -> torch.Tensor:
+    """Sample which entity tokens are kept; bool [*shape, K] over [own, oa_1..Ka, en_1..Ke].
+
+    Each oa/en token is dropped independently with probability p, except (1) the own token and
+    (3) the entity token tied to the dataset action (`target_entity` [*shape] long, the index j of
+    the acted-on entity or -1). (2) History tokens are not part of this mask: they are never dropped.
+    """
+    if not 0.0 <= p < 1.0:
+        raise ValueError(f"p must be in [0, 1), got {p!r}")
+    K = 1 + n_oa + n_en
+    keep = torch.rand(*shape, K, generator=generator, device=device) >= p     # [*shape, K]
+    keep[..., 0] = True                                                         # (1) own token
+    if target_entity is not None and n_en > 0:
+        if target_entity.shape != tuple(shape):
+            raise ValueError(f"target_entity must have shape {tuple(shape)}, got {tuple(target_entity.shape)}")
+        tied = F.one_hot((target_entity + 1).clamp(0, n_en), n_en + 1)[..., 1:].bool()  # [*shape, Ke]
+        keep[..., 1 + n_oa:] |= tied                                            # (3) dataset-action entity
+    return keep
+
+
+def attention_bias(keep: torch.Tensor, n_his: int, mode: str = "remove") -> torch.Tensor:
+    """Additive attention bias from a keep mask over entity tokens, keep [R, K] bool.
+
+    "remove" (paper): a dropped token is absent as a key -> bias [R, 1, 1, L], min-float where dropped.
+    "attn_mask" (public code, d): pair (i, j) masked unless keep_i * keep_j -> bias [R, 1, L, L] with
+    -1e9, so a dropped token's own row attends uniformly. History tokens are always kept (§3.3 (2)).
+    """
+    R = keep.shape[0]
+    keep_all = torch.cat([keep, keep.new_ones(R, n_his)], 1)                   # [R, L]
+    if mode == "remove":
+        zero = torch.zeros(R, 1, 1, keep_all.shape[1], device=keep.device)
+        return zero.masked_fill(~keep_all[:, None, None, :], torch.finfo(zero.dtype).min)
+    pair = keep_all[:, :, None] & keep_all[:, None, :]                          # [R, L, L]
+    return torch.zeros(R, 1, *pair.shape[1:], device=keep.device).masked_fill(~pair[:, None], -1e9)
+
+
+# ----------------------------------------------------------------------------------------------
+# The local Q-network
+
+
+class AgentOut(NamedTuple):
+    q: torch.Tensor                # [R, A]
+    h_L: torch.Tensor              # [R, D]
+    h_H: torch.Tensor | None       # [R, D] (None without the temporal module)
+    attn: list | None              # per layer application: [R, H, L, L]
+
+
+class StairsAgent(nn.Module):
+    """Local Q-network Q(o^i_{0:t}, .): entity embeddings, Spatial-Former, temporal module, Q head."""
+
+    def __init__(self, cfg: StairsConfig):
+        super().__init__()
+        self.cfg, D = cfg, cfg.embed_dim
+        # eq. (2): one linear map per entity type
+        self.W_own, self.W_oa, self.W_en = nn.Linear(cfg.d_own, D), nn.Linear(cfg.d_oa, D), nn.Linear(cfg.d_en, D)
+        self.layers = nn.ModuleList(SpatialLayer(cfg) for _ in cfg.nu)   # theta_1..theta_M
+        self.gru = nn.GRUCell(D, D) if cfg.temporal else None             # g(.; psi), eq. (4)
+        self.out_proj = nn.Linear(D, D) if cfg.out_proj else None         # public code (a)
+        self.q_base = nn.Linear(D, cfg.n_base_actions)                    # f_O on the own token
+        self.q_entity = nn.Linear(D, 1) if cfg.entity_actions else None   # f_O on entity token j
+
+    def n_actions(self, n_en: int) -> int:
+        return self.cfg.n_base_actions + (n_en if self.cfg.entity_actions else 0)
+
+    def embed(self, own, oa, en):
+        """eq. (2). own [..., d_own], oa [..., Ka, d_oa], en [..., Ke, d_en] -> e [..., K, D]."""
+        return torch.cat([self.W_own(own).unsqueeze(-2), self.W_oa(oa), self.W_en(en)], -2)
+
+    def check_inputs(self, own, oa, en):
+        """Raise a ValueError naming the argument when ranks or feature sizes are wrong."""
+        c = self.cfg
+        for name, x, rank_extra, d in (("own", own, 0, c.d_own), ("oa", oa, 1, c.d_oa), ("en", en, 1, c.d_en)):
+            if x.dim() < 2 + rank_extra or x.shape[-1] != d:
+                want = "[..., d_own]" if name == "own" else f"[..., K{'a' if name == 'oa' else 'e'}, d_{name}]"
+                raise ValueError(f"{name} must have shape {want} with d_{name}={d}, got {tuple(x.shape)}")
+        if own.shape[:-1] != oa.shape[:-2] or own.shape[:-1] != en.shape[:-2]:
+            raise ValueError(f"leading dims differ: own {tuple(own.shape)}, oa {tuple(oa.shape)}, en {tuple(en.shape)}")
+
+    def initial_history(self, R: int, device=None):
+        D = self.cfg.embed_dim
+        z = torch.zeros(R, D, device=device)
+        return z, (z if self.cfg.temporal else None)
+
+    def step(self, e: torch.Tensor, n_en: int, h_L, h_H, t: int, bias: torch.Tensor | None = None,
+             want_attn: bool = False) -> AgentOut:
+        """One time step for R rows. e [R, K, D] embedded entity tokens (eq. 2) whose last n_en are
+        environment entities, h_L/h_H [R, D] the histories of step t-1, bias the attention bias of
+        `attention_bias` (token dropout or padding; None = all kept). Returns Q [R, A] and the
+        histories of step t."""
+        c = self.cfg
+        R, K, _ = e.shape
+        if c.temporal and c.gru_before_spatial and t % c.T_H == 0:           # public code (c)
+            h_H = self.gru(h_L, h_H)
+        his = [h_L, h_H] if c.temporal else [h_L]
+        z = torch.cat([e, torch.stack(his, 1)], 1)                             # z^0 = [e, h_L, h_H]: [R, L, D]
+        attns = [] if want_attn else None
+        for l, (layer, nu_l) in enumerate(zip(self.layers, c.nu)):
+            z_prev = z
+            for j in range(nu_l):                                              # eq. (3)
+                x = z_prev if j == 0 else z_l + z_prev                         # z^l_0 = 0: z^l_0 + z^{l-1} = z^{l-1}
+                if c.one_step_grad and l == 0 and j == 0 and nu_l > 1:         # public code (a)
+                    with torch.no_grad():
+                        z_l, a = layer(x, bias, want_attn)
+                else:
+                    z_l, a = layer(x, bias, want_attn)
+                if want_attn:
+                    attns.append(a)
+            z = z_l                                                            # z^l = z^l_{nu_l}
+        z_sp = z                                                               # [R, L, D]
+        out = z_sp if self.out_proj is None else self.out_proj(z_sp)
+        q = self.q_base(out[:, 0])                                             # [R, n_base]
+        if self.q_entity is not None and n_en > 0:
+            q_en = self.q_entity(out[:, K - n_en:K]).squeeze(-1)               # [R, Ke]
+            q = torch.cat([q, q_en], 1)                                        # [R, A]
+        h_L = z_sp[:, K]                                                       # eq. (4): z_sp[-2] (or [-1])
+        if c.temporal and not c.gru_before_spatial and t % c.T_H == 0:        # eq. (4)
+            h_H = self.gru(h_L, h_H)
+        return AgentOut(q, h_L, h_H, attns)
+
+    def forward(self, own, oa, en, h_L, h_H, t: int, keep=None, want_attn: bool = False) -> AgentOut:
+        """One step from raw tokens: own [R, d_own], oa [R, Ka, d_oa], en [R, Ke, d_en] -> AgentOut."""
+        self.check_inputs(own, oa, en)
+        bias = None if keep is None else attention_bias(keep, self.cfg.n_his, self.cfg.dropout_mode)
+        return self.step(self.embed(own, oa, en), en.shape[-2], h_L, h_H, t, bias, want_attn)
+
+
+def unroll(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.Tensor | None = None):
+    """Q-values of whole episodes: the recurrence of eq. (4) over t = 0 .. n_steps[b]-1.
+
+    own [B, T1, N, d_own], oa [B, T1, N, Ka, d_oa], en [B, T1, N, Ke, d_en], n_steps [B] long,
+    keep [B, T1, N, K] bool (token dropout and/or padding of tokens; None = all kept).
+    Returns Q [B, T1, N, A], zero where t >= n_steps[b].
+
+    No work is done for padded steps: episodes are sorted by length, so the episodes still running
+    at step t are a prefix of the sorted batch and each step processes only those rows.
+    """
+    agent.check_inputs(own, oa, en)
+    B, T1, N = own.shape[:3]
+    Ke, D = en.shape[-2], agent.cfg.embed_dim
+    if n_steps.shape != (B,) or int(n_steps.max()) > T1 or int(n_steps.min()) < 0:
+        raise ValueError(f"n_steps must be [B={B}] with values in [0, T1={T1}], got {n_steps.tolist()}")
+    order = torch.argsort(n_steps, descending=True, stable=True)                # sorted position -> episode
+    lens = n_steps[order]
+    # packed layout: t-major, then sorted episode; the episodes running at step t are a prefix
+    tt, bb = (lens[None, :] > torch.arange(T1, device=own.device)[:, None]).nonzero(as_tuple=True)
+    src = order[bb] * T1 + tt                                                    # [S] index into B*T1
+    n_active = torch.bincount(tt, minlength=T1).tolist()                        # [T1] episodes at step t
+    e = agent.embed(own.reshape(B * T1, N, -1)[src],                             # [B*T1, N, d] -> [S, N, d]
+                    oa.reshape(B * T1, N, *oa.shape[-2:])[src],
+                    en.reshape(B * T1, N, *en.shape[-2:])[src])                  # eq. (2): [S, N, K, D]
+    K = e.shape[-2]
+    e_steps = e.split(n_active)                                                  # per step: [n_t, N, K, D]
+    bias_steps = None if keep is None else attention_bias(                      # [S*N, 1, 1 or L, L] per step
+        keep.reshape(B * T1, N, K)[src].reshape(-1, K), agent.cfg.n_his, agent.cfg.dropout_mode
+    ).split([n * N for n in n_active])
+    h_L, h_H = agent.initial_history(B * N, own.device)                          # [B*N, D]
+    qs = []
+    for t, n_t in enumerate(n_active):
+        if n_t == 0:
+            break
+        R = n_t * N
+        out = agent.step(e_steps[t].reshape(R, K, D), Ke,                        # [n_t, N, K, D] -> [R, K, D]
+                         h_L[:R], None if h_H is None else h_H[:R], t,
+                         None if bias_steps is None else bias_steps[t])
+        h_L, h_H = out.h_L, out.h_H
+        qs.append(out.q.view(n_t, N, -1))                                        # [R, A] -> [n_t, N, A]
+    A = agent.n_actions(Ke)
+    q = torch.zeros(B * T1, N, A, device=own.device, dtype=e.dtype)
+    if qs:
+        q = q.index_copy(0, src, torch.cat(qs))                                  # scatter packed rows back
+    return q.view(B, T1, N, A)                                                   # [B*T1*N, A] -> [B, T1, N, A]
+
+
+# ----------------------------------------------------------------------------------------------
+# Qatten mixer (§3.4; Yang et al. 2020)
+
+
+class QattenMixer(nn.Module):
+    """Q_tot = c(s) + sum_h w_h(s) sum_i lambda_{i,h}(s) Q_i, with w_h >= 0 and lambda a softmax.
+
+    The state is given as entities (allies [.., N, d_sa], enemies/landmarks [.., Ke, d_se]):
+    e_s = mean of the embedded entities (any count, permutation-invariant); lambda_{i,h} is the
+    attention of head h between a query from e_s and a key from agent i's own state features.
+    dQ_tot/dQ_i = sum_h w_h lambda_{i,h} >= 0, so the mixer is monotone (the max over joint
+    actions is the mix of per-agent maxima).
+    """
+    def __init__(self, cfg: StairsConfig):
+        super().__init__()
+        if cfg.d_state_ally < 1 or cfg.d_state_en < 1:
+            raise ValueError("QattenMixer needs d_state_ally >= 1 and d_state_en >= 1 in the config")
+        Dm, self.Hm = cfg.mixer_dim, cfg.mixer_heads
+        self.W_sa, self.W_se = nn.Linear(cfg.d_state_ally, Dm), nn.Linear(cfg.d_state_en, Dm)
+        self.W_q = nn.Linear(Dm, Dm * self.Hm, bias=False)
+        self.W_k = nn.Linear(Dm, Dm * self.Hm, bias=False)
+        self.w_head = nn.Linear(Dm, self.Hm)                                  # |.| -> w_h >= 0
+        self.c = nn.Sequential(nn.Linear(Dm, Dm), nn.ReLU(), nn.Linear(Dm, 1))
+
+    def forward(self, q, ally, en, agent_mask=None, en_mask=None):
+        """q [M, N] chosen (or max) Q_i, ally [M, N, d_sa], en [M, Ke, d_se] -> Q_tot [M].
+
+        agent_mask [M, N] / en_mask [M, Ke] bool mark real agents / entities (None = all real)."""
+        M, N = q.shape
+        Ke, Hm = en.shape[1], self.Hm
+        u = F.relu(self.W_sa(ally))                                               # [M, N, Dm]
+        v = F.relu(self.W_se(en))                                                 # [M, Ke, Dm]
+        am = q.new_ones(M, N) if agent_mask is None else agent_mask.to(q.dtype)   # [M, N]
+        em = q.new_ones(M, Ke) if en_mask is None else en_mask.to(q.dtype)       # [M, Ke]
+        e_s = ((u * am[..., None]).sum(1) + (v * em[..., None]).sum(1)) / (am.sum(1) + em.sum(1))[:, None]  # [M, Dm]
+        Dm = e_s.shape[-1]
+        qh = self.W_q(e_s).view(M, Hm, 1, Dm)                                     # [M, Hm, 1, Dm]
+        kh = self.W_k(u).view(M, N, Hm, Dm).transpose(1, 2)                       # [M, N, Hm, Dm] -> [M, Hm, N, Dm]
+        logits = (qh * kh).sum(-1) / math.sqrt(Dm)                                 # [M, Hm, N]
+        logits = logits.masked_fill(am[:, None, :] == 0, torch.finfo(q.dtype).min)
+        lam = logits.softmax(-1)                                                  # lambda_{i,h}: [M, Hm, N]
+        w = self.w_head(e_s).abs()                                                # w_h >= 0: [M, Hm]
+        q_heads = (lam * (q * am)[:, None, :]).sum(-1)                            # [M, Hm]
+        return self.c(e_s).squeeze(-1) + (w * q_heads).sum(-1)                   # [M]
+
+
+# ----------------------------------------------------------------------------------------------
+# Loss (§3.4) as pure functions
+
+
+class Batch(NamedTuple):
+    """A batch of whole episodes, time axis T1 = T + 1 (the last slot holds the bootstrap step)."""
+    own: torch.Tensor          # [B, T1, N, d_own]
+    oa: torch.Tensor           # [B, T1, N, Ka, d_oa]
+    en: torch.Tensor           # [B, T1, N, Ke, d_en]
+    state_ally: torch.Tensor   # [B, T1, N, d_sa]
+    state_en: torch.Tensor     # [B, T1, Ke, d_se]
+    actions: torch.Tensor      # [B, T1, N] long
+    avail: torch.Tensor        # [B, T1, N, A] bool
+    reward: torch.Tensor       # [B, T1] float
+    terminated: torch.Tensor   # [B, T1] bool
+    filled: torch.Tensor       # [B, T1] bool (real steps)
+
+
+def masked_max(q: torch.Tensor, avail: torch.Tensor):
+    """Max and argmax of q [.., A] over available actions avail [.., A]; (0, 0) where none is available."""
+    neg = torch.finfo(q.dtype).min
+    qm = q.masked_fill(~avail, neg)
+    val, arg = qm.max(-1)
+    none = ~avail.any(-1)
+    return val.masked_fill(none, 0.0), arg.masked_fill(none, 0)
+
+
+def td_mask(filled, terminated, avail):
+    """bool [B, T]: steps t with a TD term. Needs a real step t and either a true end at t or a
+    stored next step with at least one available action (ODIS files store no observation after a
+    timeout; such a transition has no bootstrap and is left out rather than bootstrapped from zeros)."""
+    has_next = avail[:, 1:].flatten(2).any(-1)                                   # [B, T]
+    return filled[:, :-1] & (terminated[:, :-1] | has_next)
+
+
+def td_targets(reward, terminated, q_tot_next, gamma: float):
+    """y_t = r_t + gamma * (1 - terminated_t) * max_a' Q_tot(tau_{t+1}, s_{t+1}, a'; target). All [B, T]."""
+    return reward + gamma * (~terminated).to(reward.dtype) * q_tot_next
+
+
+def bc_loss(q, actions, action_mask, step_mask):
+    """Cross-entropy of softmax(Q_i) over allowed actions against the dataset action, averaged over
+    agents and masked steps. q [B, T, N, A], actions [B, T, N], action_mask [B, T, N, A] bool or None,
+    step_mask [B, T] bool."""
+    logits = q if action_mask is None else q.masked_fill(~action_mask, torch.finfo(q.dtype).min)
+    nll = -logits.log_softmax(-1).gather(-1, actions[..., None]).squeeze(-1)    # [B, T, N]
+    m = step_mask.to(q.dtype)[..., None].expand_as(nll)
+    return (nll * m).sum() / m.sum().clamp(min=1.0)
+
+
+def mix(mixer, q_agents, state_ally, state_en):
+    """Apply the mixer to every step at once: q_agents [B, T, N] -> Q_tot [B, T]."""
+    B, T, N = q_agents.shape
+    out = mixer(q_agents.reshape(B * T, N), state_ally.reshape(B * T, N, -1),   # [B*T, N], [B*T, N, d_sa]
+                state_en.reshape(B * T, state_en.shape[2], -1))                  # [B*T, Ke, d_se]
+    return out.view(B, T)                                                        # [B*T] -> [B, T]
+
+
+def check_batch(batch: Batch, cfg: StairsConfig):
+    """Raise ValueError for an action index out of range on a real step or inconsistent sizes."""
+    B, T1, N = batch.actions.shape
+    A = batch.avail.shape[-1]
+    Ke = batch.en.shape[-2]
+    want_A = cfg.n_base_actions + (Ke if cfg.entity_actions else 0)
+    if A != want_A:
+        raise ValueError(f"avail has {A} actions but the config implies n_base_actions + Ke = {want_A}")
+    real = batch.actions[batch.filled]
+    if real.numel() and (int(real.min()) < 0 or int(real.max()) >= A):
+        raise ValueError(f"actions must be in [0, {A}) on real steps, got range "
+                         f"[{int(real.min())}, {int(real.max())}]")
+
+
+def stairs_loss(agent, mixer, target_agent, target_mixer, batch: Batch,
+                generator: torch.Generator | None = None, train: bool = True):
+    """The STAIRS-Former objective (§3.4): TD with target networks + lambda * BC (or the UPDeT-m
+    conservative term). Returns (loss, info) where info holds detached diagnostics.
+
+    Passes: one online unroll with token dropout (with gradient), one target unroll without
+    autograd, and, only for `double_q`, one online unroll without dropout and without autograd.
+    """
+    cfg = agent.cfg
+    check_batch(batch, cfg)
+    B, T1, N = batch.actions.shape
+    Ka, Ke = batch.oa.shape[-2], batch.en.shape[-2]
+    lens = batch.filled.sum(1)                                                   # [B]
+    keep = None
+    if train and cfg.p_drop > 0:
+        tied = batch.actions - cfg.n_base_actions if cfg.entity_actions else torch.full_like(batch.actions, -1)
+        keep = token_keep_mask((B, T1, N), Ka, Ke, cfg.p_drop, tied.clamp(min=-1), generator, batch.own.device)
+    q = unroll(agent, batch.own, batch.oa, batch.en, lens, keep)                 # [B, T1, N, A]
+    n_next = (lens + 1).clamp(max=T1)
+    with torch.no_grad():
+        q_tgt = unroll(target_agent, batch.own, batch.oa, batch.en, n_next)     # [B, T1, N, A]
+        avail_next = batch.avail[:, 1:]                                          # [B, T, N, A]
+        if cfg.double_q:
+            q_on = unroll(agent, batch.own, batch.oa, batch.en, n_next)
+            _, a_star = masked_max(q_on[:, 1:], avail_next)                      # [B, T, N]
+            q_next = q_tgt[:, 1:].gather(-1, a_star[..., None]).squeeze(-1)
+            q_next = q_next.masked_fill(~avail_next.any(-1), 0.0)
+        else:
+            q_next, _ = masked_max(q_tgt[:, 1:], avail_next)                     # [B, T, N]
+        q_tot_next = mix(target_mixer, q_next, batch.state_ally[:, 1:], batch.state_en[:, 1:])
+        y = td_targets(batch.reward[:, :-1], batch.terminated[:, :-1], q_tot_next, cfg.gamma)
+    q_t, a_t = q[:, :-1], batch.actions[:, :-1]                                  # [B, T, N, A], [B, T, N]
+    q_taken = q_t.gather(-1, a_t[..., None]).squeeze(-1)                         # [B, T, N]
+    q_tot = mix(mixer, q_taken, batch.state_ally[:, :-1], batch.state_en[:, :-1])  # [B, T]
+    m_td = td_mask(batch.filled, batch.terminated, batch.avail).to(q.dtype)
+    td_err = (q_tot - y) * m_td
+    td = (td_err ** 2).sum() / m_td.sum().clamp(min=1.0)
+    filled = batch.filled[:, :-1]
+    if cfg.regulariser == "bc":
+        amask = batch.avail[:, :-1] if cfg.bc_masked else None
+        if keep is not None and cfg.dropout_mode == "remove" and cfg.entity_actions and Ke > 0:
+            kept_en = keep[:, :-1, :, 1 + Ka:]                                   # a removed entity has no action
+            base = torch.ones_like(kept_en[..., :1]).expand(*kept_en.shape[:-1], cfg.n_base_actions)
+            kept = torch.cat([base, kept_en], -1)                                # [B, T, N, A]
+            amask = kept if amask is None else amask & kept
+        reg = bc_loss(q_t, a_t, amask, filled)
+    else:  # UPDeT-m: Q_tot(s, argmax_a Q) - Q_tot(s, a_data)
+        _, a_greedy = masked_max(q_t, batch.avail[:, :-1])
+        q_greedy = q_t.gather(-1, a_greedy[..., None]).squeeze(-1)
+        gap = mix(mixer, q_greedy, batch.state_ally[:, :-1], batch.state_en[:, :-1]) - q_tot
+        fm = filled.to(q.dtype)
+        reg = (gap * fm).sum() / fm.sum().clamp(min=1.0)
+    loss = td + cfg.lam * reg
+    n_td = m_td.sum().clamp(min=1.0)
+    info = {"loss": loss.detach(), "td": td.detach(), "reg": reg.detach(),
+            "td_error_abs": td_err.detach().abs().sum() / n_td,
+            "q_taken": (q_tot.detach() * m_td).sum() / n_td,
+            "target": (y * m_td).sum() / n_td}
+    return loss, info
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
