@@ -22,9 +22,9 @@ import argparse
 import contextlib
 import dataclasses
 import functools
-import io
 import os
 import re
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -142,9 +142,10 @@ class Task:
         """Run ``n_episodes`` episodes, ``n_envs`` at a time, and record them in the ODIS layout.
 
         Returns ``(episodes, stats)``.  ``episodes`` has the keys of :data:`DATA_KEYS`, each
-        ``[E, T+1, ...]`` with T the longest episode: step t < len holds the transition taken at t
-        (filled=1); index len holds the observation, state and available actions after the last
-        step (filled=0) so a timed-out episode can bootstrap; everything later is zero.
+        ``[E, T+1, ...]`` with T the longest episode: step t < len holds the transition taken at t;
+        index len holds the observation, state and available actions after the last step so a
+        timed-out episode can bootstrap; everything later is zero. As in PyMARL/ODIS files,
+        ``filled`` is 1 on slots 0..len (the transitions and that last slot): see :func:`real_steps`.
         ``terminated`` is 1 only on a true end (win or loss), never on a timeout.  ``stats`` has the
         mean return, win rate (CN: success rate) and length, plus the per-episode arrays.
         Episode e uses the simulator seed ``(seed, e)``; same seed and n_envs give identical arrays.
@@ -160,7 +161,8 @@ class Task:
             batch, ret, won, length = _run_batch(self, sim, policy, seed, ids)
             keep = ids < n_episodes
             batches.append({k: v[keep] for k, v in batch.items()})
-            returns.append(ret[keep]), wins.append(won[keep]), lengths.append(length[keep])
+            for acc, x in ((returns, ret), (wins, won), (lengths, length)):
+                acc.append(x[keep])
             bar.update(int(keep.sum()))
         bar.close()
         sim.close()
@@ -199,16 +201,19 @@ def _run_batch(task: Task, sim: _Simulator, policy: "Policy", seed: int, ids: np
         chosen = np.take_along_axis(avail, actions[..., None], -1)[..., 0]
         if not (chosen[active] > 0).all():
             raise RuntimeError(f"{task.name}: policy chose an unavailable action at step {t}")
-        rec["obs"].append(obs), rec["state"].append(state), rec["avail_actions"].append(avail)
+        for k, x in (("obs", obs), ("state", state), ("avail_actions", avail), ("actions", actions)):
+            rec[k].append(x)
         obs, state, avail, reward, done, ended, win = sim.step(actions)
-        rec["actions"].append(actions), rec["reward"].append(np.where(active, reward, 0.0))
+        reward = np.where(active, reward, 0.0)
+        rec["reward"].append(reward)
         rec["terminated"].append(active & ended)
-        ret += np.where(active, reward, 0.0)
+        ret += reward
         t += 1
         finished = active & (done | (t >= task.episode_limit))
         length[finished], won[finished] = t, win[finished]
         active &= ~finished
-    rec["obs"].append(obs), rec["state"].append(state), rec["avail_actions"].append(avail)
+    for k, x in (("obs", obs), ("state", state), ("avail_actions", avail)):
+        rec[k].append(x)                                  # what follows the last step
     steps = np.arange(t + 1)[None, :]
     real = steps < length[:, None]                     # [E, T+1] transitions t < len
     upto = steps <= length[:, None]                    # observations t <= len
@@ -223,7 +228,7 @@ def _run_batch(task: Task, sim: _Simulator, policy: "Policy", seed: int, ids: np
         "avail_actions": np.where(upto[..., None, None], stack["avail_actions"], 0).astype(np.int32),
         "reward": (pad1(stack["reward"]) * real)[..., None].astype(np.float32),
         "terminated": (pad1(stack["terminated"]) & real)[..., None].astype(np.uint8),
-        "filled": real[..., None].astype(np.int64),
+        "filled": upto[..., None].astype(np.int64),
     }
     return batch, ret, won, length
 
@@ -303,10 +308,26 @@ class SmaxTask(Task):
         return _SmaxSimulator(self, n_envs)
 
 
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence stdout at the file-descriptor level (an import inside jaxmarl resets sys.stdout,
+    so contextlib.redirect_stdout does not catch its prints)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _jax():
     """Import jax + jaxmarl on first use (silencing jaxmarl's import prints), with a persistent
     compilation cache in ``$STAIRS_JAX_CACHE`` (default ``~/.cache/stairs/jax``)."""
-    with contextlib.redirect_stdout(io.StringIO()):
+    with _quiet_stdout():
         import jax
         import jaxmarl
     if not getattr(_jax, "configured", False):
@@ -437,9 +458,7 @@ class _SmacSimulator:
             from smac.env import StarCraft2Env
         except ImportError as e:
             raise RuntimeError(f"{task.name}: {SMAC_INSTALL} ({e})") from e
-        self.task, self.n_envs = task, n_envs
-        self.envs = [StarCraft2Env(map_name=task.name) for _ in range(n_envs)]
-        task.episode_limit = self.envs[0].episode_limit
+        self.task, self.n_envs, self.make, self.envs = task, n_envs, StarCraft2Env, None
         self.done = np.zeros(n_envs, bool)
 
     def _view(self):
@@ -448,8 +467,10 @@ class _SmacSimulator:
                 np.stack([np.array(e.get_avail_actions()) for e in self.envs]).astype(np.int32))
 
     def reset(self, seed, ids):
-        for env, i in zip(self.envs, ids):
-            env._seed = int(seed * 1_000_003 + i) % 2**31  # smac seeds the game at launch
+        if self.envs is None:  # smac seeds a game once, at launch: one seed per instance, not per episode
+            self.envs = [self.make(map_name=self.task.name, seed=seed * 1000 + k) for k in range(self.n_envs)]
+            self.task.episode_limit = self.envs[0].episode_limit
+        for env in self.envs:
             env.reset()
         self.done[:] = False
         return self._view()
@@ -466,7 +487,7 @@ class _SmacSimulator:
         return obs, state, avail, out[0], out[1] > 0, out[2] > 0, out[3] > 0
 
     def close(self):
-        for env in self.envs:
+        for env in self.envs or []:
             env.close()
 
 
@@ -558,6 +579,11 @@ def _make_task(name: str, env: str) -> Task:
     return {"smax": SmaxTask, "smac": SmacTask, "mpe": MpeTask}[env](name)
 
 
+def get_task_set(name: str) -> TaskSet:
+    """``TASK_SETS[name]``, with a ValueError listing the valid names for an unknown one."""
+    return TASK_SETS[_choice(name, tuple(TASK_SETS), "task set")]
+
+
 def get_task(name: str, env: str = "smax") -> Task:
     """The task ``name`` in simulator ``env`` (smax / smac for StarCraft maps, mpe for cn-N)."""
     _choice(env, ENVS, "env")
@@ -584,8 +610,8 @@ class SmaxExpert:
     * focus fire: each ally, in index order, attacks the enemy in range with the lowest
       HP / (1 + damage per second already assigned to it), ties by distance; an enemy leaves the
       choice once the allies firing this step already kill it (overkill check);
-    * retreat: an ally below ``retreat_hp`` that is threatened and cannot fire this step moves
-      away from the nearby enemies (avoiding the walls, which kill in SMAX);
+    * retreat: an ally below ``retreat_hp`` that was hit last step, is threatened and cannot fire
+      this step moves away from the nearby enemies (avoiding the walls, which kill in SMAX);
     * approach as a group: allies with no target walk towards the enemy nearest to their
       centroid; before contact, allies ahead of the group wait for the others.
     """
@@ -594,7 +620,7 @@ class SmaxExpert:
         self.task, self.retreat_hp = task, retreat_hp
 
     def reset(self, n_envs: int) -> None:
-        pass
+        self.prev_frac = None
 
     def act(self, obs, state, avail, t, active):
         N, K = self.task.n_agents, self.task.n_entities
@@ -604,7 +630,7 @@ class SmaxExpert:
         alive = frac > 0
         hp = frac * SMAX_UNITS["health"][kind]
         dmg, dps = SMAX_UNITS["attack"][kind[:, :N]], SMAX_UNITS["attack"][kind[:, :N]] / SMAX_UNITS["cooldown"][kind[:, :N]]
-        ready = cd[:, :N] < 0.5                                    # fires within this 0.5 s step
+        ready = cd[:, :N] < 0.44                                   # fires within this step (8 x 1/16 s)
         in_range = avail[:, :, 5:] > 0                             # [E, N, K]
         dist = np.linalg.norm(pos[:, :N, None] - pos[:, None, N:], axis=-1)
         hp_en = hp[:, N:]
@@ -638,7 +664,9 @@ class SmaxExpert:
         # retreat of damaged, threatened allies that cannot shoot this step
         reach = SMAX_UNITS["range"][kind[:, N:]][:, None, :] + 1.0
         threat = (dist < reach) & e_alive[:, None, :]
-        flee = a_alive & (frac[:, :N] < self.retreat_hp) & ~ready & threat.any(2)
+        hit = frac[:, :N] < (self.prev_frac if self.prev_frac is not None else 2.0)
+        self.prev_frac = frac[:, :N]
+        flee = a_alive & (frac[:, :N] < self.retreat_hp) & hit & ~ready & threat.any(2)
         away = ((pos[:, :N, None] - pos[:, None, N:]) / np.maximum(dist, 1e-3)[..., None] * threat[..., None]).sum(2)
         actions = np.where(flee, self._direction(pos[:, :N], away), actions)
         return np.where(np.take_along_axis(avail, actions[..., None], -1)[..., 0] > 0, actions, 4)
@@ -701,7 +729,7 @@ class EpsilonPolicy:
 
 # Medium epsilon per task: tuned so medium wins about half as often as expert (paper, appendix
 # "Dataset Properties": 3m 0.54, 5m 0.74, 10m 0.54 for a 0.99 expert).
-MEDIUM_EPS = {"marine": 0.15, "stalker_zealot": 0.3, "cn": 0.3}
+MEDIUM_EPS = {"marine": 0.15, "stalker_zealot": 0.25, "cn": 0.3, "cn-4": 0.22}  # per family, task overrides
 REPLAY_EPISODES = 2000
 
 
@@ -728,7 +756,7 @@ def behaviour_policy(task: Task, quality: str, seed: int) -> Policy:
         expert = SmaxExpert(task, retreat_hp=0.5 if _family(task) == "marine" else 0.3)
     if quality == "expert":
         return expert
-    eps = MEDIUM_EPS[_family(task)]
+    eps = MEDIUM_EPS.get(task.name, MEDIUM_EPS[_family(task)])
     schedule = {
         "medium": lambda ids: np.full(len(ids), eps),
         "random": lambda ids: np.ones(len(ids)),
@@ -797,8 +825,7 @@ def read_attrs(path) -> dict:
 
 def dataset_path(data_dir, task_name: str, quality: str, env: str) -> Path:
     """``<data_dir>/<env>/<task>/<quality>/part_0.h5`` (the ODIS layout under an env folder)."""
-    _choice(env, ENVS, "env"), _choice(quality, QUALITIES, "quality")
-    return Path(data_dir) / env / task_name / quality / "part_0.h5"
+    return Path(data_dir) / _choice(env, ENVS, "env") / task_name / _choice(quality, QUALITIES, "quality") / "part_0.h5"
 
 
 def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, seed: int = 0,
@@ -830,14 +857,25 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
     return path
 
 
+def episode_lengths(episodes: dict) -> np.ndarray:
+    """Transitions per episode, [E]. PyMARL/ODIS mark the slot after the last transition as filled
+    too (it holds the next observation), so len = filled.sum() - 1."""
+    return episodes["filled"][..., 0].sum(1).astype(np.int64) - 1
+
+
+def real_steps(episodes: dict) -> np.ndarray:
+    """bool [E, T+1]: slots holding a transition (t < len)."""
+    T1 = episodes["filled"].shape[1]
+    return np.arange(T1)[None, :] < episode_lengths(episodes)[:, None]
+
+
 def dataset_properties(episodes: dict, wins: np.ndarray | None = None) -> dict:
     """Trajectories, mean return, win rate (NaN without ``wins``: the arrays alone do not say who
     won) and mean length, as in the paper's table of dataset properties."""
-    filled = episodes["filled"][..., 0]
-    returns = (episodes["reward"][..., 0] * filled).sum(1)
-    return {"trajectories": int(filled.shape[0]), "return": float(returns.mean()),
+    returns = (episodes["reward"][..., 0] * real_steps(episodes)).sum(1)
+    return {"trajectories": int(returns.shape[0]), "return": float(returns.mean()),
             "win_rate": float(np.mean(wins)) if wins is not None else float("nan"),
-            "length": float(filled.sum(1).mean())}
+            "length": float(episode_lengths(episodes).mean())}
 
 
 def main(argv=None) -> None:
@@ -850,7 +888,7 @@ def main(argv=None) -> None:
     parser.add_argument("--episodes", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    task_set = TASK_SETS[args.task_set]
+    task_set = get_task_set(args.task_set)
     env = args.env or task_set.env
     rows = []
     for name in task_set.train:

@@ -91,7 +91,7 @@ class StairsConfig:
     dropout_mode: str = "remove"   # "remove" (paper) | "attn_mask" (public code, d)
     # -- mixer (§3.4, Qatten)
     mixer_heads: int = 4
-    mixer_dim: int = 64
+    mixer_dim: int = 32             # Qatten mixing embed dim (Yang et al. 2020)
     # -- loss (§3.4)
     gamma: float = 0.99
     lam: float = 1.0               # weight of the regulariser (BC; 5 for the conservative term)
@@ -226,7 +226,8 @@ def attention_bias(keep: torch.Tensor, n_his: int, mode: str = "remove") -> torc
 
     "remove" (paper): a dropped token is absent as a key -> bias [R, 1, 1, L], min-float where dropped.
     "attn_mask" (public code, d): pair (i, j) masked unless keep_i * keep_j -> bias [R, 1, L, L] with
-    -1e9, so a dropped token's own row attends uniformly. History tokens are always kept (§3.3 (2)).
+    the float32 minimum (it swamps any score, also in float64), so a dropped token's own row attends
+    uniformly. History tokens are always kept (§3.3 (2)).
     """
     R = keep.shape[0]
     keep_all = torch.cat([keep, keep.new_ones(R, n_his)], 1)                   # [R, L]
@@ -234,7 +235,8 @@ def attention_bias(keep: torch.Tensor, n_his: int, mode: str = "remove") -> torc
         zero = torch.zeros(R, 1, 1, keep_all.shape[1], device=keep.device)
         return zero.masked_fill(~keep_all[:, None, None, :], torch.finfo(zero.dtype).min)
     pair = keep_all[:, :, None] & keep_all[:, None, :]                          # [R, L, L]
-    return torch.zeros(R, 1, *pair.shape[1:], device=keep.device).masked_fill(~pair[:, None], -1e9)
+    zero = torch.zeros(R, 1, *pair.shape[1:], device=keep.device)
+    return zero.masked_fill(~pair[:, None], torch.finfo(zero.dtype).min)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -281,7 +283,7 @@ class StairsAgent(nn.Module):
 
     def initial_history(self, R: int, device=None):
         D = self.cfg.embed_dim
-        z = torch.zeros(R, D, device=device)
+        z = torch.zeros(R, D, device=device, dtype=self.W_own.weight.dtype)   # the model's dtype
         return z, (z if self.cfg.temporal else None)
 
     def step(self, e: torch.Tensor, n_en: int, h_L, h_H, t: int, bias: torch.Tensor | None = None,
@@ -322,6 +324,8 @@ class StairsAgent(nn.Module):
 
     def forward(self, own, oa, en, h_L, h_H, t: int, keep=None, want_attn: bool = False) -> AgentOut:
         """One step from raw tokens: own [R, d_own], oa [R, Ka, d_oa], en [R, Ke, d_en] -> AgentOut."""
+        if own.dim() != 2:
+            raise ValueError(f"own must have shape [R, d_own] in forward (one step), got {tuple(own.shape)}")
         self.check_inputs(own, oa, en)
         bias = None if keep is None else attention_bias(keep, self.cfg.n_his, self.cfg.dropout_mode)
         return self.step(self.embed(own, oa, en), en.shape[-2], h_L, h_H, t, bias, want_attn)
@@ -337,6 +341,8 @@ def unroll(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.T
     No work is done for padded steps: episodes are sorted by length, so the episodes still running
     at step t are a prefix of the sorted batch and each step processes only those rows.
     """
+    if own.dim() != 4:
+        raise ValueError(f"own must have shape [B, T1, N, d_own] in unroll, got {tuple(own.shape)}")
     agent.check_inputs(own, oa, en)
     B, T1, N = own.shape[:3]
     Ke, D = en.shape[-2], agent.cfg.embed_dim
@@ -474,7 +480,7 @@ def mix(mixer, q_agents, state_ally, state_en):
     """Apply the mixer to every step at once: q_agents [B, T, N] -> Q_tot [B, T]."""
     B, T, N = q_agents.shape
     out = mixer(q_agents.reshape(B * T, N), state_ally.reshape(B * T, N, -1),   # [B*T, N], [B*T, N, d_sa]
-                state_en.reshape(B * T, state_en.shape[2], -1))                  # [B*T, Ke, d_se]
+                state_en.reshape(B * T, *state_en.shape[2:]))                    # [B*T, Ke, d_se]
     return out.view(B, T)                                                        # [B*T] -> [B, T]
 
 
@@ -505,9 +511,10 @@ def stairs_loss(agent, mixer, target_agent, target_mixer, batch: Batch,
     B, T1, N = batch.actions.shape
     Ka, Ke = batch.oa.shape[-2], batch.en.shape[-2]
     lens = batch.filled.sum(1)                                                   # [B]
+    actions = batch.actions.masked_fill(~batch.filled[..., None], 0)            # padded steps: any value
     keep = None
     if train and cfg.p_drop > 0:
-        tied = batch.actions - cfg.n_base_actions if cfg.entity_actions else torch.full_like(batch.actions, -1)
+        tied = actions - cfg.n_base_actions if cfg.entity_actions else torch.full_like(actions, -1)
         keep = token_keep_mask((B, T1, N), Ka, Ke, cfg.p_drop, tied.clamp(min=-1), generator, batch.own.device)
     q = unroll(agent, batch.own, batch.oa, batch.en, lens, keep)                 # [B, T1, N, A]
     n_next = (lens + 1).clamp(max=T1)
@@ -523,7 +530,7 @@ def stairs_loss(agent, mixer, target_agent, target_mixer, batch: Batch,
             q_next, _ = masked_max(q_tgt[:, 1:], avail_next)                     # [B, T, N]
         q_tot_next = mix(target_mixer, q_next, batch.state_ally[:, 1:], batch.state_en[:, 1:])
         y = td_targets(batch.reward[:, :-1], batch.terminated[:, :-1], q_tot_next, cfg.gamma)
-    q_t, a_t = q[:, :-1], batch.actions[:, :-1]                                  # [B, T, N, A], [B, T, N]
+    q_t, a_t = q[:, :-1], actions[:, :-1]                                        # [B, T, N, A], [B, T, N]
     q_taken = q_t.gather(-1, a_t[..., None]).squeeze(-1)                         # [B, T, N]
     q_tot = mix(mixer, q_taken, batch.state_ally[:, :-1], batch.state_en[:, :-1])  # [B, T]
     m_td = td_mask(batch.filled, batch.terminated, batch.avail).to(q.dtype)

@@ -1,0 +1,566 @@
+"""Multi-task offline training and evaluation of STAIRS-Former (and its ablations / UPDeT-m).
+
+    python train.py --task-set marine_easy                 # paper budget, SMAX, medium data
+    python train.py --task-set marine_easy --steps 600     # a quick run
+    python train.py --eval-only runs/<run>/seed0/ckpt.pt   # evaluate a checkpoint
+
+The loop is the public code's (SPEC-NOTES §2): every iteration shuffles the training tasks and
+makes one Adam update per task on 32 whole episodes of that task (gradient-norm clip 10, hard
+target copy every `target_interval` updates). Missing datasets are generated through `envs.py`.
+Evaluation is greedy with unavailable actions masked, on every seen and unseen task of the set.
+A run directory holds config.json, metrics.jsonl, ckpt.pt, results.{md,csv,json},
+learning_curve.png and attention.png.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import json
+import math
+import os
+import random
+import resource
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import envs
+import stairs
+
+
+@dataclass
+class Args:
+    """Command-line arguments (each field is a flag: `task_set` -> `--task-set`)."""
+    task_set: str = field(default="marine_easy", metadata={"help": "task set: " + ", ".join(envs.TASK_SETS)})
+    quality: str = field(default="medium", metadata={"help": "dataset quality: " + ", ".join(envs.QUALITIES)})
+    algo: str = field(default="stairs", metadata={"help": "stairs, a Table-4 ablation or the baseline: " + ", ".join(stairs.ALGOS)})
+    seed: list = field(default_factory=lambda: [0], metadata={"help": "one or more seeds; several give mean +- std"})
+    steps: int = field(default=30000, metadata={"help": "training steps; one step = one update per training task "
+                                                "(paper: 30,000; the public code's total of 30,000 updates = 10,000 here)"})
+    env: str = field(default="", metadata={"help": "simulator: smax (default for StarCraft sets), smac (needs StarCraft II), mpe (cn)"})
+    data_dir: str = field(default="data", metadata={"help": "where datasets are cached (generated on first use)"})
+    episodes: int = field(default=2000, metadata={"help": "trajectories per task and quality when generating a dataset"})
+    out: str = field(default="runs", metadata={"help": "parent folder of run directories"})
+    device: str = field(default="auto", metadata={"help": "auto (cuda when available), cpu or cuda"})
+    resume: str = field(default="", metadata={"help": "continue a run from its ckpt.pt (exact: same RNG streams)"})
+    eval_only: str = field(default="", metadata={"help": "evaluate this checkpoint and print the table; no training"})
+    batch_size: int = field(default=32, metadata={"help": "whole episodes per update"})
+    target_interval: int = field(default=80, metadata={"help": "updates between hard target-network copies"})
+    grad_clip: float = field(default=10.0, metadata={"help": "gradient-norm clip"})
+    eval_interval: int = field(default=500, metadata={"help": "training steps between evaluations (0: only at the end)"})
+    eval_episodes: int = field(default=32, metadata={"help": "greedy episodes per task per evaluation"})
+    public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(e), see stairs.py"})
+    cfg: list = field(default_factory=list, metadata={"help": "override a StairsConfig field, KEY=VALUE (repeatable), e.g. T_H=5"})
+    attention_task: str = field(default="", metadata={"help": "task of attention.png (default: first training task and first unseen task)"})
+    threads: int = field(default=0, metadata={"help": "torch threads (0: all cores)"})
+    save_interval: int = field(default=250, metadata={"help": "training steps between checkpoints"})
+
+
+def parse_args(argv=None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    choices = {"task_set": list(envs.TASK_SETS), "quality": list(envs.QUALITIES), "algo": list(stairs.ALGOS),
+               "env": ["", *envs.ENVS], "device": ["auto", "cpu", "cuda"]}
+    for f in fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        help_ = f.metadata["help"]
+        if f.type == "bool":
+            p.add_argument(flag, action="store_true", help=help_)
+        elif f.name == "seed":
+            p.add_argument(flag, type=int, nargs="+", default=[0], help=help_)
+        elif f.name == "cfg":
+            p.add_argument(flag, action="append", default=[], metavar="KEY=VALUE", help=help_)
+        else:
+            typ = {"int": int, "float": float, "str": str}[f.type]
+            p.add_argument(flag, type=typ, default=f.default, choices=choices.get(f.name), help=help_)
+    return Args(**vars(p.parse_args(argv)))
+
+
+def fail(msg: str):
+    print(f"error: {msg}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+# ----------------------------------------------------------------------------------------------
+# configuration
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """KEY=VALUE strings -> typed StairsConfig overrides; unknown keys name the valid ones."""
+    valid = {f.name: f for f in fields(stairs.StairsConfig)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in valid:
+            fail(f"--cfg {item!r}: expected KEY=VALUE with KEY one of {', '.join(valid)}")
+        default = stairs.StairsConfig.__dataclass_fields__[key].default
+        try:
+            if isinstance(default, bool):
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                out[key] = value.lower() in ("true", "1")
+            elif isinstance(default, tuple):
+                out[key] = tuple(int(v) for v in value.split(","))
+            else:
+                out[key] = type(default)(value) if default is not None else value
+        except ValueError:
+            fail(f"--cfg {item!r}: cannot read {value!r} as {type(default).__name__}")
+    return out
+
+
+def model_config(args: Args, task: envs.Task) -> stairs.StairsConfig:
+    sizes = dict(d_own=task.d_own, d_oa=task.d_oa, d_en=task.d_en, n_base_actions=task.n_base_actions,
+                 entity_actions=task.entity_actions, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en)
+    try:
+        return stairs.make_config(args.algo, args.public_code, **sizes, **parse_overrides(args.cfg))
+    except ValueError as e:
+        fail(str(e))
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        fail("--device cuda: no CUDA device is available here; valid here: auto, cpu")
+    return torch.device(name)
+
+
+# ----------------------------------------------------------------------------------------------
+# data: episodes stored packed (no padding), batches padded to the longest sampled episode
+
+
+class EpisodeStore:
+    """All episodes of one task's dataset, packed row-wise: episode e owns rows
+    start[e] .. start[e] + len[e] (its len[e] real steps and the bootstrap step)."""
+
+    def __init__(self, task: envs.Task, data: dict, device):
+        self.task, self.device = task, device
+        self.len = envs.episode_lengths(data)                                     # [E] transitions
+        keep = data["filled"][..., 0].astype(bool)                                 # [E, T1] slots 0..len
+        self.start = np.concatenate([[0], np.cumsum(self.len + 1)[:-1]])
+        t = lambda x, dt: torch.as_tensor(np.ascontiguousarray(x[keep]), dtype=dt, device=device)
+        self.obs = t(data["obs"], torch.float32)                                  # [S, N, obs_dim]
+        self.state = t(data["state"], torch.float32)                              # [S, state_dim]
+        self.actions = t(data["actions"][..., 0], torch.long)                     # [S, N]
+        self.avail = t(data["avail_actions"], torch.bool)                         # [S, N, A]
+        self.reward = t(data["reward"][..., 0], torch.float32)                    # [S]
+        self.terminated = t(data["terminated"][..., 0], torch.bool)               # [S]
+        self.idx = {k: torch.as_tensor(getattr(task, k), device=device) for k in ("own_idx", "oa_idx", "en_idx")}
+
+    def __len__(self):
+        return len(self.len)
+
+    def tokens(self, obs):
+        """obs [..., obs_dim] -> own [..., d_own], oa [..., Ka, d_oa], en [..., Ke, d_en] (envs' layout)."""
+        return obs[..., self.idx["own_idx"]], obs[..., self.idx["oa_idx"]], obs[..., self.idx["en_idx"]]
+
+    def batch(self, ep: np.ndarray) -> stairs.Batch:
+        lens, start = self.len[ep], self.start[ep]
+        T1 = int(lens.max()) + 1
+        t = np.arange(T1)[None, :]
+        flat = torch.as_tensor(start[:, None] + np.minimum(t, lens[:, None]), device=self.device)  # [B, T1]
+        stored = torch.as_tensor(t <= lens[:, None], device=self.device)         # [B, T1] slot holds data
+        filled = torch.as_tensor(t < lens[:, None], device=self.device)          # [B, T1] real step
+        own, oa, en = self.tokens(self.obs[flat])                                 # [B, T1, N, ...]
+        ally, enemy = self.task.split_state(self.state[flat])                     # [B, T1, N, d_sa], [B, T1, Ke, d_se]
+        return stairs.Batch(own, oa, en, ally, enemy, self.actions[flat] * filled[..., None],
+                            self.avail[flat] & stored[..., None, None], self.reward[flat] * filled,
+                            self.terminated[flat] & filled, filled)
+
+
+def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tuple[dict, dict]:
+    """Generate (first use) and load the training datasets; returns stores and dataset properties."""
+    data_dir = Path(args.data_dir)
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        probe = data_dir / ".write-test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        fail(f"--data-dir {data_dir}: cannot write there ({e.strerror}); choose a writable folder")
+    stores, props = {}, {}
+    for name in task_set.train:
+        task = envs.get_task(name, env)
+        path = envs.ensure_dataset(data_dir, task, args.quality, n_episodes=args.episodes, seed=0)
+        data = envs.load_dataset(path, task)
+        props[name] = envs.dataset_properties(data, envs.read_attrs(path).get("wins"))
+        stores[name] = EpisodeStore(task, data, device)
+    return stores, props
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation
+
+
+class GreedyPolicy:
+    """The trained agent as an envs.Policy: greedy over available actions, histories carried."""
+
+    def __init__(self, agent: stairs.StairsAgent, task: envs.Task, device, record_attn: bool = False):
+        self.agent, self.task, self.device = agent, task, device
+        self.idx = {k: torch.as_tensor(getattr(task, k), device=device) for k in ("own_idx", "oa_idx", "en_idx")}
+        self.record_attn, self.attn = record_attn, []
+
+    def reset(self, n_envs: int):
+        self.h_L, self.h_H = self.agent.initial_history(n_envs * self.task.n_agents, self.device)
+        self.attn = []
+
+    @torch.no_grad()
+    def act(self, obs, state, avail, t, active):
+        E, N = obs.shape[:2]
+        x = torch.as_tensor(obs, device=self.device).reshape(E * N, -1)          # [E, N, obs] -> [E*N, obs]
+        own, oa, en = (x[..., self.idx[k]] for k in ("own_idx", "oa_idx", "en_idx"))
+        out = self.agent(own, oa, en, self.h_L, self.h_H, t, want_attn=self.record_attn)
+        self.h_L, self.h_H = out.h_L, out.h_H
+        if self.record_attn:
+            self.attn.append(out.attn[-1].view(E, N, *out.attn[-1].shape[1:])[0, 0, 0].cpu())  # env 0, agent 0, head 0
+        mask = torch.as_tensor(avail, device=self.device).reshape(E * N, -1).bool()
+        _, a = stairs.masked_max(out.q, mask)
+        return a.view(E, N).cpu().numpy()                                          # [E*N] -> [E, N]
+
+
+def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device) -> dict:
+    """Greedy win rate and return per task; deterministic for a seed."""
+    agent.eval()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)          # small batches; leaves the other core to the simulator
+    out = {}
+    try:
+        for k, name in enumerate(task_names):
+            task = envs.get_task(name, env)
+            torch.manual_seed(seed + k)
+            _, stats = task.rollout(GreedyPolicy(agent, task, device), n_episodes, seed=seed * 1000 + k, progress=False)
+            out[name] = {"win_rate": float(stats["win_rate"]), "return": float(stats["return"]),
+                         "length": float(stats["length"])}
+    finally:
+        torch.set_num_threads(threads)
+        agent.train()
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# training state, checkpoints
+
+
+def rng_state(np_rng, gen):
+    return {"numpy": np_rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate(),
+            "dropout": gen.get_state()}
+
+
+def comparable(cfg: dict) -> dict:
+    return {k: v for k, v in cfg.items() if k not in ("steps", "eval_only", "resume", "out", "eval_interval",
+                                                        "save_interval", "threads", "device", "seed")}
+
+
+def save_checkpoint(path: Path, nets, opt, args: dict, cfg, update, order, np_rng, gen, history):
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": nets["agent"].state_dict(), "mixer": nets["mixer"].state_dict(),
+                "target_model": nets["target_agent"].state_dict(), "target_mixer": nets["target_mixer"].state_dict(),
+                "optimizer": opt.state_dict(), "args": args, "config": asdict(cfg), "update": update,
+                "order": order, "rng": rng_state(np_rng, gen), "history": history}, tmp)
+    os.replace(tmp, path)                                                          # never a half-written checkpoint
+
+
+def build_nets(cfg, device):
+    agent, mixer = stairs.StairsAgent(cfg).to(device), stairs.QattenMixer(cfg).to(device)
+    target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
+    for p in [*target_agent.parameters(), *target_mixer.parameters()]:
+        p.requires_grad_(False)
+    return {"agent": agent, "mixer": mixer, "target_agent": target_agent, "target_mixer": target_mixer}
+
+
+def load_checkpoint(path: str, device):
+    if not Path(path).is_file():
+        fail(f"checkpoint {path!r} does not exist")
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    missing = {"model", "mixer", "config", "args"} - set(ckpt)
+    if missing:
+        fail(f"{path}: not a stairs checkpoint (missing {', '.join(sorted(missing))})")
+    return ckpt
+
+
+def dormant_ratio(agent, store: EpisodeStore, ep, tau: float = 0.05) -> float:
+    """Fraction of dormant FFN neurons (Sokar et al. 2023): s_i = E|h_i| / mean_j E|h_j| <= tau."""
+    acts = []
+    hooks = [m.register_forward_hook(lambda mod, i, o: acts.append((mod, o.detach().abs().flatten(0, -2).mean(0))))
+             for m in agent.modules() if isinstance(m, torch.nn.ReLU)]
+    b = store.batch(ep)
+    with torch.no_grad():
+        stairs.unroll(agent, b.own, b.oa, b.en, b.filled.sum(1))
+    for h in hooks:
+        h.remove()
+    per_mod = {}
+    for mod, a in acts:
+        per_mod.setdefault(mod, []).append(a)
+    dormant = total = 0
+    for a_list in per_mod.values():
+        s = torch.stack(a_list).mean(0)
+        s = s / s.mean().clamp(min=1e-12)
+        dormant += int((s <= tau).sum())
+        total += s.numel()
+    return dormant / max(total, 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# one seed
+
+
+def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, device) -> dict:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    resume = load_checkpoint(args.resume, device) if args.resume else None
+    random.seed(seed), np.random.seed(seed), torch.manual_seed(seed)
+    stores, props = load_task_data(args, env, task_set, device)
+    first = next(iter(stores.values())).task
+    cfg = model_config(args, first)
+    nets = build_nets(cfg, device)
+    params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    np_rng, gen = np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed)
+    update, order, history = 0, [], []
+    names = list(task_set.train)
+    if resume is not None:
+        if comparable(resume["args"]) != comparable(asdict(args) | {"seed": seed}) or resume["config"] != asdict(cfg):
+            diff = sorted(k for k in set(resume["config"]) | set(asdict(cfg))
+                          if resume["config"].get(k) != asdict(cfg).get(k))
+            diff += sorted(k for k, v in comparable(resume["args"]).items() if comparable(asdict(args)).get(k) != v)
+            fail(f"--resume {args.resume}: checkpoint was made with another configuration (differs in: {', '.join(diff)})")
+        for k, key in (("agent", "model"), ("mixer", "mixer"), ("target_agent", "target_model"), ("target_mixer", "target_mixer")):
+            nets[k].load_state_dict(resume[key])
+        opt.load_state_dict(resume["optimizer"])
+        update, order, history = resume["update"], resume["order"], resume["history"]
+        np_rng.bit_generator.state = resume["rng"]["numpy"]
+        torch.set_rng_state(resume["rng"]["torch"]), random.setstate(resume["rng"]["python"])
+        gen.set_state(resume["rng"]["dropout"])
+    (run_dir / "config.json").write_text(json.dumps({"args": asdict(args) | {"seed": seed}, "model": asdict(cfg),
+                                                     "parameters": {"agent": stairs.count_parameters(nets["agent"]),
+                                                                    "mixer": stairs.count_parameters(nets["mixer"])},
+                                                     "datasets": props}, indent=2, default=str))
+    ckpt_path, total = run_dir / "ckpt.pt", args.steps * len(names)
+    eval_every = args.eval_interval * len(names)
+    log = open(run_dir / "metrics.jsonl", "a")
+    bar = tqdm(total=total, initial=update, desc=f"train seed {seed}", unit="upd", dynamic_ncols=True)
+    t_last, u_last = time.perf_counter(), update
+    save = lambda: save_checkpoint(ckpt_path, nets, opt, asdict(args) | {"seed": seed}, cfg, update, order,
+                                   np_rng, gen, history)
+    try:
+        while update < total:
+            if update % len(names) == 0:
+                order = [names[i] for i in np_rng.permutation(len(names))]        # shuffle tasks each iteration
+            name = order[update % len(names)]
+            store = stores[name]
+            ep = np_rng.choice(len(store), size=min(args.batch_size, len(store)), replace=False)
+            loss, info = stairs.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
+                                            store.batch(ep), gen)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(params, args.grad_clip)
+            opt.step()
+            update += 1
+            if update % args.target_interval == 0:
+                nets["target_agent"].load_state_dict(nets["agent"].state_dict())
+                nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
+            bar.update(1)
+            if update % 20 == 0 or update == total:
+                now = time.perf_counter()
+                ups = (update - u_last) / (now - t_last)
+                t_last, u_last = now, update
+                rec = {"update": update, "task": name, **{k: float(v) for k, v in info.items()},
+                       "grad_norm": float(gnorm), "updates_per_s": ups}
+                log.write(json.dumps(rec) + "\n")
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", td=f"{rec['td']:.3f}", ups=f"{ups:.2f}")
+            if (eval_every and update % eval_every == 0) or update == total:
+                res = evaluate(nets["agent"], env, task_set.eval, args.eval_episodes, seed, device)
+                history.append({"update": update, "results": res})
+                log.write(json.dumps({"update": update, "eval": res}) + "\n")
+                log.flush()
+                src = np.mean([res[n]["win_rate"] for n in task_set.train])
+                uns = [res[n]["win_rate"] for n in task_set.eval if n not in task_set.train]
+                bar.write(f"[eval {update}/{total}] source win {100 * src:.1f}%  unseen win "
+                          f"{100 * np.mean(uns) if uns else float('nan'):.1f}%  "
+                          + " ".join(f"{n}:{100 * res[n]['win_rate']:.0f}" for n in task_set.eval))
+            if update % (args.save_interval * len(names)) == 0:
+                save()
+    except KeyboardInterrupt:
+        save()
+        bar.close()
+        print(f"\ninterrupted at update {update}: checkpoint saved to {ckpt_path}; resume with --resume {ckpt_path}")
+        raise SystemExit(130)
+    bar.close()
+    log.close()
+    save()
+    final = history[-1]["results"]
+    any_store = next(iter(stores.values()))
+    extras = {"dormant_ratio": dormant_ratio(nets["agent"], any_store, np.arange(min(64, len(any_store)))),
+              "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    plot_learning_curve(history, task_set, run_dir / "learning_curve.png", run_dir / "metrics.jsonl")
+    plot_attention(nets["agent"], env, attention_tasks(args, task_set), device, run_dir / "attention.png")
+    (run_dir / "summary.json").write_text(json.dumps({"results": final, **extras}, indent=2))
+    print(f"seed {seed}: dormant-neuron ratio (tau=0.05) {extras['dormant_ratio']:.3f}, peak RSS {extras['peak_rss_mb']:.0f} MB")
+    return {"results": final, "datasets": props, **extras}
+
+
+def attention_tasks(args: Args, task_set) -> list[str]:
+    if args.attention_task:
+        if args.attention_task not in task_set.eval:
+            fail(f"--attention-task {args.attention_task!r} is not in {task_set.name}: {', '.join(task_set.eval)}")
+        return [args.attention_task]
+    unseen = [n for n in task_set.eval if n not in task_set.train]
+    return [task_set.train[0]] + unseen[:1]
+
+
+# ----------------------------------------------------------------------------------------------
+# pictures
+
+
+def plot_learning_curve(history, task_set, path: Path, metrics: Path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
+    upd = [h["update"] for h in history]
+    unseen = [n for n in task_set.eval if n not in task_set.train]
+    for label, names in (("source avg", task_set.train), ("unseen avg", unseen)):
+        if names:
+            ax1.plot(upd, [100 * np.mean([h["results"][n]["win_rate"] for n in names]) for h in history], "o-", label=label)
+    ax1.set(xlabel="update", ylabel="win rate %", title="greedy evaluation", ylim=(-2, 102))
+    ax1.legend()
+    recs = [json.loads(line) for line in open(metrics) if '"loss"' in line]
+    ax2.plot([r["update"] for r in recs], [r["td"] for r in recs], label="TD")
+    ax2.plot([r["update"] for r in recs], [r["reg"] for r in recs], label="regulariser")
+    ax2.set(xlabel="update", title="loss terms", yscale="log")
+    ax2.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_attention(agent, env: str, task_names, device, path: Path, n_times: int = 4):
+    """Attention maps like the paper's figures: queries x keys of the last Spatial-Former layer for
+    agent 0 of one greedy episode, at a few time steps, tokens ordered own / enemy / ally / h_L / h_H."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(len(task_names), n_times, figsize=(3.2 * n_times, 3.2 * len(task_names)), squeeze=False)
+    for row, name in zip(axes, task_names):
+        task = envs.get_task(name, env)
+        pol = GreedyPolicy(agent, task, device, record_attn=True)
+        agent.eval()
+        task.rollout(pol, 1, seed=0, progress=False, n_envs=1)
+        agent.train()
+        Ka, Ke = task.n_agents - 1, task.n_entities
+        his = ["h_L", "h_H"][:agent.cfg.n_his]
+        order = [0, *range(1 + Ka, 1 + Ka + Ke), *range(1, 1 + Ka), *range(1 + Ka + Ke, 1 + Ka + Ke + len(his))]
+        labels = ["own", *[f"en{j}" for j in range(Ke)], *[f"al{j}" for j in range(Ka)], *his]
+        times = np.unique(np.linspace(0, len(pol.attn) - 1, n_times).round().astype(int))
+        for ax, t in zip(row, times):
+            a = pol.attn[t][order][:, order].numpy()
+            ax.imshow(a, cmap="viridis", vmin=0, vmax=max(a.max(), 1e-6))
+            ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=6)
+            ax.set_yticks(range(len(labels)), labels, fontsize=6)
+            ax.set_title(f"{name}, t={t}", fontsize=9)
+        for ax in row[len(times):]:
+            ax.axis("off")
+    fig.supxlabel("keys")
+    fig.supylabel("queries")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------
+# results table
+
+
+def behaviour_reference(args: Args, env: str, task_set, props: dict) -> dict:
+    """Win rate of the data's behaviour policy: dataset statistics on source tasks, a rollout of the
+    same scripted policy on unseen tasks (expert and medium only)."""
+    ref = {n: props[n]["win_rate"] for n in task_set.train if n in props}
+    if args.quality in ("expert", "medium"):
+        for k, name in enumerate(n for n in task_set.eval if n not in ref):
+            task = envs.get_task(name, env)
+            _, stats = task.rollout(envs.behaviour_policy(task, args.quality, seed=k), args.eval_episodes,
+                                    seed=10_000 + k, progress=False)
+            ref[name] = float(stats["win_rate"])
+    return ref
+
+
+def results_table(per_seed: list[dict], task_set, reference: dict, title: str) -> tuple[str, list[dict]]:
+    """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- std over seeds."""
+    rows = []
+    def fmt(vals):
+        vals = 100 * np.asarray(vals)
+        return f"{vals.mean():.1f} ± {vals.std():.1f}" if len(vals) > 1 else f"{vals.mean():.1f}"
+    lines = [f"### {title}", "", "| task | win rate % | behaviour policy % |", "|---|---|---|"]
+    groups = [("Source", list(task_set.train)), ("Unseen", [n for n in task_set.eval if n not in task_set.train])]
+    for label, names in groups:
+        if not names:
+            continue
+        lines.append(f"| **{label} tasks** | | |")
+        for n in names:
+            vals = [r["results"][n]["win_rate"] for r in per_seed]
+            ref = reference.get(n)
+            lines.append(f"| {n} | {fmt(vals)} | {'n/a' if ref is None else f'{100 * ref:.1f}'} |")
+            rows.append({"task": n, "group": label.lower(), "win_rate_mean": float(np.mean(vals)),
+                         "win_rate_std": float(np.std(vals)), "seeds": len(vals), "behaviour_win_rate": ref})
+    for label, names in groups + [("Overall", list(task_set.eval))]:
+        if names:
+            per = [np.mean([r["results"][n]["win_rate"] for n in names]) for r in per_seed]
+            lines.append(f"| *{label} avg* | {fmt(per)} | |")
+            rows.append({"task": f"{label.lower()}_avg", "group": "avg", "win_rate_mean": float(np.mean(per)),
+                         "win_rate_std": float(np.std(per)), "seeds": len(per), "behaviour_win_rate": None})
+    return "\n".join(lines), rows
+
+
+def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
+    (run_dir / "results.md").write_text(md + "\n")
+    with open(run_dir / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (run_dir / "results.json").write_text(json.dumps({"rows": rows, **extra}, indent=2))
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = pick_device(args.device)
+    if args.eval_only:
+        ckpt = load_checkpoint(args.eval_only, device)
+        saved = Args(**ckpt["args"])
+        task_set = envs.TASK_SETS[saved.task_set]
+        env = args.env or saved.env or task_set.env
+        agent = stairs.StairsAgent(stairs.StairsConfig(**{**ckpt["config"], "nu": tuple(ckpt["config"]["nu"])})).to(device)
+        agent.load_state_dict(ckpt["model"])
+        res = evaluate(agent, env, task_set.eval, args.eval_episodes, args.seed[0], device)
+        md, rows = results_table([{"results": res}], task_set, {},
+                                 f"{saved.algo} on {task_set.name} ({saved.quality}), {args.eval_only}")
+        print(md)
+        return
+    task_set = envs.TASK_SETS[args.task_set]
+    env = args.env or task_set.env
+    qualities = envs.CN_QUALITIES if env == "mpe" else envs.QUALITIES
+    if args.quality not in qualities:
+        fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
+    if args.resume:
+        args.seed = [load_checkpoint(args.resume, device)["args"]["seed"]]       # a checkpoint is one seed
+        run_root = Path(args.resume).resolve().parent.parent
+    else:
+        run_root = Path(args.out) / f"{task_set.name}-{args.quality}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
+    per_seed = [run_seed(args, s, run_root / f"seed{s}", env, task_set, device) for s in args.seed]
+    reference = behaviour_reference(args, env, task_set, per_seed[0]["datasets"])
+    title = f"{args.algo} on {task_set.name}, {args.quality} data, {args.steps} steps, seeds {args.seed} ({env})"
+    md, rows = results_table(per_seed, task_set, reference, title)
+    write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
+    print("\n" + md + f"\n\nrun directory: {run_root}")
+
+
+if __name__ == "__main__":
+    main()
