@@ -181,12 +181,16 @@ class SpatialLayer(nn.Module):
     def forward(self, z: torch.Tensor, bias: torch.Tensor | None, want_attn: bool = False):
         """z [R, L, D]; bias [R, 1, L, L] or [R, 1, 1, L] additive attention bias (or None)."""
         R, L, D = z.shape
-        qkv = self.qkv(z).view(R, L, 3, self.H, D // self.H).permute(2, 0, 3, 1, 4)  # [3, R, H, L, Dh]
-        scores = (qkv[0] @ qkv[1].transpose(-1, -2)) * self.scale                    # [R, H, L, L]
-        if bias is not None:
-            scores = scores + bias
+        H = self.H
+        q, k, v = self.qkv(z).view(R, L, 3, H, D // H).transpose(1, 3).unbind(2)      # [R, H, 3, L, Dh] -> 3 x [R, H, L, Dh]
+        if bias is None:                                                                # softmax(q k^T / (tau sqrt(Dh)) + bias)
+            scores = (q @ k.transpose(-1, -2)) * self.scale                             # [R, H, L, L]
+        else:
+            scores = torch.baddbmm(bias.to(q.dtype).expand(R, H, L, L).reshape(R * H, L, L),  # [R*H, L, L]
+                                   q.reshape(R * H, L, -1), k.reshape(R * H, L, -1).transpose(1, 2),
+                                   alpha=self.scale).view(R, H, L, L)                   # [R*H, L, L] -> [R, H, L, L]
         attn = scores.softmax(-1)                                                       # [R, H, L, L]
-        y = (attn @ qkv[2]).transpose(1, 2).reshape(R, L, D)                            # [R, H, L, Dh] -> [R, L, D]
+        y = (attn @ v).transpose(1, 2).reshape(R, L, D)                                 # [R, H, L, Dh] -> [R, L, D]
         x = self.ln1(z + self.proj(y))
         if self.ffn_his is None:
             f = self.ffn_obs(x)
