@@ -549,6 +549,8 @@ def main(argv=None):
     qualities = envs.CN_QUALITIES if env == "mpe" else envs.QUALITIES
     if args.quality not in qualities:
         fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
+    model_config(args, envs.get_task(task_set.train[0], env))                   # fail fast on bad --cfg
+    attention_tasks(args, task_set)
     if args.resume:
         args.seed = [load_checkpoint(args.resume, device)["args"]["seed"]]       # a checkpoint is one seed
         run_root = Path(args.resume).resolve().parent.parent
