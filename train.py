@@ -1,7 +1,7 @@
 """Multi-task offline training and evaluation of STAIRS-Former (and its ablations / UPDeT-m).
 
     python train.py --task-set marine_easy                 # paper budget, SMAX, medium data
-    python train.py --task-set marine_easy --steps 600     # a quick run
+    python train.py --task-set marine_easy --steps 150 --eval-interval 50   # the quick run (~15 min, 2 CPUs)
     python train.py --eval-only runs/<run>/seed0/ckpt.pt   # evaluate a checkpoint
 
 The loop is the public code's (SPEC-NOTES §2): every iteration shuffles the training tasks and
@@ -373,15 +373,20 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, device) -
                 log.write(json.dumps(rec) + "\n")
                 bar.set_postfix(loss=f"{rec['loss']:.3f}", td=f"{rec['td']:.3f}", ups=f"{ups:.2f}")
             if (eval_every and update % eval_every == 0) or update == total:
+                t_eval = time.perf_counter()
                 res = evaluate(nets["agent"], env, task_set.eval, args.eval_episodes, seed, device)
+                t_eval = time.perf_counter() - t_eval
+                t_last += t_eval                                                   # updates/s excludes evaluation
+                eps = args.eval_episodes * len(task_set.eval) / t_eval
                 history.append({"update": update, "results": res})
-                log.write(json.dumps({"update": update, "eval": res}) + "\n")
+                log.write(json.dumps({"update": update, "eval": res, "eval_episodes_per_s": eps}) + "\n")
                 log.flush()
                 src = np.mean([res[n]["win_rate"] for n in task_set.train])
                 uns = [res[n]["win_rate"] for n in task_set.eval if n not in task_set.train]
                 bar.write(f"[eval {update}/{total}] source win {100 * src:.1f}%  unseen win "
                           f"{100 * np.mean(uns) if uns else float('nan'):.1f}%  "
-                          + " ".join(f"{n}:{100 * res[n]['win_rate']:.0f}" for n in task_set.eval))
+                          + " ".join(f"{n}:{100 * res[n]['win_rate']:.0f}" for n in task_set.eval)
+                          + f"  ({eps:.1f} episodes/s)")
             if update % (args.save_interval * len(names)) == 0:
                 save()
     except KeyboardInterrupt:
