@@ -613,14 +613,27 @@ class SmaxExpert:
     * retreat: an ally below ``retreat_hp`` that was hit last step, is threatened and cannot fire
       this step moves away from the nearby enemies (avoiding the walls, which kill in SMAX);
     * approach as a group: allies with no target walk towards the enemy nearest to their
-      centroid; before contact, allies ahead of the group wait for the others.
+      centroid; before contact, allies ahead of the group wait for the others;
+    * pulling (``pull``, marine maps): the heuristic enemy marches to its spawn point mirrored
+      through the map centre (next to the allies' spawn) and chases only allies it sees itself.
+      While an enemy that sees no ally still marches, the allies gather at ``RALLY`` (a corner
+      off the enemies' path).  Then the group walks up to the enemies until a few see it
+      ("pulled": an ally within their sight - ``PULL_MARGIN``), and waits for those to come
+      (moving towards them only once the fight has started), while any ally within ``KEEP`` of
+      an enemy not pulled backs away from it, so the enemies are fought a few at a time.  This
+      exploits the fixed spawn layout and the enemy heuristic (episodes of 30-50 steps).
     """
 
-    def __init__(self, task: SmaxTask, retreat_hp: float):
-        self.task, self.retreat_hp = task, retreat_hp
+    RALLY = np.array([4.0, 3.0])
+    PULL_MARGIN = 0.6
+    KEEP = 11.5
+
+    def __init__(self, task: SmaxTask, retreat_hp: float, pull: bool):
+        self.task, self.retreat_hp, self.pull = task, retreat_hp, pull
 
     def reset(self, n_envs: int) -> None:
         self.prev_frac = None
+        self.home = None
 
     def act(self, obs, state, avail, t, active):
         N, K = self.task.n_agents, self.task.n_entities
@@ -658,6 +671,8 @@ class SmaxExpert:
         engaged = in_range.any((1, 2))
         wait = ~engaged[:, None] & (gap < mean_gap[:, None] - 1.0)
         move = np.where(wait, 4, self._direction(pos[:, :N], to_target))
+        if self.pull:
+            move = self._pull(pos, alive, dist, kind, engaged, move)
         idle = ~in_range.any(2)
         actions = np.where(idle, move, actions)
 
@@ -670,6 +685,24 @@ class SmaxExpert:
         away = ((pos[:, :N, None] - pos[:, None, N:]) / np.maximum(dist, 1e-3)[..., None] * threat[..., None]).sum(2)
         actions = np.where(flee, self._direction(pos[:, :N], away), actions)
         return np.where(np.take_along_axis(avail, actions[..., None], -1)[..., 0] > 0, actions, 4)
+
+    def _pull(self, pos, alive, dist, kind, engaged, approach):
+        """Moves of the allies with no target on marine maps (pulling, see the class docstring)."""
+        N = self.task.n_agents
+        rows = np.arange(len(pos))[:, None]
+        ally, enemy, e_alive = pos[:, :N], pos[:, N:], alive[:, N:]
+        if self.home is None:                                          # first step: the march targets
+            self.home = SMAX_MAP_SIZE - enemy
+        seen = np.where(alive[:, :N, None], dist, np.inf).min(1) < SMAX_UNITS["sight"][kind[:, N:]] - self.PULL_MARGIN
+        pulled, waiting = e_alive & seen, e_alive & ~seen
+        marching = (waiting & (np.linalg.norm(enemy - self.home, axis=-1) > 2.5)).any(1)
+        d_pulled = np.where(pulled[:, None], dist, np.inf)             # [E, N, K]
+        d_waiting = np.where(waiting[:, None], dist, np.inf)
+        toward = self._direction(ally, enemy[rows, d_pulled.argmin(2)] - ally)
+        away = self._direction(ally, ally - enemy[rows, d_waiting.argmin(2)])
+        hold = np.where(d_waiting.min(2) < self.KEEP, away, np.where(engaged[:, None], toward, 4))
+        rally = self._direction(ally, self.RALLY - ally)
+        return np.where(marching[:, None], rally, np.where(pulled.any(1)[:, None], hold, approach))
 
     @staticmethod
     def _direction(pos, vec):
@@ -728,8 +761,10 @@ class EpsilonPolicy:
 
 
 # Medium epsilon per task: tuned so medium wins about half as often as expert (paper, appendix
-# "Dataset Properties": 3m 0.54, 5m 0.74, 10m 0.54 for a 0.99 expert).
-MEDIUM_EPS = {"marine": 0.15, "stalker_zealot": 0.25, "cn": 0.3, "cn-4": 0.22}  # per family, task overrides
+# "Dataset Properties": 3m 0.54, 5m 0.74, 10m 0.54 for a 0.99 expert).  Pulling on marine maps
+# breaks down with more agents acting randomly, so larger marine maps take a smaller epsilon.
+MEDIUM_EPS = {"marine": 0.15, "stalker_zealot": 0.25, "cn": 0.3,             # per family,
+              "cn-4": 0.22, "5m": 0.13, "10m": 0.1, "5m_vs_6m": 0.11, "9m_vs_10m": 0.08}  # task overrides
 REPLAY_EPISODES = 2000
 
 
@@ -753,7 +788,8 @@ def behaviour_policy(task: Task, quality: str, seed: int) -> Policy:
     if task.env == "mpe":
         expert = CnExpert(task)
     else:
-        expert = SmaxExpert(task, retreat_hp=0.5 if _family(task) == "marine" else 0.3)
+        marine = _family(task) == "marine"
+        expert = SmaxExpert(task, retreat_hp=0.5 if marine else 0.3, pull=marine)
     if quality == "expert":
         return expert
     eps = MEDIUM_EPS.get(task.name, MEDIUM_EPS[_family(task)])

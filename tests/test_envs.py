@@ -185,12 +185,12 @@ def test_smax_same_seed_same_dataset(smax3m):
 
 
 def test_smax_quality_order():
-    """expert > medium > random on 3m; 128 episodes each, fixed seeds (measured: about 0.8 / 0.5 /
+    """expert > medium > random on 3m; 128 episodes each, fixed seeds (measured: about 0.98 / 0.52 /
     0.0, so the margins of 0.15 are more than 3 standard errors)."""
     task = envs.get_task("3m")
     rates = {q: task.rollout(envs.behaviour_policy(task, q, 7), 128, seed=7, progress=False)[1]["win_rate"]
              for q in ("expert", "medium", "random")}
-    assert rates["expert"] > 0.7 and rates["expert"] > rates["medium"] + 0.15 > rates["random"] + 0.3, rates
+    assert rates["expert"] > 0.9 and rates["expert"] > rates["medium"] + 0.15 > rates["random"] + 0.3, rates
 
 
 def test_medium_replay_schedule_decreases_to_medium():
