@@ -216,7 +216,7 @@ class GreedyPolicy:
         own, oa, en = (x[..., self.idx[k]] for k in ("own_idx", "oa_idx", "en_idx"))
         out = self.agent(own, oa, en, self.h_L, self.h_H, t, want_attn=self.record_attn)
         self.h_L, self.h_H = out.h_L, out.h_H
-        if self.record_attn:
+        if self.record_attn and active[0]:
             self.attn.append(out.attn[-1].view(E, N, *out.attn[-1].shape[1:])[0, 0, 0].cpu())  # env 0, agent 0, head 0
         mask = torch.as_tensor(avail, device=self.device).reshape(E * N, -1).bool()
         _, a = stairs.masked_max(out.q, mask)
@@ -454,7 +454,7 @@ def plot_attention(agent, env: str, task_names, device, path: Path, n_times: int
         task = envs.get_task(name, env)
         pol = GreedyPolicy(agent, task, device, record_attn=True)
         agent.eval()
-        task.rollout(pol, 1, seed=0, progress=False, n_envs=1)
+        task.rollout(pol, 32, seed=0, progress=False)   # the evaluation's batch shape: no new JIT compile
         agent.train()
         Ka, Ke = task.n_agents - 1, task.n_entities
         his = ["h_L", "h_H"][:agent.cfg.n_his]
