@@ -1,7 +1,7 @@
 """Multi-task offline training and evaluation of STAIRS-Former (and its ablations / UPDeT-m).
 
     python train.py --task-set marine_easy                 # paper budget, SMAX, medium data
-    python train.py --task-set marine_easy --steps 150 --eval-interval 50   # the quick run (~15 min, 2 CPUs)
+    python train.py --task-set marine_easy --quality expert --steps 100 --eval-interval 50   # quick run, ~15 min
     python train.py --eval-only runs/<run>/seed0/ckpt.pt   # evaluate a checkpoint
 
 The loop is the public code's (SPEC-NOTES §2): every iteration shuffles the training tasks and
