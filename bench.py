@@ -137,7 +137,7 @@ def speed(threads: int, n_updates: int):
           f"mean episode length {np.mean([store.len[e].mean() for e in eps]):.1f}")
     print(f"{'batch':<6}{'configuration':<22}{'s/update':>10}{'updates/s':>11}{'GFLOP/upd':>11}{'GFLOP/s':>9}"
           f"{'% matmul':>10}   time per pass (s)")
-    for name, batches, sizes in (("3m", b3, task_sizes(task)), ("10m", b10, MARINE)):
+    for name, batches, sizes in (("3m", b3, train.task_sizes(task)), ("10m", b10, MARINE)):
         for label, cfg in (("paper", stairs.make_config("stairs", **sizes)),
                            ("public-code options", stairs.make_config("stairs", True, **sizes))):
             dt, fl, parts = time_update(cfg, batches, n_updates)
@@ -145,11 +145,6 @@ def speed(threads: int, n_updates: int):
                   f"{100 * fl / dt / 1e9 / peak:>9.1f}%   " + ", ".join(f"{k} {v:.3f}" for k, v in parts.items()))
     print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
     print("anchor (authors' public code, same file/batch/machine): 0.52-0.56 updates/s, 1.5 GB peak RSS")
-
-
-def task_sizes(task) -> dict:
-    return dict(d_own=task.d_own, d_oa=task.d_oa, d_en=task.d_en, n_base_actions=task.n_base_actions,
-                d_state_ally=task.d_state_ally, d_state_en=task.d_state_en)
 
 
 if __name__ == "__main__":

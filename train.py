@@ -113,11 +113,15 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
+def task_sizes(task: envs.Task) -> dict:
+    """The StairsConfig fields a task set fixes: token and state-entity feature sizes, action layout."""
+    return dict(d_own=task.d_own, d_oa=task.d_oa, d_en=task.d_en, n_base_actions=task.n_base_actions,
+                entity_actions=task.entity_actions, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en)
+
+
 def model_config(args: Args, task: envs.Task) -> stairs.StairsConfig:
-    sizes = dict(d_own=task.d_own, d_oa=task.d_oa, d_en=task.d_en, n_base_actions=task.n_base_actions,
-                 entity_actions=task.entity_actions, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en)
     try:
-        return stairs.make_config(args.algo, args.public_code, **sizes, **parse_overrides(args.cfg))
+        return stairs.make_config(args.algo, args.public_code, **task_sizes(task), **parse_overrides(args.cfg))
     except ValueError as e:
         fail(str(e))
 
@@ -150,14 +154,9 @@ class EpisodeStore:
         self.avail = t(data["avail_actions"], torch.bool)                         # [S, N, A]
         self.reward = t(data["reward"][..., 0], torch.float32)                    # [S]
         self.terminated = t(data["terminated"][..., 0], torch.bool)               # [S]
-        self.idx = {k: torch.as_tensor(getattr(task, k), device=device) for k in ("own_idx", "oa_idx", "en_idx")}
 
     def __len__(self):
         return len(self.len)
-
-    def tokens(self, obs):
-        """obs [..., obs_dim] -> own [..., d_own], oa [..., Ka, d_oa], en [..., Ke, d_en] (envs' layout)."""
-        return obs[..., self.idx["own_idx"]], obs[..., self.idx["oa_idx"]], obs[..., self.idx["en_idx"]]
 
     def batch(self, ep: np.ndarray) -> stairs.Batch:
         lens, start = self.len[ep], self.start[ep]
@@ -166,7 +165,7 @@ class EpisodeStore:
         flat = torch.as_tensor(start[:, None] + np.minimum(t, lens[:, None]), device=self.device)  # [B, T1]
         stored = torch.as_tensor(t <= lens[:, None], device=self.device)         # [B, T1] slot holds data
         filled = torch.as_tensor(t < lens[:, None], device=self.device)          # [B, T1] real step
-        own, oa, en = self.tokens(self.obs[flat])                                 # [B, T1, N, ...]
+        own, oa, en = self.task.split_obs(self.obs[flat])                         # [B, T1, N, ...]
         ally, enemy = self.task.split_state(self.state[flat])                     # [B, T1, N, d_sa], [B, T1, Ke, d_se]
         return stairs.Batch(own, oa, en, ally, enemy, self.actions[flat] * filled[..., None],
                             self.avail[flat] & stored[..., None, None], self.reward[flat] * filled,
@@ -202,7 +201,6 @@ class GreedyPolicy:
 
     def __init__(self, agent: stairs.StairsAgent, task: envs.Task, device, record_attn: bool = False):
         self.agent, self.task, self.device = agent, task, device
-        self.idx = {k: torch.as_tensor(getattr(task, k), device=device) for k in ("own_idx", "oa_idx", "en_idx")}
         self.record_attn, self.attn = record_attn, []
 
     def reset(self, n_envs: int):
@@ -213,7 +211,7 @@ class GreedyPolicy:
     def act(self, obs, state, avail, t, active):
         E, N = obs.shape[:2]
         x = torch.as_tensor(obs, device=self.device).reshape(E * N, -1)          # [E, N, obs] -> [E*N, obs]
-        own, oa, en = (x[..., self.idx[k]] for k in ("own_idx", "oa_idx", "en_idx"))
+        own, oa, en = self.task.split_obs(x)                                      # envs' token layout
         out = self.agent(own, oa, en, self.h_L, self.h_H, t, want_attn=self.record_attn)
         self.h_L, self.h_H = out.h_L, out.h_H
         if self.record_attn and active[0]:

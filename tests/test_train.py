@@ -76,9 +76,7 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path, data
 
 def test_evaluation_is_deterministic_for_a_seed():
     task = envs.get_task("cn-2", "mpe")
-    cfg = stairs.make_config("stairs", d_own=task.d_own, d_oa=task.d_oa, d_en=task.d_en,
-                             n_base_actions=task.n_base_actions, entity_actions=task.entity_actions,
-                             d_state_ally=task.d_state_ally, d_state_en=task.d_state_en)
+    cfg = stairs.make_config("stairs", **train.task_sizes(task))
     torch.manual_seed(0)
     agent = stairs.StairsAgent(cfg)
     runs = [train.evaluate(agent, "mpe", ["cn-2", "cn-3"], 4, seed=s, device=torch.device("cpu")) for s in (3, 3, 4)]
