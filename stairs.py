@@ -381,7 +381,7 @@ def unroll(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.T
     q = torch.zeros(B * T1, N, A, device=own.device, dtype=e.dtype)
     if qs:
         q = q.index_copy(0, src, torch.cat(qs))                                  # scatter packed rows back
-    return q.view(B, T1, N, A)                                                   # [B*T1*N, A] -> [B, T1, N, A]
+    return q.view(B, T1, N, A)                                                   # [B*T1, N, A] -> [B, T1, N, A]
 
 
 # ----------------------------------------------------------------------------------------------

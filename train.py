@@ -307,11 +307,11 @@ def dormant_ratio(agent, store: EpisodeStore, ep, tau: float = 0.05) -> float:
 # one seed
 
 
-def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, device) -> dict:
+def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: dict, props: dict,
+             resume: dict | None, device) -> dict:
+    """Train one seed on the loaded datasets (from `resume`, a checkpoint dict, if given), evaluate, plot."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    resume = load_checkpoint(args.resume, device) if args.resume else None
     random.seed(seed), np.random.seed(seed), torch.manual_seed(seed)
-    stores, props = load_task_data(args, env, task_set, device)
     first = next(iter(stores.values())).task
     cfg = model_config(args, first)
     nets = build_nets(cfg, device)
@@ -403,7 +403,7 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, device) -
     plot_attention(nets["agent"], env, attention_tasks(args, task_set), device, run_dir / "attention.png")
     (run_dir / "summary.json").write_text(json.dumps({"results": final, **extras}, indent=2))
     print(f"seed {seed}: dormant-neuron ratio (tau=0.05) {extras['dormant_ratio']:.3f}, peak RSS {extras['peak_rss_mb']:.0f} MB")
-    return {"results": final, "datasets": props, **extras}
+    return {"results": final, **extras}
 
 
 def attention_tasks(args: Args, task_set) -> list[str]:
@@ -554,13 +554,16 @@ def main(argv=None):
         fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
     model_config(args, envs.get_task(task_set.train[0], env))                   # fail fast on bad --cfg
     attention_tasks(args, task_set)
-    if args.resume:
-        args.seed = [load_checkpoint(args.resume, device)["args"]["seed"]]       # a checkpoint is one seed
+    resume = load_checkpoint(args.resume, device) if args.resume else None
+    if resume is not None:
+        args.seed = [resume["args"]["seed"]]                                      # a checkpoint is one seed
         run_root = Path(args.resume).resolve().parent.parent
     else:
         run_root = Path(args.out) / f"{task_set.name}-{args.quality}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
-    per_seed = [run_seed(args, s, run_root / f"seed{s}", env, task_set, device) for s in args.seed]
-    reference = behaviour_reference(args, env, task_set, per_seed[0]["datasets"])
+    stores, props = load_task_data(args, env, task_set, device)                  # once, shared by all seeds
+    per_seed = [run_seed(args, s, run_root / f"seed{s}", env, task_set, stores, props, resume, device)
+                for s in args.seed]
+    reference = behaviour_reference(args, env, task_set, props)
     title = f"{args.algo} on {task_set.name}, {args.quality} data, {args.steps} steps, seeds {args.seed} ({env})"
     md, rows = results_table(per_seed, task_set, reference, title)
     write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
