@@ -29,8 +29,9 @@ ODIS_3M = Path(__file__).resolve().parent.parent / "shared" / "data" / "odis" / 
 # state entities: ally (health, cooldown, x, y), enemy (health, x, y)
 MARINE = dict(d_own=5, d_oa=5, d_en=5, n_base_actions=6, d_state_ally=4, d_state_en=3)
 # the public code's own token adds a 4-bit agent id, the one-hot last non-attack action (6) and an
-# "attacked" bit; each enemy token adds "I attacked it last step" (SPEC-NOTES §3)
-MARINE_PUBLIC = dict(MARINE, d_own=5 + 4 + 6 + 1, d_en=5 + 1)
+# "attacked" bit; each enemy token adds "I attacked it last step" (SPEC-NOTES §3); its mixer's ally
+# entities add the same last-action one-hot and "attacked" bit (enemy entities: the 3 state features)
+MARINE_PUBLIC = dict(MARINE, d_own=5 + 4 + 6 + 1, d_en=5 + 1, d_state_ally=4 + 6 + 1)
 
 
 def params():
@@ -39,7 +40,7 @@ def params():
     for algo, public, sizes in [("stairs", False, MARINE), ("stairs", True, MARINE_PUBLIC),
                                 ("updet-m", False, MARINE), *[(a, False, MARINE) for a in stairs.ALGOS[1:-1]]]:
         cfg = stairs.make_config(algo, public, **sizes)
-        a, m = stairs.count_parameters(stairs.StairsAgent(cfg)), stairs.count_parameters(stairs.QattenMixer(cfg))
+        a, m = stairs.count_parameters(stairs.StairsAgent(cfg)), stairs.count_parameters(stairs.make_mixer(cfg))
         label = algo + (" (public-code options)" if public else "")
         ref = ("agent 197,190 + mixer 22,833" if public else paper.get(algo, ""))
         print(f"{label:<34}{a:>10,}{m:>10,}{a + m:>10,}   {ref}")
@@ -74,7 +75,7 @@ def matmul_gflops(threads: int) -> float:
 
 def time_update(cfg, batches, n_updates: int):
     torch.manual_seed(0)
-    agent, mixer = stairs.StairsAgent(cfg), stairs.QattenMixer(cfg)
+    agent, mixer = stairs.StairsAgent(cfg), stairs.make_mixer(cfg)
     t_agent, t_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
     for p in [*t_agent.parameters(), *t_mixer.parameters()]:
         p.requires_grad_(False)

@@ -1,4 +1,4 @@
-"""STAIRS-Former: the model, the Qatten mixer and the TD + BC loss, in one importable file.
+"""STAIRS-Former: the model, the mixers and the TD + BC loss, in one importable file.
 
 Reference implementation of "STAIRS-Former: Spatio-Temporal Attention with Interleaved Recursive
 Structure Transformer for Offline Multi-task Multi-agent RL" (ICLR 2026). Equations are cited as
@@ -37,11 +37,21 @@ all switched on together by `public_code=True`:
     (d) `dropout_mode="attn_mask"`: a dropped token is masked as key *and* query (keep_i*keep_j,
         large negative fill, so its own row attends uniformly) and its entity action stays in the
         action set; the paper's "remove" drops the token as if it were absent.      [§3.3]
-    (e) `bc_masked=False`: the BC cross-entropy is not masked to available actions (padded steps
-        are still excluded here: counting them would only rescale by padding).        [§3.4]
-    (f) the public code mixes with ODIS's "mt_qattn" (a QMIX hypernetwork over attention-pooled
-        state entities). Not reproduced: this file implements the Qatten mixer the paper names
-        for both settings, so the public-code parameter count differs (see README).   [§3.4]
+    (e) `bc_masked=False`: the BC cross-entropy is not masked to available actions; and
+        `bc_padded=True`: nor to real steps. The public code sums the cross-entropy over every row
+        [B, T1, N] of the padded batch - the real steps, the bootstrap slot and the zero padding
+        after it, the last two with their stored action 0 - and divides the sum by N times the
+        steps of its TD mask (the real steps plus the bootstrap slot of an episode that did not
+        terminate). The extra rows pass gradient: they pull Q_i(., 0) up on the bootstrap
+        observation and on all-zero inputs (with the episode's histories carried on), which
+        changes the network, not only the scale. In batches of 32 episodes of the real 3m medium
+        file they are 42% of the rows, and there are on average 1.86 rows per unit of the
+        divisor (a mean over real rows has 1). With `bc_padded` the online unroll runs over every
+        slot and is fed zeros after the bootstrap slot, as the ODIS files store there (so only
+        the number of padded slots matters, not what a Batch holds in them). Default (paper):
+        the mean over real (step, agent) rows.                                       [§3.4]
+    (f) `mixer="mt_qattn"`: ODIS's mixer (`MTQattnMixer`, a QMIX hypernetwork conditioned on
+        attention over state-entity embeddings) instead of the paper's Qatten.       [§3.4]
     (g) 30,000 updates in total across the training tasks (10,000 per task) - a trainer option.
     `double_q`: the public code takes the TD target's argmax from a no-dropout online pass
         (double Q); the paper writes a plain max over the target network.            [§3.4]
@@ -63,6 +73,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 ALGOS = ("stairs", "wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std", "wo_dual_ffn", "updet-m")
+MIXERS = ("qatten", "mt_qattn")
 
 
 @dataclass(frozen=True)
@@ -89,14 +100,19 @@ class StairsConfig:
     # -- token dropout (§3.3)
     p_drop: float = 0.1
     dropout_mode: str = "remove"   # "remove" (paper) | "attn_mask" (public code, d)
-    # -- mixer (§3.4, Qatten)
-    mixer_heads: int = 4
-    mixer_dim: int = 32             # Qatten mixing embed dim (Yang et al. 2020)
+    # -- mixer (§3.4): "qatten" (paper) | "mt_qattn" (public code, f)
+    mixer: str = "qatten"
+    mixer_heads: int = 4           # Qatten heads
+    mixer_dim: int = 32            # mixing embed dim of both mixers (Qatten; QMIX hidden layer)
+    mixer_entity_dim: int = 64     # mt_qattn: state-entity embedding
+    mixer_attn_dim: int = 8        # mt_qattn: attention query / key size
+    hypernet_dim: int = 64         # mt_qattn: hidden size of the two-layer hypernetworks
     # -- loss (§3.4)
     gamma: float = 0.99
     lam: float = 1.0               # weight of the regulariser (BC; 5 for the conservative term)
     regulariser: str = "bc"        # "bc" (paper) | "conservative" (UPDeT-m)
     bc_masked: bool = True         # (e) mask unavailable actions out of the BC softmax
+    bc_padded: bool = False        # (e) BC over every slot of the padded batch, as the public code
     double_q: bool = False         # argmax from a no-dropout online pass
     lr: float = 5e-4
     # -- public-code architecture options (a), (c)
@@ -123,6 +139,10 @@ class StairsConfig:
              f"dropout_mode must be 'remove' or 'attn_mask', got {self.dropout_mode!r}")
         need(self.regulariser in ("bc", "conservative"),
              f"regulariser must be 'bc' or 'conservative', got {self.regulariser!r}")
+        need(self.mixer in MIXERS, f"mixer must be one of {', '.join(MIXERS)}, got {self.mixer!r}")
+        need(not (self.bc_padded and self.bc_masked),
+             "bc_padded=True counts padded rows, which have no available action: it needs bc_masked=False "
+             "(the public code masks neither)")
 
     @property
     def n_his(self) -> int:
@@ -131,7 +151,7 @@ class StairsConfig:
 
 
 def make_config(algo: str = "stairs", public_code: bool = False, **kw) -> StairsConfig:
-    """The paper's configuration, a Table-4 ablation or UPDeT-m; `public_code` applies SPEC-NOTES §2 (a)-(e).
+    """The paper's configuration, a Table-4 ablation or UPDeT-m; `public_code` applies SPEC-NOTES §2 (a)-(f).
 
     `kw` gives the task-set sizes (d_own, d_oa, d_en, n_base_actions, ...) and any override.
     """
@@ -149,7 +169,8 @@ def make_config(algo: str = "stairs", public_code: bool = False, **kw) -> Stairs
                         regulariser="conservative", lam=5.0),
     }[algo]
     public = dict(one_step_grad=True, out_proj=True, T_H=5, gru_before_spatial=True,
-                  dropout_mode="attn_mask", bc_masked=False, double_q=True) if public_code else {}
+                  dropout_mode="attn_mask", bc_masked=False, bc_padded=True, mixer="mt_qattn",
+                  double_q=True) if public_code else {}
     return StairsConfig(**{**public, **ablate, **kw})
 
 
@@ -385,7 +406,7 @@ def unroll(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.T
 
 
 # ----------------------------------------------------------------------------------------------
-# Qatten mixer (§3.4; Yang et al. 2020)
+# Mixers (§3.4): Qatten (Yang et al. 2020, the paper) and mt_qattn (ODIS, the public code)
 
 
 class QattenMixer(nn.Module):
@@ -430,12 +451,65 @@ class QattenMixer(nn.Module):
         return self.c(e_s).squeeze(-1) + (w * q_heads).sum(-1)                   # [M]
 
 
+class MTQattnMixer(nn.Module):
+    """Public code (f), ODIS's "mt_qattn": QMIX (Rashid et al. 2018) whose hypernetworks read a state
+    embedding pooled by attention over the state entities (Zhang et al. 2023), so one set of weights
+    mixes any N agents and Ke enemies / landmarks.
+
+    x = [u_1..u_N, v_1..v_Ke], u_i = W_sa s_i, v_j = W_se s_j   (linear entity embeddings, dim E)
+    e_s = mean_k sum_j softmax_j(W_q x_k . W_k x_j / sqrt(d_attn)) x_j   (self-attention, mean-pooled)
+    W1_i = |hyper_w1([e_s, u_i])|, b1 = hyper_b1(e_s), h = ELU(sum_i Q_i W1_i + b1)     [mixer_dim]
+    Q_tot = |hyper_w2(e_s)| . h + V(e_s)
+    dQ_tot/dQ_i = sum_k |w2_k| ELU'(.)_k |W1_ik| >= 0: monotone in every Q_i. The hypernetworks are
+    Linear-ReLU-Linear (hidden `hypernet_dim`), V is Linear-ReLU-Linear (hidden `mixer_dim`), b1 one
+    Linear; the public code scores query entity j against key entity k and normalises over j, which
+    is this attention with the names of W_q and W_k swapped (the same family of functions).
+    """
+    def __init__(self, cfg: StairsConfig):
+        super().__init__()
+        if cfg.d_state_ally < 1 or cfg.d_state_en < 1:
+            raise ValueError("MTQattnMixer needs d_state_ally >= 1 and d_state_en >= 1 in the config")
+        E, Dm, Hd = cfg.mixer_entity_dim, cfg.mixer_dim, cfg.hypernet_dim
+        self.W_sa, self.W_se = nn.Linear(cfg.d_state_ally, E), nn.Linear(cfg.d_state_en, E)
+        self.W_q, self.W_k = nn.Linear(E, cfg.mixer_attn_dim), nn.Linear(E, cfg.mixer_attn_dim)
+        two_layer = lambda d_in, d_hid, d_out: nn.Sequential(nn.Linear(d_in, d_hid), nn.ReLU(), nn.Linear(d_hid, d_out))
+        self.hyper_w1 = two_layer(2 * E, Hd, Dm)                              # |.| -> W1_i >= 0
+        self.hyper_w2 = two_layer(E, Hd, Dm)                                  # |.| -> w2 >= 0
+        self.hyper_b1 = nn.Linear(E, Dm)
+        self.V = two_layer(E, Dm, 1)
+
+    def forward(self, q, ally, en, agent_mask=None, en_mask=None):
+        """q [M, N] chosen (or max) Q_i, ally [M, N, d_sa], en [M, Ke, d_se] -> Q_tot [M].
+
+        agent_mask [M, N] / en_mask [M, Ke] bool mark real agents / entities (None = all real)."""
+        M, N = q.shape
+        u, v = self.W_sa(ally), self.W_se(en)                                     # [M, N, E], [M, Ke, E]
+        x = torch.cat([u, v], 1)                                                  # [M, N + Ke, E]
+        am = q.new_ones(M, N) if agent_mask is None else agent_mask.to(q.dtype)   # [M, N]
+        em = q.new_ones(M, en.shape[1]) if en_mask is None else en_mask.to(q.dtype)  # [M, Ke]
+        real = torch.cat([am, em], 1)                                             # [M, N + Ke]
+        qk, kk = self.W_q(x), self.W_k(x)                                         # [M, N + Ke, d_attn]
+        scores = (qk @ kk.transpose(1, 2)) / math.sqrt(qk.shape[-1])               # [M, query, key]
+        scores = scores.masked_fill(real[:, None, :] == 0, torch.finfo(q.dtype).min)
+        pooled = scores.softmax(-1) @ x                                           # [M, N + Ke, E]
+        e_s = (pooled * real[..., None]).sum(1) / real.sum(1, keepdim=True).clamp(min=1.0)  # [M, E]
+        w1 = self.hyper_w1(torch.cat([e_s[:, None].expand(-1, N, -1), u], -1)).abs()    # [M, N, Dm]
+        h = F.elu(((q * am)[..., None] * w1).sum(1) + self.hyper_b1(e_s))         # [M, Dm]
+        return (self.hyper_w2(e_s).abs() * h).sum(-1) + self.V(e_s).squeeze(-1)   # [M]
+
+
+def make_mixer(cfg: StairsConfig) -> nn.Module:
+    """The mixer `cfg.mixer` names: QattenMixer (paper) or MTQattnMixer (public code, f)."""
+    return {"qatten": QattenMixer, "mt_qattn": MTQattnMixer}[cfg.mixer](cfg)
+
+
 # ----------------------------------------------------------------------------------------------
 # Loss (§3.4) as pure functions
 
 
 class Batch(NamedTuple):
-    """A batch of whole episodes, time axis T1 = T + 1 (the last slot holds the bootstrap step)."""
+    """A batch of whole episodes, time axis T1 = T + 1 (the last slot holds the bootstrap step).
+    `check_batch` validates every field against this layout (`BATCH_LAYOUT`) and the config."""
     own: torch.Tensor          # [B, T1, N, d_own]
     oa: torch.Tensor           # [B, T1, N, Ka, d_oa]
     en: torch.Tensor           # [B, T1, N, Ke, d_en]
@@ -470,14 +544,20 @@ def td_targets(reward, terminated, q_tot_next, gamma: float):
     return reward + gamma * (~terminated).to(reward.dtype) * q_tot_next
 
 
-def bc_loss(q, actions, action_mask, step_mask):
-    """Cross-entropy of softmax(Q_i) over allowed actions against the dataset action, averaged over
-    agents and masked steps. q [B, T, N, A], actions [B, T, N], action_mask [B, T, N, A] bool or None,
-    step_mask [B, T] bool."""
+def bc_loss(q, actions, action_mask, step_mask, norm_mask=None):
+    """Cross-entropy of softmax(Q_i) over allowed actions against the dataset action (§3.4), summed
+    over the (step, agent) rows of step_mask and divided by N times the number of steps in norm_mask.
+    norm_mask=None (the paper) is step_mask itself, i.e. the mean over the masked rows. The public
+    code (e, `bc_padded`) sums over every row of the padded batch - step_mask all True, so the rows of
+    the bootstrap slot and of the padding, with their stored action 0, pass gradient too - and
+    divides by N times its TD mask (real steps + the bootstrap slot of an episode not terminated).
+    q [B, T, N, A], actions [B, T, N], action_mask [B, T, N, A] bool or None, step_mask and norm_mask
+    [B, T] bool."""
     logits = q if action_mask is None else q.masked_fill(~action_mask, torch.finfo(q.dtype).min)
     nll = -logits.log_softmax(-1).gather(-1, actions[..., None]).squeeze(-1)    # [B, T, N]
-    m = step_mask.to(q.dtype)[..., None].expand_as(nll)
-    return (nll * m).sum() / m.sum().clamp(min=1.0)
+    m = step_mask.to(q.dtype)
+    n = m if norm_mask is None else norm_mask.to(q.dtype)
+    return (nll * m[..., None]).sum() / (n.sum() * q.shape[2]).clamp(min=1.0)
 
 
 def mix(mixer, q_agents, state_ally, state_en):
@@ -488,14 +568,43 @@ def mix(mixer, q_agents, state_ally, state_en):
     return out.view(B, T)                                                        # [B*T] -> [B, T]
 
 
+# field -> (dims, dtype kind) of a Batch; B, T1, N, Ka, Ke are fixed by the first field that has them
+BATCH_LAYOUT = {
+    "own": (("B", "T1", "N", "d_own"), "float"), "oa": (("B", "T1", "N", "Ka", "d_oa"), "float"),
+    "en": (("B", "T1", "N", "Ke", "d_en"), "float"), "state_ally": (("B", "T1", "N", "d_sa"), "float"),
+    "state_en": (("B", "T1", "Ke", "d_se"), "float"), "actions": (("B", "T1", "N"), "long"),
+    "avail": (("B", "T1", "N", "A"), "bool"), "reward": (("B", "T1"), "float"),
+    "terminated": (("B", "T1"), "bool"), "filled": (("B", "T1"), "bool"),
+}
+
+
 def check_batch(batch: Batch, cfg: StairsConfig):
-    """Raise ValueError for an action index out of range on a real step or inconsistent sizes."""
-    B, T1, N = batch.actions.shape
-    A = batch.avail.shape[-1]
-    Ke = batch.en.shape[-2]
-    want_A = cfg.n_base_actions + (Ke if cfg.entity_actions else 0)
-    if A != want_A:
-        raise ValueError(f"avail has {A} actions but the config implies n_base_actions + Ke = {want_A}")
+    """Raise a ValueError naming the field, its shape and the expected shape when a field of `batch`
+    has the wrong rank, leading dims (B, T1, N shared by all), entity counts (Ka, Ke), feature size
+    (d_own, d_oa, d_en, d_sa = cfg.d_state_ally, d_se = cfg.d_state_en, A = n_base_actions [+ Ke])
+    or dtype (floats floating, actions long, avail / terminated / filled bool), and when an action
+    is out of [0, A) on a real step. Shapes and dtypes only (it runs at every update)."""
+    sizes = {"d_own": cfg.d_own, "d_oa": cfg.d_oa, "d_en": cfg.d_en}
+    sizes.update({k: d for k, d in (("d_sa", cfg.d_state_ally), ("d_se", cfg.d_state_en)) if d >= 1})
+    for name, (dims, kind) in BATCH_LAYOUT.items():
+        x = getattr(batch, name)
+        if not isinstance(x, torch.Tensor):
+            raise ValueError(f"Batch.{name} must be a torch.Tensor, got {type(x).__name__}")
+        if "Ke" in sizes:                                                     # A follows from Ke
+            sizes.setdefault("A", cfg.n_base_actions + (sizes["Ke"] if cfg.entity_actions else 0))
+        if x.dim() == len(dims):
+            for d, n in zip(dims, x.shape):
+                sizes.setdefault(d, n)
+        if x.dim() != len(dims) or any(sizes[d] != n for d, n in zip(dims, x.shape)):
+            want = ", ".join(f"{d}={sizes[d]}" if d in sizes else d for d in dims)
+            note = (f" (A = n_base_actions + Ke = {cfg.n_base_actions} + {sizes.get('Ke', 'Ke')})"
+                    if "A" in dims and cfg.entity_actions else "")
+            raise ValueError(f"Batch.{name} must have shape [{want}]{note}, got {tuple(x.shape)}")
+        ok = {"float": x.is_floating_point(), "long": x.dtype == torch.long, "bool": x.dtype == torch.bool}[kind]
+        if not ok:
+            want = {"float": "a floating-point dtype", "long": "dtype torch.long", "bool": "dtype torch.bool"}[kind]
+            raise ValueError(f"Batch.{name} must have {want}, got {x.dtype}")
+    A = sizes["A"]
     real = batch.actions[batch.filled]
     if real.numel() and (int(real.min()) < 0 or int(real.max()) >= A):
         raise ValueError(f"actions must be in [0, {A}) on real steps, got range "
@@ -507,20 +616,27 @@ def stairs_loss(agent, mixer, target_agent, target_mixer, batch: Batch,
     """The STAIRS-Former objective (§3.4): TD with target networks + lambda * BC (or the UPDeT-m
     conservative term). Returns (loss, info) where info holds detached diagnostics.
 
-    Passes: one online unroll with token dropout (with gradient), one target unroll without
-    autograd, and, only for `double_q`, one online unroll without dropout and without autograd.
+    Passes: one online unroll with token dropout (with gradient; over every slot with `bc_padded`),
+    one target unroll without autograd, and, only for `double_q`, one online unroll without dropout
+    and without autograd.
     """
     cfg = agent.cfg
     check_batch(batch, cfg)
     B, T1, N = batch.actions.shape
     Ka, Ke = batch.oa.shape[-2], batch.en.shape[-2]
     lens = batch.filled.sum(1)                                                   # [B]
-    actions = batch.actions.masked_fill(~batch.filled[..., None], 0)            # padded steps: any value
+    actions = batch.actions.masked_fill(~batch.filled[..., None], 0)            # not real: 0, as ODIS files store
     keep = None
     if train and cfg.p_drop > 0:
         tied = actions - cfg.n_base_actions if cfg.entity_actions else torch.full_like(actions, -1)
         keep = token_keep_mask((B, T1, N), Ka, Ke, cfg.p_drop, tied.clamp(min=-1), generator, batch.own.device)
-    q = unroll(agent, batch.own, batch.oa, batch.en, lens, keep)                 # [B, T1, N, A]
+    own, oa, en, n_online = batch.own, batch.oa, batch.en, lens
+    padded_bc = cfg.regulariser == "bc" and cfg.bc_padded
+    if padded_bc:  # (e) BC rows on every slot: unroll them all, zeros after the bootstrap slot as in ODIS files
+        after = torch.arange(T1, device=lens.device)[None] > lens[:, None]      # [B, T1]
+        own, oa, en = (x.masked_fill(after.view(B, T1, *[1] * (x.dim() - 2)), 0.0) for x in (own, oa, en))
+        n_online = torch.full_like(lens, T1)
+    q = unroll(agent, own, oa, en, n_online, keep)                               # [B, T1, N, A]
     n_next = (lens + 1).clamp(max=T1)
     with torch.no_grad():
         q_tgt = unroll(target_agent, batch.own, batch.oa, batch.en, n_next)     # [B, T1, N, A]
@@ -542,13 +658,19 @@ def stairs_loss(agent, mixer, target_agent, target_mixer, batch: Batch,
     td = (td_err ** 2).sum() / m_td.sum().clamp(min=1.0)
     filled = batch.filled[:, :-1]
     if cfg.regulariser == "bc":
-        amask = batch.avail[:, :-1] if cfg.bc_masked else None
+        T_bc = T1 if padded_bc else T1 - 1                                       # (e) rows: every slot or t < T
+        amask = batch.avail[:, :T_bc] if cfg.bc_masked else None
         if keep is not None and cfg.dropout_mode == "remove" and cfg.entity_actions and Ke > 0:
-            kept_en = keep[:, :-1, :, 1 + Ka:]                                   # a removed entity has no action
+            kept_en = keep[:, :T_bc, :, 1 + Ka:]                                 # a removed entity has no action
             base = torch.ones_like(kept_en[..., :1]).expand(*kept_en.shape[:-1], cfg.n_base_actions)
-            kept = torch.cat([base, kept_en], -1)                                # [B, T, N, A]
+            kept = torch.cat([base, kept_en], -1)                                # [B, T_bc, N, A]
             amask = kept if amask is None else amask & kept
-        reg = bc_loss(q_t, a_t, amask, filled)
+        if padded_bc:  # divisor: the public code's TD mask, stored slots without the one after a terminal
+            counted = ~after
+            counted[:, 1:] &= ~batch.terminated[:, :-1]
+            reg = bc_loss(q, actions, amask, torch.ones_like(counted), counted)
+        else:
+            reg = bc_loss(q_t, a_t, amask, filled)
     else:  # UPDeT-m: Q_tot(s, argmax_a Q) - Q_tot(s, a_data)
         _, a_greedy = masked_max(q_t, batch.avail[:, :-1])
         q_greedy = q_t.gather(-1, a_greedy[..., None]).squeeze(-1)

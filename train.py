@@ -55,7 +55,7 @@ class Args:
     grad_clip: float = field(default=10.0, metadata={"help": "gradient-norm clip"})
     eval_interval: int = field(default=500, metadata={"help": "training steps between evaluations (0: only at the end)"})
     eval_episodes: int = field(default=32, metadata={"help": "greedy episodes per task per evaluation"})
-    public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(e), see stairs.py"})
+    public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(f), see stairs.py"})
     cfg: list = field(default_factory=list, metadata={"help": "override a StairsConfig field, KEY=VALUE (repeatable), e.g. T_H=5"})
     attention_task: str = field(default="", metadata={"help": "task of attention.png (default: first training task and first unseen task)"})
     threads: int = field(default=0, metadata={"help": "torch threads (0: all cores)"})
@@ -264,7 +264,7 @@ def save_checkpoint(path: Path, nets, opt, args: dict, cfg, update, order, np_rn
 
 
 def build_nets(cfg, device):
-    agent, mixer = stairs.StairsAgent(cfg).to(device), stairs.QattenMixer(cfg).to(device)
+    agent, mixer = stairs.StairsAgent(cfg).to(device), stairs.make_mixer(cfg).to(device)
     target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
     for p in [*target_agent.parameters(), *target_mixer.parameters()]:
         p.requires_grad_(False)

@@ -2,7 +2,8 @@
 
 Each test is a property over hypothesis-drawn sizes and cites the section / equation it checks:
 eq. (2) entity embeddings, eq. (3) recursive Spatial-Former, eq. (4) temporal module, eq. (5)
-dual FFN, §3.3 token dropout, §3.4 Qatten mixer and TD + BC loss. Comparisons against oracles
+dual FFN, §3.3 token dropout, §3.4 mixers (Qatten; the public code's mt_qattn) and TD + BC loss,
+the Batch validation of check_batch. Comparisons against oracles
 written out here run in float64 (modules and inputs are `.double()`d).
 """
 import contextlib
@@ -18,7 +19,7 @@ import stairs
 torch.set_num_threads(1)
 
 SIZES = dict(d_own=3, d_oa=4, d_en=5, n_base_actions=4, d_state_ally=3, d_state_en=2)
-SMALL = dict(embed_dim=16, ffn_mult=2, mixer_dim=8, mixer_heads=2)
+SMALL = dict(embed_dim=16, ffn_mult=2, mixer_dim=8, mixer_heads=2, mixer_entity_dim=8, hypernet_dim=8)
 seeds = st.integers(0, 2**16)
 close = torch.testing.assert_close  # float64 defaults: rtol 1e-7, atol 1e-7
 
@@ -30,8 +31,9 @@ def make_agent(algo="stairs", public_code=False, seed=0, **overrides):
 
 
 def make_mixer(cfg, seed=0):
+    """A float64 mixer of the kind cfg.mixer names."""
     torch.manual_seed(seed)
-    return stairs.QattenMixer(cfg).double()
+    return stairs.make_mixer(cfg).double()
 
 
 def randn(gen, *shape):
@@ -487,44 +489,56 @@ def test_dropping_by_mask_equals_removing_the_token(R, kept_oa, kept_en, t, mode
 # Qatten mixer (§3.4)
 
 
-def random_mixer(seed):
+def random_mixer(seed, kind="qatten"):
     """A mixer with large random weights (not just the initialisation)."""
-    mixer, gen = make_mixer(stairs.make_config(**SIZES, **SMALL)), torch.Generator().manual_seed(seed)
+    mixer, gen = make_mixer(stairs.make_config(**SIZES, **SMALL, mixer=kind)), torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for prm in mixer.parameters():
             prm.copy_(randn(gen, *prm.shape))
     return mixer
 
 
+@pytest.mark.parametrize("kind", stairs.MIXERS)
 @given(M=st.integers(1, 3), N=st.integers(1, 15), Ke=st.integers(0, 5), seed=seeds)
-def test_mixer_is_monotone(M, N, Ke, seed):
-    """Qatten: Q_tot = c(s) + sum_h w_h(s) sum_i lambda_ih(s) Q_i with w_h >= 0: dQ_tot/dQ_i >= 0 for
-    every agent (autograd, random weights and inputs, N = 1..15); Q_tot is affine in the Q_i."""
-    mixer, gen = random_mixer(seed), torch.Generator().manual_seed(seed)
+def test_mixer_is_monotone(kind, M, N, Ke, seed):
+    """§3.4 monotonic mixing, for one set of weights and any N = 1..15, Ke = 0..5: dQ_tot/dQ_i >= 0 for
+    every agent (autograd, random weights and inputs). Qatten: Q_tot = c(s) + sum_h w_h(s) sum_i
+    lambda_ih(s) Q_i with w_h >= 0 is affine in the Q_i. mt_qattn (public code f): QMIX with |W1|, ELU,
+    |w2| is not affine, but the per-agent greedy actions still maximise Q_tot."""
+    mixer, gen = random_mixer(seed, kind), torch.Generator().manual_seed(seed)
     q, ally, en = 10 * randn(gen, M, N), randn(gen, M, N, 3), randn(gen, M, Ke, 2)
     q.requires_grad_(True)
     (g,) = torch.autograd.grad(mixer(q, ally, en).sum(), q)
     assert (g >= 0).all()
     q2 = randn(gen, M, N)
-    close(mixer(0.3 * q + 0.7 * q2, ally, en), 0.3 * mixer(q, ally, en) + 0.7 * mixer(q2, ally, en))
+    mixed = mixer(0.3 * q + 0.7 * q2, ally, en)
+    if kind == "qatten":
+        close(mixed, 0.3 * mixer(q, ally, en) + 0.7 * mixer(q2, ally, en))
+    table = randn(gen, M, N, 4)                                             # Q_i(a) for 4 actions
+    best = mixer(table.max(-1).values, ally, en)
+    for _ in range(5):                                                      # any other joint action
+        a = torch.randint(0, 4, (M, N, 1), generator=gen)
+        assert (mixer(table.gather(-1, a)[..., 0], ally, en) <= best + 1e-9).all()
 
 
+@pytest.mark.parametrize("kind", stairs.MIXERS)
 @given(M=st.integers(1, 3), N=st.integers(1, 15), Ke=st.integers(0, 5), seed=seeds)
-def test_mixer_is_permutation_invariant(M, N, Ke, seed):
-    """Qatten over state entities: permuting the agents (jointly in Q_i and ally features) or the
+def test_mixer_is_permutation_invariant(kind, M, N, Ke, seed):
+    """Mixing over state entities: permuting the agents (jointly in Q_i and ally features) or the
     enemies / landmarks leaves Q_tot unchanged."""
-    mixer, gen = random_mixer(seed), torch.Generator().manual_seed(seed)
+    mixer, gen = random_mixer(seed, kind), torch.Generator().manual_seed(seed)
     q, ally, en = randn(gen, M, N), randn(gen, M, N, 3), randn(gen, M, Ke, 2)
     pa, pe = torch.randperm(N, generator=gen), torch.randperm(Ke, generator=gen)
     close(mixer(q[:, pa], ally[:, pa], en[:, pe]), mixer(q, ally, en))
 
 
+@pytest.mark.parametrize("kind", stairs.MIXERS)
 @given(M=st.integers(1, 3), N=st.integers(1, 12), Ke=st.integers(0, 4), Pn=st.integers(0, 3), Pe=st.integers(0, 3),
        seed=seeds)
-def test_mixer_padding_changes_nothing(M, N, Ke, Pn, Pe, seed):
+def test_mixer_padding_changes_nothing(kind, M, N, Ke, Pn, Pe, seed):
     """agent_mask / en_mask: padded agents and entities (any junk values) change neither Q_tot nor
     the gradient w.r.t. the real Q_i, and receive zero gradient themselves."""
-    mixer, gen = random_mixer(seed), torch.Generator().manual_seed(seed)
+    mixer, gen = random_mixer(seed, kind), torch.Generator().manual_seed(seed)
     q, ally, en = randn(gen, M, N), randn(gen, M, N, 3), randn(gen, M, Ke, 2)
     qp = torch.cat([q, 50 * randn(gen, M, Pn)], 1).requires_grad_(True)
     allyp, enp = torch.cat([ally, 50 * randn(gen, M, Pn, 3)], 1), torch.cat([en, 50 * randn(gen, M, Pe, 2)], 1)
@@ -538,6 +552,45 @@ def test_mixer_padding_changes_nothing(M, N, Ke, Pn, Pe, seed):
     assert not gp[:, N:].any()
 
 
+def mt_qattn_oracle(mixer, q, ally, en):
+    """MTQattnMixer's docstring formula, one sample and one entity at a time."""
+    out = []
+    for m in range(q.shape[0]):
+        x = [mixer.W_sa(a) for a in ally[m]] + [mixer.W_se(e) for e in en[m]]
+        pooled = []
+        for xk in x:                                                        # entity k attends over all j
+            scores = torch.stack([mixer.W_q(xk) @ mixer.W_k(xj) for xj in x]) / math.sqrt(mixer.W_q.out_features)
+            pooled.append(sum(w * xj for w, xj in zip(scores.softmax(0), x)))
+        e_s = torch.stack(pooled).mean(0)
+        hidden = mixer.hyper_b1(e_s) + sum(q[m, i] * mixer.hyper_w1(torch.cat([e_s, x[i]])).abs() for i in range(len(ally[m])))
+        out.append(mixer.hyper_w2(e_s).abs() @ torch.nn.functional.elu(hidden) + mixer.V(e_s)[0])
+    return torch.stack(out)
+
+
+@given(M=st.integers(1, 2), N=st.integers(1, 5), Ke=st.integers(0, 3), seed=seeds)
+def test_mt_qattn_equals_its_formula(M, N, Ke, seed):
+    """Public code (f), oracle: the batched mt_qattn equals its formula written as loops, in value
+    and in the gradient w.r.t. the Q_i; its parameter count is fixed by the config alone."""
+    mixer, gen = random_mixer(seed, "mt_qattn"), torch.Generator().manual_seed(seed)
+    q, ally, en = randn(gen, M, N).requires_grad_(True), randn(gen, M, N, 3), randn(gen, M, Ke, 2)
+    y, y_oracle = mixer(q, ally, en), mt_qattn_oracle(mixer, q, ally, en)
+    close(y, y_oracle)
+    close(torch.autograd.grad(y.sum(), q)[0], torch.autograd.grad(y_oracle.sum(), q)[0])
+
+
+def test_mt_qattn_layout_matches_the_public_code_count():
+    """Public code (f): with the public code's 3m sizes (ally entity: 4 state features + 6 last
+    non-attack actions + an "attacked" bit; enemy: 3) and its settings (entity embed 64, attention 8,
+    mixing embed 32, two-layer hypernetworks of 64), mt_qattn has the 22,833 parameters measured
+    from the public code on the real 3m file; Qatten is the paper's default and --cfg switches."""
+    sizes = dict(d_own=16, d_oa=5, d_en=6, n_base_actions=6, d_state_ally=11, d_state_en=3)
+    public = stairs.make_config("stairs", True, **sizes)
+    assert public.mixer == "mt_qattn" and isinstance(stairs.make_mixer(public), stairs.MTQattnMixer)
+    assert stairs.count_parameters(stairs.make_mixer(public)) == 22_833
+    assert isinstance(stairs.make_mixer(stairs.make_config("stairs", **sizes)), stairs.QattenMixer)
+    assert isinstance(stairs.make_mixer(stairs.make_config("stairs", True, **sizes, mixer="qatten")), stairs.QattenMixer)
+
+
 # ----------------------------------------------------------------------------------------------
 # Loss (§3.4)
 
@@ -549,18 +602,33 @@ def loss_oracle(agent, mixer, target, target_mixer, b, keep):
     (double_q: a' = argmax of the no-dropout online Q); a step has a TD term iff it is real and it
     terminates or the slot t+1 has available actions. Regulariser: BC cross-entropy of softmax(Q_i)
     (over available actions if bc_masked, and without removed entities) averaged over (real step,
-    agent); or conservative Q_tot(greedy) - Q_tot(data) averaged over real steps.
+    agent); or conservative Q_tot(greedy) - Q_tot(data) averaged over real steps. Public code (e)
+    `bc_padded`: the online pass runs over every slot (zeros after the bootstrap slot), every row
+    [t < T1, agent] enters the BC sum with action 0 where t is not real, and the sum is divided by
+    N x (real steps + 1 for each episode whose bootstrap slot exists and that did not terminate).
     """
     cfg, B, T1, N = agent.cfg, *b.actions.shape
     n_base, Ka = cfg.n_base_actions, b.oa.shape[-2]
-    td, reg = [], []
+    padded = cfg.regulariser == "bc" and cfg.bc_padded
+    td, reg, bc_divisor = [], [], 0
 
     def mixed(mx, q_i, t, bb):                                 # one mixer call: Q_tot of episode bb, step t
         return mx(q_i[None], b.state_ally[bb, t][None], b.state_en[bb, t][None])[0]
+
+    def bc_rows(q_t, a, av, bb, t):                            # cross-entropy of each agent at one step
+        allowed = av.clone() if cfg.bc_masked else torch.ones_like(av)
+        if keep is not None and cfg.dropout_mode == "remove" and cfg.entity_actions:
+            allowed[:, n_base:] &= keep[bb, t, :, 1 + Ka:]
+        return list(-q_t.masked_fill(~allowed, -math.inf).log_softmax(1).gather(1, a[:, None])[:, 0])
     for bb in range(B):
         n = int(b.filled[bb].sum())
         x = b.own[bb], b.oa[bb], b.en[bb]
-        q = step_loop(agent, *x, n, None if keep is None else keep[bb])
+        k = None if keep is None else keep[bb]
+        if padded:
+            zero_after = lambda v: torch.cat([v[:n + 1], torch.zeros_like(v[n + 1:])])
+            q = step_loop(agent, *(zero_after(v) for v in x), T1, k)
+        else:
+            q = step_loop(agent, *x, n, k)
         q_tgt = step_loop(target, *x, min(n + 1, T1))
         q_on = step_loop(agent, *x, min(n + 1, T1)) if cfg.double_q else None       # no dropout
         for t in range(n):
@@ -576,16 +644,19 @@ def loss_oracle(agent, mixer, target, target_mixer, b, keep):
                     q_next = q_tgt[t + 1].gather(1, a_next[:, None])[:, 0]
                     y = b.reward[bb, t] + cfg.gamma * mixed(target_mixer, q_next, t + 1, bb)
                 td.append((q_tot - y) ** 2)
-            if cfg.regulariser == "bc":
-                allowed = av.clone() if cfg.bc_masked else torch.ones_like(av)
-                if keep is not None and cfg.dropout_mode == "remove" and cfg.entity_actions:
-                    allowed[:, n_base:] &= keep[bb, t, :, 1 + Ka:]
-                reg += list(-q[t].masked_fill(~allowed, -math.inf).log_softmax(1).gather(1, a[:, None])[:, 0])
-            else:
+            if cfg.regulariser == "bc" and not padded:
+                reg += bc_rows(q[t], a, av, bb, t)
+            elif cfg.regulariser != "bc":
                 greedy = q[t].masked_fill(~av, -math.inf).argmax(1)
                 reg.append(mixed(mixer, q[t].gather(1, greedy[:, None])[:, 0], t, bb) - q_tot)
+        if padded:
+            for t in range(T1):
+                a = b.actions[bb, t] if t < n else torch.zeros(N, dtype=torch.long)
+                reg += bc_rows(q[t], a, b.avail[bb, t], bb, t)
+            bc_divisor += n + int(n < T1 and not (n > 0 and b.terminated[bb, n - 1]))
     mean = lambda xs: torch.stack(xs).mean() if xs else torch.zeros((), dtype=torch.float64)
-    return mean(td) + cfg.lam * mean(reg)
+    reg_value = torch.stack(reg).sum() / max(N * bc_divisor, 1) if padded else mean(reg)
+    return mean(td) + cfg.lam * reg_value
 
 
 @given(episodes=st.lists(st.tuples(st.integers(1, 6), st.booleans(), st.booleans()), min_size=1, max_size=4),
@@ -645,6 +716,40 @@ def test_padded_steps_contribute_nothing(episodes, N, Ke, algo, public_code, tra
         assert (a is None) == (c is None)
         if a is not None:
             close(c, a)
+
+
+def pad_time(b, k):
+    """The same episodes with k more empty slots at the end (zeros, action 0, nothing available)."""
+    def pad(x):
+        return torch.cat([x, torch.zeros(x.shape[0], k, *x.shape[2:], dtype=x.dtype)], 1)
+    return stairs.Batch(*(pad(x) for x in b))
+
+
+@given(episodes=episodes_st, N=st.integers(1, 2), Ke=st.integers(1, 2), k=st.integers(1, 2), seed=seeds)
+def test_public_bc_counts_the_padded_rows(episodes, N, Ke, k, seed):
+    """Public code (e) `bc_padded`: the rows of the bootstrap slot and of the padding enter the BC
+    sum and pass gradient, so k more empty slots at the end of the batch raise the BC term (the
+    divisor, real steps + non-terminal bootstrap slots, stays) and change the gradients, while TD
+    is unchanged. With the paper's masked mean (bc_padded=False) they change nothing."""
+    for bc_padded in (False, True):
+        nets = networks("stairs", True, seed, bc_padded=bc_padded)
+        b = make_batch(nets[0].cfg, episodes, N, 2, Ke, seed)
+
+        def loss_and_grads(batch):
+            for net in nets:
+                net.zero_grad(set_to_none=True)
+            loss, info = stairs.stairs_loss(*nets, batch, train=False)
+            loss.backward()
+            return info, [p.grad.clone() for p in nets[0].parameters() if p.grad is not None]
+        (info, g), (info_k, g_k) = loss_and_grads(b), loss_and_grads(pad_time(b, k))
+        close(info_k["td"], info["td"])
+        if bc_padded:
+            assert info_k["reg"] > info["reg"]
+            assert not all(torch.allclose(x, y) for x, y in zip(g, g_k))
+        else:
+            close(info_k["reg"], info["reg"])
+            for x, y in zip(g, g_k):
+                close(y, x)
 
 
 @given(algo=st.sampled_from(stairs.ALGOS), public_code=st.booleans(), seed=seeds)
@@ -710,8 +815,6 @@ def _bad_inputs():
                           r"n_steps must be \[B=1\] with values in \[0, T1=2\]"),
         "action out of range": (lambda: stairs.stairs_loss(*nets, b._replace(actions=bad_action)),
                                 r"actions must be in \[0, 6\) on real steps"),
-        "avail size": (lambda: stairs.check_batch(b._replace(avail=b.avail[..., :-1]), a.cfg),
-                       r"avail has 5 actions but the config implies n_base_actions \+ Ke = 6"),
         "T_H": (lambda: cfg(T_H=0), r"T_H must be an integer >= 1"),
         "p_drop = 1": (lambda: cfg(p_drop=1.0), r"p_drop must be in \[0, 1\)"),
         "p_drop < 0": (lambda: cfg(p_drop=-0.1), r"p_drop must be in \[0, 1\)"),
@@ -725,6 +828,10 @@ def _bad_inputs():
         "dropout_mode": (lambda: cfg(dropout_mode="drop"), r"dropout_mode must be 'remove' or 'attn_mask'"),
         "mixer sizes": (lambda: stairs.QattenMixer(stairs.make_config(d_own=1, d_oa=1, d_en=1, n_base_actions=1)),
                         r"d_state_ally >= 1"),
+        "mt_qattn sizes": (lambda: stairs.make_mixer(stairs.make_config(d_own=1, d_oa=1, d_en=1, n_base_actions=1,
+                                                                       mixer="mt_qattn")), r"d_state_ally >= 1"),
+        "mixer name": (lambda: cfg(mixer="qmix"), r"mixer must be one of qatten, mt_qattn, got 'qmix'"),
+        "bc_padded masked": (lambda: cfg(bc_padded=True), r"bc_padded=True .* needs bc_masked=False"),
     }
 
 
@@ -736,21 +843,89 @@ def test_bad_input_raises_named_value_error(case):
         fn()
 
 
+@functools.cache
+def _bad_batches():
+    """case -> (field, bad value) for one episode B = 1, T1 = 4, filled [1, 1, 1, 0], N = 2, Ka = 1,
+    Ke = 2, A = 4 + 2; each must raise a ValueError naming the field, its shape and the expected one."""
+    b = make_batch(make_agent().cfg, [(3, False, True)], 2, 1, 2, seed=0)
+    more = lambda x, d=-1: torch.cat([x, x.narrow(d, 0, 1)], d)              # one more row along dim d
+    return {
+        # the ODIS / PyMARL layout [B, T1, 1]: broadcast to [B, T, T] and a wrong loss before check_batch
+        "reward [B, T1, 1]": ("reward", b.reward[..., None]),
+        "terminated [B, T1, 1]": ("terminated", b.terminated[..., None]),
+        "filled [B, T1, 1]": ("filled", b.filled[..., None]),
+        "actions [B, T1, N, 1]": ("actions", b.actions[..., None]),
+        "state_ally + 1 feature": ("state_ally", more(b.state_ally)),
+        "state_en + 1 feature": ("state_en", more(b.state_en)),
+        "state_en other Ke": ("state_en", more(b.state_en, 2)),
+        "state_ally other N": ("state_ally", more(b.state_ally, 2)),
+        "own + 1 feature": ("own", more(b.own)),
+        "own rank": ("own", b.own[0]),
+        "oa other N": ("oa", more(b.oa, 2)),
+        "oa + 1 feature": ("oa", more(b.oa)),
+        "en other T1": ("en", more(b.en, 1)),
+        "avail - 1 action": ("avail", b.avail[..., :-1]),
+        "avail other B": ("avail", more(b.avail, 0)),
+        "reward other T1": ("reward", b.reward[:, :-1]),
+        "actions float": ("actions", b.actions.double()),
+        "actions int32": ("actions", b.actions.int()),
+        "avail uint8": ("avail", b.avail.to(torch.uint8)),
+        "terminated float": ("terminated", b.terminated.double()),
+        "filled long": ("filled", b.filled.long()),
+        "reward long": ("reward", b.reward.long()),
+        "state_en bool": ("state_en", b.state_en > 0),
+        "reward not a tensor": ("reward", b.reward.numpy()),
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad_batches()))
+def test_bad_batch_field_raises_naming_the_field(case):
+    """check_batch (run first by stairs_loss) validates every field of Batch: rank, the shared B, T1, N,
+    the entity counts, feature sizes against the config and dtypes. The message names the field,
+    its shape and the expected shape; the unmodified batch passes."""
+    field, value = _bad_batches()[case]
+    nets = networks("stairs", False, 0)
+    b = make_batch(nets[0].cfg, [(3, False, True)], 2, 1, 2, seed=0)
+    stairs.stairs_loss(*nets, b)                                             # the valid batch passes
+    with pytest.raises(ValueError, match=rf"^Batch\.{field} must ") as e:
+        stairs.stairs_loss(*nets, b._replace(**{field: value}))
+    msg = str(e.value)
+    if " shape " in msg:                                      # the expected shape, then the one given
+        assert msg.index("[B") < msg.index(f"got {tuple(value.shape)}")
+    else:                                                     # the expected dtype, then the one given
+        assert msg.endswith(f"got {value.dtype}" if isinstance(value, torch.Tensor) else "got ndarray")
+
+
+def test_odis_shaped_reward_raises_instead_of_a_wrong_loss():
+    """The case of issue 7: reward [B, T1, 1] with B = 1, T1 = 4 broadcast inside the loss to [B, T, T]
+    and gave another number without error; now it is a ValueError with both shapes."""
+    nets = networks("stairs", False, 0)
+    b = make_batch(nets[0].cfg, [(3, False, True)], 2, 1, 2, seed=0)
+    assert b.filled.tolist() == [[True, True, True, False]]
+    with pytest.raises(ValueError, match=r"Batch\.reward must have shape \[B=1, T1=4\], got \(1, 4, 1\)"):
+        stairs.stairs_loss(*nets, b._replace(reward=b.reward[..., None]))
+    with pytest.raises(ValueError, match=r"Batch\.avail must have shape \[B=1, T1=4, N=2, A=6\] "
+                                         r"\(A = n_base_actions \+ Ke = 4 \+ 2\), got \(1, 4, 2, 5\)"):
+        stairs.check_batch(b._replace(avail=b.avail[..., :-1]), nets[0].cfg)
+
+
 # ----------------------------------------------------------------------------------------------
 # Configurations (Appendix hyper-parameters, Table 4 ablations, UPDeT-m, SPEC-NOTES §2)
 
 
 def test_paper_and_public_code_defaults():
     """Appendix table: D = 64, 1 head, M = 2 with nu = (2, 1), T_H = 3, p = 0.1, tau = 1, lambda = 1,
-    gamma = 0.99, Adam 5e-4; public_code=True switches on SPEC-NOTES §2 (a)-(e) and double Q."""
+    gamma = 0.99, Adam 5e-4, Qatten; public_code=True switches on SPEC-NOTES §2 (a)-(f) and double Q."""
     c = stairs.make_config(**SIZES)
     assert (c.embed_dim, c.n_heads, c.nu, c.T_H, c.p_drop, c.tau) == (64, 1, (2, 1), 3, 0.1, 1.0)
     assert (c.lam, c.gamma, c.lr) == (1.0, 0.99, 5e-4)
     assert c.dual_ffn and c.temporal and c.n_his == 2 and c.dropout_mode == "remove" and c.regulariser == "bc"
-    assert c.bc_masked and not (c.double_q or c.one_step_grad or c.out_proj or c.gru_before_spatial)
+    assert c.bc_masked and not (c.double_q or c.one_step_grad or c.out_proj or c.gru_before_spatial or c.bc_padded)
+    assert c.mixer == "qatten"
     p = stairs.make_config(public_code=True, **SIZES)
     assert p.T_H == 5 and p.one_step_grad and p.out_proj and p.gru_before_spatial and p.double_q
-    assert p.dropout_mode == "attn_mask" and not p.bc_masked
+    assert p.dropout_mode == "attn_mask" and not p.bc_masked and p.bc_padded and p.mixer == "mt_qattn"
+    assert stairs.make_config(public_code=True, **SIZES, mixer="qatten").mixer == "qatten"
     u = stairs.make_config("updet-m", **SIZES)
     assert len(u.nu) == 1 and u.nu == (1,) and u.n_his == 1 and not u.dual_ffn and u.p_drop == 0
     assert u.regulariser == "conservative" and u.lam == 5.0
@@ -760,11 +935,11 @@ def test_paper_and_public_code_defaults():
 @pytest.mark.parametrize("public_code", [False, True])
 @pytest.mark.parametrize("algo", stairs.ALGOS)
 def test_every_configuration_trains(algo, public_code):
-    """Every named configuration builds an agent and a mixer and runs one loss evaluation + backward
-    (paper-size embed dim 64)."""
+    """Every named configuration builds an agent and its mixer (Qatten; mt_qattn with the public-code
+    options) and runs one loss evaluation + backward (paper-size embed dim 64)."""
     torch.manual_seed(0)
     cfg = stairs.make_config(algo, public_code, **SIZES)
-    nets = [stairs.StairsAgent(cfg), stairs.QattenMixer(cfg), stairs.StairsAgent(cfg), stairs.QattenMixer(cfg)]
+    nets = [stairs.StairsAgent(cfg), stairs.make_mixer(cfg), stairs.StairsAgent(cfg), stairs.make_mixer(cfg)]
     b = make_batch(cfg, [(3, True, False), (2, False, True)], 3, 2, 3, seed=0)
     b = b._replace(**{k: v.float() for k, v in b._asdict().items() if v.dtype == torch.float64})
     loss, info = stairs.stairs_loss(*nets, b, torch.Generator().manual_seed(0))
