@@ -8,6 +8,8 @@ The loop is the public code's (SPEC-NOTES §2): every iteration shuffles the tra
 makes one Adam update per task on 32 whole episodes of that task (gradient-norm clip 10, hard
 target copy every `target_interval` updates). Missing datasets are generated through `envs.py`.
 Evaluation is greedy with unavailable actions masked, on every seen and unseen task of the set.
+Ctrl-C or SIGTERM (kill, a SLURM time limit) stops after the current update with a checkpoint and
+prints the command that resumes it exactly (exit status 128 + signal number: 130, 143).
 A run directory holds config.json, metrics.jsonl, ckpt.pt, results.{md,csv,json},
 learning_curve.png and attention.png.
 """
@@ -21,9 +23,12 @@ import math
 import os
 import random
 import resource
+import shlex
+import signal
 import sys
+import threading
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -256,11 +261,54 @@ def comparable(cfg: dict) -> dict:
 
 def save_checkpoint(path: Path, nets, opt, args: dict, cfg, update, order, np_rng, gen, history):
     tmp = path.with_suffix(".tmp")
-    torch.save({"model": nets["agent"].state_dict(), "mixer": nets["mixer"].state_dict(),
-                "target_model": nets["target_agent"].state_dict(), "target_mixer": nets["target_mixer"].state_dict(),
-                "optimizer": opt.state_dict(), "args": args, "config": asdict(cfg), "update": update,
-                "order": order, "rng": rng_state(np_rng, gen), "history": history}, tmp)
+    try:
+        torch.save({"model": nets["agent"].state_dict(), "mixer": nets["mixer"].state_dict(),
+                    "target_model": nets["target_agent"].state_dict(), "target_mixer": nets["target_mixer"].state_dict(),
+                    "optimizer": opt.state_dict(), "args": args, "config": asdict(cfg), "update": update,
+                    "order": order, "rng": rng_state(np_rng, gen), "history": history}, tmp)
+    except BaseException:                                                          # also a second Ctrl-C / SIGTERM
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)                                                          # never a half-written checkpoint
+
+
+def resume_command(args: Args, ckpt: Path) -> str:
+    """The command that continues this run from `ckpt`: the flags of `args` that differ from their
+    defaults (not --seed and --out: a checkpoint is one seed and knows its run directory), --resume."""
+    words = ["python", "train.py"]
+    for f in fields(Args):
+        value, default = getattr(args, f.name), f.default_factory() if f.default is MISSING else f.default
+        if f.name in ("seed", "out", "resume", "eval_only") or value == default:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        words += [w for item in value for w in (flag, item)] if f.name == "cfg" else [flag] if value is True else [flag, str(value)]
+    return shlex.join([*words, "--resume", str(ckpt)])
+
+
+class StopRequest:
+    """Ctrl-C (SIGINT) and SIGTERM (kill, a SLURM time limit, Ray) during training: the first asks the
+    loop to stop before the next update, where model, optimiser, RNG streams and task order agree, so
+    its checkpoint resumes exactly; a second one stops at once (KeyboardInterrupt). `restore()` puts
+    the previous handlers back (train.main also runs in-process, e.g. in the tests)."""
+
+    def __init__(self):
+        self.signum, self.previous = None, {}
+        if threading.current_thread() is threading.main_thread():         # only it receives signals
+            self.previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        os.write(2, f"\n{self.name}: stopping after this update (send it again to stop at once)\n".encode())
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum or signal.SIGINT).name
+
+    def restore(self):
+        for s, handler in self.previous.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
 
 
 def build_nets(cfg, device):
@@ -344,8 +392,14 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
     t_last, u_last = time.perf_counter(), update
     save = lambda: save_checkpoint(ckpt_path, nets, opt, asdict(args) | {"seed": seed}, cfg, update, order,
                                    np_rng, gen, history)
+    stop = StopRequest()
     try:
         while update < total:
+            if stop.signum is not None:                                        # between two updates
+                save()
+                print(f"\n{stop.name} at update {update}/{total}: checkpoint saved to {ckpt_path}; resume with\n"
+                      f"  {resume_command(args, ckpt_path)}")
+                raise SystemExit(128 + stop.signum)
             if update % len(names) == 0:
                 order = [names[i] for i in np_rng.permutation(len(names))]        # shuffle tasks each iteration
             name = order[update % len(names)]
@@ -387,14 +441,16 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
                           + f"  ({eps:.1f} episodes/s)")
             if update % (args.save_interval * len(names)) == 0:
                 save()
-    except KeyboardInterrupt:
         save()
+    except KeyboardInterrupt:                                                  # a second signal, inside an update
+        last = (f"resume from the last checkpoint with\n  {resume_command(args, ckpt_path)}"
+                if ckpt_path.is_file() else "no checkpoint was saved yet")
+        print(f"\nsecond signal during update {update + 1}: that update is not saved; {last}")
+        raise SystemExit(128 + (stop.signum or signal.SIGINT))
+    finally:
+        stop.restore()
         bar.close()
-        print(f"\ninterrupted at update {update}: checkpoint saved to {ckpt_path}; resume with --resume {ckpt_path}")
-        raise SystemExit(130)
-    bar.close()
-    log.close()
-    save()
+        log.close()
     final = history[-1]["results"]
     any_store = next(iter(stores.values()))
     extras = {"dormant_ratio": dormant_ratio(nets["agent"], any_store, np.arange(min(64, len(any_store)))),

@@ -1,9 +1,13 @@
-"""The trainer as users meet it: the CLI end to end, exact resume, deterministic evaluation, and
-the promised messages for bad input. Runs on cooperative navigation (MPE: no JIT compilation)
+"""The trainer as users meet it: the CLI end to end, exact resume (also after SIGTERM), deterministic
+evaluation, the mixer a configuration builds, and the promised messages for bad input. Runs on cooperative navigation (MPE: no JIT compilation)
 with tiny datasets so the whole file stays around a minute."""
 import json
+import re
+import shlex
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -74,6 +78,72 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path, data
     assert not all(torch.equal(v, different[k]) for k, v in a["model"].items())   # the comparison can fail
 
 
+def test_sigterm_checkpoints_and_the_printed_command_resumes_exactly(tmp_path, data_dir):
+    """SIGTERM (kill, a SLURM time limit, Ray) is handled like Ctrl-C: the CLI, killed once its first
+    checkpoint exists (at whatever update it has reached), stops after that update, saves, prints
+    the command that resumes it and exits 143. That command run to S steps gives the parameters of
+    an uninterrupted S-step run. Synchronisation is by polling for the checkpoint file only."""
+    handlers = [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)]
+    common = [*TINY, "--data-dir", str(data_dir), "--save-interval", "1"]
+    out_path, err_path = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    with open(out_path, "w") as out, open(err_path, "w") as err:
+        proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *common, "--steps", "100000",
+                                 "--out", str(tmp_path / "a")], stdout=out, stderr=err, cwd=ROOT)
+        try:
+            deadline = time.monotonic() + 600
+            while not list((tmp_path / "a").glob("*/seed0/ckpt.pt")):
+                assert proc.poll() is None, f"exited early ({proc.returncode}): {err_path.read_text()[-3000:]}"
+                assert time.monotonic() < deadline, "no checkpoint within 600 s"
+                time.sleep(0.05)                                                   # polling interval
+            proc.send_signal(signal.SIGTERM)
+            returncode = proc.wait(timeout=600)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    stdout = out_path.read_text()
+    assert returncode == 128 + signal.SIGTERM == 143, err_path.read_text()[-3000:]
+    (ckpt_path,) = (tmp_path / "a").glob("*/seed0/ckpt.pt")
+    m = re.search(r"SIGTERM at update (\d+)/200000: checkpoint saved to (\S+); resume with\n  (.+)\n", stdout)
+    assert m, stdout[-3000:]
+    assert m.group(2) == str(ckpt_path) and "stopping after this update" in err_path.read_text()
+    update = torch.load(ckpt_path, weights_only=False)["update"]
+    assert update == int(m.group(1)) >= 2
+    argv = shlex.split(m.group(3))
+    assert argv[:2] == ["python", "train.py"] and argv[-2:] == ["--resume", str(ckpt_path)]
+    steps = update // 2 + 2                                                        # S: past the kill
+    argv[argv.index("--steps") + 1] = str(steps)
+    train.main(argv[2:])
+    train.main([*common, "--steps", str(steps), "--out", str(tmp_path / "b")])
+    a, _ = final_params(tmp_path / "a")
+    b, _ = final_params(tmp_path / "b")
+    assert a["update"] == b["update"] == 2 * steps
+    for key in ("model", "mixer", "target_model", "target_mixer", "optimizer"):
+        la, lb = flat(a[key]), flat(b[key])
+        assert len(la) == len(lb) and all(torch.equal(x, y) if torch.is_tensor(x) else x == y
+                                          for x, y in zip(la, lb)), key
+    assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers  # in-process runs restore them
+
+
+def flat(tree):
+    """The leaves of a nested dict / list (a state_dict, an optimizer state)."""
+    if isinstance(tree, dict):
+        return [x for v in tree.values() for x in flat(v)]
+    if isinstance(tree, (list, tuple)):
+        return [x for v in tree for x in flat(v)]
+    return [tree]
+
+
+def test_public_code_builds_mt_qattn_and_cfg_switches_back():
+    """SPEC-NOTES §2 f: --public-code trains with the mt_qattn mixer (online and target), and
+    --cfg mixer=qatten switches back to the paper's Qatten."""
+    task = envs.get_task("cn-2", "mpe")
+    for extra, cls in (([], stairs.MTQattnMixer), (["--cfg", "mixer=qatten"], stairs.QattenMixer)):
+        args = train.parse_args(["--task-set", "cn", "--public-code", *extra])
+        nets = train.build_nets(train.model_config(args, task), torch.device("cpu"))
+        assert type(nets["mixer"]) is cls and type(nets["target_mixer"]) is cls
+
+
 def test_evaluation_is_deterministic_for_a_seed():
     task = envs.get_task("cn-2", "mpe")
     cfg = stairs.make_config("stairs", **train.task_sizes(task))
@@ -91,6 +161,7 @@ def test_evaluation_is_deterministic_for_a_seed():
     (["--cfg", "T_H"], "expected KEY=VALUE with KEY one of d_own"),
     (["--cfg", "T_H=zero"], "cannot read 'zero' as int"),
     (["--task-set", "cn", "--quality", "expert", "--cfg", "p_drop=1.5"], "p_drop must be in [0, 1)"),
+    (["--task-set", "cn", "--quality", "expert", "--cfg", "mixer=qmix"], "mixer must be one of qatten, mt_qattn"),
     (["--device", "cuda"], "no CUDA device is available"),
     (["--eval-only", "/nonexistent/ckpt.pt"], "does not exist"),
 ])
