@@ -263,8 +263,8 @@ def save_checkpoint(path: Path, nets, opt, args: dict, cfg, update, order, np_rn
     tmp = path.with_suffix(".tmp")
     try:
         torch.save({"model": nets["agent"].state_dict(), "mixer": nets["mixer"].state_dict(),
-                    "target_model": nets["target_agent"].state_dict(), "target_mixer": nets["target_mixer"].state_dict(),
-                    "optimizer": opt.state_dict(), "args": args, "config": asdict(cfg), "update": update,
+                    "target_model": nets["target_agent"].state_dict(),
+                    "target_mixer": nets["target_mixer"].state_dict(), "optimizer": opt.state_dict(), "args": args, "config": asdict(cfg), "update": update,
                     "order": order, "rng": rng_state(np_rng, gen), "history": history}, tmp)
     except BaseException:                                                          # also a second Ctrl-C / SIGTERM
         tmp.unlink(missing_ok=True)
@@ -281,7 +281,10 @@ def resume_command(args: Args, ckpt: Path) -> str:
         if f.name in ("seed", "out", "resume", "eval_only") or value == default:
             continue
         flag = "--" + f.name.replace("_", "-")
-        words += [w for item in value for w in (flag, item)] if f.name == "cfg" else [flag] if value is True else [flag, str(value)]
+        if f.name == "cfg":
+            words += [w for item in value for w in (flag, item)]
+        else:
+            words += [flag] if value is True else [flag, str(value)]
     return shlex.join([*words, "--resume", str(ckpt)])
 
 

@@ -562,7 +562,8 @@ def mt_qattn_oracle(mixer, q, ally, en):
             scores = torch.stack([mixer.W_q(xk) @ mixer.W_k(xj) for xj in x]) / math.sqrt(mixer.W_q.out_features)
             pooled.append(sum(w * xj for w, xj in zip(scores.softmax(0), x)))
         e_s = torch.stack(pooled).mean(0)
-        hidden = mixer.hyper_b1(e_s) + sum(q[m, i] * mixer.hyper_w1(torch.cat([e_s, x[i]])).abs() for i in range(len(ally[m])))
+        w1 = [mixer.hyper_w1(torch.cat([e_s, x[i]])).abs() for i in range(len(ally[m]))]  # agent i's weights
+        hidden = mixer.hyper_b1(e_s) + sum(q[m, i] * w for i, w in enumerate(w1))
         out.append(mixer.hyper_w2(e_s).abs() @ torch.nn.functional.elu(hidden) + mixer.V(e_s)[0])
     return torch.stack(out)
 

@@ -1,6 +1,7 @@
 """The trainer as users meet it: the CLI end to end, exact resume (also after SIGTERM), deterministic
-evaluation, the mixer a configuration builds, and the promised messages for bad input. Runs on cooperative navigation (MPE: no JIT compilation)
-with tiny datasets so the whole file stays around a minute."""
+evaluation, the mixer a configuration builds, and the promised messages for bad input. Runs on
+cooperative navigation (MPE: no JIT compilation) with tiny datasets so the whole file stays around
+a minute."""
 import json
 import re
 import shlex
