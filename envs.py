@@ -8,11 +8,20 @@ one interface for every simulator (the trainer never branches on it):
 * ``TASK_SETS`` / ``get_task``: the task sets and one :class:`Task` per map.  A task knows how to cut
   an agent's observation into tokens -- own, other agents, entities (enemies or landmarks) -- and the
   global state into ally / entity vectors for the mixer, and it runs batched episodes.
-* three adapters: **SMAX** (jaxmarl, the embedded StarCraft stand-in, default), **SMAC** (the real
-  StarCraft II, decomposition of the ODIS files; needs ``smac``), **MPE** cooperative navigation.
+* four adapters: **SMAX** (jaxmarl, the embedded StarCraft stand-in, default), **SMAC** (the real
+  StarCraft II, decomposition of the ODIS files; needs ``smac``), **grid** CN (the paper's and the
+  ODIS files' grid world, SPEC-NOTES sec. 5; numpy, default for ``cn``) and **MPE** CN (mpe2's
+  continuous ``simple_spread``).
 * scripted behaviour policies (expert, medium, medium-replay) replacing the paper's QMIX policies.
 * datasets in the ODIS/PyMARL HDF5 layout: generation (cached, deterministic, atomic), loading,
   and the dataset-properties table.
+
+Where the public code (the ODIS/STAIRS grid world) is followed rather than the paper, which is
+silent on it: grid CN marks the timeout step ``terminated`` too (``GRID_TIMEOUT_TERMINATES``; PyMARL's
+runner gets no ``episode_limit`` flag from that world, so its files do), while SMAX / SMAC / MPE
+record only true ends.  Where this project differs from the public grid world: a layout in which the
+landmarks cannot all be placed is drawn again (the public world fails on it); the last filled slot
+of a generated episode holds no action (PyMARL stores the policy's choice at the final state there).
 
 CLI: ``python envs.py --task-set marine_easy --quality medium --data-dir data``.
 """
@@ -31,9 +40,12 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
 
 QUALITIES = ("expert", "medium", "medium-expert", "medium-replay")
-ENVS = ("smax", "smac", "mpe")
+ENVS = ("smax", "smac", "grid", "mpe")
+CN_ENVS = ("grid", "mpe")           # the two cooperative-navigation worlds
 DATA_KEYS = ("obs", "state", "actions", "actions_onehot", "avail_actions", "reward", "terminated", "filled")
 
 
@@ -54,9 +66,14 @@ TASK_SETS: dict[str, TaskSet] = {
     "stalker_zealot": TaskSet(
         "stalker_zealot", ("2s3z", "2s4z", "3s5z"),
         tuple(f"{s}s{z}z" for s in range(1, 5) for z in range(3, 6)) + ("4s6z",), "smax"),
-    "cn": TaskSet("cn", ("cn-2", "cn-4"), ("cn-2", "cn-3", "cn-4", "cn-5"), "mpe"),
+    "cn": TaskSet("cn", ("cn-2", "cn-4"), ("cn-2", "cn-3", "cn-4", "cn-5"), "grid"),
 }
 CN_QUALITIES = ("expert", "medium")
+
+
+def env_qualities(env: str) -> tuple[str, ...]:
+    """The dataset qualities of a simulator: CN worlds have expert and medium only (paper, CN table)."""
+    return CN_QUALITIES if env in CN_ENVS else QUALITIES
 
 
 def _choice(value, valid, what: str):
@@ -574,9 +591,190 @@ class _MpeSimulator:
             env.close()
 
 
+# ---- grid cooperative navigation (the paper's CN) -----------------------------------------------
+# SPEC-NOTES sec. 5 (the public code's map table): task -> (grid side, sight, episode limit).
+GRID_TASKS = {"cn-2": (6, 5, 50), "cn-3": (8, 7, 50), "cn-4": (10, 9, 50), "cn-5": (12, 11, 50),
+              "cn-6": (15, 14, 50), **{f"cn-{n}": (15, 14, 70) for n in range(7, 11)},
+              "cn-11": (18, 17, 70), "cn-12": (18, 17, 70), "cn-15": (20, 19, 80)}
+GRID_REACH = 2                                          # Chebyshev distance at which an agent covers a landmark
+GRID_MOVES = np.array([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]])   # none, north, south, west, east; (row, col)
+GRID_TIMEOUT_TERMINATES = True                          # as in the ODIS CN files (module docstring)
+
+
+class GridTask(Task):
+    """cn-N in the grid world of the paper's CN table and the ODIS CN files (SPEC-NOTES sec. 5).
+
+    N agents and N landmarks on a ``size`` x ``size`` grid of (row, col) cells.  Reset
+    (:meth:`random_layout`): agents on distinct uniform cells, then landmarks on distinct uniform
+    cells out of every agent's reach (Chebyshev distance > ``GRID_REACH``).  Actions: 0 none,
+    1 north (row - 1), 2 south, 3 west (col - 1), 4 east; a move off the grid is unavailable (sent
+    anyway, it acts as none, as in the public world).  Moves are simultaneous and resolved in one
+    pass over the target cells: a staying agent targets its own cell, and every cell targeted by two
+    or more agents blocks all of them (they stay).  Nothing else blocks, which the data confirm: an
+    agent enters a cell its occupant leaves in the same step (116 steps of the cn-2 expert file, which
+    the tests replay), two agents may swap cells, and an agent may enter the cell of a blocked agent,
+    after which the two share it (the authors' cn-2 medium, cn-4 expert and cn-4 medium files hold
+    3,337 / 7,230 / 127,648 swaps and 0 / 5,050 / 57,592 shared-cell steps; all of their steps are
+    reproduced by this world).
+
+    Observation of agent i (4N): ``[own (row, col), other agents (index order, skipping i),
+    landmarks]``, each coordinate + 1; an entity farther than ``sight`` (Chebyshev) reads (0, 0).
+    State (4N): all agents' then all landmarks' (row + 1, col + 1).  Tokens, pure gathers: own (2),
+    other agent k (2), landmark j (2); :meth:`split_state` gives the mixer agent i and landmark j (2).
+    Success ("win"): the landmarks can be matched one-to-one to agents within reach
+    (:func:`grid_success`); reward 1 on that step, else 0.  The episode ends on success or after
+    ``episode_limit`` steps; both are recorded as ``terminated`` (``GRID_TIMEOUT_TERMINATES``).
+    """
+
+    env = "grid"
+    n_base_actions = 5
+    entity_actions = False
+    d_state_ally = d_state_en = 2
+
+    def __init__(self, name: str):
+        self.size, self.sight, self.episode_limit = GRID_TASKS[name]
+        N = int(name.split("-")[1])
+        self.name, self.n_agents, self.n_entities = name, N, N
+        self.obs_dim = self.state_dim = 4 * N
+        self.own_idx = np.arange(2)
+        self.oa_idx = 2 + np.arange(2 * (N - 1)).reshape(N - 1, 2)
+        self.en_idx = 2 * N + np.arange(2 * N).reshape(N, 2)
+
+    def split_state(self, state):
+        N = self.n_agents
+        return _gather(state, np.arange(2 * N).reshape(N, 2)), _gather(state, 2 * N + np.arange(2 * N).reshape(N, 2))
+
+    def positions(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """state [..., 4N] -> 0-based cells of the agents and of the landmarks, int [..., N, 2] each."""
+        cells = np.rint(state).astype(np.int64).reshape(*state.shape[:-1], 2 * self.n_agents, 2) - 1
+        return cells[..., : self.n_agents, :], cells[..., self.n_agents:, :]
+
+    def random_layout(self, rng: np.random.Generator) -> np.ndarray:
+        """One reset state [4N].  Drawing without replacement is the public world's rejection
+        sampling of empty cells; a layout leaving fewer than N cells out of reach is drawn again."""
+        G, N = self.size, self.n_agents
+        cells = np.stack(np.divmod(np.arange(G * G), G), -1)                     # [G*G, 2] (row, col)
+        while True:
+            agents = cells[rng.choice(G * G, N, replace=False)]
+            free = np.flatnonzero((np.abs(cells[:, None] - agents).max(-1) > GRID_REACH).all(1))
+            if len(free) >= N:
+                landmarks = cells[rng.choice(free, N, replace=False)]
+                return (np.concatenate([agents, landmarks]).ravel() + 1).astype(np.float32)
+
+    def make_env(self) -> "GridParallelEnv":
+        return GridParallelEnv(self)
+
+    def _simulator(self, n_envs: int):
+        return _GridSimulator(self, n_envs)
+
+
+def grid_success(agents: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+    """agents, landmarks [E, N, 2] -> [E] bool: a one-to-one matching of landmarks to agents within
+    reach exists (maximum matching on the within-reach matrix, as the public world's Munkres)."""
+    from scipy.optimize import linear_sum_assignment
+
+    near = np.abs(agents[:, :, None] - landmarks[:, None]).max(-1) <= GRID_REACH   # [E, N agents, K]
+    won = near.any(1).all(1) & near.any(2).all(1)                                   # necessary: all covered
+    for e in np.flatnonzero(won):
+        rows, cols = linear_sum_assignment(near[e], maximize=True)
+        won[e] = near[e, rows, cols].all()
+    return won
+
+
+class _GridSimulator:
+    """The grid world for ``n_envs`` episodes at once, on int arrays [E, N, 2] of cells."""
+
+    def __init__(self, task: GridTask, n_envs: int):
+        self.task, self.n_envs = task, n_envs
+        N = task.n_agents       # entity order of agent i's observation: itself, the other agents, the landmarks
+        self._order = np.array([[i, *(k for k in range(N) if k != i), *range(N, 2 * N)] for i in range(N)])
+
+    def reset(self, seed, ids):
+        return self.reset_to(np.stack([self.task.random_layout(np.random.default_rng((seed, int(i)))) for i in ids]))
+
+    def reset_to(self, state: np.ndarray):
+        """Start every episode in a given state [E, 4N] (a dataset's first states, say)."""
+        self.agents, self.landmarks = self.task.positions(np.asarray(state))
+        self.t = 0
+        return self._view()
+
+    def _avail(self) -> np.ndarray:
+        ahead = self.agents[:, :, None, :] + GRID_MOVES                               # [E, N, 5, 2]
+        return ((ahead >= 0) & (ahead < self.task.size)).all(-1).astype(np.int32)
+
+    def _view(self):
+        E, N = self.agents.shape[:2]
+        cells = np.concatenate([self.agents, self.landmarks], 1)                      # [E, 2N, 2]
+        seen = cells[:, self._order]                                                   # [E, N, 2N, 2]
+        near = np.abs(seen - self.agents[:, :, None]).max(-1) <= self.task.sight       # [E, N, 2N]
+        obs = ((seen + 1) * near[..., None]).reshape(E, N, 4 * N)
+        return obs.astype(np.float32), (cells.reshape(E, 4 * N) + 1).astype(np.float32), self._avail()
+
+    def step(self, actions):
+        moves = np.where(np.take_along_axis(self._avail(), actions[..., None], -1)[..., 0] > 0, actions, 0)
+        target = self.agents + GRID_MOVES[moves]                                      # [E, N, 2]
+        shared = (target[:, :, None] == target[:, None]).all(-1).sum(-1) > 1          # [E, N]: cell targeted twice
+        self.agents = np.where(shared[..., None], self.agents, target)
+        self.t += 1
+        won = grid_success(self.agents, self.landmarks)
+        done = won | (self.t >= self.task.episode_limit)
+        return (*self._view(), won.astype(np.float64), done, done if GRID_TIMEOUT_TERMINATES else won, won)
+
+    def close(self):
+        pass
+
+
+class GridParallelEnv(ParallelEnv):
+    """The grid world as a PettingZoo ``ParallelEnv`` (one episode; ``parallel_api_test`` passes):
+    agents ``agent_0 ..``, Box observations (the 4N vector), Discrete(5) actions with
+    ``infos[agent]["action_mask"]``, ``state()``.  The shared reward goes to every agent; success
+    terminates all agents, the episode limit truncates them (PettingZoo keeps the two apart)."""
+
+    metadata = {"name": "grid_cn_v0", "render_modes": []}
+
+    def __init__(self, task: GridTask):
+        self.task, self.render_mode = task, None
+        self.possible_agents = [f"agent_{i}" for i in range(task.n_agents)]
+        self.agents = []
+        self._obs_space = spaces.Box(0.0, float(task.size), (task.obs_dim,), np.float32)
+        self._act_space = spaces.Discrete(task.n_actions)
+        self._sim, self._rng = _GridSimulator(task, 1), np.random.default_rng()
+
+    def observation_space(self, agent):
+        return self._obs_space
+
+    def action_space(self, agent):
+        return self._act_space
+
+    def _dicts(self, obs, avail):
+        return ({a: obs[0, i] for i, a in enumerate(self.agents)},
+                {a: {"action_mask": avail[0, i].astype(np.int8)} for i, a in enumerate(self.agents)})
+
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self.agents = list(self.possible_agents)
+        obs, self._state, avail = self._sim.reset_to(self.task.random_layout(self._rng)[None])
+        return self._dicts(obs, avail)
+
+    def step(self, actions):
+        act = np.array([[int(actions.get(a, 0)) for a in self.possible_agents]])
+        obs, self._state, avail, reward, done, _, won = self._sim.step(act)
+        rewards = {a: float(reward[0]) for a in self.agents}
+        terms = {a: bool(won[0]) for a in self.agents}
+        truncs = {a: bool(done[0] and not won[0]) for a in self.agents}
+        observations, infos = self._dicts(obs, avail)
+        if done[0]:
+            self.agents = []
+        return observations, rewards, terms, truncs, infos
+
+    def state(self):
+        return self._state[0]
+
+
 @functools.lru_cache(maxsize=None)
 def _make_task(name: str, env: str) -> Task:
-    return {"smax": SmaxTask, "smac": SmacTask, "mpe": MpeTask}[env](name)
+    return {"smax": SmaxTask, "smac": SmacTask, "grid": GridTask, "mpe": MpeTask}[env](name)
 
 
 def get_task_set(name: str) -> TaskSet:
@@ -584,12 +782,18 @@ def get_task_set(name: str) -> TaskSet:
     return TASK_SETS[_choice(name, tuple(TASK_SETS), "task set")]
 
 
+def task_names(env: str) -> tuple[str, ...]:
+    """The maps simulator ``env`` offers: every StarCraft map of the task sets (smax, smac), cn-2 ..
+    cn-5 (mpe), every map of ``GRID_TASKS`` (grid)."""
+    if _choice(env, ENVS, "env") == "grid":
+        return tuple(GRID_TASKS)
+    names = {t for s in TASK_SETS.values() if (s.env in CN_ENVS) == (env in CN_ENVS) for t in s.train + s.eval}
+    return tuple(sorted(names))
+
+
 def get_task(name: str, env: str = "smax") -> Task:
-    """The task ``name`` in simulator ``env`` (smax / smac for StarCraft maps, mpe for cn-N)."""
-    _choice(env, ENVS, "env")
-    sets = [s for s in TASK_SETS.values() if (s.env == "mpe") == (env == "mpe")]
-    valid = sorted({t for s in sets for t in s.train + s.eval})
-    return _make_task(_choice(name, valid, f"{env} task"), env)
+    """The task ``name`` in simulator ``env`` (ValueError listing the valid names otherwise)."""
+    return _make_task(_choice(name, task_names(env), f"{env} task"), env)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -739,6 +943,76 @@ class CnExpert:
         return np.linalg.norm(ahead - goal[..., None, :], axis=-1).argmin(-1)
 
 
+class GridAssignment:
+    """Grid CN behaviour policy, from the state (the world is fully observed at every listed size).
+
+    Each agent solves the agent-landmark assignment (Hungarian; cost = moves an agent still needs to
+    get a landmark within reach) and walks to its landmark, the axis with the larger gap first.  In
+    index order each agent claims the cell it moves to, cells of the agents not yet decided count as
+    claimed, so the team never blocks itself; an agent whose useful moves are claimed steps aside,
+    to the side of its landmark first (the other side could undo the step the next one).
+
+    Three knobs weaken the team coherently, each agent keeping a plan for the episode: ``noise``:
+    agent k plans on its own costs plus ``noise`` x N(0, 1) (drawn per episode), so teammates can
+    disagree on who goes where; ``greedy``: the probability that an agent ignores the team and
+    heads for its nearest landmark (by its own noisy costs) -- two may then wait at one landmark
+    while another stays uncovered; ``hesitate``: the probability that an agent waits a step.
+    All zero is the expert: one shared optimal plan.
+    """
+
+    def __init__(self, task: GridTask, noise: float = 0.0, greedy: float = 0.0, hesitate: float = 0.0,
+                 seed: int = 0):
+        self.task, self.noise, self.greedy, self.hesitate = task, noise, greedy, hesitate
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, n_envs: int) -> None:
+        N = self.task.n_agents
+        self.offsets = self.noise * self.rng.standard_normal((n_envs, N, N, N))      # [E, planner, agent, landmark]
+        self.loner = self.rng.random((n_envs, N)) < self.greedy                       # [E, N] greedy agents
+
+    def goals(self, state) -> np.ndarray:
+        """[E, N]: the landmark each agent heads for (its row of its own plan, or its nearest)."""
+        from scipy.optimize import linear_sum_assignment
+
+        agents, landmarks = self.task.positions(state)
+        cost = np.maximum(np.abs(landmarks[:, None] - agents[:, :, None]) - GRID_REACH, 0).sum(-1)  # [E, N, K]
+        E, N = cost.shape[:2]
+        if self.noise == 0:                                            # the team shares one plan
+            goal = np.stack([linear_sum_assignment(c)[1] for c in cost])
+        else:
+            goal = np.array([[linear_sum_assignment(cost[e] + self.offsets[e, k])[1][k] for k in range(N)]
+                             for e in range(E)])
+        own = cost + self.offsets[:, np.arange(N), np.arange(N)]        # [E, N, K] agent k's row of its costs
+        return np.where(self.loner, own.argmin(-1), goal)
+
+    def act(self, obs, state, avail, t, active):
+        G, (E, N) = self.task.size, avail.shape[:2]
+        agents, landmarks = self.task.positions(state)
+        delta = landmarks[np.arange(E)[:, None], self.goals(state)] - agents          # [E, N, 2] to the goal
+        gap = np.maximum(np.abs(delta) - GRID_REACH, 0)                                # moves still needed per axis
+        vert, horiz = np.where(delta[..., 0] < 0, 1, 2), np.where(delta[..., 1] < 0, 3, 4)
+        first = gap[..., 0] >= gap[..., 1]
+        main, other = np.where(first, vert, horiz), np.where(first, horiz, vert)
+        aside = np.stack([other, np.where(first, 7 - other, 3 - other)], -1)          # [E, N, 2] sidesteps, goal side first
+        walking = gap.sum(-1) > 0
+        options = np.stack([np.where(walking, main, 0), np.where(gap.min(-1) > 0, other, 0),
+                            *np.moveaxis(np.where(walking[..., None], aside, 0), -1, 0)], -1)   # [E, N, 4], 0 = none
+        options[self.rng.random((E, N)) < self.hesitate] = 0
+        claimed = agents[..., 0] * G + agents[..., 1]                                  # [E, N] cells held
+        actions = np.zeros((E, N), np.int64)
+        rows = np.arange(E)
+        for i in range(N):
+            target = agents[:, i, None] + GRID_MOVES[options[:, i]]                    # [E, 4, 2]
+            cell = target[..., 0] * G + target[..., 1]
+            others = np.delete(claimed, i, 1)[:, None]                                 # [E, 1, N-1]
+            ok = (options[:, i] > 0) & (np.take_along_axis(avail[:, i], options[:, i], 1) > 0) \
+                & ~(cell[..., None] == others).any(-1)                                 # [E, 4]
+            pick = np.where(ok.any(1), ok.argmax(1), -1)
+            actions[:, i] = np.where(pick >= 0, options[rows, i, pick], 0)
+            claimed[:, i] = np.where(pick >= 0, cell[rows, pick], claimed[:, i])
+        return actions
+
+
 class EpsilonPolicy:
     """An expert mixed with uniformly random available actions: each agent acts randomly with
     probability eps(episode index); ``eps`` maps the indices of the episodes started at ``reset``
@@ -763,13 +1037,18 @@ class EpsilonPolicy:
 # Medium epsilon per task: tuned so medium wins about half as often as expert (paper, appendix
 # "Dataset Properties": 3m 0.54, 5m 0.74, 10m 0.54 for a 0.99 expert).  Pulling on marine maps
 # breaks down with more agents acting randomly, so larger marine maps take a smaller epsilon.
-MEDIUM_EPS = {"marine": 0.15, "stalker_zealot": 0.25, "cn": 0.3,             # per family,
+MEDIUM_EPS = {"marine": 0.15, "stalker_zealot": 0.25, "cn": 0.3,             # per family (cn: MPE),
               "cn-4": 0.22, "5m": 0.13, "10m": 0.1, "5m_vs_6m": 0.11, "9m_vs_10m": 0.08}  # task overrides
+# Grid CN (noise, greedy, hesitate) of :class:`GridAssignment` per quality, with task overrides,
+# tuned to the paper's success rates CN-2 1.00 / 0.62, CN-4 0.72 / 0.43 (expert / medium).  The
+# shared plan alone succeeds on cn-4 in 1.00 of the episodes, so cn-4's expert plans with noise.
+GRID_POLICY = {"expert": (0.0, 0.0, 0.0), "medium": (1.0, 0.4, 0.2),
+               ("cn-4", "expert"): (0.8, 0.0, 0.0), ("cn-2", "medium"): (0.0, 1.0, 0.2)}
 REPLAY_EPISODES = 2000
 
 
 def _family(task: Task) -> str:
-    if task.env == "mpe":
+    if task.env in CN_ENVS:
         return "cn"
     return "marine" if task.name.endswith("m") else "stalker_zealot"
 
@@ -777,22 +1056,29 @@ def _family(task: Task) -> str:
 def behaviour_policy(task: Task, quality: str, seed: int) -> Policy:
     """Scripted stand-ins for the paper's QMIX behaviour policies (appendix "Dataset Properties").
 
-    expert: :class:`SmaxExpert` (StarCraft) or :class:`CnExpert` (CN).  medium: the expert with
-    ``MEDIUM_EPS`` random actions.  medium-replay emulates the replay buffer of the medium policy
+    expert: :class:`SmaxExpert` (StarCraft), :class:`CnExpert` (MPE) or :class:`GridAssignment`
+    (grid CN).  medium: the expert with ``MEDIUM_EPS`` random actions, or in the grid world
+    :class:`GridAssignment` with miscoordination and hesitation (``GRID_POLICY``); both worlds'
+    experts and medium may vary by task.  medium-replay emulates the replay buffer of the medium policy
     during training: a stream of episodes whose epsilon falls linearly from 1.0 (untrained) at the
     first episode to the medium epsilon at the last of ``REPLAY_EPISODES`` (the default dataset
     size; the paper's buffers hold 571-32,607 episodes).  "random" is eps = 1 (for tests).
     medium-expert is not a policy but the union of the expert and medium datasets.
     """
     _choice(quality, ("expert", "medium", "medium-replay", "random"), "behaviour quality")
-    if task.env == "mpe":
+    if task.env == "grid":
+        knobs = lambda q: GRID_POLICY.get((task.name, q), GRID_POLICY[q])
+        if quality in ("expert", "medium"):
+            return GridAssignment(task, *knobs(quality), seed=seed)
+        expert = GridAssignment(task, *knobs("medium"), seed=seed)   # the stream falls to the grid medium
+    elif task.env == "mpe":
         expert = CnExpert(task)
     else:
         marine = _family(task) == "marine"
         expert = SmaxExpert(task, retreat_hp=0.5 if marine else 0.3, pull=marine)
     if quality == "expert":
         return expert
-    eps = MEDIUM_EPS.get(task.name, MEDIUM_EPS[_family(task)])
+    eps = 0.0 if task.env == "grid" else MEDIUM_EPS.get(task.name, MEDIUM_EPS[_family(task)])
     schedule = {
         "medium": lambda ids: np.full(len(ids), eps),
         "random": lambda ids: np.ones(len(ids)),
@@ -826,9 +1112,18 @@ def save_dataset(path, episodes: dict, attrs: dict | None = None) -> None:
         raise
 
 
+def _data_shapes(task: Task, E: int, T1: int) -> dict[str, tuple[int, ...]]:
+    """The array shapes a dataset of ``E`` episodes, ``T1`` slots long, has for ``task``."""
+    N, A = task.n_agents, task.n_actions
+    return {"obs": (E, T1, N, task.obs_dim), "state": (E, T1, task.state_dim), "avail_actions": (E, T1, N, A),
+            "actions_onehot": (E, T1, N, A), "actions": (E, T1, N, 1)}
+
+
 def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
-    """Read an ODIS-layout file.  With ``task``, refuse a file whose observation size, agent count,
-    action count or state size differs from the task's (ValueError naming both shapes)."""
+    """Read an ODIS-layout file.  With ``task``, refuse a file of another world or size: one whose
+    observation size, agent count, action count or state size differs from the task's (ValueError
+    naming both shapes and the tasks the file would fit), whose episodes outlast the task's limit, or
+    that this project generated for another simulator or task."""
     import h5py
 
     with h5py.File(path, "r") as f:
@@ -836,18 +1131,27 @@ def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
             if k not in f:
                 raise KeyError(f"{path}: dataset has no key {k!r} (needs {', '.join(DATA_KEYS)})")
         data = {k: f[k][()] for k in DATA_KEYS}
+        made = {k: f.attrs[k] for k in ("env", "task") if k in f.attrs}
     E, T1 = data["filled"].shape[:2]
     for k, v in data.items():
         if v.shape[:2] != (E, T1):
             raise ValueError(f"{path}: {k} has shape {v.shape}, expected [episodes, time] = {(E, T1)} like 'filled'")
-    if task is not None:
-        N, D, A = task.n_agents, task.obs_dim, task.n_actions
-        expected = {"obs": (E, T1, N, D), "state": (E, T1, task.state_dim), "avail_actions": (E, T1, N, A),
-                    "actions_onehot": (E, T1, N, A), "actions": (E, T1, N, 1)}
-        for k, shape in expected.items():
-            if data[k].shape != shape:
-                raise ValueError(f"{path}: {k} has shape {data[k].shape} but task {task.name} ({task.env}) needs "
-                                 f"{shape} (n_agents={N}, obs_dim={D}, n_actions={A}, state_dim={task.state_dim})")
+    if task is None:
+        return data
+    N, D, A = task.n_agents, task.obs_dim, task.n_actions
+    for k, shape in _data_shapes(task, E, T1).items():
+        if data[k].shape != shape:
+            fits = [f"{name} ({env})" for env in ENVS for name in task_names(env)
+                    if all(data[j].shape == s for j, s in _data_shapes(get_task(name, env), E, T1).items())]
+            raise ValueError(f"{path}: {k} has shape {data[k].shape} but task {task.name} ({task.env}) needs "
+                             f"{shape} (n_agents={N}, obs_dim={D}, n_actions={A}, state_dim={task.state_dim}); "
+                             f"the file fits {', '.join(fits) or 'no task of any simulator'}")
+    if made and (made.get("env"), made.get("task")) != (task.env, task.name):
+        raise ValueError(f"{path}: generated for task {made.get('task')} ({made.get('env')}), not {task.name} ({task.env})")
+    longest = int(episode_lengths(data).max(initial=0))
+    if 0 < task.episode_limit < longest:
+        raise ValueError(f"{path}: an episode lasts {longest} steps, but task {task.name} ({task.env}) ends "
+                         f"after {task.episode_limit}")
     return data
 
 
@@ -872,10 +1176,11 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
     ``seed + 1000 * QUALITIES.index(quality)`` (distinct episodes per quality).  medium-expert:
     the union of the expert and medium files (2 x n_episodes), as in the paper.
     """
-    valid = CN_QUALITIES if task.env == "mpe" else QUALITIES
-    path = dataset_path(data_dir, task.name, _choice(quality, valid, f"quality for {task.env}"), task.env)
+    path = dataset_path(data_dir, task.name, _choice(quality, env_qualities(task.env), f"quality for {task.env}"), task.env)
     if path.exists():
         return path
+    if progress:
+        print(f"{path}: not there yet, generating it ({task.env} {task.name}, scripted {quality} policy)", file=sys.stderr)
     start = time.perf_counter()
     if quality == "medium-expert":
         parts = [ensure_dataset(data_dir, task, q, n_episodes, seed, progress) for q in ("expert", "medium")]
@@ -886,7 +1191,7 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
         q_seed = seed + 1000 * QUALITIES.index(quality)
         policy = behaviour_policy(task, quality, q_seed)
         episodes, stats = task.rollout(policy, n_episodes, q_seed, progress=progress,
-                                       n_envs=256 if task.env == "smax" else 32)
+                                       n_envs=256 if task.env in ("smax", "grid") else 32)
         wins, seconds = stats["wins"], time.perf_counter() - start
     save_dataset(path, episodes, {"task": task.name, "env": task.env, "quality": quality, "seed": seed,
                                   "wins": wins.astype(np.uint8), "generation_seconds": seconds})
@@ -903,6 +1208,16 @@ def real_steps(episodes: dict) -> np.ndarray:
     """bool [E, T+1]: slots holding a transition (t < len)."""
     T1 = episodes["filled"].shape[1]
     return np.arange(T1)[None, :] < episode_lengths(episodes)[:, None]
+
+
+def dataset_wins(path, task: Task, episodes: dict) -> np.ndarray | None:
+    """Per-episode wins of a dataset file: those stored at generation; for a file without them (an
+    ODIS file) of the grid world, where the only reward is the success reward, whether the episode
+    earned a reward; else None (unknown)."""
+    wins = read_attrs(path).get("wins")
+    if wins is None and task.env == "grid":
+        wins = (episodes["reward"][..., 0] * real_steps(episodes)).sum(1) > 0
+    return wins
 
 
 def dataset_properties(episodes: dict, wins: np.ndarray | None = None) -> dict:
@@ -931,9 +1246,9 @@ def main(argv=None) -> None:
         task = get_task(name, env)
         for quality in args.quality:
             path = ensure_dataset(args.data_dir, task, quality, args.episodes, args.seed)
-            attrs = read_attrs(path)
-            props = dataset_properties(load_dataset(path, task), attrs.get("wins"))
-            rows.append((name, quality, props, float(attrs.get("generation_seconds", float("nan")))))
+            data = load_dataset(path, task)
+            props = dataset_properties(data, dataset_wins(path, task, data))
+            rows.append((name, quality, props, float(read_attrs(path).get("generation_seconds", float("nan")))))
     print(f"\n{'Task':<12}{'Quality':<15}{'# Trajectories':>15}{'Average return':>16}{'Average win rate':>18}"
           f"{'Mean length':>13}{'Gen. seconds':>14}")
     for name, quality, p, seconds in rows:

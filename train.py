@@ -43,7 +43,7 @@ class Args:
     seed: list = field(default_factory=lambda: [0], metadata={"help": "one or more seeds; several give mean +- std"})
     steps: int = field(default=30000, metadata={"help": "training steps; one step = one update per training task "
                                                 "(paper: 30,000; the public code's total of 30,000 updates = 10,000 here)"})
-    env: str = field(default="", metadata={"help": "simulator: smax (default for StarCraft sets), smac (needs StarCraft II), mpe (cn)"})
+    env: str = field(default="", metadata={"help": "simulator: smax (default for StarCraft sets), smac (needs StarCraft II), grid (default for cn), mpe (cn in mpe2)"})
     data_dir: str = field(default="data", metadata={"help": "where datasets are cached (generated on first use)"})
     episodes: int = field(default=2000, metadata={"help": "trajectories per task and quality when generating a dataset"})
     out: str = field(default="runs", metadata={"help": "parent folder of run directories"})
@@ -187,7 +187,7 @@ def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tupl
         task = envs.get_task(name, env)
         path = envs.ensure_dataset(data_dir, task, args.quality, n_episodes=args.episodes, seed=0)
         data = envs.load_dataset(path, task)
-        props[name] = envs.dataset_properties(data, envs.read_attrs(path).get("wins"))
+        props[name] = envs.dataset_properties(data, envs.dataset_wins(path, task, data))
         stores[name] = EpisodeStore(task, data, device)
     return stores, props
 
@@ -549,7 +549,7 @@ def main(argv=None):
         return
     task_set = envs.TASK_SETS[args.task_set]
     env = args.env or task_set.env
-    qualities = envs.CN_QUALITIES if env == "mpe" else envs.QUALITIES
+    qualities = envs.env_qualities(env)
     if args.quality not in qualities:
         fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
     model_config(args, envs.get_task(task_set.train[0], env))                   # fail fast on bad --cfg

@@ -17,7 +17,8 @@ ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"
 ODIS_CN2 = ODIS / "cn-2" / "expert" / "part_0.h5"
 STARCRAFT = sorted({t for s in ("marine_easy", "marine_hard", "stalker_zealot")
                     for t in envs.TASK_SETS[s].train + envs.TASK_SETS[s].eval})
-ALL_TASKS = [(t, e) for t in STARCRAFT for e in ("smax", "smac")] + [(t, "mpe") for t in envs.TASK_SETS["cn"].eval]
+ALL_TASKS = ([(t, e) for t in STARCRAFT for e in ("smax", "smac")] + [(t, "mpe") for t in envs.TASK_SETS["cn"].eval]
+             + [(t, "grid") for t in envs.GRID_TASKS])
 
 
 # ---- registry and decomposition ----------------------------------------------------------------
@@ -25,7 +26,7 @@ def test_task_sets_match_the_paper_tables():
     assert envs.TASK_SETS["marine_easy"].eval == tuple(f"{n}m" for n in range(3, 13))
     assert envs.TASK_SETS["marine_hard"].train == ("3m", "5m_vs_6m", "9m_vs_10m")
     assert len(envs.TASK_SETS["marine_hard"].eval) == 12 and len(envs.TASK_SETS["stalker_zealot"].eval) == 13
-    assert envs.TASK_SETS["cn"].env == "mpe" and envs.TASK_SETS["stalker_zealot"].env == "smax"
+    assert envs.TASK_SETS["cn"].env == "grid" and envs.TASK_SETS["stalker_zealot"].env == "smax"
     t = envs.get_task("5m_vs_6m")
     assert (t.n_agents, t.n_entities, t.n_actions, t.obs_dim, t.state_dim) == (5, 6, 11, 13 * 4 + 13 * 6 + 10, 12 * 11)
     sz = envs.get_task("2s4z", "smac")
@@ -33,10 +34,10 @@ def test_task_sets_match_the_paper_tables():
     assert envs.get_task("3m", "smac").obs_dim == 30 and envs.get_task("3m", "smac").state_dim == 48
 
 
-@pytest.mark.parametrize("env", ["smax", "smac", "mpe"])
+@pytest.mark.parametrize("env", envs.ENVS)
 def test_token_sizes_identical_within_a_task_set(env):
     for ts in envs.TASK_SETS.values():
-        if (ts.env == "mpe") != (env == "mpe"):
+        if (ts.env in envs.CN_ENVS) != (env in envs.CN_ENVS):
             continue
         tasks = [envs.get_task(n, env) for n in ts.eval]
         sizes = {(t.d_own, t.d_oa, t.d_en, t.d_state_ally, t.d_state_en, t.n_base_actions) for t in tasks}
@@ -63,7 +64,7 @@ def test_split_obs_is_a_partition_of_the_raw_features(task_env, seed):
 
 def test_split_accepts_torch_tensors():
     torch = pytest.importorskip("torch")
-    for name, env in [("3m", "smax"), ("3m", "smac"), ("cn-3", "mpe")]:
+    for name, env in [("3m", "smax"), ("3m", "smac"), ("cn-3", "mpe"), ("cn-3", "grid")]:
         task = envs.get_task(name, env)
         obs = np.random.default_rng(0).normal(size=(4, task.obs_dim)).astype(np.float32)
         state = np.random.default_rng(1).normal(size=(4, task.state_dim)).astype(np.float32)
@@ -79,7 +80,7 @@ def test_bad_names_list_the_valid_choices(tmp_path):
         envs.get_task("3x")
     with pytest.raises(ValueError, match="valid: .*cn-2"):
         envs.get_task("3m", "mpe")
-    with pytest.raises(ValueError, match="valid: smax, smac, mpe"):
+    with pytest.raises(ValueError, match="valid: smax, smac, grid, mpe"):
         envs.get_task("3m", "sc2")
     with pytest.raises(ValueError, match="valid: expert, medium, medium-expert, medium-replay"):
         envs.dataset_path(tmp_path, "3m", "good", "smax")
@@ -334,7 +335,7 @@ def test_odis_3m_decodes_consistently():
 
 @pytest.mark.skipif(not ODIS_CN2.exists(), reason="ODIS reference data not present")
 def test_odis_cn2_loads():
-    d = envs.load_dataset(ODIS_CN2)
+    d = envs.load_dataset(ODIS_CN2, envs.get_task("cn-2", "grid"))       # the grid world's sizes (replay: test_grid)
     assert d["obs"].shape == (2000, 51, 2, 8) and d["avail_actions"].shape == (2000, 51, 2, 5)
     filled, term = d["filled"][..., 0], d["terminated"][..., 0]
     lengths = envs.episode_lengths(d)

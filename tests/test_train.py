@@ -1,6 +1,6 @@
 """The trainer as users meet it: the CLI end to end, exact resume, deterministic evaluation, and
-the promised messages for bad input. Runs on cooperative navigation (MPE: no JIT compilation)
-with tiny datasets so the whole file stays around a minute."""
+the promised messages for bad input. Runs on cooperative navigation (the grid world, numpy: no
+JIT compilation; one run in the MPE world) with tiny datasets so the whole file stays well under a minute."""
 import json
 import subprocess
 import sys
@@ -33,6 +33,7 @@ def test_cli_smoke_run_prints_the_paper_table(tmp_path, data_dir):
     rows = json.loads((run / "results.json").read_text())["rows"]
     tasks = [r["task"] for r in rows]
     assert tasks == ["cn-2", "cn-4", "cn-3", "cn-5", "source_avg", "unseen_avg", "overall_avg"]
+    assert envs.load_dataset(data_dir / "grid" / "cn-4" / "expert" / "part_0.h5")["obs"].shape[2:] == (4, 16)  # cn: grid
     assert all(0.0 <= r["win_rate_mean"] <= 1.0 and r["win_rate_std"] == 0.0 for r in rows)
     by = {r["task"]: r["win_rate_mean"] for r in rows}
     assert by["overall_avg"] == pytest.approx(np.mean([by[t] for t in ("cn-2", "cn-3", "cn-4", "cn-5")]))
@@ -49,6 +50,16 @@ def test_cli_smoke_run_prints_the_paper_table(tmp_path, data_dir):
     assert ckpt["update"] == 2 * 2                                                  # 2 steps x 2 training tasks
     summary = json.loads((seed_dir / "summary.json").read_text())
     assert 0.0 <= summary["dormant_ratio"] <= 1.0
+
+
+def test_cli_keeps_the_mpe_world(tmp_path, data_dir):
+    """--env mpe: the cn set on mpe2's simple_spread, its own datasets (6N observations) and evaluation."""
+    train.main([*TINY, "--env", "mpe", "--steps", "1", "--eval-episodes", "2", "--data-dir", str(data_dir),
+                "--out", str(tmp_path)])
+    assert envs.load_dataset(data_dir / "mpe" / "cn-4" / "expert" / "part_0.h5")["obs"].shape[2:] == (4, 24)
+    (run,) = tmp_path.iterdir()
+    results = json.loads((run / "results.json").read_text())
+    assert results["args"]["env"] == "mpe" and [r["task"] for r in results["rows"]][:4] == ["cn-2", "cn-4", "cn-3", "cn-5"]
 
 
 def final_params(run_root):
