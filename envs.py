@@ -163,7 +163,8 @@ class Task:
         index len holds the observation, state and available actions after the last step so a
         timed-out episode can bootstrap; everything later is zero. As in PyMARL/ODIS files,
         ``filled`` is 1 on slots 0..len (the transitions and that last slot): see :func:`real_steps`.
-        ``terminated`` is 1 only on a true end (win or loss), never on a timeout.  ``stats`` has the
+        ``terminated`` is 1 only on a true end (win or loss), never on a timeout (except in the grid
+        world, whose files mark the timeout too: ``GRID_TIMEOUT_TERMINATES``).  ``stats`` has the
         mean return, win rate (CN: success rate) and length, plus the per-episode arrays.
         Episode e uses the simulator seed ``(seed, e)``; same seed and n_envs give identical arrays.
         """
@@ -198,7 +199,7 @@ class _Simulator(Protocol):
     # -> obs [E,N,D], state [E,S], avail [E,N,A]
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]: ...
-    # -> obs, state, avail, reward [E], done [E], ended [E] (true end, not timeout), won [E]
+    # -> obs, state, avail, reward [E], done [E], ended [E] (recorded as terminated), won [E]
 
     def close(self) -> None: ...
 
@@ -1043,7 +1044,7 @@ MEDIUM_EPS = {"marine": 0.15, "stalker_zealot": 0.25, "cn": 0.3,             # p
 # tuned to the paper's success rates CN-2 1.00 / 0.62, CN-4 0.72 / 0.43 (expert / medium).  The
 # shared plan alone succeeds on cn-4 in 1.00 of the episodes, so cn-4's expert plans with noise.
 GRID_POLICY = {"expert": (0.0, 0.0, 0.0), "medium": (1.0, 0.4, 0.2),
-               ("cn-4", "expert"): (0.8, 0.0, 0.0), ("cn-2", "medium"): (0.0, 1.0, 0.2)}
+               ("cn-4", "expert"): (0.9, 0.0, 0.0), ("cn-2", "medium"): (0.0, 1.0, 0.2)}
 REPLAY_EPISODES = 2000
 
 
@@ -1070,21 +1071,21 @@ def behaviour_policy(task: Task, quality: str, seed: int) -> Policy:
         knobs = lambda q: GRID_POLICY.get((task.name, q), GRID_POLICY[q])
         if quality in ("expert", "medium"):
             return GridAssignment(task, *knobs(quality), seed=seed)
-        expert = GridAssignment(task, *knobs("medium"), seed=seed)   # the stream falls to the grid medium
+        base = GridAssignment(task, *knobs("medium"), seed=seed)     # the stream falls to the grid medium
     elif task.env == "mpe":
-        expert = CnExpert(task)
+        base = CnExpert(task)
     else:
         marine = _family(task) == "marine"
-        expert = SmaxExpert(task, retreat_hp=0.5 if marine else 0.3, pull=marine)
+        base = SmaxExpert(task, retreat_hp=0.5 if marine else 0.3, pull=marine)
     if quality == "expert":
-        return expert
+        return base
     eps = 0.0 if task.env == "grid" else MEDIUM_EPS.get(task.name, MEDIUM_EPS[_family(task)])
     schedule = {
         "medium": lambda ids: np.full(len(ids), eps),
         "random": lambda ids: np.ones(len(ids)),
         "medium-replay": lambda ids: 1.0 - (1.0 - eps) * np.minimum(ids / (REPLAY_EPISODES - 1), 1.0),
     }[quality]
-    return EpsilonPolicy(expert, schedule, seed)
+    return EpsilonPolicy(base, schedule, seed)
 
 
 # ----------------------------------------------------------------------------------------------

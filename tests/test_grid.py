@@ -221,6 +221,8 @@ def test_behaviour_policies_near_the_papers_rates(name, expert, medium):
              for q in ("expert", "medium")}
     assert abs(rates["expert"]["win_rate"] - expert) < 0.08 and abs(rates["medium"]["win_rate"] - medium) < 0.08
     assert rates["medium"]["length"] > rates["expert"]["length"]
+    replay = envs.behaviour_policy(task, "medium-replay", 7)                   # falls from random to the medium
+    assert replay.eps(np.array([0, envs.REPLAY_EPISODES])).tolist() == [1.0, 0.0] and replay.expert.greedy > 0
 
 
 def test_expert_never_blocks_itself():
