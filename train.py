@@ -552,7 +552,11 @@ def main(argv=None):
     qualities = envs.env_qualities(env)
     if args.quality not in qualities:
         fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
-    model_config(args, envs.get_task(task_set.train[0], env))                   # fail fast on bad --cfg
+    try:
+        first = envs.get_task(task_set.train[0], env)
+    except ValueError as e:
+        fail(f"--env {env} does not run {task_set.name}: {e}")
+    model_config(args, first)                                                    # fail fast on bad --cfg
     attention_tasks(args, task_set)
     resume = load_checkpoint(args.resume, device) if args.resume else None
     if resume is not None:

@@ -99,6 +99,7 @@ def test_evaluation_is_deterministic_for_a_seed():
     (["--task-set", "marine"], "invalid choice: 'marine'"),
     (["--algo", "qmix"], "invalid choice: 'qmix'"),
     (["--task-set", "cn", "--quality", "medium-replay"], "cn datasets come in expert, medium"),
+    (["--task-set", "cn", "--env", "smax"], "--env smax does not run cn: unknown smax task 'cn-2'; valid: 10m"),
     (["--cfg", "T_H"], "expected KEY=VALUE with KEY one of d_own"),
     (["--cfg", "T_H=zero"], "cannot read 'zero' as int"),
     (["--task-set", "cn", "--quality", "expert", "--cfg", "p_drop=1.5"], "p_drop must be in [0, 1)"),
