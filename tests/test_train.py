@@ -1,7 +1,7 @@
 """The trainer as users meet it: the CLI end to end, exact resume (also after SIGTERM), deterministic
 evaluation, the mixer a configuration builds, and the promised messages for bad input. Runs on
-cooperative navigation (MPE: no JIT compilation) with tiny datasets so the whole file stays around
-a minute."""
+cooperative navigation (the grid world, numpy: no JIT compilation; one run in the MPE world) with
+tiny datasets so the whole file stays around a minute."""
 import json
 import re
 import shlex
@@ -38,6 +38,7 @@ def test_cli_smoke_run_prints_the_paper_table(tmp_path, data_dir):
     rows = json.loads((run / "results.json").read_text())["rows"]
     tasks = [r["task"] for r in rows]
     assert tasks == ["cn-2", "cn-4", "cn-3", "cn-5", "source_avg", "unseen_avg", "overall_avg"]
+    assert envs.load_dataset(data_dir / "grid" / "cn-4" / "expert" / "part_0.h5")["obs"].shape[2:] == (4, 16)  # cn: grid
     assert all(0.0 <= r["win_rate_mean"] <= 1.0 and r["win_rate_std"] == 0.0 for r in rows)
     by = {r["task"]: r["win_rate_mean"] for r in rows}
     assert by["overall_avg"] == pytest.approx(np.mean([by[t] for t in ("cn-2", "cn-3", "cn-4", "cn-5")]))
@@ -54,6 +55,16 @@ def test_cli_smoke_run_prints_the_paper_table(tmp_path, data_dir):
     assert ckpt["update"] == 2 * 2                                                  # 2 steps x 2 training tasks
     summary = json.loads((seed_dir / "summary.json").read_text())
     assert 0.0 <= summary["dormant_ratio"] <= 1.0
+
+
+def test_cli_keeps_the_mpe_world(tmp_path, data_dir):
+    """--env mpe: the cn set on mpe2's simple_spread, its own datasets (6N observations) and evaluation."""
+    train.main([*TINY, "--env", "mpe", "--steps", "1", "--eval-episodes", "2", "--data-dir", str(data_dir),
+                "--out", str(tmp_path)])
+    assert envs.load_dataset(data_dir / "mpe" / "cn-4" / "expert" / "part_0.h5")["obs"].shape[2:] == (4, 24)
+    (run,) = tmp_path.iterdir()
+    results = json.loads((run / "results.json").read_text())
+    assert results["args"]["env"] == "mpe" and [r["task"] for r in results["rows"]][:4] == ["cn-2", "cn-4", "cn-3", "cn-5"]
 
 
 def final_params(run_root):
@@ -159,6 +170,7 @@ def test_evaluation_is_deterministic_for_a_seed():
     (["--task-set", "marine"], "invalid choice: 'marine'"),
     (["--algo", "qmix"], "invalid choice: 'qmix'"),
     (["--task-set", "cn", "--quality", "medium-replay"], "cn datasets come in expert, medium"),
+    (["--task-set", "cn", "--env", "smax"], "--env smax does not run cn: unknown smax task 'cn-2'; valid: 10m"),
     (["--cfg", "T_H"], "expected KEY=VALUE with KEY one of d_own"),
     (["--cfg", "T_H=zero"], "cannot read 'zero' as int"),
     (["--task-set", "cn", "--quality", "expert", "--cfg", "p_drop=1.5"], "p_drop must be in [0, 1)"),
