@@ -1,20 +1,33 @@
 """Benchmarks that print numbers (not tests).
 
-    python bench.py params       # parameter counts, Marine-Hard-sized (SMAC marine) configurations
-    python bench.py speed        # updates/s, peak memory, time per pass, FLOP utilisation
-    python bench.py speed --threads 1 --updates 20
+    python bench.py params                       # parameter counts, Marine-Hard-sized (SMAC marine)
+    python bench.py speed                        # the speed table (each row a fresh process)
+    python bench.py speed --batches 3m --config paper --precision fp32 bf16 --threads 1 2 --busy
+    python bench.py scaling                      # cost per update against T and against N = Ke
+    python bench.py speed --device cuda          # s/update and peak GPU memory
 
-Speed is measured on the real ODIS file ../shared/data/odis/3m/medium/part_0.h5 (batch 32 whole
-episodes, decoded by the SMAC adapter) and on a synthetic 10m-sized batch (10 agents, 9 + 10
-entity tokens, the 3m file's episode lengths), for the paper's configuration and the public code's.
+`speed` times the trainer's own update, `train.train_update(.., store.batch(ep), ..)`, on
+  * `3m`: the real ODIS file ../shared/data/odis/3m/medium/part_0.h5 (SMAC layout), batch 32;
+  * `marine_easy`: the trainer's marine_easy medium datasets (SMAX; generated into --data-dir on
+    first use), 3m / 5m / 10m batches in turn as the trainer draws them.
+Every row runs in a fresh process (peak RSS is per row: datasets + model + one update's graph);
+"busy" rows run one other CPU-bound process for the whole row. GFLOP/update is counted by torch's
+FlopCounterMode on the timed batches; the matmul peak is measured in the row's process at the
+model's typical shape ([tokens, 64] x [64, 256]) in the row's precision.
 """
 from __future__ import annotations
 
 import argparse
-import copy
+import itertools
+import json
+import os
 import resource
+import subprocess
+import sys
 import time
 from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # as train.py (before torch starts OpenMP)
 
 import numpy as np
 import torch
@@ -30,7 +43,7 @@ ODIS_3M = Path(__file__).resolve().parent.parent / "shared" / "data" / "odis" / 
 MARINE = dict(d_own=5, d_oa=5, d_en=5, n_base_actions=6, d_state_ally=4, d_state_en=3)
 # the public code's own token adds a 4-bit agent id, the one-hot last non-attack action (6) and an
 # "attacked" bit; each enemy token adds "I attacked it last step" (SPEC-NOTES §3); its mixer's ally
-# entities add the same last-action one-hot and "attacked" bit (enemy entities: the 3 state features)
+# state entities add the one-hot last action (6) and an "attacked" bit
 MARINE_PUBLIC = dict(MARINE, d_own=5 + 4 + 6 + 1, d_en=5 + 1, d_state_ally=4 + 6 + 1)
 
 
@@ -41,117 +54,176 @@ def params():
                                 ("updet-m", False, MARINE), *[(a, False, MARINE) for a in stairs.ALGOS[1:-1]]]:
         cfg = stairs.make_config(algo, public, **sizes)
         a, m = stairs.count_parameters(stairs.StairsAgent(cfg)), stairs.count_parameters(stairs.make_mixer(cfg))
-        label = algo + (" (public-code options)" if public else "")
+        label = algo + (f" (public-code options, {cfg.mixer})" if public else "")
         ref = ("agent 197,190 + mixer 22,833" if public else paper.get(algo, ""))
         print(f"{label:<34}{a:>10,}{m:>10,}{a + m:>10,}   {ref}")
 
 
-def synthetic_10m(lens: np.ndarray, B: int = 32, seed: int = 0) -> stairs.Batch:
-    """A 10m-sized batch (N=10, Ka=9, Ke=10, SMAC marine feature sizes) with given episode lengths."""
+# ----------------------------------------------------------------------------------------------
+# one row = one process
+
+
+def synthetic(N: int, Ke: int, lens: np.ndarray, seed: int = 0) -> stairs.Batch:
+    """A batch of len(lens) episodes with N agents, N-1 + Ke entity tokens, SMAC marine feature sizes."""
     g = torch.Generator().manual_seed(seed)
-    N, Ke, A = 10, 10, 6 + 10
-    T1 = int(lens.max()) + 1
-    filled = torch.as_tensor(np.arange(T1)[None] < lens[:, None])
-    terminated = torch.as_tensor(np.arange(T1)[None] == lens[:, None] - 1)
-    avail = torch.rand(B, T1, N, A, generator=g) < 0.7
-    avail[..., 1] = True
-    avail &= torch.as_tensor(np.arange(T1)[None] <= lens[:, None])[..., None, None]
+    B, A, T1 = len(lens), 6 + Ke, int(lens.max()) + 1
+    t = np.arange(T1)[None]
+    filled = torch.as_tensor(t < lens[:, None])
+    avail = (torch.rand(B, T1, N, A, generator=g) < 0.7) | (torch.arange(A) == 1)   # stop always available
+    avail &= torch.as_tensor(t <= lens[:, None])[..., None, None]
     r = lambda *s: torch.randn(*s, generator=g)
-    actions = torch.where(avail, torch.rand(B, T1, N, A, generator=g), -1.0).argmax(-1)
-    return stairs.Batch(r(B, T1, N, 5), r(B, T1, N, 9, 5), r(B, T1, N, Ke, 5), r(B, T1, N, 4), r(B, T1, Ke, 3),
-                        actions, avail, r(B, T1), terminated, filled)
+    actions = torch.where(avail, torch.rand(B, T1, N, A, generator=g), -1.0).argmax(-1) * filled[..., None]
+    return stairs.Batch(r(B, T1, N, 5), r(B, T1, N, N - 1, 5), r(B, T1, N, Ke, 5), r(B, T1, N, 4), r(B, T1, Ke, 3),
+                        actions, avail, r(B, T1) * filled, torch.as_tensor(t == lens[:, None] - 1), filled)
 
 
-def matmul_gflops(threads: int) -> float:
-    """The CPU's matmul throughput at the model's typical shape ([tokens, 64] x [64, 256])."""
-    a, b = torch.randn(8192, 64), torch.randn(64, 256)
+def matmul_gflops(precision: str, device) -> float:
+    """Matmul throughput at the model's typical shape ([tokens, 64] x [64, 256])."""
+    dt = torch.bfloat16 if precision == "bf16" else torch.float32
+    a, b = torch.randn(8192, 64, device=device, dtype=dt), torch.randn(64, 256, device=device, dtype=dt)
     for _ in range(5):
         a @ b
-    n, t0 = 100, time.perf_counter()
+    sync(device)
+    n, t0 = 200, time.perf_counter()
     for _ in range(n):
         a @ b
+    sync(device)
     return 2 * 8192 * 64 * 256 * n / (time.perf_counter() - t0) / 1e9
 
 
-def time_update(cfg, batches, n_updates: int):
-    torch.manual_seed(0)
-    agent, mixer = stairs.StairsAgent(cfg), stairs.make_mixer(cfg)
-    t_agent, t_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
-    for p in [*t_agent.parameters(), *t_mixer.parameters()]:
-        p.requires_grad_(False)
-    params = [*agent.parameters(), *mixer.parameters()]
-    opt = torch.optim.Adam(params, lr=cfg.lr)
-    gen = torch.Generator().manual_seed(0)
-
-    def update(b):
-        loss, _ = stairs.stairs_loss(agent, mixer, t_agent, t_mixer, b, gen)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 10.0)
-        opt.step()
-
-    for b in batches[:2]:
-        update(b)                                               # warm-up
-    t0 = time.perf_counter()
-    for i in range(n_updates):
-        update(batches[i % len(batches)])
-    dt = (time.perf_counter() - t0) / n_updates
-    mean_flops = np.mean([_flops(update, b) for b in batches[:n_updates]])
-    # time per pass (one batch, averaged): online with dropout, target without autograd, backward
-    b = batches[0]
-    lens = b.filled.sum(1)
-    keep = stairs.token_keep_mask(b.actions.shape, b.oa.shape[-2], b.en.shape[-2], cfg.p_drop, None, gen)
-    parts = {}
-    for _ in range(3):
-        t = time.perf_counter()
-        q = stairs.unroll(agent, b.own, b.oa, b.en, lens, keep if cfg.p_drop else None)
-        parts.setdefault("online pass", []).append(time.perf_counter() - t)
-        t = time.perf_counter()
-        with torch.no_grad():
-            stairs.unroll(t_agent, b.own, b.oa, b.en, (lens + 1).clamp(max=b.own.shape[1]))
-        parts.setdefault("target pass (no autograd)", []).append(time.perf_counter() - t)
-        t = time.perf_counter()
-        q.sum().backward()
-        parts.setdefault("backward of online pass", []).append(time.perf_counter() - t)
-    return dt, mean_flops, {k: float(np.median(v)) for k, v in parts.items()}
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
 
 
-def _flops(update, b) -> int:
-    with FlopCounterMode(display=False) as fc:
-        update(b)
-    return fc.get_total_flops()
-
-
-def speed(threads: int, n_updates: int):
-    torch.set_num_threads(threads)
-    if not ODIS_3M.is_file():
-        raise SystemExit(f"{ODIS_3M} not found: the speed benchmark needs the real ODIS 3m file")
-    task = envs.get_task("3m", env="smac")
-    store = train.EpisodeStore(task, envs.load_dataset(ODIS_3M, task), torch.device("cpu"))
+def load_batches(kind: str, data_dir: str, device):
+    """(task sizes, a function i -> the i-th Batch the way the trainer draws it)."""
     rng = np.random.default_rng(0)
-    eps = [rng.choice(len(store), 32, replace=False) for _ in range(8)]
-    b3 = [store.batch(e) for e in eps]
-    b10 = [synthetic_10m(store.len[e]) for e in eps]
-    peak = matmul_gflops(threads)
-    print(f"torch {torch.__version__}, {threads} thread(s); matmul throughput {peak:.0f} GFLOP/s")
-    print(f"3m batches: mean padded length {np.mean([b.own.shape[1] for b in b3]):.1f}, "
-          f"mean episode length {np.mean([store.len[e].mean() for e in eps]):.1f}")
-    print(f"{'batch':<6}{'configuration':<22}{'s/update':>10}{'updates/s':>11}{'GFLOP/upd':>11}{'GFLOP/s':>9}"
-          f"{'% matmul':>10}   time per pass (s)")
-    for name, batches, sizes in (("3m", b3, train.task_sizes(task)), ("10m", b10, MARINE)):
-        for label, cfg in (("paper", stairs.make_config("stairs", **sizes)),
-                           ("public-code options", stairs.make_config("stairs", True, **sizes))):
-            dt, fl, parts = time_update(cfg, batches, n_updates)
-            print(f"{name:<6}{label:<22}{dt:>10.3f}{1 / dt:>11.2f}{fl / 1e9:>11.2f}{fl / dt / 1e9:>9.1f}"
-                  f"{100 * fl / dt / 1e9 / peak:>9.1f}%   " + ", ".join(f"{k} {v:.3f}" for k, v in parts.items()))
-    print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
-    print("anchor (authors' public code, same file/batch/machine): 0.52-0.56 updates/s, 1.5 GB peak RSS")
+    if kind == "3m":
+        if not ODIS_3M.is_file():
+            raise SystemExit(f"{ODIS_3M} not found: the 3m rows need the real ODIS 3m file")
+        task = envs.get_task("3m", env="smac")
+        stores = [train.EpisodeStore(task, envs.load_dataset(ODIS_3M, task), device)]
+    else:
+        args = train.Args(task_set="marine_easy", quality="medium", data_dir=data_dir)
+        loaded, _ = train.load_task_data(args, "smax", envs.TASK_SETS["marine_easy"], device)
+        stores = list(loaded.values())                                      # 3m, 5m, 10m in turn
+        task = stores[0].task
+    draws = [(stores[i % len(stores)], rng.choice(len(stores[i % len(stores)]), 32, replace=False)) for i in range(64)]
+    return train.task_sizes(task), lambda i: draws[i][0].batch(draws[i][1])
+
+
+def row(kind: str, config: str, precision: str, threads: int, n_updates: int, data_dir: str, device_name: str) -> dict:
+    torch.set_num_threads(threads)
+    device = torch.device(device_name)
+    sizes, batch = load_batches(kind, data_dir, device)
+    cfg = stairs.make_config("stairs", config == "public", **sizes)
+    torch.manual_seed(0)
+    nets = train.build_nets(cfg, device)
+    params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    gen = torch.Generator(device=device).manual_seed(0)
+    args = train.Args(precision=precision)
+    warm = 3                                                                 # one batch of each task
+    for i in range(warm):
+        train.train_update(nets, opt, params, batch(i), gen, i, args)
+    sync(device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    t0 = time.perf_counter()
+    for i in range(warm, warm + n_updates):
+        train.train_update(nets, opt, params, batch(i), gen, i, args)
+    sync(device)
+    dt = (time.perf_counter() - t0) / n_updates
+    with FlopCounterMode(display=False) as fc:
+        for i in range(warm, warm + n_updates):
+            train.train_update(nets, opt, params, batch(i), gen, i, args)
+    flops = fc.get_total_flops() / n_updates
+    out = {"batches": kind, "config": config, "precision": precision, "threads": threads, "device": device_name,
+           "s_per_update": dt, "gflop_per_update": flops / 1e9, "matmul_peak_gflops": matmul_gflops(precision, device),
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if device.type == "cuda":
+        out["peak_gpu_mib"] = torch.cuda.max_memory_allocated() / 2**20
+    return out
+
+
+def run_row(spec: dict, busy: bool) -> dict:
+    """Run one row in a fresh process (and, if `busy`, one CPU-bound process beside it)."""
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
+    try:
+        cmd = [sys.executable, __file__, "row", json.dumps(spec)]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+    finally:
+        if hog is not None:
+            hog.kill()
+    if res.returncode != 0:
+        raise SystemExit(f"row {spec} failed:\n{res.stderr[-3000:]}")
+    return {**json.loads(res.stdout.strip().splitlines()[-1]), "busy": busy}
+
+
+HEADER = (f"{'batches':<12}{'config':<8}{'prec':<6}{'thr':>4}{'load':>6}{'s/update':>10}{'upd/s':>8}"
+          f"{'GFLOP/upd':>11}{'% matmul':>10}{'RSS MB':>8}{'GPU MiB':>9}")
+
+
+def format_row(r: dict) -> str:
+    share = 100 * r["gflop_per_update"] / r["s_per_update"] / r["matmul_peak_gflops"]
+    return (f"{r['batches']:<12}{r['config']:<8}{r['precision']:<6}{r['threads']:>4}{'busy' if r['busy'] else 'idle':>6}"
+            f"{r['s_per_update']:>10.3f}{1 / r['s_per_update']:>8.2f}{r['gflop_per_update']:>11.1f}{share:>9.1f}%"
+            f"{r['peak_rss_mb']:>8.0f}{r.get('peak_gpu_mib', float('nan')):>9.0f}")
+
+
+def speed(a):
+    rows = []
+    specs = list(itertools.product(a.batches, a.config, a.precision, a.threads, [False, True] if a.busy else [False]))
+    print(f"torch {torch.__version__}, {len(specs)} rows, {a.updates} timed updates each, device {a.device}\n{HEADER}")
+    for kind, config, precision, threads, busy in specs:
+        spec = dict(kind=kind, config=config, precision=precision, threads=threads, n_updates=a.updates,
+                    data_dir=a.data_dir, device_name=a.device)
+        rows.append(run_row(spec, busy))
+        print(format_row(rows[-1]), flush=True)
+    if a.json:
+        Path(a.json).write_text(json.dumps(rows, indent=1))
+
+
+def scaling(a):
+    """s/update (paper configuration, fp32, this process's threads) against episode length T at
+    N = Ke = 5, and against N = Ke at T = 30; synthetic batches of 32 equal-length episodes."""
+    torch.set_num_threads(a.threads[0])
+    print(f"{'N=Ke':>5}{'T':>5}{'tokens L':>9}{'s/update':>10}{'GFLOP/upd':>11}{'ms per 1k token-steps':>23}")
+    for N, T in [(5, 10), (5, 20), (5, 40), (5, 80), (3, 30), (5, 30), (10, 30), (20, 30)]:
+        b = synthetic(N, N, np.full(32, T))
+        cfg = stairs.make_config("stairs", **MARINE)
+        torch.manual_seed(0)
+        nets = train.build_nets(cfg, torch.device("cpu"))
+        params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
+        opt, gen, args = torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(0), train.Args()
+        train.train_update(nets, opt, params, b, gen, 0, args)
+        t0 = time.perf_counter()
+        for i in range(a.updates):
+            train.train_update(nets, opt, params, b, gen, i + 1, args)
+        dt = (time.perf_counter() - t0) / a.updates
+        with FlopCounterMode(display=False) as fc:
+            train.train_update(nets, opt, params, b, gen, 0, args)
+        L = 2 * N - 1 + 2
+        print(f"{N:>5}{T:>5}{L:>9}{dt:>10.3f}{fc.get_total_flops() / 1e9:>11.1f}{1e3 * dt / (32 * T * N * L / 1e3):>23.2f}")
 
 
 if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "row":                        # internal: one row, JSON out
+        print(json.dumps(row(**json.loads(sys.argv[2]))))
+        raise SystemExit(0)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["params", "speed"])
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--updates", type=int, default=10)
+    p.add_argument("what", choices=["params", "speed", "scaling"])
+    p.add_argument("--batches", nargs="+", default=["3m", "marine_easy"], choices=["3m", "marine_easy"])
+    p.add_argument("--config", nargs="+", default=["paper", "public"], choices=["paper", "public"])
+    p.add_argument("--precision", nargs="+", default=list(stairs.PRECISIONS), choices=list(stairs.PRECISIONS))
+    p.add_argument("--threads", nargs="+", type=int, default=[2])
+    p.add_argument("--busy", action="store_true", help="also run every row with one other CPU-bound process")
+    p.add_argument("--updates", type=int, default=9, help="timed updates per row (a multiple of 3: 3m / 5m / 10m)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--data-dir", default="data", help="where the marine_easy medium datasets are (generated if missing)")
+    p.add_argument("--json", default="", help="also write the rows to this JSON file")
     a = p.parse_args()
-    params() if a.what == "params" else speed(a.threads, a.updates)
+    if a.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device is available here")
+    {"params": lambda: params(), "speed": lambda: speed(a), "scaling": lambda: scaling(a)}[a.what]()

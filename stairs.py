@@ -74,6 +74,7 @@ import torch.nn.functional as F
 
 ALGOS = ("stairs", "wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std", "wo_dual_ffn", "updet-m")
 MIXERS = ("qatten", "mt_qattn")
+MASKED = torch.finfo(torch.bfloat16).min   # attention-bias fill of a masked pair (see attention_bias)
 
 
 @dataclass(frozen=True)
@@ -179,9 +180,10 @@ def make_config(algo: str = "stairs", public_code: bool = False, **kw) -> Stairs
 
 
 class FFN(nn.Sequential):
-    """Position-wise two-layer FFN, D -> ffn_mult*D -> D."""
+    """Position-wise two-layer FFN, D -> ffn_mult*D -> D (ReLU in place: the hidden layer is the
+    largest activation of the model, and the Linear before it does not need its output)."""
     def __init__(self, d: int, mult: int):
-        super().__init__(nn.Linear(d, mult * d), nn.ReLU(), nn.Linear(mult * d, d))
+        super().__init__(nn.Linear(d, mult * d), nn.ReLU(inplace=True), nn.Linear(mult * d, d))
 
 
 class SpatialLayer(nn.Module):
@@ -200,24 +202,30 @@ class SpatialLayer(nn.Module):
         self.n_his = cfg.n_his
 
     def forward(self, z: torch.Tensor, bias: torch.Tensor | None, want_attn: bool = False):
-        """z [R, L, D]; bias [R, 1, L, L] or [R, 1, 1, L] additive attention bias (or None)."""
+        """z [R, L, D]; bias [R, 1, L, L] or [R, 1, 1, L] additive attention bias (or None).
+
+        softmax(q k^T / (tau sqrt(Dh)) + bias) v is torch's fused scaled_dot_product_attention (about
+        2x faster than bmm + softmax + bmm on these tiny sequences, forward + backward); `want_attn`
+        computes the same thing explicitly to return the weights (attention pictures; a test checks
+        that both paths agree)."""
         R, L, D = z.shape
         H = self.H
         q, k, v = self.qkv(z).view(R, L, 3, H, D // H).transpose(1, 3).unbind(2)      # [R, H, 3, L, Dh] -> 3 x [R, H, L, Dh]
-        if bias is None:                                                                # softmax(q k^T / (tau sqrt(Dh)) + bias)
+        mask = None if bias is None else bias.to(q.dtype)
+        attn = None
+        if want_attn:
             scores = (q @ k.transpose(-1, -2)) * self.scale                             # [R, H, L, L]
+            attn = (scores if mask is None else scores + mask).softmax(-1)              # [R, H, L, L]
+            y = attn @ v                                                                # [R, H, L, Dh]
         else:
-            scores = torch.baddbmm(bias.to(q.dtype).expand(R, H, L, L).reshape(R * H, L, L),  # [R*H, L, L]
-                                   q.reshape(R * H, L, -1), k.reshape(R * H, L, -1).transpose(1, 2),
-                                   alpha=self.scale).view(R, H, L, L)                   # [R*H, L, L] -> [R, H, L, L]
-        attn = scores.softmax(-1)                                                       # [R, H, L, L]
-        y = (attn @ v).transpose(1, 2).reshape(R, L, D)                                 # [R, H, L, Dh] -> [R, L, D]
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=self.scale)  # [R, H, L, Dh]
+        y = y.transpose(1, 2).reshape(R, L, D)                                          # [R, H, L, Dh] -> [R, L, D]
         x = self.ln1(z + self.proj(y))
         if self.ffn_his is None:
             f = self.ffn_obs(x)
         else:  # eq. (5): entity tokens and history tokens through disjoint FFNs
             f = torch.cat([self.ffn_obs(x[:, :-self.n_his]), self.ffn_his(x[:, -self.n_his:])], 1)
-        return self.ln2(x + f), (attn if want_attn else None)
+        return self.ln2(x + f), attn
 
 
 # ----------------------------------------------------------------------------------------------
@@ -250,18 +258,19 @@ def attention_bias(keep: torch.Tensor, n_his: int, mode: str = "remove") -> torc
     """Additive attention bias from a keep mask over entity tokens, keep [R, K] bool.
 
     "remove" (paper): a dropped token is absent as a key -> bias [R, 1, 1, L], min-float where dropped.
-    "attn_mask" (public code, d): pair (i, j) masked unless keep_i * keep_j -> bias [R, 1, L, L] with
-    the float32 minimum (it swamps any score, also in float64), so a dropped token's own row attends
-    uniformly. History tokens are always kept (§3.3 (2)).
+    "attn_mask" (public code, d): pair (i, j) masked unless keep_i * keep_j -> bias [R, 1, L, L], so a
+    dropped token's own row attends uniformly. History tokens are always kept (§3.3 (2)).
+    The fill is `MASKED`, the bfloat16 minimum: finite in bf16, fp32 and fp64 alike and far beyond
+    any score, so a fully masked row stays uniform (not NaN) under bf16 autocast too.
     """
     R = keep.shape[0]
     keep_all = torch.cat([keep, keep.new_ones(R, n_his)], 1)                   # [R, L]
     if mode == "remove":
         zero = torch.zeros(R, 1, 1, keep_all.shape[1], device=keep.device)
-        return zero.masked_fill(~keep_all[:, None, None, :], torch.finfo(zero.dtype).min)
+        return zero.masked_fill(~keep_all[:, None, None, :], MASKED)
     pair = keep_all[:, :, None] & keep_all[:, None, :]                          # [R, L, L]
     zero = torch.zeros(R, 1, *pair.shape[1:], device=keep.device)
-    return zero.masked_fill(~pair[:, None], torch.finfo(zero.dtype).min)
+    return zero.masked_fill(~pair[:, None], MASKED)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -356,12 +365,27 @@ class StairsAgent(nn.Module):
         return self.step(self.embed(own, oa, en), en.shape[-2], h_L, h_H, t, bias, want_attn)
 
 
-def unroll(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.Tensor | None = None):
+PRECISIONS = ("fp32", "bf16")
+
+
+def autocast(precision: str, device: torch.device):
+    """The agent's compute precision: "fp32", or "bf16" = torch.autocast to bfloat16 (linear, matmul
+    and attention in bf16: AMX tiles on recent x86 CPUs, tensor cores on CUDA; LayerNorm, softmax
+    reductions and the GRU stay in fp32 as autocast decides)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    return torch.autocast(device.type, torch.bfloat16, enabled=precision == "bf16")
+
+
+def unroll(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.Tensor | None = None,
+           precision: str = "fp32"):
     """Q-values of whole episodes: the recurrence of eq. (4) over t = 0 .. n_steps[b]-1.
 
     own [B, T1, N, d_own], oa [B, T1, N, Ka, d_oa], en [B, T1, N, Ke, d_en], n_steps [B] long,
     keep [B, T1, N, K] bool (token dropout and/or padding of tokens; None = all kept).
-    Returns Q [B, T1, N, A], zero where t >= n_steps[b].
+    Returns Q [B, T1, N, A] in the model's dtype, zero where t >= n_steps[b]. precision "bf16" runs
+    the agent under bf16 autocast (its matmuls in bfloat16; see `autocast`), Q still comes back in
+    the model's dtype, so the mixer, TD targets and losses stay in full precision.
 
     No work is done for padded steps: episodes are sorted by length, so the episodes still running
     at step t are a prefix of the sorted batch and each step processes only those rows.
@@ -379,29 +403,30 @@ def unroll(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.T
     tt, bb = (lens[None, :] > torch.arange(T1, device=own.device)[:, None]).nonzero(as_tuple=True)
     src = order[bb] * T1 + tt                                                    # [S] index into B*T1
     n_active = torch.bincount(tt, minlength=T1).tolist()                        # [T1] episodes at step t
-    e = agent.embed(own.reshape(B * T1, N, -1)[src],                             # [B*T1, N, d] -> [S, N, d]
-                    oa.reshape(B * T1, N, *oa.shape[-2:])[src],
-                    en.reshape(B * T1, N, *en.shape[-2:])[src])                  # eq. (2): [S, N, K, D]
-    K = e.shape[-2]
-    e_steps = e.split(n_active)                                                  # per step: [n_t, N, K, D]
-    bias_steps = None if keep is None else attention_bias(                      # [S*N, 1, 1 or L, L] per step
-        keep.reshape(B * T1, N, K)[src].reshape(-1, K), agent.cfg.n_his, agent.cfg.dropout_mode
-    ).split([n * N for n in n_active])
-    h_L, h_H = agent.initial_history(B * N, own.device)                          # [B*N, D]
     qs = []
-    for t, n_t in enumerate(n_active):
-        if n_t == 0:
-            break
-        R = n_t * N
-        out = agent.step(e_steps[t].reshape(R, K, D), Ke,                        # [n_t, N, K, D] -> [R, K, D]
-                         h_L[:R], None if h_H is None else h_H[:R], t,
-                         None if bias_steps is None else bias_steps[t])
-        h_L, h_H = out.h_L, out.h_H
-        qs.append(out.q.view(n_t, N, -1))                                        # [R, A] -> [n_t, N, A]
+    with autocast(precision, own.device):
+        e = agent.embed(own.reshape(B * T1, N, -1)[src],                             # [B*T1, N, d] -> [S, N, d]
+                        oa.reshape(B * T1, N, *oa.shape[-2:])[src],
+                        en.reshape(B * T1, N, *en.shape[-2:])[src])                  # eq. (2): [S, N, K, D]
+        K = e.shape[-2]
+        e_steps = e.split(n_active)                                                  # per step: [n_t, N, K, D]
+        bias_steps = None if keep is None else attention_bias(                      # [S*N, 1, 1 or L, L] per step
+            keep.reshape(B * T1, N, K)[src].reshape(-1, K), agent.cfg.n_his, agent.cfg.dropout_mode
+        ).split([n * N for n in n_active])
+        h_L, h_H = agent.initial_history(B * N, own.device)                          # [B*N, D]
+        for t, n_t in enumerate(n_active):
+            if n_t == 0:
+                break
+            R = n_t * N
+            out = agent.step(e_steps[t].reshape(R, K, D), Ke,                        # [n_t, N, K, D] -> [R, K, D]
+                             h_L[:R], None if h_H is None else h_H[:R], t,
+                             None if bias_steps is None else bias_steps[t])
+            h_L, h_H = out.h_L, out.h_H
+            qs.append(out.q.view(n_t, N, -1))                                        # [R, A] -> [n_t, N, A]
     A = agent.n_actions(Ke)
-    q = torch.zeros(B * T1, N, A, device=own.device, dtype=e.dtype)
+    q = torch.zeros(B * T1, N, A, device=own.device, dtype=agent.W_own.weight.dtype)
     if qs:
-        q = q.index_copy(0, src, torch.cat(qs))                                  # scatter packed rows back
+        q = q.index_copy(0, src, torch.cat(qs).to(q.dtype))                      # scatter packed rows back
     return q.view(B, T1, N, A)                                                   # [B*T1, N, A] -> [B, T1, N, A]
 
 
@@ -427,7 +452,7 @@ class QattenMixer(nn.Module):
         self.W_q = nn.Linear(Dm, Dm * self.Hm, bias=False)
         self.W_k = nn.Linear(Dm, Dm * self.Hm, bias=False)
         self.w_head = nn.Linear(Dm, self.Hm)                                  # |.| -> w_h >= 0
-        self.c = nn.Sequential(nn.Linear(Dm, Dm), nn.ReLU(), nn.Linear(Dm, 1))
+        self.c = nn.Sequential(nn.Linear(Dm, Dm), nn.ReLU(inplace=True), nn.Linear(Dm, 1))
 
     def forward(self, q, ally, en, agent_mask=None, en_mask=None):
         """q [M, N] chosen (or max) Q_i, ally [M, N, d_sa], en [M, Ke, d_se] -> Q_tot [M].
@@ -472,7 +497,7 @@ class MTQattnMixer(nn.Module):
         E, Dm, Hd = cfg.mixer_entity_dim, cfg.mixer_dim, cfg.hypernet_dim
         self.W_sa, self.W_se = nn.Linear(cfg.d_state_ally, E), nn.Linear(cfg.d_state_en, E)
         self.W_q, self.W_k = nn.Linear(E, cfg.mixer_attn_dim), nn.Linear(E, cfg.mixer_attn_dim)
-        two_layer = lambda d_in, d_hid, d_out: nn.Sequential(nn.Linear(d_in, d_hid), nn.ReLU(), nn.Linear(d_hid, d_out))
+        two_layer = lambda d_in, d_hid, d_out: nn.Sequential(nn.Linear(d_in, d_hid), nn.ReLU(inplace=True), nn.Linear(d_hid, d_out))
         self.hyper_w1 = two_layer(2 * E, Hd, Dm)                              # |.| -> W1_i >= 0
         self.hyper_w2 = two_layer(E, Hd, Dm)                                  # |.| -> w2 >= 0
         self.hyper_b1 = nn.Linear(E, Dm)
@@ -612,9 +637,10 @@ def check_batch(batch: Batch, cfg: StairsConfig):
 
 
 def stairs_loss(agent, mixer, target_agent, target_mixer, batch: Batch,
-                generator: torch.Generator | None = None, train: bool = True):
+                generator: torch.Generator | None = None, train: bool = True, precision: str = "fp32"):
     """The STAIRS-Former objective (§3.4): TD with target networks + lambda * BC (or the UPDeT-m
-    conservative term). Returns (loss, info) where info holds detached diagnostics.
+    conservative term). Returns (loss, info) where info holds detached diagnostics. `precision` is
+    the agents' compute precision (`unroll`); mixers, targets and loss terms are in the model's dtype.
 
     Passes: one online unroll with token dropout (with gradient; over every slot with `bc_padded`),
     one target unroll without autograd, and, only for `double_q`, one online unroll without dropout
@@ -636,13 +662,13 @@ def stairs_loss(agent, mixer, target_agent, target_mixer, batch: Batch,
         after = torch.arange(T1, device=lens.device)[None] > lens[:, None]      # [B, T1]
         own, oa, en = (x.masked_fill(after.view(B, T1, *[1] * (x.dim() - 2)), 0.0) for x in (own, oa, en))
         n_online = torch.full_like(lens, T1)
-    q = unroll(agent, own, oa, en, n_online, keep)                               # [B, T1, N, A]
+    q = unroll(agent, own, oa, en, n_online, keep, precision)                    # [B, T1, N, A]
     n_next = (lens + 1).clamp(max=T1)
     with torch.no_grad():
-        q_tgt = unroll(target_agent, batch.own, batch.oa, batch.en, n_next)     # [B, T1, N, A]
+        q_tgt = unroll(target_agent, batch.own, batch.oa, batch.en, n_next, None, precision)  # [B, T1, N, A]
         avail_next = batch.avail[:, 1:]                                          # [B, T, N, A]
         if cfg.double_q:
-            q_on = unroll(agent, batch.own, batch.oa, batch.en, n_next)
+            q_on = unroll(agent, batch.own, batch.oa, batch.en, n_next, None, precision)
             _, a_star = masked_max(q_on[:, 1:], avail_next)                      # [B, T, N]
             q_next = q_tgt[:, 1:].gather(-1, a_star[..., None]).squeeze(-1)
             q_next = q_next.masked_fill(~avail_next.any(-1), 0.0)

@@ -31,6 +31,11 @@ import time
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
+# OpenMP threads that wait passively instead of spinning: with spinning (the default) one other busy
+# process on a 2-core machine made a 2-thread update 8x slower; passive waiting removes that collapse
+# (bench.py's "one core busy" rows). Must be set before torch starts OpenMP; the user's value wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -63,13 +68,17 @@ class Args:
     public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(f), see stairs.py"})
     cfg: list = field(default_factory=list, metadata={"help": "override a StairsConfig field, KEY=VALUE (repeatable), e.g. T_H=5"})
     attention_task: str = field(default="", metadata={"help": "task of attention.png (default: first training task and first unseen task)"})
-    threads: int = field(default=0, metadata={"help": "torch threads (0: all cores)"})
+    threads: int = field(default=0, metadata={"help": "torch threads (0: all cores; OpenMP waits passively, so a busy core "
+                                                  "does not stall the update, see bench.py)"})
+    precision: str = field(default="fp32", metadata={"help": "compute precision of the agents: fp32 (paper) or bf16 "
+                                                       "(autocast: AMX on recent x86 CPUs, tensor cores on CUDA)"})
     save_interval: int = field(default=250, metadata={"help": "training steps between checkpoints"})
 
 
 def parse_args(argv=None) -> Args:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     choices = {"task_set": list(envs.TASK_SETS), "quality": list(envs.QUALITIES), "algo": list(stairs.ALGOS),
+               "precision": list(stairs.PRECISIONS),
                "env": ["", *envs.ENVS], "device": ["auto", "cpu", "cuda"]}
     for f in fields(Args):
         flag = "--" + f.name.replace("_", "-")
@@ -314,6 +323,22 @@ class StopRequest:
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
 
 
+def train_update(nets: dict, opt, params: list, batch: stairs.Batch, gen, update: int, args: Args):
+    """Update number `update` (0-based) on one batch: the loss (§3.4), one clipped Adam step, and the
+    hard target copy every `target_interval` updates. With `EpisodeStore.batch` this is the whole
+    per-update work of the training loop; bench.py times exactly `train_update(.., store.batch(ep), ..)`."""
+    loss, info = stairs.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
+                                    batch, gen, precision=args.precision)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    gnorm = torch.nn.utils.clip_grad_norm_(params, args.grad_clip)
+    opt.step()
+    if (update + 1) % args.target_interval == 0:
+        nets["target_agent"].load_state_dict(nets["agent"].state_dict())
+        nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
+    return info, gnorm
+
+
 def build_nets(cfg, device):
     agent, mixer = stairs.StairsAgent(cfg).to(device), stairs.make_mixer(cfg).to(device)
     target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
@@ -408,16 +433,8 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
             name = order[update % len(names)]
             store = stores[name]
             ep = np_rng.choice(len(store), size=min(args.batch_size, len(store)), replace=False)
-            loss, info = stairs.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
-                                            store.batch(ep), gen)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(params, args.grad_clip)
-            opt.step()
+            info, gnorm = train_update(nets, opt, params, store.batch(ep), gen, update, args)
             update += 1
-            if update % args.target_interval == 0:
-                nets["target_agent"].load_state_dict(nets["agent"].state_dict())
-                nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
             bar.update(1)
             if update % 20 == 0 or update == total:
                 now = time.perf_counter()

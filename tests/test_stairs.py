@@ -338,7 +338,8 @@ def test_entity_outputs_ignore_ffn_his_with_one_layer_one_recursion():
         out = agent(own, oa, en, *histories(agent, gen, 3), 1)
         ffn = agent.layers[0].ffn_his if agent.cfg.dual_ffn else agent.layers[0].ffn_obs
         g_q = torch.autograd.grad(out.q.sum(), list(ffn.parameters()), allow_unused=True, retain_graph=True)
-        g_h = torch.autograd.grad(out.h_L.sum(), list(ffn.parameters()), allow_unused=True)
+        w = torch.randn(out.h_L.shape, generator=gen)                 # not .sum(): a LayerNorm output sums to a constant
+        g_h = torch.autograd.grad((out.h_L * w).sum(), list(ffn.parameters()), allow_unused=True)
         norm = lambda gs: sum(0.0 if g is None else g.abs().sum().item() for g in gs)
         return norm(g_q), norm(g_h)
     g_q, g_h = grads(nu=(1,), dual_ffn=True)
@@ -375,6 +376,11 @@ def test_attention_weights_for_inspection(nu, R, Ka, Ke, n_heads, tau, mode, see
             assert not a[dropped_key].any()
         else:
             close(a[~kept_query], torch.full_like(a[~kept_query], 1 / L))
+    # the training path (fused scaled_dot_product_attention) computes the same outputs
+    fused = agent(own, oa, en, h_L, h_H, 1, keep=keep)
+    assert fused.attn is None
+    for x, y in zip(fused[:3], out[:3]):
+        close(x, y)
     # first application, by hand: z^0 = [e, h_L, h_H] with no bias where every token is kept
     full = agent(own, oa, en, h_L, h_H, 1, want_attn=True).attn[0]
     z0 = torch.cat([agent.embed(own, oa, en), h_L[:, None], h_H[:, None]], 1)
@@ -947,6 +953,28 @@ def test_every_configuration_trains(algo, public_code):
     loss.backward()
     assert torch.isfinite(loss) and all(torch.isfinite(v) for v in info.values())
     assert cfg.n_his == (1 if algo in ("wo_temporal", "wo_st", "wo_std", "updet-m") else 2)
+
+
+@pytest.mark.parametrize("public_code", [False, True])
+@pytest.mark.parametrize("algo", ["stairs", "updet-m"])
+def test_bf16_autocast_loss_is_close_to_fp32(algo, public_code):
+    """`precision="bf16"` (the trainer's `--precision bf16`; autocast, AMX on CPU): on a fixed batch and dropout draw
+    the loss and its terms stay within 1% of fp32 and every gradient is finite (a fully masked
+    attention row of the public code's dropout stays uniform, not NaN: see `stairs.MASKED`)."""
+    torch.manual_seed(0)
+    cfg = stairs.make_config(algo, public_code, **SIZES, p_drop=0.5)
+    nets = [stairs.StairsAgent(cfg), stairs.make_mixer(cfg), stairs.StairsAgent(cfg), stairs.make_mixer(cfg)]
+    b = make_batch(cfg, [(6, True, False), (4, False, True), (5, True, False)], 3, 2, 3, seed=1)
+    b = b._replace(**{k: v.float() for k, v in b._asdict().items() if v.dtype == torch.float64})
+    infos = []
+    for precision in stairs.PRECISIONS:
+        loss, info = stairs.stairs_loss(*nets, b, torch.Generator().manual_seed(0), precision=precision)
+        assert loss.dtype == torch.float32
+        grads = torch.autograd.grad(loss, list(nets[0].parameters()) + list(nets[1].parameters()))
+        assert all(torch.isfinite(g).all() for g in grads)
+        infos.append(info)
+    for key in ("loss", "td", "reg"):
+        close(infos[1][key], infos[0][key], rtol=0.01, atol=1e-3)
 
 
 def test_parameter_counts_of_the_ablations():

@@ -73,9 +73,11 @@ def final_params(run_root):
     return ckpt, seed_dir / "ckpt.pt"
 
 
-def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path, data_dir):
-    """Training 4 steps equals training 2 steps, stopping, and resuming to 4 (same seed)."""
-    common = [*TINY, "--data-dir", str(data_dir), "--save-interval", "1"]
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path, data_dir, precision):
+    """Training 4 steps equals training 2 steps, stopping, and resuming to 4 (same seed), in both
+    precisions."""
+    common = [*TINY, "--data-dir", str(data_dir), "--save-interval", "1", "--precision", precision]
     train.main([*common, "--steps", "4", "--out", str(tmp_path / "a")])
     train.main([*common, "--steps", "2", "--out", str(tmp_path / "b")])
     _, path_b = final_params(tmp_path / "b")
@@ -169,6 +171,7 @@ def test_evaluation_is_deterministic_for_a_seed():
 @pytest.mark.parametrize("argv, message", [
     (["--task-set", "marine"], "invalid choice: 'marine'"),
     (["--algo", "qmix"], "invalid choice: 'qmix'"),
+    (["--precision", "fp16"], "invalid choice: 'fp16' (choose from 'fp32', 'bf16')"),
     (["--task-set", "cn", "--quality", "medium-replay"], "cn datasets come in expert, medium"),
     (["--task-set", "cn", "--env", "smax"], "--env smax does not run cn: unknown smax task 'cn-2'; valid: 10m"),
     (["--cfg", "T_H"], "expected KEY=VALUE with KEY one of d_own"),
