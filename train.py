@@ -62,11 +62,14 @@ class Args:
     save_interval: int = field(default=250, metadata={"help": "training steps between checkpoints"})
 
 
-def parse_args(argv=None) -> Args:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_args(p: argparse.ArgumentParser, several=(), skip=()) -> None:
+    """One flag per Args field (`task_set` -> `--task-set`); the fields named in `several` take one
+    or more values (sweep.py's grid), those in `skip` get no flag."""
     choices = {"task_set": list(envs.TASK_SETS), "quality": list(envs.QUALITIES), "algo": list(stairs.ALGOS),
                "env": ["", *envs.ENVS], "device": ["auto", "cpu", "cuda"]}
     for f in fields(Args):
+        if f.name in skip:
+            continue
         flag = "--" + f.name.replace("_", "-")
         help_ = f.metadata["help"]
         if f.type == "bool":
@@ -77,7 +80,13 @@ def parse_args(argv=None) -> Args:
             p.add_argument(flag, action="append", default=[], metavar="KEY=VALUE", help=help_)
         else:
             typ = {"int": int, "float": float, "str": str}[f.type]
-            p.add_argument(flag, type=typ, default=f.default, choices=choices.get(f.name), help=help_)
+            many = dict(nargs="+", default=[f.default]) if f.name in several else dict(default=f.default)
+            p.add_argument(flag, type=typ, choices=choices.get(f.name), help=help_, **many)
+
+
+def parse_args(argv=None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_args(p)
     return Args(**vars(p.parse_args(argv)))
 
 

@@ -1,0 +1,409 @@
+"""The paper's tables as one command: every task set x quality x algorithm x seed as a Ray task.
+
+    python sweep.py --task-set cn --quality expert medium --algo stairs updet-m --seed 0 1 2 --steps 500
+    python sweep.py --task-set marine_easy --algo stairs updet-m --address auto      # join a running cluster
+    python sweep.py --report sweeps/cn                 # rebuild the tables from finished trials, run nothing
+
+A trial (one algorithm, quality, task set and seed) is train.py's own `run_seed` on train.py's
+`load_task_data`, so a trial directory is exactly a train.py seed directory; every other train.py
+flag passes through. Local Ray by default (`--num-cpus` of this machine, no dashboard);
+`--address auto`, `HOST:PORT` or `ray://HOST:PORT` joins an existing cluster, which then needs
+`--out` and `--data-dir` on a file system every node sees at the same path (the code is shipped
+with the job). Each trial asks Ray for `--cpus-per-trial` CPUs (torch threads = that share, or
+`--threads`) and, with `--device cuda` (or `auto` on a cluster with GPUs), `--gpus-per-trial`
+GPUs; each runs in a fresh worker process. The datasets of every (task set, quality) are generated
+by the driver, one after the other, before any trial starts, as is the behaviour policy's
+reference win rate of the table.
+
+Resume and faults: a trial whose summary.json exists (for the same configuration and --steps) is
+skipped; one that left a ckpt.pt resumes from it (train.py's exact resume, from the last periodic
+checkpoint, `--save-interval`); a larger --steps extends finished trials from their final
+checkpoint. A trial that fails is retried once, then reported with its error (also in its
+error.txt) while the rest of the sweep goes on; the sweep then exits 1. Ctrl-C cancels the
+running trials (train.py checkpoints on KeyboardInterrupt); rerunning the command resumes.
+Progress: one bar over trials (done, running, queued, failed, ETA); a trial's own output goes to
+its trial.log. "running" is min(unfinished trials, trial slots of the cluster): Ray without its
+dashboard does not say which queued task has started.
+
+Layout of --out DIR (deterministic, so a second invocation finds everything):
+    DIR/<task_set>-<quality>-<algo>/seed<k>/     a trial: train.py's seed directory, trial.log
+    DIR/<task_set>-<quality>-<algo>/results.*    that configuration over its seeds (train.py's table)
+    DIR/<task_set>/results.{md,csv,json}         the paper's layout: rows = source tasks, unseen
+                                                 tasks, averages; columns = quality x algorithm
+                                                 (mean +- std over seeds) and the behaviour policy
+    DIR/<task_set>/learning_curve.png            source / unseen average vs update, mean over seeds
+    DIR/<task_set>/behaviour-<quality>.json      train.py's behaviour_reference, computed once
+    DIR/sweep.json                               the last invocation: ran, skipped, resumed, failed
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import envs
+import stairs
+import train
+
+ROOT = Path(__file__).resolve().parent
+SHIPPED_EXCLUDES = [".git", "data", "runs", "sweeps", "**/__pycache__", ".pytest_cache", ".hypothesis"]
+
+
+@dataclass
+class Trial:
+    args: train.Args     # one task set, quality, algo; seed = [seed]
+    seed: int
+    dir: Path
+
+    @property
+    def name(self) -> str:
+        return f"{self.dir.parent.name}/{self.dir.name}"
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    train.add_args(p, several=("task_set", "quality", "algo"), skip=("resume", "eval_only", "out"))
+    p.add_argument("--out", default="", help="the sweep's folder (default sweeps/<task sets>); rerun with the same "
+                                             "--out to resume")
+    p.add_argument("--address", default="", help="join a Ray cluster: auto, HOST:PORT or ray://HOST:PORT "
+                                                 "(default: a local Ray on this machine)")
+    p.add_argument("--num-cpus", type=int, default=os.cpu_count(), help="CPUs of the local Ray")
+    p.add_argument("--cpus-per-trial", type=int, default=1, help="CPUs Ray reserves per trial (= its torch threads)")
+    p.add_argument("--gpus-per-trial", type=float, default=1.0, help="GPUs per trial when it runs on cuda (0.5: two per GPU)")
+    p.add_argument("--report", metavar="DIR", default="", help="only rebuild DIR's tables from its finished trials")
+    ns = p.parse_args(argv)
+    if ns.cpus_per_trial < 1 or (not ns.address and ns.cpus_per_trial > ns.num_cpus):
+        train.fail(f"--cpus-per-trial {ns.cpus_per_trial}: must be between 1 and --num-cpus ({ns.num_cpus})")
+    if ns.threads > ns.cpus_per_trial:
+        train.fail(f"--threads {ns.threads} exceeds --cpus-per-trial {ns.cpus_per_trial}: trials would oversubscribe cores")
+    return ns
+
+
+def make_trials(ns) -> list[Trial]:
+    """The grid in command-line order; paths absolute (workers on other nodes or folders see the same)."""
+    out = Path(ns.out or Path("sweeps") / "+".join(ns.task_set)).resolve()
+    base = {k: v for k, v in vars(ns).items() if k in train.Args.__dataclass_fields__}
+    base.update(data_dir=str(Path(ns.data_dir).resolve()), out=str(out), threads=ns.threads or ns.cpus_per_trial)
+    trials = []
+    for ts in ns.task_set:
+        for q in ns.quality:
+            for algo in ns.algo:
+                args = train.Args(**{**base, "task_set": ts, "quality": q, "algo": algo})
+                check_args(args)
+                trials += [Trial(replace(args, seed=[s]), s, out / f"{ts}-{q}-{algo}" / f"seed{s}") for s in ns.seed]
+    return trials
+
+
+def check_args(args: train.Args):
+    """train.main's checks, before anything runs: quality of the set's simulator, --cfg, --attention-task."""
+    task_set = envs.TASK_SETS[args.task_set]
+    env = args.env or task_set.env
+    qualities = envs.CN_QUALITIES if env == "mpe" else envs.QUALITIES
+    if args.quality not in qualities:
+        train.fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
+    train.model_config(args, envs.get_task(task_set.train[0], env))
+    train.attention_tasks(args, task_set)
+
+
+def trial_state(t: Trial) -> str:
+    """'done' (results for this configuration and --steps exist), 'resume' (a checkpoint) or 'new';
+    a trial directory made with another configuration is an error, not overwritten."""
+    cfg = t.dir / "config.json"
+    if cfg.exists():
+        saved = json.loads(cfg.read_text())["args"]
+        want = train.comparable(asdict(t.args) | {"seed": t.seed})
+        diff = sorted(k for k in set(want) | set(train.comparable(saved)) if saved.get(k) != want.get(k))
+        if diff:
+            train.fail(f"{t.dir} was made with another configuration (differs in: {', '.join(diff)}); "
+                       f"use another --out")
+        if saved["steps"] > t.args.steps:
+            train.fail(f"{t.dir} ran {saved['steps']} steps, more than --steps {t.args.steps}; use another --out")
+        if (t.dir / "summary.json").exists() and saved["steps"] == t.args.steps:
+            return "done"
+    return "resume" if (t.dir / "ckpt.pt").exists() else "new"
+
+
+# ----------------------------------------------------------------------------------------------
+# one trial (the Ray task)
+
+
+def run_trial(args: train.Args, seed: int, run_dir: str) -> dict:
+    """Train and evaluate one seed into run_dir with train.py's functions, resuming from the run
+    directory's ckpt.pt if an earlier attempt left one; output goes to run_dir/trial.log."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for stale in ("summary.json", "error.txt"):
+        (run_dir / stale).unlink(missing_ok=True)
+    ckpt = run_dir / "ckpt.pt"
+    with open(run_dir / "trial.log", "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        try:
+            torch.set_num_threads(args.threads)
+            device = train.pick_device(args.device)
+            task_set = envs.TASK_SETS[args.task_set]
+            env = args.env or task_set.env
+            resume = train.load_checkpoint(str(ckpt), device) if ckpt.exists() else None
+            start = resume["update"] if resume else 0
+            trim_metrics(run_dir / "metrics.jsonl", start)
+            print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} pid {os.getpid()}: "
+                  + (f"resuming from {ckpt} at update {start}" if resume else "starting"), flush=True)
+            args = replace(args, resume=str(ckpt) if resume else "")
+            stores, props = train.load_task_data(args, env, task_set, device)
+            summary = train.run_seed(args, seed, run_dir, env, task_set, stores, props, resume, device)
+        except SystemExit as e:                  # train.fail() printed its message to the log: keep the worker
+            lines = [ln for ln in (run_dir / "trial.log").read_text().splitlines() if ln.startswith("error:")]
+            raise RuntimeError(lines[-1] if lines else f"train.py exited with code {e.code}") from None
+    return {"summary": summary, "resumed_from": start if resume else None}
+
+
+def trim_metrics(path: Path, upto: int):
+    """Keep metrics.jsonl's records up to the checkpoint being resumed (those after it come again);
+    a line cut short when a process was killed is dropped."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines(keepends=True):
+        try:
+            if json.loads(line)["update"] <= upto:
+                keep.append(line)
+        except ValueError:
+            pass
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(keep))
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------------
+# the driver
+
+
+def prepare(trials: list[Trial]):
+    """Datasets and behaviour reference of every (task set, quality), serially, in the driver."""
+    for args in {(t.args.task_set, t.args.quality): t.args for t in trials}.values():
+        task_set = envs.TASK_SETS[args.task_set]
+        env = args.env or task_set.env
+        path = Path(args.out) / task_set.name / f"behaviour-{args.quality}.json"
+        print(f"datasets of {task_set.name} ({args.quality}, {env}) in {args.data_dir}", flush=True)
+        stores, props = train.load_task_data(args, env, task_set, torch.device("cpu"))
+        del stores
+        if not path.exists():
+            ref = train.behaviour_reference(args, env, task_set, props)
+            atomic_write(path, json.dumps({"reference": ref, "datasets": props}, indent=2))
+
+
+def atomic_write(path: Path, text: str):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def start_ray(ns, out: Path):
+    import ray
+    if ns.address:
+        excludes = SHIPPED_EXCLUDES + [str(p.relative_to(ROOT)) for p in (out, Path(ns.data_dir).resolve())
+                                       if p.is_relative_to(ROOT)]
+        ray.init(address=ns.address, runtime_env={"working_dir": str(ROOT), "excludes": excludes},
+                 log_to_driver=False, logging_level=logging.WARNING)
+    else:
+        ray.init(address="local", num_cpus=ns.num_cpus, include_dashboard=False, log_to_driver=False,
+                 logging_level=logging.WARNING, object_store_memory=200 * 2**20)
+    return ray
+
+
+def execute(pending: list[Trial], ns, out: Path) -> tuple[dict, dict]:
+    """Run the trials on Ray, each retried once; returns {name: resumed-from update}, {name: error}."""
+    ray = start_ray(ns, out)
+    resources = ray.cluster_resources()
+    cuda = ns.device == "cuda" or (ns.device == "auto" and resources.get("GPU", 0) > 0)
+    gpus = ns.gpus_per_trial if cuda else 0
+    pending = [replace(t, args=replace(t.args, device="cuda" if cuda else "cpu")) for t in pending]
+    slots = int(resources.get("CPU", 0) // ns.cpus_per_trial)
+    if gpus:
+        slots = min(slots, int(resources.get("GPU", 0) // gpus))
+    task = ray.remote(num_cpus=ns.cpus_per_trial, num_gpus=gpus, max_calls=1, max_retries=0)(run_trial)
+    submit = lambda t: task.remote(t.args, t.seed, str(t.dir))
+    refs = {submit(t): (t, 1) for t in pending}
+    resumed, failed = {}, {}
+    bar = tqdm(total=len(pending), desc="sweep", unit="trial", dynamic_ncols=True)
+    try:
+        while refs:
+            bar.set_postfix(running=min(len(refs), slots), queued=max(len(refs) - slots, 0), failed=len(failed))
+            (ref,), _ = ray.wait(list(refs), num_returns=1)
+            t, attempt = refs.pop(ref)
+            try:
+                res = ray.get(ref)
+            except Exception as e:                                                 # the task's error, or a lost worker/node
+                err = describe(e)
+                if attempt == 1:
+                    bar.write(f"{t.name}: failed ({err}); retrying once")
+                    refs[submit(t)] = (t, 2)
+                    continue
+                failed[t.name] = err
+                atomic_write(t.dir / "error.txt", err + "\n")
+                bar.write(f"{t.name}: failed twice, giving up: {err}")
+            else:
+                if res["resumed_from"] is not None:
+                    resumed[t.name] = res["resumed_from"]
+                r, ts = res["summary"]["results"], envs.TASK_SETS[t.args.task_set]
+                bar.write(f"{t.name}: done, source win {100 * np.mean([r[n]['win_rate'] for n in ts.train]):.1f}%")
+            bar.update(1)
+    except KeyboardInterrupt:
+        bar.write("interrupted: cancelling the running trials (each checkpoints); rerun the same command to resume")
+        for ref in refs:
+            ray.cancel(ref)
+        ray.wait(list(refs), num_returns=len(refs), timeout=60)
+        raise SystemExit(130)
+    finally:
+        bar.close()
+    ray.shutdown()
+    return resumed, failed
+
+
+def describe(e: Exception) -> str:
+    cause = getattr(e, "cause", None) or e                                         # RayTaskError wraps the task's exception
+    return f"{type(cause).__name__}: {str(cause).strip().splitlines()[-1] if str(cause).strip() else ''}"
+
+
+# ----------------------------------------------------------------------------------------------
+# tables and figures
+
+
+def finished(out: Path) -> dict:
+    """{(task set, quality, algo): [(seed, summary, eval history)]} of every finished trial under out."""
+    groups = {}
+    for summary in sorted(out.glob("*/seed*/summary.json")):
+        d = summary.parent
+        args = json.loads((d / "config.json").read_text())["args"]
+        evals = [r for r in map(json.loads, open(d / "metrics.jsonl")) if "eval" in r]
+        groups.setdefault((args["task_set"], args["quality"], args["algo"]), []).append(
+            {"seed": args["seed"], "steps": args["steps"], "summary": json.loads(summary.read_text()), "evals": evals})
+    for runs in groups.values():
+        runs.sort(key=lambda r: r["seed"])
+    return groups
+
+
+def cell(row: dict) -> str:
+    m, s = 100 * row["win_rate_mean"], 100 * row["win_rate_std"]
+    return f"{m:.1f} ± {s:.1f}" if row["seeds"] > 1 else f"{m:.1f}"
+
+
+def report(out: Path) -> str:
+    """Write every table and learning curve of `out` from its finished trials; returns the Markdown."""
+    groups = finished(out)
+    if not groups:
+        train.fail(f"--report {out}: no finished trials there (looked for */seed*/summary.json)")
+    mds = []
+    for ts_name in sorted({k[0] for k in groups}, key=list(envs.TASK_SETS).index):
+        ts, ts_dir = envs.TASK_SETS[ts_name], out / ts_name
+        columns = sorted((k[1], k[2]) for k in groups if k[0] == ts_name)
+        columns.sort(key=lambda c: (envs.QUALITIES.index(c[0]), stairs.ALGOS.index(c[1])))
+        qualities = list(dict.fromkeys(q for q, _ in columns))
+        refs = {}
+        for q in qualities:
+            path = ts_dir / f"behaviour-{q}.json"
+            refs[q] = json.loads(path.read_text())["reference"] if path.exists() else {}
+        table, long_rows = {}, []
+        for q, algo in columns:
+            runs = groups[(ts_name, q, algo)]
+            steps = sorted({r["steps"] for r in runs})
+            title = f"{algo} on {ts_name}, {q} data, {'/'.join(map(str, steps))} steps, seeds {[r['seed'] for r in runs]}"
+            md, rows = train.results_table([r["summary"] for r in runs], ts, refs[q], title)
+            train.write_results(out / f"{ts_name}-{q}-{algo}", md, rows, {"seeds": [r["seed"] for r in runs]})
+            table[(q, algo)] = rows
+            long_rows += [{"quality": q, "algo": algo, **row} for row in rows]
+        n_seeds = max(row["seeds"] for rows in table.values() for row in rows)
+        header = [f"{q}: {algo}" for q in qualities for algo in [a for qq, a in columns if qq == q] + ["behaviour"]]
+        lines = [f"### {ts_name}: win rate %, mean ± std over seeds", "",
+                 "| task | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
+        first = table[columns[0]]
+        for i, row in enumerate(first):
+            if i == 0 or (row["group"] != first[i - 1]["group"] and row["group"] != "avg"):
+                lines.append(f"| **{row['group'].capitalize()} tasks** |" + " |" * len(header))
+            label = row["task"] if row["group"] != "avg" else f"*{row['task'].replace('_avg', '').capitalize()} avg*"
+            cells = []
+            for q in qualities:
+                for algo in [a for qq, a in columns if qq == q]:
+                    r = table[(q, algo)][i]
+                    cells.append(cell(r) + ("" if r["seeds"] == n_seeds else f" (n={r['seeds']})"))
+                ref = refs[q].get(row["task"])
+                cells.append("" if row["group"] == "avg" else "n/a" if ref is None else f"{100 * ref:.1f}")
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        unfinished = sorted(str(d.relative_to(out)) for d in out.glob(f"{ts_name}-*/seed*")
+                            if not (d / "summary.json").exists())
+        if unfinished:
+            lines += ["", "Trials without results: " + ", ".join(
+                d + (f" ({(out / d / 'error.txt').read_text().strip()})" if (out / d / "error.txt").exists() else "")
+                for d in unfinished)]
+        md = "\n".join(lines)
+        train.write_results(ts_dir, md, long_rows, {"task_set": ts_name, "columns": [list(c) for c in columns],
+                                                    "unfinished": unfinished})
+        plot_curves({c: groups[(ts_name, *c)] for c in columns}, ts, ts_dir / "learning_curve.png")
+        mds.append(md)
+    return "\n\n".join(mds)
+
+
+def plot_curves(configs: dict, ts, path: Path):
+    """Source and unseen average win rate vs update, mean (line) and std (band) over seeds."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    unseen = [n for n in ts.eval if n not in ts.train]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for (q, algo), runs in configs.items():
+        updates = sorted(set.intersection(*[{e["update"] for e in r["evals"]} for r in runs]))
+        for ax, names in zip(axes, (ts.train, unseen)):
+            per = np.array([[np.mean([e["eval"][n]["win_rate"] for n in names])
+                             for e in r["evals"] if e["update"] in updates] for r in runs]) * 100   # [seeds, evals]
+            ax.plot(updates, per.mean(0), "o-", ms=3, label=f"{algo} ({q})")
+            ax.fill_between(updates, per.mean(0) - per.std(0), per.mean(0) + per.std(0), alpha=0.2)
+    axes[0].set(title=f"{ts.name}: source tasks (avg)", xlabel="update", ylabel="win rate %", ylim=(-2, 102))
+    axes[1].set(title=f"{ts.name}: unseen tasks (avg)", xlabel="update")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    ns = parse_args(argv)
+    if ns.report:
+        print(report(Path(ns.report)))
+        return
+    t0 = time.perf_counter()
+    trials = make_trials(ns)
+    out = Path(trials[0].args.out)
+    states = {t.name: trial_state(t) for t in trials}
+    pending = [t for t in trials if states[t.name] != "done"]
+    skipped = [t.name for t in trials if states[t.name] == "done"]
+    print(f"{len(trials)} trials in {out}: {len(skipped)} finished (skipped), "
+          f"{sum(s == 'resume' for s in states.values())} to resume, {sum(s == 'new' for s in states.values())} new")
+    resumed, failed = {}, {}
+    if pending:
+        prepare(pending)
+        resumed, failed = execute(pending, ns, out)
+    atomic_write(out / "sweep.json", json.dumps({
+        "trials": len(trials), "ran": [t.name for t in pending], "skipped": skipped, "resumed": resumed,
+        "failed": failed, "wall_s": time.perf_counter() - t0}, indent=2))
+    print("\n" + report(out) + f"\n\nsweep folder: {out}  ({len(pending)} ran, {len(skipped)} skipped, "
+          f"{len(resumed)} resumed, {len(failed)} failed; {time.perf_counter() - t0:.0f} s)")
+    for name, err in failed.items():
+        print(f"failed: {name}: {err}", file=sys.stderr)
+    if failed:
+        raise SystemExit(1)
+
+
+if __name__ == "__main__":
+    main()
