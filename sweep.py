@@ -56,7 +56,7 @@ import stairs
 import train
 
 ROOT = Path(__file__).resolve().parent
-SHIPPED_EXCLUDES = [".git", "data", "runs", "sweeps", "**/__pycache__", ".pytest_cache", ".hypothesis"]
+SHIPPED_EXCLUDES = ["data", "runs", "sweeps", "**/__pycache__", ".pytest_cache", ".hypothesis"]
 
 
 @dataclass
@@ -147,15 +147,19 @@ def run_trial(args: train.Args, seed: int, run_dir: str) -> dict:
     ckpt = run_dir / "ckpt.pt"
     with open(run_dir / "trial.log", "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         try:
+            print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} attempt in pid {os.getpid()}", flush=True)
             torch.set_num_threads(args.threads)
             device = train.pick_device(args.device)
             task_set = envs.TASK_SETS[args.task_set]
             env = args.env or task_set.env
-            resume = train.load_checkpoint(str(ckpt), device) if ckpt.exists() else None
+            try:
+                resume = train.load_checkpoint(str(ckpt), device) if ckpt.exists() else None
+            except Exception as e:                                                 # SystemExit (not a checkpoint) passes
+                raise RuntimeError(f"cannot resume from {ckpt} ({type(e).__name__}: {e}); delete it to restart "
+                                   f"the trial") from None
             start = resume["update"] if resume else 0
             trim_metrics(run_dir / "metrics.jsonl", start)
-            print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} pid {os.getpid()}: "
-                  + (f"resuming from {ckpt} at update {start}" if resume else "starting"), flush=True)
+            print(f"resuming from {ckpt} at update {start}" if resume else "starting", flush=True)
             args = replace(args, resume=str(ckpt) if resume else "")
             stores, props = train.load_task_data(args, env, task_set, device)
             summary = train.run_seed(args, seed, run_dir, env, task_set, stores, props, resume, device)
@@ -212,8 +216,11 @@ def start_ray(ns, out: Path):
     if ns.address:
         excludes = SHIPPED_EXCLUDES + [str(p.relative_to(ROOT)) for p in (out, Path(ns.data_dir).resolve())
                                        if p.is_relative_to(ROOT)]
-        ray.init(address=ns.address, runtime_env={"working_dir": str(ROOT), "excludes": excludes},
-                 log_to_driver=False, logging_level=logging.WARNING)
+        try:
+            ray.init(address=ns.address, runtime_env={"working_dir": str(ROOT), "excludes": excludes},
+                     log_to_driver=False, logging_level=logging.WARNING)
+        except ConnectionError as e:
+            train.fail(f"--address {ns.address}: {e}: {str(e.__cause__).strip().splitlines()[-1] if e.__cause__ else ''}")
     else:
         ray.init(address="local", num_cpus=ns.num_cpus, include_dashboard=False, log_to_driver=False,
                  logging_level=logging.WARNING, object_store_memory=200 * 2**20)
@@ -221,8 +228,10 @@ def start_ray(ns, out: Path):
 
 
 def execute(pending: list[Trial], ns, out: Path) -> tuple[dict, dict]:
-    """Run the trials on Ray, each retried once; returns {name: resumed-from update}, {name: error}."""
+    """Prepare the data, then run the trials on Ray, each retried once; returns
+    {name: resumed-from update}, {name: error}."""
     ray = start_ray(ns, out)
+    prepare(pending)
     resources = ray.cluster_resources()
     cuda = ns.device == "cuda" or (ns.device == "auto" and resources.get("GPU", 0) > 0)
     gpus = ns.gpus_per_trial if cuda else 0
@@ -392,7 +401,6 @@ def main(argv=None):
           f"{sum(s == 'resume' for s in states.values())} to resume, {sum(s == 'new' for s in states.values())} new")
     resumed, failed = {}, {}
     if pending:
-        prepare(pending)
         resumed, failed = execute(pending, ns, out)
     atomic_write(out / "sweep.json", json.dumps({
         "trials": len(trials), "ran": [t.name for t in pending], "skipped": skipped, "resumed": resumed,
