@@ -231,7 +231,6 @@ def execute(pending: list[Trial], ns, out: Path) -> tuple[dict, dict]:
     """Prepare the data, then run the trials on Ray, each retried once; returns
     {name: resumed-from update}, {name: error}."""
     ray = start_ray(ns, out)
-    prepare(pending)
     resources = ray.cluster_resources()
     cuda = ns.device == "cuda" or (ns.device == "auto" and resources.get("GPU", 0) > 0)
     gpus = ns.gpus_per_trial if cuda else 0
@@ -239,6 +238,10 @@ def execute(pending: list[Trial], ns, out: Path) -> tuple[dict, dict]:
     slots = int(resources.get("CPU", 0) // ns.cpus_per_trial)
     if gpus:
         slots = min(slots, int(resources.get("GPU", 0) // gpus))
+    if slots == 0:                                                                 # Ray would wait forever
+        train.fail(f"the Ray cluster ({resources.get('CPU', 0):g} CPUs, {resources.get('GPU', 0):g} GPUs) cannot fit "
+                   f"one trial of {ns.cpus_per_trial} CPUs and {gpus:g} GPUs")
+    prepare(pending)
     task = ray.remote(num_cpus=ns.cpus_per_trial, num_gpus=gpus, max_calls=1, max_retries=0)(run_trial)
     submit = lambda t: task.remote(t.args, t.seed, str(t.dir))
     refs = {submit(t): (t, 1) for t in pending}
@@ -405,7 +408,8 @@ def main(argv=None):
     atomic_write(out / "sweep.json", json.dumps({
         "trials": len(trials), "ran": [t.name for t in pending], "skipped": skipped, "resumed": resumed,
         "failed": failed, "wall_s": time.perf_counter() - t0}, indent=2))
-    print("\n" + report(out) + f"\n\nsweep folder: {out}  ({len(pending)} ran, {len(skipped)} skipped, "
+    tables = report(out) if any(out.glob("*/seed*/summary.json")) else "no finished trials yet"
+    print("\n" + tables + f"\n\nsweep folder: {out}  ({len(pending)} ran, {len(skipped)} skipped, "
           f"{len(resumed)} resumed, {len(failed)} failed; {time.perf_counter() - t0:.0f} s)")
     for name, err in failed.items():
         print(f"failed: {name}: {err}", file=sys.stderr)
