@@ -144,9 +144,9 @@ def run_trial(args: train.Args, seed: int, run_dir: str) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     for stale in ("summary.json", "error.txt"):
         (run_dir / stale).unlink(missing_ok=True)
-    ckpt = run_dir / "ckpt.pt"
-    with open(run_dir / "trial.log", "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-        try:
+    ckpt, log = run_dir / "ckpt.pt", run_dir / "trial.log"
+    try:
+        with output_to(log):
             print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} attempt in pid {os.getpid()}", flush=True)
             torch.set_num_threads(args.threads)
             device = train.pick_device(args.device)
@@ -163,10 +163,27 @@ def run_trial(args: train.Args, seed: int, run_dir: str) -> dict:
             args = replace(args, resume=str(ckpt) if resume else "")
             stores, props = train.load_task_data(args, env, task_set, device)
             summary = train.run_seed(args, seed, run_dir, env, task_set, stores, props, resume, device)
-        except SystemExit as e:                  # train.fail() printed its message to the log: keep the worker
-            lines = [ln for ln in (run_dir / "trial.log").read_text().splitlines() if ln.startswith("error:")]
-            raise RuntimeError(lines[-1] if lines else f"train.py exited with code {e.code}") from None
+    except SystemExit as e:                      # train.fail() printed its message to the log: keep the worker
+        lines = [ln for ln in log.read_text().splitlines() if ln.startswith("error:")]
+        raise RuntimeError(lines[-1] if lines else f"train.py exited with code {e.code}") from None
     return {"summary": summary, "resumed_from": start if resume else None}
+
+
+@contextlib.contextmanager
+def output_to(path: Path):
+    """Append this process's stdout and stderr to path at the file-descriptor level: jaxmarl resets
+    sys.stdout when imported (see envs._quiet_stdout), and C libraries write to the descriptors."""
+    sys.stdout.flush(), sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    with open(path, "a") as f:
+        os.dup2(f.fileno(), 1), os.dup2(f.fileno(), 2)
+    try:
+        yield
+    finally:
+        sys.stdout.flush(), sys.stderr.flush()
+        for fd, old in zip((1, 2), saved):
+            os.dup2(old, fd)
+            os.close(old)
 
 
 def trim_metrics(path: Path, upto: int):
@@ -291,12 +308,13 @@ def describe(e: Exception) -> str:
 
 
 def finished(out: Path) -> dict:
-    """{(task set, quality, algo): [(seed, summary, eval history)]} of every finished trial under out."""
+    """{(task set, quality, algo): [{seed, steps, summary, evals}]} of every finished trial under out,
+    evals being the metrics.jsonl evaluation records."""
     groups = {}
     for summary in sorted(out.glob("*/seed*/summary.json")):
         d = summary.parent
         args = json.loads((d / "config.json").read_text())["args"]
-        evals = [r for r in map(json.loads, open(d / "metrics.jsonl")) if "eval" in r]
+        evals = [r for r in map(json.loads, (d / "metrics.jsonl").read_text().splitlines()) if "eval" in r]
         groups.setdefault((args["task_set"], args["quality"], args["algo"]), []).append(
             {"seed": args["seed"], "steps": args["steps"], "summary": json.loads(summary.read_text()), "evals": evals})
     for runs in groups.values():
