@@ -93,8 +93,8 @@ def recording_unroll():
     """Wrap stairs.unroll (as stairs_loss calls it) to record (agent, keep, Q) of every call."""
     calls, real_unroll = [], stairs.unroll
 
-    def spy(agent, own, oa, en, n_steps, keep=None):
-        q = real_unroll(agent, own, oa, en, n_steps, keep)
+    def spy(agent, own, oa, en, n_steps, keep=None, precision="fp32"):
+        q = real_unroll(agent, own, oa, en, n_steps, keep, precision)
         calls.append((agent, keep, q))
         return q
     with pytest.MonkeyPatch.context() as mp:
