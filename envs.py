@@ -23,7 +23,8 @@ record only true ends.  Where this project differs from the public grid world: a
 landmarks cannot all be placed is drawn again (the public world fails on it); the last filled slot
 of a generated episode holds no action (PyMARL stores the policy's choice at the final state there).
 
-CLI: ``python envs.py --task-set marine_easy --quality medium --data-dir data``.
+CLI: ``python envs.py --task-set marine_easy marine_hard stalker_zealot --quality expert medium medium-replay``
+(generates the missing files under ``--data-dir``, then prints the dataset table beside the paper's).
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ import argparse
 import contextlib
 import dataclasses
 import functools
+import json
 import os
 import re
 import sys
@@ -809,16 +811,18 @@ class Policy(Protocol):
 MOVES = np.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])  # SMAX actions 0-3
 
 
-class SmaxExpert:
-    """Scripted StarCraft micro on SMAX, from the global state (it is a behaviour policy):
+class SmaxTactics:
+    """Scripted StarCraft micro on SMAX, from the global state (it is a behaviour policy).  The
+    expert (all knobs at their strongest; ``SMAX_EXPERT``) plays:
 
-    * focus fire: each ally, in index order, attacks the enemy in range with the lowest
-      HP / (1 + damage per second already assigned to it), ties by distance; an enemy leaves the
-      choice once the allies firing this step already kill it (overkill check);
-    * retreat: an ally below ``retreat_hp`` that was hit last step, is threatened and cannot fire
-      this step moves away from the nearby enemies (avoiding the walls, which kill in SMAX);
-    * approach as a group: allies with no target walk towards the enemy nearest to their
-      centroid; before contact, allies ahead of the group wait for the others;
+    * focus fire (``target="focus"``): each ally, in index order, attacks the enemy in range with
+      the lowest HP / (1 + damage per second already assigned to it), ties by distance; an enemy
+      leaves the choice once the allies firing this step already kill it (overkill check);
+    * retreat (``retreat_hp`` > 0): an ally below ``retreat_hp`` that was hit last step, is
+      threatened and cannot fire this step moves away from the nearby enemies (avoiding the walls,
+      which kill in SMAX);
+    * approach as a group (``group``): allies with no target walk towards the enemy nearest to
+      their centroid; before contact, allies ahead of the group wait for the others;
     * pulling (``pull``, marine maps): the heuristic enemy marches to its spawn point mirrored
       through the map centre (next to the allies' spawn) and chases only allies it sees itself.
       While an enemy that sees no ally still marches, the allies gather at ``RALLY`` (a corner
@@ -827,14 +831,28 @@ class SmaxExpert:
       (moving towards them only once the fight has started), while any ally within ``KEEP`` of
       an enemy not pulled backs away from it, so the enemies are fought a few at a time.  This
       exploits the fixed spawn layout and the enemy heuristic (episodes of 30-50 steps).
+
+    The medium policies (``SMAX_MEDIUM``) are the same team playing a simpler tactic, coherently
+    (deterministic given the state): ``target="weakest"`` -- every ally in range shoots the
+    enemy with the lowest HP (ties by distance), no spreading of damage, no overkill check;
+    ``target="nearest"`` -- every ally shoots its nearest enemy in range (the enemy heuristic's
+    own rule); ``group=False`` -- each ally walks alone to its nearest enemy; no pull, no retreat.
+    ``focus_agents`` = k < N lets only allies 0..k-1 use the team's choice; the others shoot
+    their nearest enemy (a finer knob than the tactic alone).
     """
 
     RALLY = np.array([4.0, 3.0])
     PULL_MARGIN = 0.6
     KEEP = 11.5
+    TARGETS = ("focus", "weakest", "nearest")
 
-    def __init__(self, task: SmaxTask, retreat_hp: float, pull: bool):
-        self.task, self.retreat_hp, self.pull = task, retreat_hp, pull
+    def __init__(self, task: SmaxTask, retreat_hp: float = 0.0, pull: bool = False, target: str = "focus",
+                 group: bool = True, focus_agents: int | None = None, keep: float = KEEP,
+                 patience: int = 10**9):
+        self.task, self.retreat_hp, self.pull, self.group = task, retreat_hp, pull, group
+        self.keep, self.patience = keep, patience
+        self.target = _choice(target, self.TARGETS, "SMAX target rule")
+        self.focus_agents = task.n_agents if focus_agents is None else focus_agents
 
     def reset(self, n_envs: int) -> None:
         self.prev_frac = None
@@ -856,9 +874,14 @@ class SmaxExpert:
         actions = np.full((E, N), 4)
         rows = np.arange(E)
         for i in range(N):
-            fresh = in_range[:, i] & (planned_dmg < hp_en)
-            cand = np.where(fresh.any(1, keepdims=True), fresh, in_range[:, i])
-            score = np.where(cand, hp_en / (1.0 + planned_dps) + 1e-3 * dist[:, i], np.inf)
+            rule = self.target if i < self.focus_agents else "nearest"
+            if rule == "focus":
+                fresh = in_range[:, i] & (planned_dmg < hp_en)
+                cand = np.where(fresh.any(1, keepdims=True), fresh, in_range[:, i])
+                score = np.where(cand, hp_en / (1.0 + planned_dps) + 1e-3 * dist[:, i], np.inf)
+            else:
+                cand = in_range[:, i]
+                score = np.where(cand, (hp_en if rule == "weakest" else 0.0) + 1e-3 * dist[:, i], np.inf)
             j = score.argmin(1)
             has = cand.any(1)
             actions[has, i] = 5 + j[has]
@@ -876,7 +899,10 @@ class SmaxExpert:
         engaged = in_range.any((1, 2))
         wait = ~engaged[:, None] & (gap < mean_gap[:, None] - 1.0)
         move = np.where(wait, 4, self._direction(pos[:, :N], to_target))
-        if self.pull:
+        if not self.group:                                         # each ally walks to its nearest enemy
+            nearest = np.where(e_alive[:, None], dist, np.inf).argmin(2)
+            move = self._direction(pos[:, :N], pos[rows[:, None], N + nearest] - pos[:, :N])
+        if self.pull and t < self.patience:
             move = self._pull(pos, alive, dist, kind, engaged, move)
         idle = ~in_range.any(2)
         actions = np.where(idle, move, actions)
@@ -905,7 +931,7 @@ class SmaxExpert:
         d_waiting = np.where(waiting[:, None], dist, np.inf)
         toward = self._direction(ally, enemy[rows, d_pulled.argmin(2)] - ally)
         away = self._direction(ally, ally - enemy[rows, d_waiting.argmin(2)])
-        hold = np.where(d_waiting.min(2) < self.KEEP, away, np.where(engaged[:, None], toward, 4))
+        hold = np.where(d_waiting.min(2) < self.keep, away, np.where(engaged[:, None], toward, 4))
         rally = self._direction(ally, self.RALLY - ally)
         return np.where(marching[:, None], rally, np.where(pulled.any(1)[:, None], hold, approach))
 
@@ -1015,9 +1041,10 @@ class GridAssignment:
 
 
 class EpsilonPolicy:
-    """An expert mixed with uniformly random available actions: each agent acts randomly with
-    probability eps(episode index); ``eps`` maps the indices of the episodes started at ``reset``
-    to their epsilon (a constant for medium, a decreasing schedule for medium-replay)."""
+    """A base policy (``expert``: the medium tactic, or the MPE expert) mixed with uniformly random
+    available actions: each agent acts randomly with probability eps(episode index); ``eps`` maps the
+    indices of the episodes started at ``reset`` to their epsilon (a constant for medium, a
+    decreasing schedule for medium-replay)."""
 
     def __init__(self, expert, eps, seed: int):
         self.expert, self.eps, self.rng, self.started = expert, eps, np.random.default_rng(seed), 0
@@ -1035,11 +1062,28 @@ class EpsilonPolicy:
         return np.where(explore, random, actions)
 
 
-# Medium epsilon per task: tuned so medium wins about half as often as expert (paper, appendix
-# "Dataset Properties": 3m 0.54, 5m 0.74, 10m 0.54 for a 0.99 expert).  Pulling on marine maps
-# breaks down with more agents acting randomly, so larger marine maps take a smaller epsilon.
-MEDIUM_EPS = {"marine": 0.15, "stalker_zealot": 0.25, "cn": 0.3,             # per family (cn: MPE),
-              "cn-4": 0.22, "5m": 0.13, "10m": 0.1, "5m_vs_6m": 0.11, "9m_vs_10m": 0.08}  # task overrides
+# :class:`SmaxTactics` knobs per quality, by family (marine, marine_vs: more enemies than allies,
+# stalker_zealot) with task overrides (an override replaces the family entry), tuned on 256 episodes
+# per map to the paper's win rates (appendix "Dataset Properties", ``PAPER_DATASETS``); ``eps``: random
+# actions on top (:class:`EpsilonPolicy`).  The full expert wins 0.99 on 5m_vs_6m and 1.00 on
+# 9m_vs_10m, so there it stops pulling earlier (``patience``), as the paper's expert is weaker there.
+SMAX_POLICY = {
+    ("marine", "expert"): dict(retreat_hp=0.5, pull=True),
+    ("marine_vs", "expert"): dict(retreat_hp=0.5, pull=True),
+    ("stalker_zealot", "expert"): dict(retreat_hp=0.3),
+    ("5m_vs_6m", "expert"): dict(retreat_hp=0.5, pull=True, patience=11),            # paper 0.72
+    ("9m_vs_10m", "expert"): dict(retreat_hp=0.5, pull=True, patience=10),           # paper 0.94
+    ("marine", "medium"): dict(target="nearest"),
+    ("marine_vs", "medium"): dict(target="weakest", pull=True, patience=9),
+    ("stalker_zealot", "medium"): dict(target="nearest", group=False, eps=0.05),
+    ("3m", "medium"): dict(target="weakest", group=False, focus_agents=1),          # paper 0.54
+    ("5m", "medium"): dict(target="weakest", focus_agents=3),                       # paper 0.74
+    ("10m", "medium"): dict(target="nearest", eps=0.03),                             # paper 0.54
+    ("5m_vs_6m", "medium"): dict(target="weakest", pull=True, patience=9, focus_agents=3),  # paper 0.28
+    ("2s4z", "medium"): dict(target="nearest", group=False),                         # paper 0.50
+}
+# MPE CN medium epsilon (the MPE expert with random actions; MPE is not the paper's world).
+MEDIUM_EPS = {"cn": 0.3, "cn-4": 0.22}
 # Grid CN (noise, greedy, hesitate) of :class:`GridAssignment` per quality, with task overrides,
 # tuned to the paper's success rates CN-2 1.00 / 0.62, CN-4 0.72 / 0.43 (expert / medium).  The
 # shared plan alone succeeds on cn-4 in 1.00 of the episodes, so cn-4's expert plans with noise.
@@ -1051,41 +1095,64 @@ REPLAY_EPISODES = 2000
 def _family(task: Task) -> str:
     if task.env in CN_ENVS:
         return "cn"
-    return "marine" if task.name.endswith("m") else "stalker_zealot"
+    if not task.name.endswith("m"):
+        return "stalker_zealot"
+    return "marine_vs" if "_vs_" in task.name else "marine"
+
+
+def behaviour_knobs(task: Task, quality: str) -> dict:
+    """The settings :func:`behaviour_policy` builds a task's policy from: ``SMAX_POLICY`` (its own
+    entry, else its family's), ``GRID_POLICY`` or ``MEDIUM_EPS``; medium-replay and random take the
+    medium's.  Stored with each generated file (``ensure_dataset``), so a change is noticed."""
+    q = "expert" if quality == "expert" else "medium"
+    if task.env == "grid":
+        return dict(zip(("noise", "greedy", "hesitate"), GRID_POLICY.get((task.name, q), GRID_POLICY[q])))
+    if task.env == "mpe":
+        return {} if q == "expert" else {"eps": MEDIUM_EPS.get(task.name, MEDIUM_EPS["cn"])}
+    return dict(SMAX_POLICY.get((task.name, q), SMAX_POLICY[(_family(task), q)]))
 
 
 def behaviour_policy(task: Task, quality: str, seed: int) -> Policy:
     """Scripted stand-ins for the paper's QMIX behaviour policies (appendix "Dataset Properties").
 
-    expert: :class:`SmaxExpert` (StarCraft), :class:`CnExpert` (MPE) or :class:`GridAssignment`
-    (grid CN).  medium: the expert with ``MEDIUM_EPS`` random actions, or in the grid world
-    :class:`GridAssignment` with miscoordination and hesitation (``GRID_POLICY``); both worlds'
-    experts and medium may vary by task.  medium-replay emulates the replay buffer of the medium policy
-    during training: a stream of episodes whose epsilon falls linearly from 1.0 (untrained) at the
-    first episode to the medium epsilon at the last of ``REPLAY_EPISODES`` (the default dataset
-    size; the paper's buffers hold 571-32,607 episodes).  "random" is eps = 1 (for tests).
+    StarCraft (SMAX): :class:`SmaxTactics` with the knobs of :data:`SMAX_POLICY` -- expert: focus fire,
+    retreat and (marine maps) pulling; medium: a coherent, simpler tactic (worse target choice, no
+    retreat, walking alone or pulling impatiently), a few random actions on some maps.  MPE CN:
+    :class:`CnExpert`, medium = with ``MEDIUM_EPS`` random actions.  Grid CN: :class:`GridAssignment`
+    with miscoordination and hesitation for medium (``GRID_POLICY``).  medium-replay emulates the
+    replay buffer of the medium policy during training: a stream of episodes of the medium policy
+    whose epsilon falls linearly from 1.0 (untrained) at the first episode to the medium epsilon at
+    the last of ``REPLAY_EPISODES`` (the default dataset size; the paper's buffers hold 571-32,607
+    episodes), so win rate and return rise over the stream.  "random" is eps = 1 (for tests).
     medium-expert is not a policy but the union of the expert and medium datasets.
     """
     _choice(quality, ("expert", "medium", "medium-replay", "random"), "behaviour quality")
+    knobs = behaviour_knobs(task, quality)
+    eps = knobs.pop("eps", 0.0)
     if task.env == "grid":
-        knobs = lambda q: GRID_POLICY.get((task.name, q), GRID_POLICY[q])
+        base = GridAssignment(task, **knobs, seed=seed)
         if quality in ("expert", "medium"):
-            return GridAssignment(task, *knobs(quality), seed=seed)
-        base = GridAssignment(task, *knobs("medium"), seed=seed)     # the stream falls to the grid medium
+            return base
     elif task.env == "mpe":
         base = CnExpert(task)
     else:
-        marine = _family(task) == "marine"
-        base = SmaxExpert(task, retreat_hp=0.5 if marine else 0.3, pull=marine)
+        base = SmaxTactics(task, **knobs)
     if quality == "expert":
         return base
-    eps = 0.0 if task.env == "grid" else MEDIUM_EPS.get(task.name, MEDIUM_EPS[_family(task)])
     schedule = {
         "medium": lambda ids: np.full(len(ids), eps),
         "random": lambda ids: np.ones(len(ids)),
         "medium-replay": lambda ids: 1.0 - (1.0 - eps) * np.minimum(ids / (REPLAY_EPISODES - 1), 1.0),
     }[quality]
     return EpsilonPolicy(base, schedule, seed)
+
+
+def behaviour_tag(task: Task, quality: str) -> str:
+    """What made a generated file: the quality and :func:`behaviour_knobs` (medium-expert: both parts')."""
+    if quality == "medium-expert":
+        return " + ".join(behaviour_tag(task, q) for q in ("expert", "medium"))
+    replay = f" over {REPLAY_EPISODES} episodes" if quality == "medium-replay" else ""
+    return f"{quality}{replay} {json.dumps(behaviour_knobs(task, quality), sort_keys=True)}"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1171,16 +1238,23 @@ def dataset_path(data_dir, task_name: str, quality: str, env: str) -> Path:
 
 def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, seed: int = 0,
                    progress: bool = True) -> Path:
-    """Path of the dataset, generating it first if the file is missing (else it is reused).
+    """Path of the dataset, generating it first if the file is missing (else it is reused, unless this
+    project made it with other behaviour settings than today's, :func:`behaviour_tag`: then it is
+    generated again; a file without our attributes, an ODIS file, is always reused).
 
     expert / medium / medium-replay: ``n_episodes`` episodes of :func:`behaviour_policy`, seed
     ``seed + 1000 * QUALITIES.index(quality)`` (distinct episodes per quality).  medium-expert:
     the union of the expert and medium files (2 x n_episodes), as in the paper.
     """
     path = dataset_path(data_dir, task.name, _choice(quality, env_qualities(task.env), f"quality for {task.env}"), task.env)
+    tag = behaviour_tag(task, quality)
     if path.exists():
-        return path
-    if progress:
+        made = read_attrs(path)
+        if "env" not in made or made.get("behaviour") == tag:      # an ODIS file, or made by today's policy
+            return path
+        print(f"{path}: made by another behaviour policy ({made.get('behaviour', 'an older version')}), "
+              f"generating it again", file=sys.stderr)
+    elif progress:
         print(f"{path}: not there yet, generating it ({task.env} {task.name}, scripted {quality} policy)", file=sys.stderr)
     start = time.perf_counter()
     if quality == "medium-expert":
@@ -1195,7 +1269,7 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
                                        n_envs=256 if task.env in ("smax", "grid") else 32)
         wins, seconds = stats["wins"], time.perf_counter() - start
     save_dataset(path, episodes, {"task": task.name, "env": task.env, "quality": quality, "seed": seed,
-                                  "wins": wins.astype(np.uint8), "generation_seconds": seconds})
+                                  "behaviour": tag, "wins": wins.astype(np.uint8), "generation_seconds": seconds})
     return path
 
 
@@ -1230,31 +1304,71 @@ def dataset_properties(episodes: dict, wins: np.ndarray | None = None) -> dict:
             "length": float(episode_lengths(episodes).mean())}
 
 
+# The paper's dataset table (appendix "Dataset Properties" and the CN table): task -> quality ->
+# (# trajectories, average return, average win rate); None where the paper says N/A.
+PAPER_DATASETS = {
+    "3m": {"expert": (2000, 19.89, 0.99), "medium": (2000, 13.99, 0.54), "medium-expert": (4000, 16.94, 0.77),
+           "medium-replay": (3630, None, None)},
+    "5m": {"expert": (2000, 19.94, 0.99), "medium": (2000, 17.33, 0.74), "medium-expert": (4000, 18.63, 0.87),
+           "medium-replay": (771, None, None)},
+    "10m": {"expert": (2000, 19.94, 0.99), "medium": (2000, 16.63, 0.54), "medium-expert": (4000, 18.26, 0.76),
+            "medium-replay": (571, None, None)},
+    "5m_vs_6m": {"expert": (2000, 17.34, 0.72), "medium": (2000, 12.64, 0.28),
+                 "medium-expert": (4000, 14.99, 0.50), "medium-replay": (32607, None, None)},
+    "9m_vs_10m": {"expert": (2000, 19.61, 0.94), "medium": (2000, 15.50, 0.41),
+                  "medium-expert": (4000, 17.56, 0.68), "medium-replay": (13731, None, None)},
+    "2s3z": {"expert": (2000, 19.77, 0.96), "medium": (2000, 16.63, 0.45), "medium-expert": (4000, 18.20, 0.70),
+             "medium-replay": (4505, None, None)},
+    "2s4z": {"expert": (2000, 19.74, 0.95), "medium": (2000, 16.87, 0.50), "medium-expert": (4000, 18.31, 0.72),
+             "medium-replay": (6172, None, None)},
+    "3s5z": {"expert": (2000, 19.79, 0.95), "medium": (2000, 16.31, 0.31), "medium-expert": (4000, 18.05, 0.63),
+             "medium-replay": (11528, None, None)},
+    "cn-2": {"expert": (2000, 1.0, 1.0), "medium": (2000, 0.6152, 0.6152)},
+    "cn-4": {"expert": (2000, 0.7173, 0.7173), "medium": (2000, 0.4273, 0.4273)},
+}
+
+
+def stream_quarters(wins: np.ndarray | None) -> str:
+    """Win rate of each quarter of a dataset's episodes, in stream order ("0.00/0.02/0.20/0.45")."""
+    if wins is None or len(wins) < 4:
+        return "-"
+    return "/".join(f"{np.mean(q):.2f}" for q in np.array_split(np.asarray(wins, float), 4))
+
+
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description="Generate (cached) the training datasets of a task set and "
-                                                 "print their properties (paper, appendix 'Dataset Properties').")
-    parser.add_argument("--task-set", required=True, choices=sorted(TASK_SETS))
+    parser = argparse.ArgumentParser(description="Generate (cached) the training datasets of task sets and print "
+                                                 "their properties beside the paper's (appendix 'Dataset Properties').")
+    parser.add_argument("--task-set", nargs="+", required=True, choices=sorted(TASK_SETS))
     parser.add_argument("--quality", nargs="+", default=["medium"], choices=QUALITIES)
     parser.add_argument("--data-dir", default="data")
-    parser.add_argument("--env", choices=ENVS, help="simulator (default: the task set's)")
+    parser.add_argument("--env", choices=ENVS, help="simulator (default: each task set's)")
     parser.add_argument("--episodes", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    task_set = get_task_set(args.task_set)
-    env = args.env or task_set.env
-    rows = []
-    for name in task_set.train:
-        task = get_task(name, env)
-        for quality in args.quality:
-            path = ensure_dataset(args.data_dir, task, quality, args.episodes, args.seed)
-            data = load_dataset(path, task)
-            props = dataset_properties(data, dataset_wins(path, task, data))
-            rows.append((name, quality, props, float(read_attrs(path).get("generation_seconds", float("nan")))))
-    print(f"\n{'Task':<12}{'Quality':<15}{'# Trajectories':>15}{'Average return':>16}{'Average win rate':>18}"
-          f"{'Mean length':>13}{'Gen. seconds':>14}")
-    for name, quality, p, seconds in rows:
-        print(f"{name:<12}{quality:<15}{p['trajectories']:>15}{p['return']:>16.2f}{p['win_rate']:>18.2f}"
-              f"{p['length']:>13.1f}{seconds:>14.1f}")
+    rows, seen = [], set()
+    for set_name in args.task_set:
+        task_set = get_task_set(set_name)
+        env = args.env or task_set.env
+        for name in task_set.train:
+            task = get_task(name, env)
+            for quality in args.quality:
+                if (name, env, quality) in seen:                     # 3m is in two task sets
+                    continue
+                seen.add((name, env, quality))
+                path = ensure_dataset(args.data_dir, task, quality, args.episodes, args.seed)
+                data = load_dataset(path, task)
+                wins = dataset_wins(path, task, data)
+                props = dataset_properties(data, wins)
+                paper = PAPER_DATASETS.get(name, {}).get(quality, (None, None, None))
+                rows.append((name, quality, props, stream_quarters(wins) if quality == "medium-replay" else "-",
+                             paper, float(read_attrs(path).get("generation_seconds", float("nan")))))
+    fmt = lambda x, spec: "N/A" if x is None else format(x, spec)
+    print(f"\n{'Task':<11}{'Quality':<15}{'# Traj.':>8}{'Return':>8}{'Win rate':>10}{'Length':>8}"
+          f"{'Win rate by quarter':>22}{'Paper # traj.':>15}{'Paper return':>14}{'Paper win rate':>16}{'Gen. s':>8}")
+    for name, quality, p, quarters, (p_traj, p_ret, p_win), seconds in rows:
+        print(f"{name:<11}{quality:<15}{p['trajectories']:>8}{p['return']:>8.2f}{p['win_rate']:>10.2f}"
+              f"{p['length']:>8.1f}{quarters:>22}{fmt(p_traj, 'd'):>15}{fmt(p_ret, '.2f'):>14}"
+              f"{fmt(p_win, '.2f'):>16}{seconds:>8.1f}")
 
 
 if __name__ == "__main__":

@@ -186,7 +186,7 @@ def test_smax_same_seed_same_dataset(smax3m):
 
 
 def test_smax_quality_order():
-    """expert > medium > random on 3m; 128 episodes each, fixed seeds (measured: about 0.98 / 0.52 /
+    """expert > medium > random on 3m; 128 episodes each, fixed seeds (measured: about 0.97 / 0.52 /
     0.0, so the margins of 0.15 are more than 3 standard errors)."""
     task = envs.get_task("3m")
     rates = {q: task.rollout(envs.behaviour_policy(task, q, 7), 128, seed=7, progress=False)[1]["win_rate"]
@@ -194,12 +194,65 @@ def test_smax_quality_order():
     assert rates["expert"] > 0.9 and rates["expert"] > rates["medium"] + 0.15 > rates["random"] + 0.3, rates
 
 
-def test_medium_replay_schedule_decreases_to_medium():
+def test_smax_medium_wins_near_the_paper(smax3m):
+    """The 3m medium wins near the paper's 0.54 (measured 0.52 on 256 episodes; 128 here, standard
+    error about 0.045, band 0.15), from a coherent tactic: no random actions on 3m."""
+    task = smax3m[0]
+    assert envs.behaviour_knobs(task, "medium").get("eps", 0.0) == 0.0
+    stats = task.rollout(envs.behaviour_policy(task, "medium", 3), 128, seed=3, progress=False)[1]
+    assert abs(stats["win_rate"] - envs.PAPER_DATASETS["3m"]["medium"][2]) < 0.15, stats["win_rate"]
+
+
+def test_smax_medium_is_a_coherent_tactic_not_the_expert(smax3m):
+    """3m medium (eps 0): every recorded action is the same function of the recorded state, asked again
+    in shuffled order by a fresh policy; the expert, replayed along the same episodes, chooses
+    otherwise on a large share of the live agents' steps (its argmax is not the medium's)."""
+    task, ep, _ = smax3m
+    real = envs.real_steps(ep)
+    E, T1, N = ep["actions"].shape[:3]
+    order = np.random.default_rng(0).permutation(np.flatnonzero(real))             # (episode, step) slots
+    e, t = np.unravel_index(order, real.shape)
+    again = envs.behaviour_policy(task, "medium", 99)
+    again.reset(len(order))
+    acts = again.act(ep["obs"][e, t], ep["state"][e, t], ep["avail_actions"][e, t], 0, np.ones(len(order), bool))
+    assert np.array_equal(acts, ep["actions"][e, t, :, 0])
+    expert = envs.behaviour_policy(task, "expert", 0)
+    expert.reset(E)
+    agree, live = [], []
+    for s in range(T1 - 1):
+        a = expert.act(ep["obs"][:, s], ep["state"][:, s], ep["avail_actions"][:, s], s, real[:, s])
+        agree.append(a == ep["actions"][:, s, :, 0])
+        live.append(real[:, s, None] & (ep["obs"][:, s, :, -10] > 0))                 # own health > 0
+    agree, live = np.stack(agree, 1), np.stack(live, 1)
+    assert 0.2 < agree[live].mean() < 0.8, agree[live].mean()
+
+
+def test_smax_medium_replay_rises_to_medium(monkeypatch):
+    """The medium-replay stream (shortened to 256 episodes) starts random and ends near medium: win
+    rate and return of its last quarter above its first's; the base policy is the medium tactic."""
+    monkeypatch.setattr(envs, "REPLAY_EPISODES", 256)
     task = envs.get_task("3m")
-    replay = envs.behaviour_policy(task, "medium-replay", 0)
-    eps = replay.eps(np.array([0, 1000, envs.REPLAY_EPISODES - 1, 5000]))
-    assert eps[0] == 1.0 and eps[0] > eps[1] > eps[2] and eps[2] == pytest.approx(envs.MEDIUM_EPS["marine"])
-    assert eps[3] == eps[2]
+    replay = envs.behaviour_policy(task, "medium-replay", 5)
+    medium = envs.behaviour_policy(task, "medium", 5)
+    assert vars(replay.expert) == vars(medium.expert) and replay.eps(np.array([0]))[0] == 1.0
+    assert replay.eps(np.array([255, 1000])).tolist() == [0.0, 0.0]
+    stats = task.rollout(replay, 256, seed=5, progress=False)[1]
+    first, last = slice(0, 64), slice(192, 256)
+    assert stats["wins"][last].mean() > stats["wins"][first].mean() + 0.1, envs.stream_quarters(stats["wins"])
+    assert stats["returns"][last].mean() > stats["returns"][first].mean() + 2.0
+
+
+def test_smax_policy_table_is_complete_and_valid():
+    """Every map of the three StarCraft task sets gets an expert and a medium, with valid knobs."""
+    for name in STARCRAFT:
+        task = envs.get_task(name)
+        for q in ("expert", "medium"):
+            knobs = envs.behaviour_knobs(task, q)
+            knobs.pop("eps", None)
+            envs.SmaxTactics(task, **knobs)
+        assert "eps" not in envs.behaviour_knobs(task, "expert")
+    with pytest.raises(ValueError, match="valid: focus, weakest, nearest"):
+        envs.SmaxTactics(envs.get_task("3m"), target="best")
 
 
 # ---- MPE ---------------------------------------------------------------------------------------
@@ -288,6 +341,10 @@ def test_ensure_dataset_caches_and_unions(tmp_path):
     stamp = os.stat(path).st_mtime_ns
     assert envs.ensure_dataset(tmp_path, task, "expert", n_episodes=8, progress=False) == path
     assert os.stat(path).st_mtime_ns == stamp                                     # reused, not regenerated
+    with h5py.File(path, "a") as f:                                               # made by other settings
+        f.attrs["behaviour"] = "expert {}" + " (an older policy)"
+    envs.ensure_dataset(tmp_path, task, "expert", n_episodes=8, progress=False)
+    assert envs.read_attrs(path)["behaviour"] == envs.behaviour_tag(task, "expert")  # generated again
     with pytest.raises(ValueError, match="medium-expert"):
         envs.ensure_dataset(tmp_path, task, "medium-expert")                       # CN: expert, medium only
     smax = envs.get_task("3m")
