@@ -813,7 +813,7 @@ MOVES = np.array([[0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])  # SMAX act
 
 class SmaxTactics:
     """Scripted StarCraft micro on SMAX, from the global state (it is a behaviour policy).  The
-    expert (all knobs at their strongest; ``SMAX_EXPERT``) plays:
+    expert (``SMAX_POLICY``) plays:
 
     * focus fire (``target="focus"``): each ally, in index order, attacks the enemy in range with
       the lowest HP / (1 + damage per second already assigned to it), ties by distance; an enemy
@@ -831,14 +831,15 @@ class SmaxTactics:
       (moving towards them only once the fight has started), while any ally within ``KEEP`` of
       an enemy not pulled backs away from it, so the enemies are fought a few at a time.  This
       exploits the fixed spawn layout and the enemy heuristic (episodes of 30-50 steps).
+      ``patience``: the step from which the team stops pulling and approaches (default never).
 
-    The medium policies (``SMAX_MEDIUM``) are the same team playing a simpler tactic, coherently
-    (deterministic given the state): ``target="weakest"`` -- every ally in range shoots the
-    enemy with the lowest HP (ties by distance), no spreading of damage, no overkill check;
-    ``target="nearest"`` -- every ally shoots its nearest enemy in range (the enemy heuristic's
-    own rule); ``group=False`` -- each ally walks alone to its nearest enemy; no pull, no retreat.
-    ``focus_agents`` = k < N lets only allies 0..k-1 use the team's choice; the others shoot
-    their nearest enemy (a finer knob than the tactic alone).
+    The medium policies (``SMAX_POLICY``) are the same team playing a simpler tactic, coherently
+    (deterministic given the state when they retreat and pull not): ``target="weakest"`` -- every
+    ally in range shoots the enemy with the lowest HP (ties by distance), no spreading of damage,
+    no overkill check; ``target="nearest"`` -- every ally shoots its nearest enemy in range (the
+    enemy heuristic's own rule); ``group=False`` -- each ally walks alone to its nearest enemy; no
+    retreat; pulling, where they pull, with little patience.  ``focus_agents`` = k < N lets only
+    allies 0..k-1 use the team's choice; the others shoot their nearest enemy (a finer knob).
     """
 
     RALLY = np.array([4.0, 3.0])
@@ -847,10 +848,8 @@ class SmaxTactics:
     TARGETS = ("focus", "weakest", "nearest")
 
     def __init__(self, task: SmaxTask, retreat_hp: float = 0.0, pull: bool = False, target: str = "focus",
-                 group: bool = True, focus_agents: int | None = None, keep: float = KEEP,
-                 patience: int = 10**9):
-        self.task, self.retreat_hp, self.pull, self.group = task, retreat_hp, pull, group
-        self.keep, self.patience = keep, patience
+                 group: bool = True, focus_agents: int | None = None, patience: int = 10**9):
+        self.task, self.retreat_hp, self.pull, self.group, self.patience = task, retreat_hp, pull, group, patience
         self.target = _choice(target, self.TARGETS, "SMAX target rule")
         self.focus_agents = task.n_agents if focus_agents is None else focus_agents
 
@@ -931,7 +930,7 @@ class SmaxTactics:
         d_waiting = np.where(waiting[:, None], dist, np.inf)
         toward = self._direction(ally, enemy[rows, d_pulled.argmin(2)] - ally)
         away = self._direction(ally, ally - enemy[rows, d_waiting.argmin(2)])
-        hold = np.where(d_waiting.min(2) < self.keep, away, np.where(engaged[:, None], toward, 4))
+        hold = np.where(d_waiting.min(2) < self.KEEP, away, np.where(engaged[:, None], toward, 4))
         rally = self._direction(ally, self.RALLY - ally)
         return np.where(marching[:, None], rally, np.where(pulled.any(1)[:, None], hold, approach))
 

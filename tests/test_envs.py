@@ -17,6 +17,7 @@ ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"
 ODIS_CN2 = ODIS / "cn-2" / "expert" / "part_0.h5"
 STARCRAFT = sorted({t for s in ("marine_easy", "marine_hard", "stalker_zealot")
                     for t in envs.TASK_SETS[s].train + envs.TASK_SETS[s].eval})
+STARCRAFT_TRAIN = sorted({t for s in ("marine_easy", "marine_hard", "stalker_zealot") for t in envs.TASK_SETS[s].train})
 ALL_TASKS = ([(t, e) for t in STARCRAFT for e in ("smax", "smac")] + [(t, "mpe") for t in envs.TASK_SETS["cn"].eval]
              + [(t, "grid") for t in envs.GRID_TASKS])
 
@@ -400,3 +401,25 @@ def test_odis_cn2_loads():
     assert (term.sum(1) == 1).all() and (term[np.arange(2000), lengths - 1] == 1).all()
     props = envs.dataset_properties(d)
     assert props["trajectories"] == 2000 and props["length"] == pytest.approx(lengths.mean())
+
+
+def test_paper_dataset_table_is_transcribed_consistently():
+    """The paper's medium-expert rows are the union of its expert and medium rows (mean of the two, up
+    to its rounding; its 10m return is 0.025 off: 18.26 for 19.94 and 16.63)."""
+    for task, rows in envs.PAPER_DATASETS.items():
+        if "medium-expert" not in rows:
+            continue
+        (ne, re, we), (nm, rm, wm), (nu, ru, wu) = (rows[q] for q in ("expert", "medium", "medium-expert"))
+        assert nu == ne + nm and abs(ru - (re + rm) / 2) <= 0.03 and abs(wu - (we + wm) / 2) <= 0.011, task
+    assert set(envs.PAPER_DATASETS) >= set(STARCRAFT_TRAIN)
+
+
+def test_cli_prints_the_dataset_table_beside_the_papers(tmp_path):
+    import subprocess
+    out = subprocess.run([sys.executable, str(Path(envs.__file__)), "--task-set", "cn", "--quality", "expert", "medium",
+                          "--episodes", "16", "--data-dir", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = {tuple(line.split()[:2]): line.split() for line in out.stdout.splitlines()[2:]}
+    assert set(rows) == {("cn-2", "expert"), ("cn-2", "medium"), ("cn-4", "expert"), ("cn-4", "medium")}
+    assert rows[("cn-2", "medium")][2] == "16" and rows[("cn-2", "medium")][-2] == "0.62"  # ours, then the paper's
+    assert rows[("cn-4", "expert")][-2] == "0.72"
