@@ -5,6 +5,7 @@
     python bench.py speed --batches 3m --config paper --precision fp32 bf16 --threads 1 2 --busy
     python bench.py scaling                      # cost per update against T and against N = Ke
     python bench.py speed --device cuda          # s/update and peak GPU memory
+    python bench.py markdown results/bench/*.json  # the README's table from saved rows (speed --json)
 
 `speed` times the trainer's own update, `train.train_update(.., store.batch(ep), ..)`, on
   * `3m`: the real ODIS file ../shared/data/odis/3m/medium/part_0.h5 (SMAC layout), batch 32;
@@ -18,16 +19,14 @@ model's typical shape ([tokens, 64] x [64, 256]) in the row's precision.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
-import os
 import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
-
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")   # as train.py (before torch starts OpenMP)
 
 import numpy as np
 import torch
@@ -113,7 +112,8 @@ def load_batches(kind: str, data_dir: str, device):
     return train.task_sizes(task), lambda i: draws[i][0].batch(draws[i][1])
 
 
-def row(kind: str, config: str, precision: str, threads: int, n_updates: int, data_dir: str, device_name: str) -> dict:
+def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_updates: int, data_dir: str,
+        device_name: str) -> dict:
     torch.set_num_threads(threads)
     device = torch.device(device_name)
     sizes, batch = load_batches(kind, data_dir, device)
@@ -123,7 +123,7 @@ def row(kind: str, config: str, precision: str, threads: int, n_updates: int, da
     params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     gen = torch.Generator(device=device).manual_seed(0)
-    args = train.Args(precision=precision)
+    args = train.Args(precision=precision, overlap=overlap)
     warm = 3                                                                 # one batch of each task
     for i in range(warm):
         train.train_update(nets, opt, params, batch(i), gen, i, args)
@@ -135,11 +135,12 @@ def row(kind: str, config: str, precision: str, threads: int, n_updates: int, da
         train.train_update(nets, opt, params, batch(i), gen, i, args)
     sync(device)
     dt = (time.perf_counter() - t0) / n_updates
-    with FlopCounterMode(display=False) as fc:
+    with FlopCounterMode(display=False) as fc:                              # counts this thread only: no overlap
         for i in range(warm, warm + n_updates):
-            train.train_update(nets, opt, params, batch(i), gen, i, args)
+            train.train_update(nets, opt, params, batch(i), gen, i, dataclasses.replace(args, overlap=False))
     flops = fc.get_total_flops() / n_updates
-    out = {"batches": kind, "config": config, "precision": precision, "threads": threads, "device": device_name,
+    out = {"batches": kind, "config": config, "precision": precision, "threads": threads, "overlap": overlap,
+           "device": device_name,
            "s_per_update": dt, "gflop_per_update": flops / 1e9, "matmul_peak_gflops": matmul_gflops(precision, device),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     if device.type == "cuda":
@@ -161,23 +162,37 @@ def run_row(spec: dict, busy: bool) -> dict:
     return {**json.loads(res.stdout.strip().splitlines()[-1]), "busy": busy}
 
 
-HEADER = (f"{'batches':<12}{'config':<8}{'prec':<6}{'thr':>4}{'load':>6}{'s/update':>10}{'upd/s':>8}"
+HEADER = (f"{'batches':<12}{'config':<8}{'prec':<6}{'thr':>4}{'ovl':>4}{'load':>6}{'s/update':>10}{'upd/s':>8}"
           f"{'GFLOP/upd':>11}{'% matmul':>10}{'RSS MB':>8}{'GPU MiB':>9}")
 
 
 def format_row(r: dict) -> str:
     share = 100 * r["gflop_per_update"] / r["s_per_update"] / r["matmul_peak_gflops"]
-    return (f"{r['batches']:<12}{r['config']:<8}{r['precision']:<6}{r['threads']:>4}{'busy' if r['busy'] else 'idle':>6}"
+    return (f"{r['batches']:<12}{r['config']:<8}{r['precision']:<6}{r['threads']:>4}{'yes' if r.get('overlap') else '':>4}"
+            f"{'busy' if r['busy'] else 'idle':>6}"
             f"{r['s_per_update']:>10.3f}{1 / r['s_per_update']:>8.2f}{r['gflop_per_update']:>11.1f}{share:>9.1f}%"
             f"{r['peak_rss_mb']:>8.0f}{r.get('peak_gpu_mib', float('nan')):>9.0f}")
 
 
+def markdown(paths: list[str]):
+    """The README's speed table from the JSON files of `speed --json`."""
+    print("| batches | configuration | precision | threads | overlap | machine | s/update | updates/s | GFLOP/update "
+          "| % of matmul peak | peak RSS (GB) |\n|---|---|---|---|---|---|---|---|---|---|---|")
+    for path in paths:
+        for r in json.loads(Path(path).read_text()):
+            share = 100 * r["gflop_per_update"] / r["s_per_update"] / r["matmul_peak_gflops"]
+            print(f"| {r['batches']} | {r['config']} | {r['precision']} | {r['threads']} | {'yes' if r.get('overlap') else ''} | "
+                  f"{'one core busy' if r['busy'] else 'idle'} | {r['s_per_update']:.3f} | {1 / r['s_per_update']:.2f} | "
+                  f"{r['gflop_per_update']:.1f} | {share:.1f}% | {r['peak_rss_mb'] / 1024:.1f} |")
+
+
 def speed(a):
     rows = []
-    specs = list(itertools.product(a.batches, a.config, a.precision, a.threads, [False, True] if a.busy else [False]))
+    specs = list(itertools.product(a.batches, a.config, a.precision, a.threads, [False, True] if a.overlap else [False],
+                                   [False, True] if a.busy else [False]))
     print(f"torch {torch.__version__}, {len(specs)} rows, {a.updates} timed updates each, device {a.device}\n{HEADER}")
-    for kind, config, precision, threads, busy in specs:
-        spec = dict(kind=kind, config=config, precision=precision, threads=threads, n_updates=a.updates,
+    for kind, config, precision, threads, overlap, busy in specs:
+        spec = dict(kind=kind, config=config, precision=precision, threads=threads, overlap=overlap, n_updates=a.updates,
                     data_dir=a.data_dir, device_name=a.device)
         rows.append(run_row(spec, busy))
         print(format_row(rows[-1]), flush=True)
@@ -213,12 +228,14 @@ if __name__ == "__main__":
         print(json.dumps(row(**json.loads(sys.argv[2]))))
         raise SystemExit(0)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["params", "speed", "scaling"])
+    p.add_argument("what", choices=["params", "speed", "scaling", "markdown"])
+    p.add_argument("files", nargs="*", help="markdown: JSON files written by speed --json")
     p.add_argument("--batches", nargs="+", default=["3m", "marine_easy"], choices=["3m", "marine_easy"])
     p.add_argument("--config", nargs="+", default=["paper", "public"], choices=["paper", "public"])
     p.add_argument("--precision", nargs="+", default=list(stairs.PRECISIONS), choices=list(stairs.PRECISIONS))
     p.add_argument("--threads", nargs="+", type=int, default=[2])
     p.add_argument("--busy", action="store_true", help="also run every row with one other CPU-bound process")
+    p.add_argument("--overlap", action="store_true", help="also run every row with train.py's --overlap")
     p.add_argument("--updates", type=int, default=9, help="timed updates per row (a multiple of 3: 3m / 5m / 10m)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--data-dir", default="data", help="where the marine_easy medium datasets are (generated if missing)")
@@ -226,4 +243,5 @@ if __name__ == "__main__":
     a = p.parse_args()
     if a.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device is available here")
-    {"params": lambda: params(), "speed": lambda: speed(a), "scaling": lambda: scaling(a)}[a.what]()
+    {"params": lambda: params(), "speed": lambda: speed(a), "scaling": lambda: scaling(a),
+     "markdown": lambda: markdown(a.files)}[a.what]()

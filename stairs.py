@@ -64,6 +64,8 @@ softmax(Q_i) against the dataset action, which is bounded and shift-invariant. T
 """
 from __future__ import annotations
 
+import concurrent.futures
+import functools
 import math
 from dataclasses import dataclass, replace
 from typing import NamedTuple
@@ -636,15 +638,23 @@ def check_batch(batch: Batch, cfg: StairsConfig):
                          f"[{int(real.min())}, {int(real.max())}]")
 
 
+@functools.cache
+def _second_thread() -> concurrent.futures.ThreadPoolExecutor:
+    """The one worker thread of `stairs_loss(overlap=True)`."""
+    return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="stairs-target")
+
+
 def stairs_loss(agent, mixer, target_agent, target_mixer, batch: Batch,
-                generator: torch.Generator | None = None, train: bool = True, precision: str = "fp32"):
+                generator: torch.Generator | None = None, train: bool = True, precision: str = "fp32",
+                overlap: bool = False):
     """The STAIRS-Former objective (§3.4): TD with target networks + lambda * BC (or the UPDeT-m
     conservative term). Returns (loss, info) where info holds detached diagnostics. `precision` is
     the agents' compute precision (`unroll`); mixers, targets and loss terms are in the model's dtype.
 
     Passes: one online unroll with token dropout (with gradient; over every slot with `bc_padded`),
     one target unroll without autograd, and, only for `double_q`, one online unroll without dropout
-    and without autograd.
+    and without autograd. `overlap` runs the passes without autograd on a second thread while the
+    online pass runs (they are independent; the result is the same, bit for bit).
     """
     cfg = agent.cfg
     check_batch(batch, cfg)
@@ -662,13 +672,18 @@ def stairs_loss(agent, mixer, target_agent, target_mixer, batch: Batch,
         after = torch.arange(T1, device=lens.device)[None] > lens[:, None]      # [B, T1]
         own, oa, en = (x.masked_fill(after.view(B, T1, *[1] * (x.dim() - 2)), 0.0) for x in (own, oa, en))
         n_online = torch.full_like(lens, T1)
-    q = unroll(agent, own, oa, en, n_online, keep, precision)                    # [B, T1, N, A]
     n_next = (lens + 1).clamp(max=T1)
-    with torch.no_grad():
+
+    @torch.no_grad()                                                             # (no_grad is per thread)
+    def next_step_passes():                                                      # target and double-Q argmax
         q_tgt = unroll(target_agent, batch.own, batch.oa, batch.en, n_next, None, precision)  # [B, T1, N, A]
+        return q_tgt, (unroll(agent, batch.own, batch.oa, batch.en, n_next, None, precision) if cfg.double_q else None)
+    pending = _second_thread().submit(next_step_passes) if overlap else None
+    q = unroll(agent, own, oa, en, n_online, keep, precision)                    # [B, T1, N, A]
+    q_tgt, q_on = next_step_passes() if pending is None else pending.result()
+    with torch.no_grad():
         avail_next = batch.avail[:, 1:]                                          # [B, T, N, A]
         if cfg.double_q:
-            q_on = unroll(agent, batch.own, batch.oa, batch.en, n_next, None, precision)
             _, a_star = masked_max(q_on[:, 1:], avail_next)                      # [B, T, N]
             q_next = q_tgt[:, 1:].gather(-1, a_star[..., None]).squeeze(-1)
             q_next = q_next.masked_fill(~avail_next.any(-1), 0.0)

@@ -81,6 +81,7 @@ def parse_args(argv=None):
     p.add_argument("--cpus-per-trial", type=int, default=1, help="CPUs Ray reserves per trial (= its torch threads)")
     p.add_argument("--gpus-per-trial", type=float, default=1.0, help="GPUs per trial when it runs on cuda (0.5: two per GPU)")
     p.add_argument("--report", metavar="DIR", default="", help="only rebuild DIR's tables from its finished trials")
+    p.set_defaults(threads=0)                                  # 0: a trial's torch threads = its CPU share
     ns = p.parse_args(argv)
     if ns.cpus_per_trial < 1 or (not ns.address and ns.cpus_per_trial > ns.num_cpus):
         train.fail(f"--cpus-per-trial {ns.cpus_per_trial}: must be between 1 and --num-cpus ({ns.num_cpus})")

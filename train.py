@@ -8,6 +8,8 @@ The loop is the public code's (SPEC-NOTES §2): every iteration shuffles the tra
 makes one Adam update per task on 32 whole episodes of that task (gradient-norm clip 10, hard
 target copy every `target_interval` updates). Missing datasets are generated through `envs.py`.
 Evaluation is greedy with unavailable actions masked, on every seen and unseen task of the set.
+One torch thread by default (`--threads`; see bench.py for why), fp32 by default (`--precision bf16`
+runs the agents under bf16 autocast; mixers and losses stay fp32).
 Ctrl-C or SIGTERM (kill, a SLURM time limit) stops after the current update with a checkpoint and
 prints the command that resumes it exactly (exit status 128 + signal number: 130, 143).
 A run directory holds config.json, metrics.jsonl, ckpt.pt, results.{md,csv,json},
@@ -30,11 +32,6 @@ import threading
 import time
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
-
-# OpenMP threads that wait passively instead of spinning: with spinning (the default) one other busy
-# process on a 2-core machine made a 2-thread update 8x slower; passive waiting removes that collapse
-# (bench.py's "one core busy" rows). Must be set before torch starts OpenMP; the user's value wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 import torch
@@ -68,8 +65,11 @@ class Args:
     public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(f), see stairs.py"})
     cfg: list = field(default_factory=list, metadata={"help": "override a StairsConfig field, KEY=VALUE (repeatable), e.g. T_H=5"})
     attention_task: str = field(default="", metadata={"help": "task of attention.png (default: first training task and first unseen task)"})
-    threads: int = field(default=0, metadata={"help": "torch threads (0: all cores; OpenMP waits passively, so a busy core "
-                                                  "does not stall the update, see bench.py)"})
+    threads: int = field(default=1, metadata={"help": "torch threads (0: all cores). 1 is robust: with 2 threads any other busy "
+                                                  "process makes an update 3-8x slower; idle, 2 threads gain 1.7x on 10m-sized "
+                                                  "batches and nothing on 3m (bench.py)"})
+    overlap: bool = field(default=False, metadata={"help": "run the target pass on a second thread during the online pass "
+                                                     "(1.27x on 10m-sized batches at --threads 1; slower on 3m-sized ones)"})
     precision: str = field(default="fp32", metadata={"help": "compute precision of the agents: fp32 (paper) or bf16 "
                                                        "(autocast: AMX on recent x86 CPUs, tensor cores on CUDA)"})
     save_interval: int = field(default=250, metadata={"help": "training steps between checkpoints"})
@@ -337,7 +337,7 @@ def train_update(nets: dict, opt, params: list, batch: stairs.Batch, gen, update
     hard target copy every `target_interval` updates. With `EpisodeStore.batch` this is the whole
     per-update work of the training loop; bench.py times exactly `train_update(.., store.batch(ep), ..)`."""
     loss, info = stairs.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
-                                    batch, gen, precision=args.precision)
+                                    batch, gen, precision=args.precision, overlap=args.overlap)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     gnorm = torch.nn.utils.clip_grad_norm_(params, args.grad_clip)

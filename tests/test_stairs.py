@@ -977,6 +977,23 @@ def test_bf16_autocast_loss_is_close_to_fp32(algo, public_code):
         close(infos[1][key], infos[0][key], rtol=0.01, atol=1e-3)
 
 
+@pytest.mark.parametrize("public_code", [False, True])
+def test_overlapped_target_pass_gives_the_same_loss_and_gradients(public_code):
+    """stairs_loss(overlap=True) runs the target (and double-Q) passes on a second thread while the
+    online pass runs: same loss, diagnostics and gradients, bit for bit, and no gradient in them."""
+    agent, mixer, target, target_mixer = networks("stairs", public_code, 0)
+    b = make_batch(agent.cfg, [(5, True, False), (3, False, True), (4, True, False)], 3, 2, 3, seed=2)
+    out = []
+    for overlap in (False, True):
+        loss, info = stairs.stairs_loss(agent, mixer, target, target_mixer, b, torch.Generator().manual_seed(0),
+                                        overlap=overlap)
+        out.append((loss, info, torch.autograd.grad(loss, [*agent.parameters(), *mixer.parameters()])))
+    (l0, i0, g0), (l1, i1, g1) = out
+    assert torch.equal(l0, l1) and all(torch.equal(i0[k], i1[k]) for k in i0)
+    assert all(torch.equal(x, y) for x, y in zip(g0, g1))
+    assert not any(p.grad is not None for p in target.parameters())
+
+
 def test_parameter_counts_of_the_ablations():
     """Table 4 / parameter table: recursions share weights (nu adds no parameters); w/o Spatial drops
     one layer, w/o Temporal the GRU, w/o dual FFN one FFN per layer, w/o Dropout nothing; UPDeT-m is

@@ -1,0 +1,61 @@
+"""Side-by-side timing of one update of two checkouts of this project on identical batches.
+
+    git worktree add ../stairs-old d1cc8cb
+    for i in 1 2 3; do for r in ../stairs-old .; do python results/bench/side_by_side.py $r 1 3m; done; done
+    python results/bench/side_by_side.py . 1 10m        # synthetic 10m-sized batches
+
+Times stairs_loss + backward + clip + Adam (the same work in both versions) with the given torch
+threads, on the real ODIS 3m file (32-episode batches, fixed draws) or on 10-agent synthetic batches.
+Set OVERLAP=1 to pass overlap=True (versions that have it). Output: results/bench/side_by_side_*.txt.
+"""
+import copy
+import os
+import sys
+import time
+
+root, threads, kind = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+sys.path.insert(0, os.path.abspath(root))
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import envs  # noqa: E402
+import stairs  # noqa: E402
+import train  # noqa: E402
+
+torch.set_num_threads(threads)
+g = np.random.default_rng(0)
+if kind == "3m":
+    task = envs.get_task("3m", env="smac")
+    path = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "odis", "3m", "medium", "part_0.h5")
+    store = train.EpisodeStore(task, envs.load_dataset(path, task), torch.device("cpu"))
+    batches = [store.batch(g.choice(len(store), 32, replace=False)) for _ in range(6)]
+    sizes = train.task_sizes(task)
+else:                                            # 10 agents, 9 + 10 entity tokens, SMAC marine features
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
+    import bench  # noqa: E402
+    batches = [bench.synthetic(10, 10, g.integers(20, 45, 32), seed=i) for i in range(3)]
+    sizes = bench.MARINE
+cfg = stairs.make_config("stairs", **sizes)
+torch.manual_seed(0)
+agent = stairs.StairsAgent(cfg)
+mixer = stairs.make_mixer(cfg) if hasattr(stairs, "make_mixer") else stairs.QattenMixer(cfg)
+t_agent, t_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
+params = [*agent.parameters(), *mixer.parameters()]
+opt, gen = torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(0)
+kw = {"overlap": True} if os.environ.get("OVERLAP") else {}
+
+
+def update(b):
+    loss, _ = stairs.stairs_loss(agent, mixer, t_agent, t_mixer, b, gen, **kw)
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, 10.0)
+    opt.step()
+
+
+update(batches[0])
+n = 12 if kind == "3m" else 3
+t, c = time.perf_counter(), time.process_time()
+for i in range(n):
+    update(batches[i % len(batches)])
+print(f"{root:<14} {kind} thr={threads}: wall {(time.perf_counter() - t) / n:.3f} s/update, cpu {(time.process_time() - c) / n:.3f}")
