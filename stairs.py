@@ -67,7 +67,7 @@ from __future__ import annotations
 import concurrent.futures
 import functools
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
