@@ -47,7 +47,7 @@ MARINE_PUBLIC = dict(MARINE, d_own=5 + 4 + 6 + 1, d_en=5 + 1, d_state_ally=4 + 6
 
 
 def params():
-    print(f"{'configuration':<34}{'agent':>10}{'mixer':>10}{'total':>10}   paper")
+    print(f"{'configuration':<42}{'agent':>10}{'mixer':>10}{'total':>10}   paper")
     paper = {"stairs": "220,023", "updet-m": "79,095"}
     for algo, public, sizes in [("stairs", False, MARINE), ("stairs", True, MARINE_PUBLIC),
                                 ("updet-m", False, MARINE), *[(a, False, MARINE) for a in stairs.ALGOS[1:-1]]]:
@@ -55,7 +55,7 @@ def params():
         a, m = stairs.count_parameters(stairs.StairsAgent(cfg)), stairs.count_parameters(stairs.make_mixer(cfg))
         label = algo + (f" (public-code options, {cfg.mixer})" if public else "")
         ref = ("agent 197,190 + mixer 22,833" if public else paper.get(algo, ""))
-        print(f"{label:<34}{a:>10,}{m:>10,}{a + m:>10,}   {ref}")
+        print(f"{label:<42}{a:>10,}{m:>10,}{a + m:>10,}   {ref}")
 
 
 # ----------------------------------------------------------------------------------------------
