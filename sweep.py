@@ -100,20 +100,9 @@ def make_trials(ns) -> list[Trial]:
         for q in ns.quality:
             for algo in ns.algo:
                 args = train.Args(**{**base, "task_set": ts, "quality": q, "algo": algo})
-                check_args(args)
+                train.check_args(args)
                 trials += [Trial(replace(args, seed=[s]), s, out / f"{ts}-{q}-{algo}" / f"seed{s}") for s in ns.seed]
     return trials
-
-
-def check_args(args: train.Args):
-    """train.main's checks, before anything runs: quality of the set's simulator, --cfg, --attention-task."""
-    task_set = envs.TASK_SETS[args.task_set]
-    env = args.env or task_set.env
-    qualities = envs.CN_QUALITIES if env == "mpe" else envs.QUALITIES
-    if args.quality not in qualities:
-        train.fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
-    train.model_config(args, envs.get_task(task_set.train[0], env))
-    train.attention_tasks(args, task_set)
 
 
 def trial_state(t: Trial) -> str:

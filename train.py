@@ -64,9 +64,9 @@ class Args:
     public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(f), see stairs.py"})
     cfg: list = field(default_factory=list, metadata={"help": "override a StairsConfig field, KEY=VALUE (repeatable), e.g. T_H=5"})
     attention_task: str = field(default="", metadata={"help": "task of attention.png (default: first training task and first unseen task)"})
-    threads: int = field(default=1, metadata={"help": "torch threads (0: all cores). 1 is robust: with 2 threads any other busy "
-                                                  "process makes an update 3-8x slower; idle, 2 threads gain 1.7x on 10m-sized "
-                                                  "batches and nothing on 3m (bench.py)"})
+    threads: int = field(default=1, metadata={"help": "torch threads (0: all cores). 1 is robust: beside one other busy process "
+                                                  "2 threads made a 3m update 12x slower; idle, 2 threads gain 1.25-1.4x "
+                                                  "(bench.py, README Speed)"})
     overlap: bool = field(default=False, metadata={"help": "run the target pass on a second thread during the online pass "
                                                      "(1.27x on 10m-sized batches at --threads 1; slower on 3m-sized ones)"})
     precision: str = field(default="fp32", metadata={"help": "compute precision of the agents: fp32 (paper) or bf16 "
@@ -281,8 +281,9 @@ def save_checkpoint(path: Path, nets, opt, args: dict, cfg, update, order, np_rn
     try:
         torch.save({"model": nets["agent"].state_dict(), "mixer": nets["mixer"].state_dict(),
                     "target_model": nets["target_agent"].state_dict(),
-                    "target_mixer": nets["target_mixer"].state_dict(), "optimizer": opt.state_dict(), "args": args, "config": asdict(cfg), "update": update,
-                    "order": order, "rng": rng_state(np_rng, gen), "history": history}, tmp)
+                    "target_mixer": nets["target_mixer"].state_dict(), "optimizer": opt.state_dict(),
+                    "args": args, "config": asdict(cfg), "update": update, "order": order,
+                    "rng": rng_state(np_rng, gen), "history": history}, tmp)
     except BaseException:                                                          # also a second Ctrl-C / SIGTERM
         tmp.unlink(missing_ok=True)
         raise
@@ -614,6 +615,23 @@ def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
 # ----------------------------------------------------------------------------------------------
 
 
+def check_args(args: Args) -> tuple[envs.TaskSet, str]:
+    """Fail fast, before any data or training, on a quality the set's simulator lacks, an --env that
+    cannot run the set, a bad --cfg or --attention-task; returns (task set, simulator)."""
+    task_set = envs.TASK_SETS[args.task_set]
+    env = args.env or task_set.env
+    qualities = envs.env_qualities(env)
+    if args.quality not in qualities:
+        fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
+    try:
+        first = envs.get_task(task_set.train[0], env)
+    except ValueError as e:
+        fail(f"--env {env} does not run {task_set.name}: {e}")
+    model_config(args, first)
+    attention_tasks(args, task_set)
+    return task_set, env
+
+
 def main(argv=None):
     args = parse_args(argv)
     if args.threads:
@@ -631,17 +649,7 @@ def main(argv=None):
                                  f"{saved.algo} on {task_set.name} ({saved.quality}), {args.eval_only}")
         print(md)
         return
-    task_set = envs.TASK_SETS[args.task_set]
-    env = args.env or task_set.env
-    qualities = envs.env_qualities(env)
-    if args.quality not in qualities:
-        fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
-    try:
-        first = envs.get_task(task_set.train[0], env)
-    except ValueError as e:
-        fail(f"--env {env} does not run {task_set.name}: {e}")
-    model_config(args, first)                                                    # fail fast on bad --cfg
-    attention_tasks(args, task_set)
+    task_set, env = check_args(args)
     resume = load_checkpoint(args.resume, device) if args.resume else None
     if resume is not None:
         args.seed = [resume["args"]["seed"]]                                      # a checkpoint is one seed
