@@ -3,6 +3,7 @@
     python sweep.py --task-set cn --quality expert medium --algo stairs updet-m --seed 0 1 2 --steps 500
     python sweep.py --task-set marine_easy --algo stairs updet-m --address auto      # join a running cluster
     python sweep.py --report sweeps/cn                 # rebuild the tables from finished trials, run nothing
+    python sweep.py --readme README.md                 # rebuild README's result tables from results/
 
 A trial (one algorithm, quality, task set and seed) is train.py's own `run_seed` on train.py's
 `load_task_data`, so a trial directory is exactly a train.py seed directory; every other train.py
@@ -30,8 +31,11 @@ Layout of --out DIR (deterministic, so a second invocation finds everything):
     DIR/<task_set>-<quality>-<algo>/results.*    that configuration over its seeds (train.py's table)
     DIR/<task_set>/results.{md,csv,json}         the paper's layout: rows = source tasks, unseen
                                                  tasks, averages; columns = quality x algorithm
-                                                 (mean +- std over seeds) and the behaviour policy
-    DIR/<task_set>/learning_curve.png            source / unseen average vs update, mean over seeds
+                                                 (mean +- std over seeds), the behaviour policy and
+                                                 the paper's number where it has one; a Table-4
+                                                 layout when ablations ran; training speed
+    DIR/<task_set>/learning_curve.png            source / unseen average vs update, mean +- std over
+                                                 seeds, the behaviour policy's level dashed
     DIR/<task_set>/behaviour-<quality>.json      train.py's behaviour_reference, computed once
     DIR/sweep.json                               the last invocation: ran, skipped, resumed, failed
 """
@@ -42,6 +46,7 @@ import contextlib
 import json
 import logging
 import os
+import re
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -56,6 +61,9 @@ import stairs
 import train
 
 ROOT = Path(__file__).resolve().parent
+PAPER = ROOT / "results" / "paper.json"      # the paper's result tables, transcribed (checked against the .tex)
+PAPER_ALGOS = ("stairs", "updet-m")          # its methods that this project also runs
+README_BLOCK = re.compile(r"(<!-- report: (\S+) -->\n).*?(\n<!-- /report -->)", re.S)
 SHIPPED_EXCLUDES = ["data", "runs", "sweeps", "**/__pycache__", ".pytest_cache", ".hypothesis"]
 
 
@@ -81,6 +89,8 @@ def parse_args(argv=None):
     p.add_argument("--cpus-per-trial", type=int, default=1, help="CPUs Ray reserves per trial (= its torch threads)")
     p.add_argument("--gpus-per-trial", type=float, default=1.0, help="GPUs per trial when it runs on cuda (0.5: two per GPU)")
     p.add_argument("--report", metavar="DIR", default="", help="only rebuild DIR's tables from its finished trials")
+    p.add_argument("--readme", metavar="FILE", default="", help="only rebuild the '<!-- report: DIR -->' blocks "
+                                                                "of FILE (README.md) from the DIRs' trials")
     p.set_defaults(threads=0)                                  # 0: a trial's torch threads = its CPU share
     ns = p.parse_args(argv)
     if ns.cpus_per_trial < 1 or (not ns.address and ns.cpus_per_trial > ns.num_cpus):
@@ -298,15 +308,18 @@ def describe(e: Exception) -> str:
 
 
 def finished(out: Path) -> dict:
-    """{(task set, quality, algo): [{seed, steps, summary, evals}]} of every finished trial under out,
-    evals being the metrics.jsonl evaluation records."""
+    """{(task set, quality, algo): [{seed, steps, summary, evals, updates_per_s}]} of every finished
+    trial under out: evals are the metrics.jsonl evaluation records, updates_per_s its training-speed
+    readings (one per logged window)."""
     groups = {}
     for summary in sorted(out.glob("*/seed*/summary.json")):
         d = summary.parent
         args = json.loads((d / "config.json").read_text())["args"]
-        evals = [r for r in map(json.loads, (d / "metrics.jsonl").read_text().splitlines()) if "eval" in r]
+        records = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
         groups.setdefault((args["task_set"], args["quality"], args["algo"]), []).append(
-            {"seed": args["seed"], "steps": args["steps"], "summary": json.loads(summary.read_text()), "evals": evals})
+            {"seed": args["seed"], "steps": args["steps"], "summary": json.loads(summary.read_text()),
+             "evals": [r for r in records if "eval" in r],
+             "updates_per_s": [r["updates_per_s"] for r in records if "updates_per_s" in r]})
     for runs in groups.values():
         runs.sort(key=lambda r: r["seed"])
     return groups
@@ -317,17 +330,48 @@ def cell(row: dict) -> str:
     return f"{m:.1f} ± {s:.1f}" if row["seeds"] > 1 else f"{m:.1f}"
 
 
+def paper_column(per_task: dict, rows: list[dict]) -> list[str]:
+    """The paper's numbers for one (task set, quality, method), aligned with our `rows`: per-task
+    means, source / unseen averages of those, and the paper's own Avg row as the overall average."""
+    groups = {g: [per_task[r["task"]][0] for r in rows if r["group"] == g] for g in ("source", "unseen")}
+    avg = {"source_avg": np.mean(groups["source"]), "unseen_avg": np.mean(groups["unseen"]),
+           "overall_avg": per_task["avg"][0]}
+    return [f"{per_task[r['task']][0]:.1f}" if r["group"] != "avg" else f"*{avg[r['task']]:.1f}*" for r in rows]
+
+
+def ablation_table(ts_name: str, q: str, table: dict, algos: list[str], ablation: dict) -> str:
+    """Table 4's layout for one quality: averages per configuration, the paper's Table 4 beside."""
+    lines = [f"### {ts_name}: ablations on {q} data, average win rate % (mean ± std over seeds)", "",
+             "| configuration | source avg | unseen avg | overall avg | paper Table 4: seen | paper Table 4: unseen |",
+             "|---|---|---|---|---|---|"]
+    for algo in algos:
+        avg = {r["task"]: cell(r) for r in table[(q, algo)] if r["group"] == "avg"}
+        ref = ablation.get(algo, {})
+        lines.append(f"| {algo} | {avg['source_avg']} | {avg['unseen_avg']} | {avg['overall_avg']} | "
+                     f"{ref.get('source_avg', '')} | {ref.get('unseen_avg', '')} |")
+    lines += ["", "Table 4's numbers are means over the paper's four dataset qualities (expert, medium, "
+                  "medium-expert, medium-replay) at 30,000 steps; this table has one quality."]
+    return "\n".join(lines)
+
+
 def report(out: Path) -> str:
-    """Write every table and learning curve of `out` from its finished trials; returns the Markdown."""
+    """Write every table and learning curve of `out` from its finished trials; returns the Markdown.
+
+    Beside our columns: the behaviour policy's win rate (computed by the sweep's driver) and, where
+    the paper reports the same task set, quality and method, the paper's number (results/paper.json);
+    with two or more of STAIRS and its ablations on one quality, a Table-4 layout; then the training
+    speed of every configuration."""
     groups = finished(out)
     if not groups:
         train.fail(f"--report {out}: no finished trials there (looked for */seed*/summary.json)")
+    paper = json.loads(PAPER.read_text())
     mds = []
     for ts_name in sorted({k[0] for k in groups}, key=list(envs.TASK_SETS).index):
         ts, ts_dir = envs.TASK_SETS[ts_name], out / ts_name
         columns = sorted((k[1], k[2]) for k in groups if k[0] == ts_name)
         columns.sort(key=lambda c: (envs.QUALITIES.index(c[0]), stairs.ALGOS.index(c[1])))
         qualities = list(dict.fromkeys(q for q, _ in columns))
+        algos = {q: [a for qq, a in columns if qq == q] for q in qualities}
         refs = {}
         for q in qualities:
             path = ts_dir / f"behaviour-{q}.json"
@@ -341,23 +385,35 @@ def report(out: Path) -> str:
             train.write_results(out / f"{ts_name}-{q}-{algo}", md, rows, {"seeds": [r["seed"] for r in runs]})
             table[(q, algo)] = rows
             long_rows += [{"quality": q, "algo": algo, **row} for row in rows]
-        n_seeds = max(row["seeds"] for rows in table.values() for row in rows)
-        header = [f"{q}: {algo}" for q in qualities for algo in [a for qq, a in columns if qq == q] + ["behaviour"]]
+        first = table[columns[0]]
+        header, cols = [], []                                # cols: one list of cells (aligned with `first`) each
+        for q in qualities:
+            n_seeds = max(r["seeds"] for a in algos[q] for r in table[(q, a)])
+            for algo in algos[q]:
+                header.append(f"{q}: {algo}")
+                cols.append([cell(r) + ("" if r["seeds"] == n_seeds else f" (n={r['seeds']})") for r in table[(q, algo)]])
+            header.append(f"{q}: behaviour")
+            cols.append(["" if r["group"] == "avg" else "n/a" if refs[q].get(r["task"]) is None
+                         else f"{100 * refs[q][r['task']]:.1f}" for r in first])
+            for algo in PAPER_ALGOS:
+                per_task = paper["per_task"].get(ts_name, {}).get(q, {}).get(algo)
+                if algo in algos[q] and per_task:
+                    header.append(f"{q}: {algo} (paper)")
+                    cols.append(paper_column(per_task, first))
         lines = [f"### {ts_name}: win rate %, mean ± std over seeds", "",
                  "| task | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
-        first = table[columns[0]]
         for i, row in enumerate(first):
             if i == 0 or (row["group"] != first[i - 1]["group"] and row["group"] != "avg"):
                 lines.append(f"| **{row['group'].capitalize()} tasks** |" + " |" * len(header))
             label = row["task"] if row["group"] != "avg" else f"*{row['task'].replace('_avg', '').capitalize()} avg*"
-            cells = []
-            for q in qualities:
-                for algo in [a for qq, a in columns if qq == q]:
-                    r = table[(q, algo)][i]
-                    cells.append(cell(r) + ("" if r["seeds"] == n_seeds else f" (n={r['seeds']})"))
-                ref = refs[q].get(row["task"])
-                cells.append("" if row["group"] == "avg" else "n/a" if ref is None else f"{100 * ref:.1f}")
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+            lines.append(f"| {label} | " + " | ".join(c[i] for c in cols) + " |")
+        for q in qualities:
+            ablations = [a for a in algos[q] if a in stairs.ALGOS[:7]]
+            if len(ablations) > 1:
+                lines += ["", ablation_table(ts_name, q, table, ablations, paper["ablation"].get(ts_name, {}))]
+        lines += ["", "Training speed per trial (mean over its logged windows, updates/s): " + "; ".join(
+            f"{a} ({q}) {np.mean([np.mean(r['updates_per_s']) for r in groups[(ts_name, q, a)]]):.2f}"
+            for q, a in columns) + "."]
         unfinished = sorted(str(d.relative_to(out)) for d in out.glob(f"{ts_name}-*/seed*")
                             if not (d / "summary.json").exists())
         if unfinished:
@@ -367,13 +423,14 @@ def report(out: Path) -> str:
         md = "\n".join(lines)
         train.write_results(ts_dir, md, long_rows, {"task_set": ts_name, "columns": [list(c) for c in columns],
                                                     "unfinished": unfinished})
-        plot_curves({c: groups[(ts_name, *c)] for c in columns}, ts, ts_dir / "learning_curve.png")
+        plot_curves({c: groups[(ts_name, *c)] for c in columns}, ts, refs, ts_dir / "learning_curve.png")
         mds.append(md)
     return "\n\n".join(mds)
 
 
-def plot_curves(configs: dict, ts, path: Path):
-    """Source and unseen average win rate vs update, mean (line) and std (band) over seeds."""
+def plot_curves(configs: dict, ts, refs: dict, path: Path):
+    """Source and unseen average win rate vs update, mean (line) and std (band) over seeds; the
+    behaviour policy's average of each quality as a dashed line."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -386,12 +443,30 @@ def plot_curves(configs: dict, ts, path: Path):
                              for e in r["evals"] if e["update"] in updates] for r in runs]) * 100   # [seeds, evals]
             ax.plot(updates, per.mean(0), "o-", ms=3, label=f"{algo} ({q})")
             ax.fill_between(updates, per.mean(0) - per.std(0), per.mean(0) + per.std(0), alpha=0.2)
+    for q, ref in refs.items():
+        for ax, names in zip(axes, (ts.train, unseen)):
+            if ref and all(n in ref for n in names):
+                ax.axhline(100 * np.mean([ref[n] for n in names]), ls="--", lw=1, color="gray")
+                ax.annotate(f"behaviour ({q})", (0, 100 * np.mean([ref[n] for n in names])), xycoords=("axes fraction", "data"),
+                            fontsize=7, color="gray", va="bottom")
     axes[0].set(title=f"{ts.name}: source tasks (avg)", xlabel="update", ylabel="win rate %", ylim=(-2, 102))
     axes[1].set(title=f"{ts.name}: unseen tasks (avg)", xlabel="update")
     axes[1].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def readme(path: Path) -> int:
+    """Rebuild every `<!-- report: DIR -->` ... `<!-- /report -->` block of `path` from DIR's
+    finished trials (DIR relative to the file); returns the number of blocks."""
+    text = path.read_text()
+    blocks = README_BLOCK.findall(text)
+    if not blocks:
+        train.fail(f"--readme {path}: no '<!-- report: DIR -->' ... '<!-- /report -->' blocks in it")
+    new = README_BLOCK.sub(lambda m: m[1] + report(path.parent / m[2]) + m[3], text)
+    atomic_write(path, new)
+    return len(blocks)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -401,6 +476,9 @@ def main(argv=None):
     ns = parse_args(argv)
     if ns.report:
         print(report(Path(ns.report)))
+        return
+    if ns.readme:
+        print(f"{ns.readme}: {readme(Path(ns.readme))} result blocks rebuilt")
         return
     t0 = time.perf_counter()
     trials = make_trials(ns)

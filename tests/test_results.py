@@ -1,0 +1,95 @@
+"""The committed results and the paper's numbers beside them: README's result tables are exactly
+what `python sweep.py --readme README.md` builds from the files under results/, and
+results/paper.json is what the paper's .tex says (re-read here by an independent parser)."""
+import json
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+import envs
+import sweep
+from conftest import ROOT
+
+TEX = ROOT.parent / "shared" / "paper" / "stairs-former.tex"
+PAPER = json.loads(sweep.PAPER.read_text())
+
+
+def test_readme_tables_are_the_reports_of_the_committed_results(tmp_path):
+    shutil.copytree(ROOT / "results", tmp_path / "results")
+    readme = tmp_path / "README.md"
+    shutil.copy(ROOT / "README.md", readme)
+    assert sweep.readme(readme) >= 2
+    assert readme.read_text() == (ROOT / "README.md").read_text(), \
+        "README's result tables differ from the committed results: run `python sweep.py --readme README.md`"
+
+
+def test_readme_without_blocks_is_an_error(tmp_path):
+    (tmp_path / "notes.md").write_text("# no result blocks here\n")
+    with pytest.raises(SystemExit):
+        sweep.readme(tmp_path / "notes.md")
+    assert (tmp_path / "notes.md").read_text() == "# no result blocks here\n"
+
+
+def parse_tex_table(tex: str, label: str) -> dict:
+    """{quality: {method: {task: [mean, (std)]}}} of one of the paper's four-quality tables."""
+    body = tex[tex.index(r"\label{%s}" % label):]
+    body = body[: body.index(r"\end{table*}")]
+    blocks, block, out = (("expert", "medium"), ("medium-expert", "medium-replay")), 0, {}
+    for row in re.findall(r"\\taskrow\{(.*)\}\s*$", body, re.M):
+        name, *cells = [c.strip() for c in row.split("&")]
+        pair = re.fullmatch(r"(\d+)m(\d+)m", name)
+        task = f"{pair[1]}m_vs_{pair[2]}m" if pair else name.lower() if name == "Avg" else name
+        nums = [[float(x) for x in re.findall(r"\d+\.\d+", c)] for c in cells]
+        for k, value in enumerate(nums):
+            quality, method = blocks[block][k // 4], ("updet-m", "odis", "hissd", "stairs")[k % 4]
+            out.setdefault(quality, {}).setdefault(method, {})[task] = value
+        block += task == "avg"
+    return out
+
+
+@pytest.mark.skipif(not TEX.exists(), reason="the paper's .tex (../shared/paper) is not here")
+def test_paper_numbers_are_the_papers_tables():
+    tex = TEX.read_text()
+    for ts, label in [("marine_easy", "tab:add_marine_easy"), ("marine_hard", "tab:main_results_marin_hard"),
+                      ("stalker_zealot", "tab:main_results_stalker_zealot")]:
+        assert PAPER["per_task"][ts] == parse_tex_table(tex, label), ts
+    table4 = tex[tex.index(r"\label{tab:ablation}"):tex.index(r"\label{tab:ablation}") + 3000]
+    seen, unseen = table4.split("{Unseen}")[0], table4.split("{Unseen}")[1]
+    for ts, row in [("marine_hard", "Marine-Hard"), ("marine_easy", "Marine-Easy"), ("stalker_zealot", "Stalker-Zealot")]:
+        for part, key in [(seen, "source_avg"), (unseen, "unseen_avg")]:
+            line = next(x for x in part.splitlines() if f"& {row} " in x)
+            values = [float(v) for v in re.findall(r"\d+\.\d", line)]
+            algos = ["stairs", "wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std"]
+            assert [PAPER["ablation"][ts][a][key] for a in algos] == values, (ts, key)
+
+
+@pytest.mark.parametrize("ts", ["marine_easy", "marine_hard", "stalker_zealot"])
+def test_paper_tables_cover_our_task_sets(ts):
+    """Every method and quality of the paper's table names exactly this project's tasks of the set."""
+    for methods in PAPER["per_task"][ts].values():
+        for per_task in methods.values():
+            assert set(per_task) == set(envs.TASK_SETS[ts].eval) | {"avg"}
+
+
+@pytest.mark.parametrize("ts", ["marine_easy", "marine_hard", "stalker_zealot"])
+def test_table4_averages_are_means_over_the_four_qualities(ts):
+    """Why the report says Table 4 is not one quality: its STAIRS seen / unseen numbers are the means of
+    the per-quality tables' source / unseen averages (to the table's rounding)."""
+    tset, per = envs.TASK_SETS[ts], PAPER["per_task"][ts]
+    unseen = [n for n in tset.eval if n not in tset.train]
+    for key, names in [("source_avg", tset.train), ("unseen_avg", unseen)]:
+        mean = np.mean([np.mean([per[q]["stairs"][n][0] for n in names]) for q in envs.QUALITIES])
+        assert abs(mean - PAPER["ablation"][ts]["stairs"][key]) < 0.06
+
+
+def test_paper_column_averages_its_tasks():
+    rows = [{"task": n, "group": "source" if n in ("3m", "5m", "10m") else "unseen"}
+            for n in envs.TASK_SETS["marine_easy"].eval]
+    rows += [{"task": f"{g}_avg", "group": "avg"} for g in ("source", "unseen", "overall")]
+    per_task = PAPER["per_task"]["marine_easy"]["medium"]["stairs"]
+    cells = sweep.paper_column(per_task, rows)
+    assert cells[:10] == [f"{per_task[r['task']][0]:.1f}" for r in rows[:10]]
+    assert cells[10] == f"*{np.mean([per_task[n][0] for n in ('3m', '5m', '10m')]):.1f}*" == "*88.3*"
+    assert cells[12] == "*84.1*"                                       # the paper's own Avg row
