@@ -28,7 +28,7 @@ Configurations (`make_config(algo, public_code=False, **sizes)`)
                    code's conservative loss 5 * [Q_tot(s, argmax a) - Q_tot(s, a_data)] instead of BC.
 
 Where the authors' public code differs from the paper (SPEC-NOTES §2); each is a named option,
-all switched on together by `public_code=True`:
+all switched on together by `public_code=True`, or one at a time from `PUBLIC_CODE`:
     (a) `one_step_grad`: the first recursion of layer 1 runs under no_grad (HRM-style one-step
         gradient), and `out_proj` adds a Linear(D, D) before the Q head.          [eq. 3, f_O]
     (b) `T_H = 5` (the shipped `high_step`) instead of 3.                            [eq. 4]
@@ -74,6 +74,17 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+# The public code's departures from the paper (module docstring, SPEC-NOTES §2), one entry each, so
+# that each can be switched on alone (`sweep.py --public-option`); `public_code=True` takes them all.
+PUBLIC_CODE = {
+    "a": dict(one_step_grad=True, out_proj=True),
+    "b": dict(T_H=5),
+    "c": dict(gru_before_spatial=True),
+    "d": dict(dropout_mode="attn_mask"),
+    "e": dict(bc_masked=False, bc_padded=True),
+    "f": dict(mixer="mt_qattn"),
+    "double_q": dict(double_q=True),
+}
 ALGOS = ("stairs", "wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std", "wo_dual_ffn", "updet-m")
 MIXERS = ("qatten", "mt_qattn")
 MASKED = torch.finfo(torch.bfloat16).min   # attention-bias fill of a masked pair (see attention_bias)
@@ -171,9 +182,7 @@ def make_config(algo: str = "stairs", public_code: bool = False, **kw) -> Stairs
         "updet-m": dict(temporal=False, nu=(1,), p_drop=0.0, dual_ffn=False,
                         regulariser="conservative", lam=5.0),
     }[algo]
-    public = dict(one_step_grad=True, out_proj=True, T_H=5, gru_before_spatial=True,
-                  dropout_mode="attn_mask", bc_masked=False, bc_padded=True, mixer="mt_qattn",
-                  double_q=True) if public_code else {}
+    public = {k: v for option in PUBLIC_CODE.values() for k, v in option.items()} if public_code else {}
     return StairsConfig(**{**public, **ablate, **kw})
 
 

@@ -1,8 +1,10 @@
-"""The paper's tables as one command: every task set x quality x algorithm x seed as a Ray task.
+"""The paper's tables as one command: every task set x quality x algorithm (x public-code option) x
+seed as a Ray task.
 
     python sweep.py --task-set cn --quality expert medium --algo stairs updet-m --seed 0 1 2 --steps 500
     python sweep.py --task-set marine_easy --algo stairs updet-m --address auto      # join a running cluster
     python sweep.py --report sweeps/cn                 # rebuild the tables from finished trials, run nothing
+    python sweep.py --task-set marine_easy --quality medium --algo stairs --public-option none a b c d e f double_q
     python sweep.py --readme README.md                 # rebuild README's result tables from results/
 
 A trial (one algorithm, quality, task set and seed) is train.py's own `run_seed` on train.py's
@@ -28,6 +30,7 @@ dashboard does not say which queued task has started.
 
 Layout of --out DIR (deterministic, so a second invocation finds everything):
     DIR/<task_set>-<quality>-<algo>/seed<k>/     a trial: train.py's seed directory, trial.log
+                                                 (<algo>+public_x with --public-option x)
     DIR/<task_set>-<quality>-<algo>/results.*    that configuration over its seeds (train.py's table)
     DIR/<task_set>/results.{md,csv,json}         the paper's layout: rows = source tasks, unseen
                                                  tasks, averages; columns = quality x algorithm
@@ -43,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import logging
 import os
@@ -88,6 +92,10 @@ def parse_args(argv=None):
     p.add_argument("--num-cpus", type=int, default=os.cpu_count(), help="CPUs of the local Ray")
     p.add_argument("--cpus-per-trial", type=int, default=1, help="CPUs Ray reserves per trial (= its torch threads)")
     p.add_argument("--gpus-per-trial", type=float, default=1.0, help="GPUs per trial when it runs on cuda (0.5: two per GPU)")
+    p.add_argument("--public-option", nargs="+", default=["none"], choices=["none", *stairs.PUBLIC_CODE],
+                   help="an axis of the grid: the public code's options (stairs.PUBLIC_CODE, SPEC-NOTES §2 (a)-(f) "
+                        "and double_q) switched on one at a time, 'none' = the paper (default); a trial with "
+                        "option x runs in <task_set>-<quality>-<algo>+public_x")
     p.add_argument("--report", metavar="DIR", default="", help="only rebuild DIR's tables from its finished trials")
     p.add_argument("--readme", metavar="FILE", default="", help="only rebuild the '<!-- report: DIR -->' blocks "
                                                                 "of FILE (README.md) from the DIRs' trials")
@@ -106,12 +114,12 @@ def make_trials(ns) -> list[Trial]:
     base = {k: v for k, v in vars(ns).items() if k in train.Args.__dataclass_fields__}
     base.update(data_dir=str(Path(ns.data_dir).resolve()), out=str(out), threads=ns.threads or ns.cpus_per_trial)
     trials = []
-    for ts in ns.task_set:
-        for q in ns.quality:
-            for algo in ns.algo:
-                args = train.Args(**{**base, "task_set": ts, "quality": q, "algo": algo})
-                train.check_args(args)
-                trials += [Trial(replace(args, seed=[s]), s, out / f"{ts}-{q}-{algo}" / f"seed{s}") for s in ns.seed]
+    for ts, q, algo, option in itertools.product(ns.task_set, ns.quality, ns.algo, ns.public_option):
+        extra = [f"{k}={v}" for k, v in stairs.PUBLIC_CODE.get(option, {}).items()]
+        args = train.Args(**{**base, "task_set": ts, "quality": q, "algo": algo, "cfg": [*ns.cfg, *extra]})
+        train.check_args(args)
+        label = algo if option == "none" else f"{algo}+public_{option}"
+        trials += [Trial(replace(args, seed=[s]), s, out / f"{ts}-{q}-{label}" / f"seed{s}") for s in ns.seed]
     return trials
 
 
@@ -308,15 +316,17 @@ def describe(e: Exception) -> str:
 
 
 def finished(out: Path) -> dict:
-    """{(task set, quality, algo): [{seed, steps, summary, evals, updates_per_s}]} of every finished
-    trial under out: evals are the metrics.jsonl evaluation records, updates_per_s its training-speed
+    """{(task set, quality, label): [{seed, steps, summary, evals, updates_per_s}]} of every finished
+    trial under out, label being the algorithm or algorithm+public_x (the folder's name after
+    `<task set>-<quality>-`): evals are the metrics.jsonl evaluation records, updates_per_s its training-speed
     readings (one per logged window)."""
     groups = {}
     for summary in sorted(out.glob("*/seed*/summary.json")):
         d = summary.parent
         args = json.loads((d / "config.json").read_text())["args"]
         records = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
-        groups.setdefault((args["task_set"], args["quality"], args["algo"]), []).append(
+        label = d.parent.name.removeprefix(f"{args['task_set']}-{args['quality']}-")
+        groups.setdefault((args["task_set"], args["quality"], label), []).append(
             {"seed": args["seed"], "steps": args["steps"], "summary": json.loads(summary.read_text()),
              "evals": [r for r in records if "eval" in r],
              "updates_per_s": [r["updates_per_s"] for r in records if "updates_per_s" in r]})
@@ -339,18 +349,22 @@ def paper_column(per_task: dict, rows: list[dict]) -> list[str]:
     return [f"{per_task[r['task']][0]:.1f}" if r["group"] != "avg" else f"*{avg[r['task']]:.1f}*" for r in rows]
 
 
-def ablation_table(ts_name: str, q: str, table: dict, algos: list[str], ablation: dict) -> str:
-    """Table 4's layout for one quality: averages per configuration, the paper's Table 4 beside."""
-    lines = [f"### {ts_name}: ablations on {q} data, average win rate % (mean ± std over seeds)", "",
-             "| configuration | source avg | unseen avg | overall avg | paper Table 4: seen | paper Table 4: unseen |",
-             "|---|---|---|---|---|---|"]
-    for algo in algos:
-        avg = {r["task"]: cell(r) for r in table[(q, algo)] if r["group"] == "avg"}
-        ref = ablation.get(algo, {})
-        lines.append(f"| {algo} | {avg['source_avg']} | {avg['unseen_avg']} | {avg['overall_avg']} | "
-                     f"{ref.get('source_avg', '')} | {ref.get('unseen_avg', '')} |")
-    lines += ["", "Table 4's numbers are means over the paper's four dataset qualities (expert, medium, "
-                  "medium-expert, medium-replay) at 30,000 steps; this table has one quality."]
+def averages_table(title: str, q: str, table: dict, labels: list[str], table4: dict | None = None) -> str:
+    """Table 4's layout for one quality: the averages of each configuration; with `table4` (the
+    paper's ablation numbers of this task set) those beside."""
+    head = ["configuration", "source avg", "unseen avg", "overall avg"]
+    head += ["paper Table 4: seen", "paper Table 4: unseen"] if table4 is not None else []
+    lines = [f"### {title}, average win rate % (mean ± std over seeds)", "",
+             "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    for label in labels:
+        avg = {r["task"]: cell(r) for r in table[(q, label)] if r["group"] == "avg"}
+        cells = [label, avg["source_avg"], avg["unseen_avg"], avg["overall_avg"]]
+        if table4 is not None:
+            cells += [str(table4.get(label, {}).get(k, "")) for k in ("source_avg", "unseen_avg")]
+        lines.append("| " + " | ".join(cells) + " |")
+    if table4 is not None:
+        lines += ["", "Table 4's numbers are means over the paper's four dataset qualities (expert, medium, "
+                      "medium-expert, medium-replay) at 30,000 steps; this table has one quality."]
     return "\n".join(lines)
 
 
@@ -359,8 +373,8 @@ def report(out: Path) -> str:
 
     Beside our columns: the behaviour policy's win rate (computed by the sweep's driver) and, where
     the paper reports the same task set, quality and method, the paper's number (results/paper.json);
-    with two or more of STAIRS and its ablations on one quality, a Table-4 layout; then the training
-    speed of every configuration."""
+    with two or more of STAIRS and its ablations on one quality, a Table-4 layout, and with public-code
+    options, their averages beside STAIRS's; then the training speed of every configuration."""
     groups = finished(out)
     if not groups:
         train.fail(f"--report {out}: no finished trials there (looked for */seed*/summary.json)")
@@ -369,7 +383,7 @@ def report(out: Path) -> str:
     for ts_name in sorted({k[0] for k in groups}, key=list(envs.TASK_SETS).index):
         ts, ts_dir = envs.TASK_SETS[ts_name], out / ts_name
         columns = sorted((k[1], k[2]) for k in groups if k[0] == ts_name)
-        columns.sort(key=lambda c: (envs.QUALITIES.index(c[0]), stairs.ALGOS.index(c[1])))
+        columns.sort(key=lambda c: (envs.QUALITIES.index(c[0]), stairs.ALGOS.index(c[1].split("+")[0]), c[1]))
         qualities = list(dict.fromkeys(q for q, _ in columns))
         algos = {q: [a for qq, a in columns if qq == q] for q in qualities}
         refs = {}
@@ -410,7 +424,12 @@ def report(out: Path) -> str:
         for q in qualities:
             ablations = [a for a in algos[q] if a in stairs.ALGOS[:7]]
             if len(ablations) > 1:
-                lines += ["", ablation_table(ts_name, q, table, ablations, paper["ablation"].get(ts_name, {}))]
+                lines += ["", averages_table(f"{ts_name}: ablations on {q} data", q, table, ablations,
+                                             paper["ablation"].get(ts_name, {}))]
+            options = [a for a in algos[q] if a.startswith("stairs+public_")]
+            if options and "stairs" in algos[q]:
+                lines += ["", averages_table(f"{ts_name}: the public code's options one at a time, {q} data", q,
+                                             table, ["stairs", *options])]
         lines += ["", "Training speed per trial (mean over its logged windows, updates/s): " + "; ".join(
             f"{a} ({q}) {np.mean([np.mean(r['updates_per_s']) for r in groups[(ts_name, q, a)]]):.2f}"
             for q, a in columns) + "."]

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 import envs
+import stairs
 import sweep
+import train
 from conftest import ROOT
 
 TEX = ROOT.parent / "shared" / "paper" / "stairs-former.tex"
@@ -93,3 +95,33 @@ def test_paper_column_averages_its_tasks():
     assert cells[:10] == [f"{per_task[r['task']][0]:.1f}" for r in rows[:10]]
     assert cells[10] == f"*{np.mean([per_task[n][0] for n in ('3m', '5m', '10m')]):.1f}*" == "*88.3*"
     assert cells[12] == "*84.1*"                                       # the paper's own Avg row
+
+
+def test_public_options_are_one_grid_axis_each_alone(tmp_path):
+    ns = sweep.parse_args(["--task-set", "marine_easy", "--quality", "medium", "--algo", "stairs", "--seed", "0", "1",
+                           "--public-option", "none", *stairs.PUBLIC_CODE, "--cfg", "lr=0.001", "--out", str(tmp_path)])
+    trials = sweep.make_trials(ns)
+    assert [t.dir.relative_to(tmp_path).as_posix() for t in trials[::2]] == ["marine_easy-medium-stairs/seed0"] + [
+        f"marine_easy-medium-stairs+public_{o}/seed0" for o in stairs.PUBLIC_CODE]
+    sizes = dict(d_own=10, d_oa=13, d_en=13, n_base_actions=5)
+    for t, option in zip(trials[::2], ["none", *stairs.PUBLIC_CODE]):
+        cfg = stairs.make_config("stairs", **sizes, **train.parse_overrides(t.args.cfg))
+        assert cfg == stairs.make_config("stairs", **sizes, lr=0.001, **stairs.PUBLIC_CODE.get(option, {}))
+    everything = {k: v for o in stairs.PUBLIC_CODE.values() for k, v in o.items()}
+    assert stairs.make_config("stairs", True, **sizes) == stairs.make_config("stairs", **sizes, **everything)
+
+
+def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):
+    """Copies of the committed STAIRS trial under an ablation's and an option's folder name: their rows
+    of the averages tables must equal STAIRS's, with Table 4's numbers for the ablation."""
+    out = tmp_path / "sweep"
+    shutil.copytree(ROOT / "results" / "marine-easy-medium-sweep", out)
+    for label in ("wo_std", "stairs+public_b"):
+        shutil.copytree(out / "marine_easy-medium-stairs" / "seed0", out / f"marine_easy-medium-{label}" / "seed0")
+    md = sweep.report(out)
+    stairs_row = next(x for x in md.splitlines() if x.startswith("| stairs | "))
+    same = "| " + " | ".join(stairs_row.split(" | ")[1:4])
+    assert f"| wo_std {same} | 87.9 | 79.7 |" in md
+    assert f"| stairs+public_b {same} |" in md
+    header = next(x for x in md.splitlines() if x.startswith("| task |"))
+    assert header.split(" | ")[1:5] == ["medium: stairs", "medium: stairs+public_b", "medium: wo_std", "medium: updet-m"]
