@@ -340,6 +340,19 @@ def cell(row: dict) -> str:
     return f"{m:.1f} ± {s:.1f}" if row["seeds"] > 1 else f"{m:.1f}"
 
 
+def behaviour_column(ref: dict, rows: list[dict]) -> list[str]:
+    """The behaviour policy's win rate per task (n/a where it was not measured) and its averages
+    over the same tasks as our average rows (blank unless every task has one)."""
+    names = {"source_avg": [r["task"] for r in rows if r["group"] == "source"],
+             "unseen_avg": [r["task"] for r in rows if r["group"] == "unseen"]}
+    names["overall_avg"] = names["source_avg"] + names["unseen_avg"]
+    def avg(task):
+        vals = [ref.get(n) for n in names[task]]
+        return "" if not vals or None in vals else f"*{100 * np.mean(vals):.1f}*"
+    return [avg(r["task"]) if r["group"] == "avg" else "n/a" if ref.get(r["task"]) is None
+            else f"{100 * ref[r['task']]:.1f}" for r in rows]
+
+
 def paper_column(per_task: dict, rows: list[dict]) -> list[str]:
     """The paper's numbers for one (task set, quality, method), aligned with our `rows`: per-task
     means, source / unseen averages of those, and the paper's own Avg row as the overall average."""
@@ -407,8 +420,7 @@ def report(out: Path) -> str:
                 header.append(f"{q}: {algo}")
                 cols.append([cell(r) + ("" if r["seeds"] == n_seeds else f" (n={r['seeds']})") for r in table[(q, algo)]])
             header.append(f"{q}: behaviour")
-            cols.append(["" if r["group"] == "avg" else "n/a" if refs[q].get(r["task"]) is None
-                         else f"{100 * refs[q][r['task']]:.1f}" for r in first])
+            cols.append(behaviour_column(refs[q], first))
             for algo in PAPER_ALGOS:
                 per_task = paper["per_task"].get(ts_name, {}).get(q, {}).get(algo)
                 if algo in algos[q] and per_task:

@@ -125,3 +125,11 @@ def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):
     assert f"| stairs+public_b {same} |" in md
     header = next(x for x in md.splitlines() if x.startswith("| task |"))
     assert header.split(" | ")[1:5] == ["medium: stairs", "medium: stairs+public_b", "medium: wo_std", "medium: updet-m"]
+
+
+def test_behaviour_column_averages_only_complete_groups():
+    rows = [{"task": "a", "group": "source"}, {"task": "b", "group": "source"}, {"task": "c", "group": "unseen"},
+            *[{"task": f"{g}_avg", "group": "avg"} for g in ("source", "unseen", "overall")]]
+    assert sweep.behaviour_column({"a": 0.5, "b": 0.25, "c": 1.0}, rows) == \
+        ["50.0", "25.0", "100.0", "*37.5*", "*100.0*", "*58.3*"]
+    assert sweep.behaviour_column({"a": 0.5, "b": 0.25}, rows) == ["50.0", "25.0", "n/a", "*37.5*", "", ""]
