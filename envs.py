@@ -23,6 +23,17 @@ record only true ends.  Where this project differs from the public grid world: a
 landmarks cannot all be placed is drawn again (the public world fails on it); the last filled slot
 of a generated episode holds no action (PyMARL stores the policy's choice at the final state there).
 
+SMAC-v2 (paper appendix "SMAC-V2"; task sets ``terran``, ``protoss``, ``zerg``: train on 3, 5 and 10 per
+side, evaluate on 3-12) runs on SMAX's SMAC-v2 scenario, with these deviations from the paper's
+StarCraft II SMAC-v2: each race has only its two SMAX units (Terran marine / marauder, Protoss
+stalker / zealot, Zerg zergling / hydralisk), drawn 0.5 / 0.5 -- the paper's 0.45 / 0.45 renormalised,
+as SMAX has no medivac, colossus or baneling (the paper's 0.10 units) -- and no shields or healing;
+the enemies get the allies' types (SMAX's rule; n_vs_n only, ``SMACV2_NVSM``); start positions are
+SMAX's surround-or-reflect (p = 0.5, as the paper's); the enemy is SMAX's heuristic; episodes last at
+most SMAX's 100 steps of 0.5 s game time (what SMAX's own smacv2 scenarios use; SMAC-v2's StarCraft
+limit is not followed).  Behaviour data: medium and medium-replay only, from scripted tactics
+(``SMAX_POLICY``), not QMIX.
+
 CLI: ``python envs.py --task-set marine_easy marine_hard stalker_zealot --quality expert medium medium-replay``
 (generates the missing files under ``--data-dir``, then prints the dataset table beside the paper's).
 """
@@ -72,10 +83,30 @@ TASK_SETS: dict[str, TaskSet] = {
 }
 CN_QUALITIES = ("expert", "medium")
 
+# SMAC-v2 on SMAX (paper appendix "SMAC-V2", tables tab:smacv2_race_configs and tab:smacv2): a race's
+# unit types drawn per episode with these weights, the same types for the enemies, SMAX's
+# surround-or-reflect start positions (p = 0.5, as the paper's).  The paper's weights are 0.45 / 0.45
+# plus 0.10 of a unit SMAX lacks (medivac, colossus, baneling; SMAX has no shields or healing either):
+# the two SMAX units of each race, renormalised to 0.5 / 0.5 (module docstring).
+SMACV2_RACES = {"terran": {"marine": 0.5, "marauder": 0.5}, "protoss": {"stalker": 0.5, "zealot": 0.5},
+                "zerg": {"zergling": 0.5, "hydralisk": 0.5}}
+SMACV2_NAME = re.compile(r"(terran|protoss|zerg)_(\d+)_vs_(\d+)")
+SMACV2_QUALITIES = ("medium", "medium-replay")          # the paper's SMAC-v2 datasets (tab:smacv2_dataset_quality)
+SMACV2_NVSM = ("SMAC-v2 maps on SMAX must be n_vs_n: SMAX's unit-type generator copies the allies' types to the "
+               "enemies and leaves any extra enemy a marine (its `.at[].set()` result is discarded), so {name} "
+               "would not draw its extra enemies from the race; the paper's SMAC-v2 tasks are all n_vs_n")
+TASK_SETS.update({race: TaskSet(race, tuple(f"{race}_{n}_vs_{n}" for n in (3, 5, 10)),
+                                tuple(f"{race}_{n}_vs_{n}" for n in range(3, 13)), "smax") for race in SMACV2_RACES})
+
 
 def env_qualities(env: str) -> tuple[str, ...]:
     """The dataset qualities of a simulator: CN worlds have expert and medium only (paper, CN table)."""
     return CN_QUALITIES if env in CN_ENVS else QUALITIES
+
+
+def task_qualities(task: "Task") -> tuple[str, ...]:
+    """The dataset qualities of a task: its simulator's, SMAC-v2 maps medium and medium-replay only."""
+    return SMACV2_QUALITIES if task.race else env_qualities(task.env)
 
 
 def _choice(value, valid, what: str):
@@ -115,6 +146,7 @@ class Task:
 
     name: str
     env: str
+    race: str | None = None     # SMAC-v2 maps: the race whose unit types are drawn per episode
     n_agents: int
     n_entities: int
     n_base_actions: int
@@ -273,6 +305,7 @@ SMAX_UNITS = {
     "sight": np.array([9.0, 10.0, 10.0, 9.0, 8.0, 9.0]),
     "health": np.array([45.0, 125.0, 160.0, 150.0, 35.0, 80.0]),
     "cooldown": np.array([0.61, 1.07, 1.87, 0.86, 0.5, 0.59]),
+    "speed": np.array([3.15, 2.25, 4.13, 3.15, 4.13, 3.15]),
 }
 SMAX_MAP_SIZE = 32.0
 SMAX_REWARD_SCALE = 10.0  # SMAX's return is at most 2 (damage 1 + win 1); x10 puts it on SMAC's 0-20 scale
@@ -289,6 +322,13 @@ class SmaxTask(Task):
     enemies) followed by the team ids and type ids of all units; :meth:`split_state` gathers the
     12 values of each unit and rescales x, y by 1/32 and clips the cooldown at 0 (SMAX lets it run
     negative), the only arithmetic.  Rewards are scaled by ``SMAX_REWARD_SCALE``.
+
+    SMAC-v2 maps ``<race>_<n>_vs_<n>`` (``race`` set, ``unit_types`` None): SMAX's SMAC-v2 scenario
+    (surround-or-reflect start positions) with the unit types drawn per episode from
+    ``SMACV2_RACES[race]`` (:func:`race_unit_types`), the same for both teams.  Tokens and state are laid
+    out as above -- every unit's 6 type bits are in the observation, its type id in the state -- so the
+    same decomposition serves; :meth:`unit_kinds` reads an episode's types from its state.  Episode
+    limit: SMAX's 100 steps (50 s of game time), as SMAX's own smacv2 scenarios use.
     """
 
     env = "smax"
@@ -298,9 +338,16 @@ class SmaxTask(Task):
     d_state_ally = d_state_en = 12
 
     def __init__(self, name: str):
-        allies, enemies = _starcraft_units(name)
-        self.name, self.n_agents, self.n_entities = name, len(allies), len(enemies)
-        self.unit_types = np.array([SMAX_TYPES.index(u) for u in allies + enemies], np.uint8)
+        if m := SMACV2_NAME.fullmatch(name):
+            if m[2] != m[3]:
+                raise ValueError(SMACV2_NVSM.format(name=name))
+            self.race, self.unit_types = m[1], None
+            self.n_agents = self.n_entities = int(m[2])
+        else:
+            allies, enemies = _starcraft_units(name)
+            self.n_agents, self.n_entities = len(allies), len(enemies)
+            self.unit_types = np.array([SMAX_TYPES.index(u) for u in allies + enemies], np.uint8)
+        self.name = name
         N, K, M = self.n_agents, self.n_entities, self.n_agents + self.n_entities
         self.obs_dim = 13 * (N - 1) + 13 * K + 10
         self.state_dim = 12 * M
@@ -324,8 +371,36 @@ class SmaxTask(Task):
                                   torch.as_tensor(lower, device=units.device))
         return units[..., : self.n_agents, :], units[..., self.n_agents:, :]
 
+    def unit_kinds(self, state: np.ndarray) -> np.ndarray:
+        """state [..., state_dim] -> the type id of every unit (allies, then enemies), int [..., M];
+        SMAX keeps a dead unit's type id in the state."""
+        M = self.n_agents + self.n_entities
+        return np.rint(state[..., 11 * M:]).astype(np.int64)
+
     def _simulator(self, n_envs: int):
         return _SmaxSimulator(self, n_envs)
+
+
+def race_unit_types(race: str, n_allies: int, n_enemies: int):
+    """A jaxmarl ``Distribution`` for ``SMAX.unit_type_generator``: ``generate(key)`` draws the allies'
+    types from ``SMACV2_RACES[race]`` and gives the enemies the same (uint8 [n_allies + n_enemies]);
+    n_vs_n only (``SMACV2_NVSM``)."""
+    if n_allies != n_enemies:
+        raise ValueError(SMACV2_NVSM.format(name=f"{race}_{n_allies}_vs_{n_enemies}"))
+    jax, _ = _jax()
+    import jax.numpy as jnp
+    from jaxmarl.environments.smax.distributions import Distribution
+
+    weights = SMACV2_RACES[_choice(race, tuple(SMACV2_RACES), "race")]
+    types = jnp.array([SMAX_TYPES.index(u) for u in weights], jnp.uint8)
+    p = jnp.array(list(weights.values()), jnp.float32)
+
+    class RaceUnitTypes(Distribution):
+        def generate(self, key):
+            allies = jax.random.choice(key, types, (self.n_allies,), p=p)
+            return jnp.concatenate([allies, allies]).astype(jnp.uint8)
+
+    return RaceUnitTypes(n_allies, n_enemies, SMAX_MAP_SIZE, SMAX_MAP_SIZE)
 
 
 @contextlib.contextmanager
@@ -366,9 +441,11 @@ def _smax_functions(name: str):
     from jaxmarl.environments.smax import Scenario
 
     task = get_task(name, "smax")
-    N = task.n_agents
-    scenario = Scenario(jnp.asarray(task.unit_types), N, task.n_entities, False, False)
-    env = jaxmarl.make("HeuristicEnemySMAX", scenario=scenario)
+    N, M, smacv2 = task.n_agents, task.n_agents + task.n_entities, task.race is not None
+    types = jnp.zeros(M, jnp.uint8) if smacv2 else jnp.asarray(task.unit_types)
+    env = jaxmarl.make("HeuristicEnemySMAX", scenario=Scenario(types, N, task.n_entities, smacv2, smacv2))
+    if smacv2:   # read when reset is first traced (jit below), so it must be in place before
+        env._env.unit_type_generator = race_unit_types(task.race, N, task.n_entities)
 
     def view(obs, state):
         avail = env.get_avail_actions(state)
@@ -786,16 +863,21 @@ def get_task_set(name: str) -> TaskSet:
 
 
 def task_names(env: str) -> tuple[str, ...]:
-    """The maps simulator ``env`` offers: every StarCraft map of the task sets (smax, smac), cn-2 ..
+    """The maps simulator ``env`` offers: every StarCraft map of the task sets (smax; smac all but the
+    SMAC-v2 ones), cn-2 ..
     cn-5 (mpe), every map of ``GRID_TASKS`` (grid)."""
     if _choice(env, ENVS, "env") == "grid":
         return tuple(GRID_TASKS)
-    names = {t for s in TASK_SETS.values() if (s.env in CN_ENVS) == (env in CN_ENVS) for t in s.train + s.eval}
+    names = {t for s in TASK_SETS.values() if (s.env in CN_ENVS) == (env in CN_ENVS)
+             and (env == "smax" or s.name not in SMACV2_RACES) for t in s.train + s.eval}
     return tuple(sorted(names))
 
 
 def get_task(name: str, env: str = "smax") -> Task:
-    """The task ``name`` in simulator ``env`` (ValueError listing the valid names otherwise)."""
+    """The task ``name`` in simulator ``env`` (ValueError listing the valid names otherwise; for a
+    SMAC-v2 name with unequal teams, the reason SMAX cannot run it)."""
+    if (m := SMACV2_NAME.fullmatch(name)) and m[2] != m[3]:
+        raise ValueError(SMACV2_NVSM.format(name=name))
     return _make_task(_choice(name, task_names(env), f"{env} task"), env)
 
 
@@ -840,16 +922,24 @@ class SmaxTactics:
     enemy heuristic's own rule); ``group=False`` -- each ally walks alone to its nearest enemy; no
     retreat; pulling, where they pull, with little patience.  ``focus_agents`` = k < N lets only
     allies 0..k-1 use the team's choice; the others shoot their nearest enemy (a finer knob).
+
+    Mixed unit types (SMAC-v2 maps): every rule reads the episode's unit types from the state
+    (:meth:`SmaxTask.unit_kinds`), so targets in range, damage and damage per second are each unit's
+    own.  Kiting (``kite``): a ranged ally that cannot fire this step and stands within
+    ``KITE_MARGIN`` of the reach of a living enemy with a shorter range and no more speed than its own
+    steps away from such enemies; its range brings it back into the fight once its weapon is ready.
     """
 
     RALLY = np.array([4.0, 3.0])
     PULL_MARGIN = 0.6
     KEEP = 11.5
+    KITE_MARGIN = 1.5
     TARGETS = ("focus", "weakest", "nearest")
 
     def __init__(self, task: SmaxTask, retreat_hp: float = 0.0, pull: bool = False, target: str = "focus",
-                 group: bool = True, focus_agents: int | None = None, patience: int = 10**9):
+                 group: bool = True, focus_agents: int | None = None, patience: int = 10**9, kite: bool = False):
         self.task, self.retreat_hp, self.pull, self.group, self.patience = task, retreat_hp, pull, group, patience
+        self.kite = kite
         self.target = _choice(target, self.TARGETS, "SMAX target rule")
         self.focus_agents = task.n_agents if focus_agents is None else focus_agents
 
@@ -861,7 +951,7 @@ class SmaxTactics:
         N, K = self.task.n_agents, self.task.n_entities
         E, M = state.shape[0], N + K
         u = state[:, : 10 * M].reshape(E, M, 10)
-        frac, pos, cd, kind = u[..., 0], u[..., 1:3], u[..., 3], self.task.unit_types[None, :].repeat(E, 0)
+        frac, pos, cd, kind = u[..., 0], u[..., 1:3], u[..., 3], self.task.unit_kinds(state)
         alive = frac > 0
         hp = frac * SMAX_UNITS["health"][kind]
         dmg, dps = SMAX_UNITS["attack"][kind[:, :N]], SMAX_UNITS["attack"][kind[:, :N]] / SMAX_UNITS["cooldown"][kind[:, :N]]
@@ -912,8 +1002,13 @@ class SmaxTactics:
         hit = frac[:, :N] < (self.prev_frac if self.prev_frac is not None else 2.0)
         self.prev_frac = frac[:, :N]
         flee = a_alive & (frac[:, :N] < self.retreat_hp) & hit & ~ready & threat.any(2)
-        away = ((pos[:, :N, None] - pos[:, None, N:]) / np.maximum(dist, 1e-3)[..., None] * threat[..., None]).sum(2)
-        actions = np.where(flee, self._direction(pos[:, :N], away), actions)
+        actions = np.where(flee, self._away(pos, dist, threat), actions)
+        if self.kite:                                              # ranged allies step back from slower, shorter-range enemies
+            range_a, range_e = SMAX_UNITS["range"][kind[:, :N]], SMAX_UNITS["range"][kind[:, N:]]   # [E, N], [E, K]
+            speed_a, speed_e = SMAX_UNITS["speed"][kind[:, :N]], SMAX_UNITS["speed"][kind[:, N:]]
+            chaser = ((range_e[:, None] < range_a[..., None]) & (speed_e[:, None] <= speed_a[..., None])
+                      & e_alive[:, None] & (dist < range_e[:, None] + self.KITE_MARGIN))             # [E, N, K]
+            actions = np.where(a_alive & ~ready & chaser.any(2), self._away(pos, dist, chaser), actions)
         return np.where(np.take_along_axis(avail, actions[..., None], -1)[..., 0] > 0, actions, 4)
 
     def _pull(self, pos, alive, dist, kind, engaged, approach):
@@ -933,6 +1028,12 @@ class SmaxTactics:
         hold = np.where(d_waiting.min(2) < self.KEEP, away, np.where(engaged[:, None], toward, 4))
         rally = self._direction(ally, self.RALLY - ally)
         return np.where(marching[:, None], rally, np.where(pulled.any(1)[:, None], hold, approach))
+
+    def _away(self, pos, dist, mask):
+        """[E, N]: each ally's move away from the enemies ``mask`` [E, N, K] marks (unit vectors summed)."""
+        N = self.task.n_agents
+        away = ((pos[:, :N, None] - pos[:, None, N:]) / np.maximum(dist, 1e-3)[..., None] * mask[..., None]).sum(2)
+        return self._direction(pos[:, :N], away)
 
     @staticmethod
     def _direction(pos, vec):
@@ -1080,6 +1181,17 @@ SMAX_POLICY = {
     ("10m", "medium"): dict(target="nearest", eps=0.03),                             # paper 0.54
     ("5m_vs_6m", "medium"): dict(target="weakest", pull=True, patience=9, focus_agents=3),  # paper 0.28
     ("2s4z", "medium"): dict(target="nearest", group=False),                         # paper 0.50
+    # SMAC-v2 races, medium only (paper 0.40-0.44, tab:smacv2_dataset_quality): random start positions,
+    # so no pulling; the nearest-target tactic alone wins 0.50-0.67 (kiting lifts protoss by 0.03-0.09)
+    ("terran", "medium"): dict(target="nearest", group=False, eps=0.12),             # paper 0.44 (3_vs_3)
+    ("terran_5_vs_5", "medium"): dict(target="nearest", group=False, eps=0.14),      # paper 0.40
+    ("terran_10_vs_10", "medium"): dict(target="nearest", group=False, eps=0.11),    # paper 0.42
+    ("protoss", "medium"): dict(target="nearest", group=False, kite=True, eps=0.13),  # paper 0.41 (5_vs_5)
+    ("protoss_3_vs_3", "medium"): dict(target="nearest", group=False, kite=True, eps=0.14),    # paper 0.42
+    ("protoss_10_vs_10", "medium"): dict(target="nearest", group=False, kite=True, eps=0.10),  # paper 0.42
+    ("zerg", "medium"): dict(target="nearest", group=False, eps=0.06),               # paper 0.41 (5_vs_5)
+    ("zerg_3_vs_3", "medium"): dict(target="nearest", group=False, eps=0.05),        # paper 0.43
+    ("zerg_10_vs_10", "medium"): dict(target="nearest", group=False, eps=0.08),      # paper 0.40
 }
 # MPE CN medium epsilon (the MPE expert with random actions; MPE is not the paper's world).
 MEDIUM_EPS = {"cn": 0.3, "cn-4": 0.22}
@@ -1094,6 +1206,8 @@ REPLAY_EPISODES = 2000
 def _family(task: Task) -> str:
     if task.env in CN_ENVS:
         return "cn"
+    if task.race:
+        return task.race
     if not task.name.endswith("m"):
         return "stalker_zealot"
     return "marine_vs" if "_vs_" in task.name else "marine"
@@ -1125,7 +1239,8 @@ def behaviour_policy(task: Task, quality: str, seed: int) -> Policy:
     episodes), so win rate and return rise over the stream.  "random" is eps = 1 (for tests).
     medium-expert is not a policy but the union of the expert and medium datasets.
     """
-    _choice(quality, ("expert", "medium", "medium-replay", "random"), "behaviour quality")
+    _choice(quality, ("medium", "medium-replay", "random") if task.race else ("expert", "medium", "medium-replay", "random"),
+            f"behaviour quality for {task.name}")
     knobs = behaviour_knobs(task, quality)
     eps = knobs.pop("eps", 0.0)
     if task.env == "grid":
@@ -1245,7 +1360,7 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
     ``seed + 1000 * QUALITIES.index(quality)`` (distinct episodes per quality).  medium-expert:
     the union of the expert and medium files (2 x n_episodes), as in the paper.
     """
-    path = dataset_path(data_dir, task.name, _choice(quality, env_qualities(task.env), f"quality for {task.env}"), task.env)
+    path = dataset_path(data_dir, task.name, _choice(quality, task_qualities(task), f"quality for {task.name} ({task.env})"), task.env)
     tag = behaviour_tag(task, quality)
     if path.exists():
         made = read_attrs(path)
@@ -1322,6 +1437,12 @@ PAPER_DATASETS = {
              "medium-replay": (6172, None, None)},
     "3s5z": {"expert": (2000, 19.79, 0.95), "medium": (2000, 16.31, 0.31), "medium-expert": (4000, 18.05, 0.63),
              "medium-replay": (11528, None, None)},
+    # SMAC-v2 (tab:smacv2_dataset_quality; the paper prints the Terran block twice, Protoss once)
+    **{f"{race}_{n}_vs_{n}": {"medium": (2000, ret, win), "medium-replay": (2000, None, None)}
+       for race, rows in (("terran", ((3, 11.6, 0.44), (5, 13.09, 0.40), (10, 12.58, 0.42))),
+                          ("protoss", ((3, 16.44, 0.42), (5, 17.98, 0.41), (10, 19.12, 0.42))),
+                          ("zerg", ((3, 9.75, 0.43), (5, 13.53, 0.41), (10, 13.56, 0.40))))
+       for n, ret, win in rows},
     "cn-2": {"expert": (2000, 1.0, 1.0), "medium": (2000, 0.6152, 0.6152)},
     "cn-4": {"expert": (2000, 0.7173, 0.7173), "medium": (2000, 0.4273, 0.4273)},
 }
@@ -1350,6 +1471,8 @@ def main(argv=None) -> None:
         env = args.env or task_set.env
         for name in task_set.train:
             task = get_task(name, env)
+            if bad := [q for q in args.quality if q not in task_qualities(task)]:
+                parser.error(f"--quality {' '.join(bad)}: {set_name} datasets come in {', '.join(task_qualities(task))}")
             for quality in args.quality:
                 if (name, env, quality) in seen:                     # 3m is in two task sets
                     continue
@@ -1362,10 +1485,10 @@ def main(argv=None) -> None:
                 rows.append((name, quality, props, stream_quarters(wins) if quality == "medium-replay" else "-",
                              paper, float(read_attrs(path).get("generation_seconds", float("nan")))))
     fmt = lambda x, spec: "N/A" if x is None else format(x, spec)
-    print(f"\n{'Task':<11}{'Quality':<15}{'# Traj.':>8}{'Return':>8}{'Win rate':>10}{'Length':>8}"
+    print(f"\n{'Task':<17}{'Quality':<15}{'# Traj.':>8}{'Return':>8}{'Win rate':>10}{'Length':>8}"
           f"{'Win rate by quarter':>22}{'Paper # traj.':>15}{'Paper return':>14}{'Paper win rate':>16}{'Gen. s':>8}")
     for name, quality, p, quarters, (p_traj, p_ret, p_win), seconds in rows:
-        print(f"{name:<11}{quality:<15}{p['trajectories']:>8}{p['return']:>8.2f}{p['win_rate']:>10.2f}"
+        print(f"{name:<17}{quality:<15}{p['trajectories']:>8}{p['return']:>8.2f}{p['win_rate']:>10.2f}"
               f"{p['length']:>8.1f}{quarters:>22}{fmt(p_traj, 'd'):>15}{fmt(p_ret, '.2f'):>14}"
               f"{fmt(p_win, '.2f'):>16}{seconds:>8.1f}")
 

@@ -620,13 +620,13 @@ def check_args(args: Args) -> tuple[envs.TaskSet, str]:
     cannot run the set, a bad --cfg or --attention-task; returns (task set, simulator)."""
     task_set = envs.TASK_SETS[args.task_set]
     env = args.env or task_set.env
-    qualities = envs.env_qualities(env)
-    if args.quality not in qualities:
-        fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
     try:
         first = envs.get_task(task_set.train[0], env)
     except ValueError as e:
         fail(f"--env {env} does not run {task_set.name}: {e}")
+    qualities = envs.task_qualities(first)
+    if args.quality not in qualities:
+        fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
     model_config(args, first)
     attention_tasks(args, task_set)
     return task_set, env
