@@ -38,7 +38,7 @@ def test_task_sets_match_the_paper_tables():
 @pytest.mark.parametrize("env", envs.ENVS)
 def test_token_sizes_identical_within_a_task_set(env):
     for ts in envs.TASK_SETS.values():
-        if (ts.env in envs.CN_ENVS) != (env in envs.CN_ENVS):
+        if (ts.env in envs.CN_ENVS) != (env in envs.CN_ENVS) or (ts.name in envs.SMACV2_RACES and env != "smax"):
             continue
         tasks = [envs.get_task(n, env) for n in ts.eval]
         sizes = {(t.d_own, t.d_oa, t.d_en, t.d_state_ally, t.d_state_en, t.n_base_actions) for t in tasks}
@@ -117,7 +117,7 @@ def test_smax_constants_match_jaxmarl():
     env = SMAX()
     for key, attr in [("attack", "unit_type_attacks"), ("range", "unit_type_attack_ranges"),
                       ("sight", "unit_type_sight_ranges"), ("health", "unit_type_health"),
-                      ("cooldown", "unit_type_weapon_cooldowns")]:
+                      ("cooldown", "unit_type_weapon_cooldowns"), ("speed", "unit_type_velocities")]:
         np.testing.assert_allclose(envs.SMAX_UNITS[key], np.asarray(getattr(env, attr)), rtol=1e-6)
     assert list(env.unit_type_names) == list(envs.SMAX_TYPES)
 

@@ -173,6 +173,7 @@ def test_evaluation_is_deterministic_for_a_seed():
     (["--algo", "qmix"], "invalid choice: 'qmix'"),
     (["--precision", "fp16"], "invalid choice: 'fp16' (choose from 'fp32', 'bf16')"),
     (["--task-set", "cn", "--quality", "medium-replay"], "cn datasets come in expert, medium"),
+    (["--task-set", "terran", "--quality", "expert"], "terran datasets come in medium, medium-replay"),
     (["--task-set", "cn", "--env", "smax"], "--env smax does not run cn: unknown smax task 'cn-2'; valid: 10m"),
     (["--cfg", "T_H"], "expected KEY=VALUE with KEY one of d_own"),
     (["--cfg", "T_H=zero"], "cannot read 'zero' as int"),
