@@ -1187,7 +1187,7 @@ SMAX_POLICY = {
     ("terran_5_vs_5", "medium"): dict(target="nearest", group=False, eps=0.14),      # paper 0.40
     ("terran_10_vs_10", "medium"): dict(target="nearest", group=False, eps=0.11),    # paper 0.42
     ("protoss", "medium"): dict(target="nearest", group=False, kite=True, eps=0.13),  # paper 0.41 (5_vs_5)
-    ("protoss_3_vs_3", "medium"): dict(target="nearest", group=False, kite=True, eps=0.14),    # paper 0.42
+    ("protoss_3_vs_3", "medium"): dict(target="nearest", group=False, kite=True, eps=0.12),    # paper 0.42
     ("protoss_10_vs_10", "medium"): dict(target="nearest", group=False, kite=True, eps=0.10),  # paper 0.42
     ("zerg", "medium"): dict(target="nearest", group=False, eps=0.06),               # paper 0.41 (5_vs_5)
     ("zerg_3_vs_3", "medium"): dict(target="nearest", group=False, eps=0.05),        # paper 0.43
