@@ -32,7 +32,7 @@ the enemies get the allies' types (SMAX's rule; n_vs_n only, ``SMACV2_NVSM``); s
 SMAX's surround-or-reflect (p = 0.5, as the paper's); the enemy is SMAX's heuristic; episodes last at
 most SMAX's 100 steps of 0.5 s game time (what SMAX's own smacv2 scenarios use; SMAC-v2's StarCraft
 limit is not followed).  Behaviour data: medium and medium-replay only, from scripted tactics
-(``SMAX_POLICY``), not QMIX.
+(``SMAX_POLICY``), not QMIX: ``python envs.py --task-set terran protoss zerg --quality medium medium-replay``.
 
 CLI: ``python envs.py --task-set marine_easy marine_hard stalker_zealot --quality expert medium medium-replay``
 (generates the missing files under ``--data-dir``, then prints the dataset table beside the paper's).
