@@ -35,18 +35,26 @@ def test_readme_without_blocks_is_an_error(tmp_path):
 
 
 def parse_tex_table(tex: str, label: str) -> dict:
-    """{quality: {method: {task: [mean, (std)]}}} of one of the paper's four-quality tables."""
+    """{task set: {quality: {method: {task: [mean, (std)]}}}} of one of the paper's results tables:
+    the SMAC ones have blocks (expert | medium) then (medium-expert | medium-replay); SMAC-v2's has
+    (medium | medium-replay) with a block per race, rows "Terran 3" = terran_3_vs_3."""
     body = tex[tex.index(r"\label{%s}" % label):]
     body = body[: body.index(r"\end{table*}")]
-    blocks, block, out = (("expert", "medium"), ("medium-expert", "medium-replay")), 0, {}
+    smacv2 = label == "tab:smacv2"
+    blocks = [("medium", "medium-replay")] * 3 if smacv2 else [("expert", "medium"), ("medium-expert", "medium-replay")]
+    block, out = 0, {}
     for row in re.findall(r"\\taskrow\{(.*)\}\s*$", body, re.M):
         name, *cells = [c.strip() for c in row.split("&")]
-        pair = re.fullmatch(r"(\d+)m(\d+)m", name)
-        task = f"{pair[1]}m_vs_{pair[2]}m" if pair else name.lower() if name == "Avg" else name
+        if smacv2:
+            race, n = name.lower().split()
+            ts, task = race, "avg" if n == "avg" else f"{race}_{n}_vs_{n}"
+        else:
+            pair = re.fullmatch(r"(\d+)m(\d+)m", name)
+            ts, task = label, f"{pair[1]}m_vs_{pair[2]}m" if pair else name.lower() if name == "Avg" else name
         nums = [[float(x) for x in re.findall(r"\d+\.\d+", c)] for c in cells]
         for k, value in enumerate(nums):
             quality, method = blocks[block][k // 4], ("updet-m", "odis", "hissd", "stairs")[k % 4]
-            out.setdefault(quality, {}).setdefault(method, {})[task] = value
+            out.setdefault(ts, {}).setdefault(quality, {}).setdefault(method, {})[task] = value
         block += task == "avg"
     return out
 
@@ -56,7 +64,9 @@ def test_paper_numbers_are_the_papers_tables():
     tex = TEX.read_text()
     for ts, label in [("marine_easy", "tab:add_marine_easy"), ("marine_hard", "tab:main_results_marin_hard"),
                       ("stalker_zealot", "tab:main_results_stalker_zealot")]:
-        assert PAPER["per_task"][ts] == parse_tex_table(tex, label), ts
+        assert PAPER["per_task"][ts] == parse_tex_table(tex, label)[label], ts
+    races = parse_tex_table(tex, "tab:smacv2")
+    assert races == {race: PAPER["per_task"][race] for race in ("terran", "protoss", "zerg")}
     table4 = tex[tex.index(r"\label{tab:ablation}"):tex.index(r"\label{tab:ablation}") + 3000]
     seen, unseen = table4.split("{Unseen}")[0], table4.split("{Unseen}")[1]
     for ts, row in [("marine_hard", "Marine-Hard"), ("marine_easy", "Marine-Easy"), ("stalker_zealot", "Stalker-Zealot")]:
@@ -67,7 +77,7 @@ def test_paper_numbers_are_the_papers_tables():
             assert [PAPER["ablation"][ts][a][key] for a in algos] == values, (ts, key)
 
 
-@pytest.mark.parametrize("ts", ["marine_easy", "marine_hard", "stalker_zealot"])
+@pytest.mark.parametrize("ts", ["marine_easy", "marine_hard", "stalker_zealot", "terran", "protoss", "zerg"])
 def test_paper_tables_cover_our_task_sets(ts):
     """Every method and quality of the paper's table names exactly this project's tasks of the set."""
     for methods in PAPER["per_task"][ts].values():
