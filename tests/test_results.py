@@ -4,6 +4,7 @@ results/paper.json is what the paper's .tex says (re-read here by an independent
 import json
 import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -125,16 +126,17 @@ def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):
     """Copies of the committed STAIRS trial under an ablation's and an option's folder name: their rows
     of the averages tables must equal STAIRS's, with Table 4's numbers for the ablation."""
     out = tmp_path / "sweep"
-    shutil.copytree(ROOT / "results" / "marine-easy-medium-sweep", out)
+    src, keep = ROOT / "results" / "marine-easy-medium-curves", {"marine_easy", "marine_easy-medium-stairs"}
+    shutil.copytree(src, out, ignore=lambda d, names: [n for n in names if Path(d) == src and n not in keep])
     for label in ("wo_std", "stairs+public_b"):
-        shutil.copytree(out / "marine_easy-medium-stairs" / "seed0", out / f"marine_easy-medium-{label}" / "seed0")
+        shutil.copytree(out / "marine_easy-medium-stairs", out / f"marine_easy-medium-{label}")
     md = sweep.report(out)
     stairs_row = next(x for x in md.splitlines() if x.startswith("| stairs | "))
     same = "| " + " | ".join(stairs_row.split(" | ")[1:4])
     assert f"| wo_std {same} | 87.9 | 79.7 |" in md
     assert f"| stairs+public_b {same} |" in md
     header = next(x for x in md.splitlines() if x.startswith("| task |"))
-    assert header.split(" | ")[1:5] == ["medium: stairs", "medium: stairs+public_b", "medium: wo_std", "medium: updet-m"]
+    assert header.split(" | ")[1:4] == ["medium: stairs", "medium: stairs+public_b", "medium: wo_std"]
 
 
 def test_behaviour_column_averages_only_complete_groups():
