@@ -245,23 +245,24 @@ class SpatialLayer(nn.Module):
 
 def token_keep_mask(shape: tuple[int, ...], n_oa: int, n_en: int, p: float,
                     target_entity: torch.Tensor | None = None,
-                    generator: torch.Generator | None = None, device=None) -> torch.Tensor:
-    """Sample which entity tokens are kept; bool [*shape, K] over [own, oa_1..Ka, en_1..Ke].
+                    generator: torch.Generator | None = None, device=None, n_own: int = 1) -> torch.Tensor:
+    """Sample which entity tokens are kept; bool [*shape, K] over [own_1..n_own, oa_1..Ka, en_1..Ke].
 
-    Each oa/en token is dropped independently with probability p, except (1) the own token and
-    (3) the entity token tied to the dataset action (`target_entity` [*shape] long, the index j of
-    the acted-on entity or -1). (2) History tokens are not part of this mask: they are never dropped.
+    Each oa/en token is dropped independently with probability p, except (1) the own token(s) (one in
+    the discrete model; JointNet's own joints, where its action heads live) and (3) the entity token
+    tied to the dataset action (`target_entity` [*shape] long, the index j of the acted-on entity or
+    -1). (2) History tokens are not part of this mask: they are never dropped.
     """
     if not 0.0 <= p < 1.0:
         raise ValueError(f"p must be in [0, 1), got {p!r}")
-    K = 1 + n_oa + n_en
+    K = n_own + n_oa + n_en
     keep = torch.rand(*shape, K, generator=generator, device=device) >= p     # [*shape, K]
-    keep[..., 0] = True                                                         # (1) own token
+    keep[..., :n_own] = True                                                    # (1) own token(s)
     if target_entity is not None and n_en > 0:
         if target_entity.shape != tuple(shape):
             raise ValueError(f"target_entity must have shape {tuple(shape)}, got {tuple(target_entity.shape)}")
         tied = F.one_hot((target_entity + 1).clamp(0, n_en), n_en + 1)[..., 1:].bool()  # [*shape, Ke]
-        keep[..., 1 + n_oa:] |= tied                                            # (3) dataset-action entity
+        keep[..., n_own + n_oa:] |= tied                                        # (3) dataset-action entity
     return keep
 
 
@@ -295,17 +296,70 @@ class AgentOut(NamedTuple):
     attn: list | None              # per layer application: [R, H, L, L]
 
 
-class StairsAgent(nn.Module):
-    """Local Q-network Q(o^i_{0:t}, .): entity embeddings, Spatial-Former, temporal module, Q head."""
+class SpatioTemporal(nn.Module):
+    """The trunk every STAIRS network shares: the Spatial-Former layers theta_1..theta_M with their
+    recursions (eq. 3) and dual FFN (eq. 5), the temporal module g(.; psi) (eq. 4) and the public
+    code's out_proj (a). Subclasses give the token embeddings of eq. (2) (`embed`, created first so
+    that weights are drawn in the same order as before this split) and the output head (`step`):
+    StairsAgent (discrete Q-values, SMAC / CN) and JointNet (one output per own joint, MaMuJoCo)."""
 
-    def __init__(self, cfg: StairsConfig):
+    def __init__(self, cfg: StairsConfig, embeddings: dict[str, nn.Module]):
         super().__init__()
         self.cfg, D = cfg, cfg.embed_dim
-        # eq. (2): one linear map per entity type
-        self.W_own, self.W_oa, self.W_en = nn.Linear(cfg.d_own, D), nn.Linear(cfg.d_oa, D), nn.Linear(cfg.d_en, D)
+        for name, module in embeddings.items():                           # eq. (2)
+            setattr(self, name, module)
         self.layers = nn.ModuleList(SpatialLayer(cfg) for _ in cfg.nu)   # theta_1..theta_M
         self.gru = nn.GRUCell(D, D) if cfg.temporal else None             # g(.; psi), eq. (4)
         self.out_proj = nn.Linear(D, D) if cfg.out_proj else None         # public code (a)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.layers[0].qkv.weight.dtype
+
+    def initial_history(self, R: int, device=None):
+        D = self.cfg.embed_dim
+        z = torch.zeros(R, D, device=device, dtype=self.dtype)                # the model's dtype
+        return z, (z if self.cfg.temporal else None)
+
+    def encode(self, e: torch.Tensor, h_L, h_H, t: int, bias: torch.Tensor | None = None,
+               want_attn: bool = False):
+        """One time step for R rows. e [R, K, D] embedded tokens (eq. 2), h_L/h_H [R, D] the histories
+        of step t-1, bias the attention bias of `attention_bias` (token dropout or padding; None = all
+        kept). Returns (out [R, L, D] the outputs read by the heads, h_L, h_H of step t, attns)."""
+        c = self.cfg
+        K = e.shape[1]
+        if c.temporal and c.gru_before_spatial and t % c.T_H == 0:           # public code (c)
+            h_H = self.gru(h_L, h_H)
+        his = [h_L, h_H] if c.temporal else [h_L]
+        z = torch.cat([e, torch.stack(his, 1)], 1)                             # z^0 = [e, h_L, h_H]: [R, L, D]
+        attns = [] if want_attn else None
+        for l, (layer, nu_l) in enumerate(zip(self.layers, c.nu)):
+            z_prev = z
+            for j in range(nu_l):                                              # eq. (3)
+                x = z_prev if j == 0 else z_l + z_prev                         # z^l_0 = 0: z^l_0 + z^{l-1} = z^{l-1}
+                if c.one_step_grad and l == 0 and j == 0 and nu_l > 1:         # public code (a)
+                    with torch.no_grad():
+                        z_l, a = layer(x, bias, want_attn)
+                else:
+                    z_l, a = layer(x, bias, want_attn)
+                if want_attn:
+                    attns.append(a)
+            z = z_l                                                            # z^l = z^l_{nu_l}
+        z_sp = z                                                               # [R, L, D]
+        out = z_sp if self.out_proj is None else self.out_proj(z_sp)
+        h_L = z_sp[:, K]                                                       # eq. (4): z_sp[-2] (or [-1])
+        if c.temporal and not c.gru_before_spatial and t % c.T_H == 0:        # eq. (4)
+            h_H = self.gru(h_L, h_H)
+        return out, h_L, h_H, attns
+
+
+class StairsAgent(SpatioTemporal):
+    """Local Q-network Q(o^i_{0:t}, .): entity embeddings, Spatial-Former, temporal module, Q head."""
+
+    def __init__(self, cfg: StairsConfig):
+        D = cfg.embed_dim
+        super().__init__(cfg, dict(W_own=nn.Linear(cfg.d_own, D), W_oa=nn.Linear(cfg.d_oa, D),
+                                   W_en=nn.Linear(cfg.d_en, D)))  # eq. (2): one linear map per entity type
         self.q_base = nn.Linear(D, cfg.n_base_actions)                    # f_O on the own token
         self.q_entity = nn.Linear(D, 1) if cfg.entity_actions else None   # f_O on entity token j
 
@@ -326,45 +380,16 @@ class StairsAgent(nn.Module):
         if own.shape[:-1] != oa.shape[:-2] or own.shape[:-1] != en.shape[:-2]:
             raise ValueError(f"leading dims differ: own {tuple(own.shape)}, oa {tuple(oa.shape)}, en {tuple(en.shape)}")
 
-    def initial_history(self, R: int, device=None):
-        D = self.cfg.embed_dim
-        z = torch.zeros(R, D, device=device, dtype=self.W_own.weight.dtype)   # the model's dtype
-        return z, (z if self.cfg.temporal else None)
-
     def step(self, e: torch.Tensor, n_en: int, h_L, h_H, t: int, bias: torch.Tensor | None = None,
              want_attn: bool = False) -> AgentOut:
-        """One time step for R rows. e [R, K, D] embedded entity tokens (eq. 2) whose last n_en are
-        environment entities, h_L/h_H [R, D] the histories of step t-1, bias the attention bias of
-        `attention_bias` (token dropout or padding; None = all kept). Returns Q [R, A] and the
-        histories of step t."""
-        c = self.cfg
-        R, K, _ = e.shape
-        if c.temporal and c.gru_before_spatial and t % c.T_H == 0:           # public code (c)
-            h_H = self.gru(h_L, h_H)
-        his = [h_L, h_H] if c.temporal else [h_L]
-        z = torch.cat([e, torch.stack(his, 1)], 1)                             # z^0 = [e, h_L, h_H]: [R, L, D]
-        attns = [] if want_attn else None
-        for l, (layer, nu_l) in enumerate(zip(self.layers, c.nu)):
-            z_prev = z
-            for j in range(nu_l):                                              # eq. (3)
-                x = z_prev if j == 0 else z_l + z_prev                         # z^l_0 = 0: z^l_0 + z^{l-1} = z^{l-1}
-                if c.one_step_grad and l == 0 and j == 0 and nu_l > 1:         # public code (a)
-                    with torch.no_grad():
-                        z_l, a = layer(x, bias, want_attn)
-                else:
-                    z_l, a = layer(x, bias, want_attn)
-                if want_attn:
-                    attns.append(a)
-            z = z_l                                                            # z^l = z^l_{nu_l}
-        z_sp = z                                                               # [R, L, D]
-        out = z_sp if self.out_proj is None else self.out_proj(z_sp)
+        """One time step for R rows (`SpatioTemporal.encode`); the last n_en of the K tokens of e are
+        environment entities. Returns Q [R, A] and the histories of step t."""
+        K = e.shape[1]
+        out, h_L, h_H, attns = self.encode(e, h_L, h_H, t, bias, want_attn)
         q = self.q_base(out[:, 0])                                             # [R, n_base]
         if self.q_entity is not None and n_en > 0:
             q_en = self.q_entity(out[:, K - n_en:K]).squeeze(-1)               # [R, Ke]
             q = torch.cat([q, q_en], 1)                                        # [R, A]
-        h_L = z_sp[:, K]                                                       # eq. (4): z_sp[-2] (or [-1])
-        if c.temporal and not c.gru_before_spatial and t % c.T_H == 0:        # eq. (4)
-            h_H = self.gru(h_L, h_H)
         return AgentOut(q, h_L, h_H, attns)
 
     def forward(self, own, oa, en, h_L, h_H, t: int, keep=None, want_attn: bool = False) -> AgentOut:
@@ -394,18 +419,35 @@ def unroll(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.T
 
     own [B, T1, N, d_own], oa [B, T1, N, Ka, d_oa], en [B, T1, N, Ke, d_en], n_steps [B] long,
     keep [B, T1, N, K] bool (token dropout and/or padding of tokens; None = all kept).
-    Returns Q [B, T1, N, A] in the model's dtype, zero where t >= n_steps[b]. precision "bf16" runs
-    the agent under bf16 autocast (its matmuls in bfloat16; see `autocast`), Q still comes back in
-    the model's dtype, so the mixer, TD targets and losses stay in full precision.
+    Returns Q [B, T1, N, A] in the model's dtype, zero where t >= n_steps[b] (`unroll_tokens`).
+    """
+    if own.dim() != 4:
+        raise ValueError(f"own must have shape [B, T1, N, d_own] in unroll, got {tuple(own.shape)}")
+    Ke = en.shape[-2]
+    return unroll_tokens(agent, (own, oa, en), Ke, agent.n_actions(Ke), n_steps, keep, precision)[0]
+
+
+def unroll_tokens(net: SpatioTemporal, tokens: tuple, n_head: int, n_out: int, n_steps: torch.Tensor,
+                  keep: torch.Tensor | None = None, precision: str = "fp32", alt: tuple | None = None):
+    """The outputs of `net.step` over whole episodes, any kind of STAIRS network (`unroll`, `joint_unroll`).
+
+    tokens: the raw token tensors `net.embed` takes, each [B, T1, N, ...]; n_head is passed to
+    `net.step` (the entity count of the discrete head, the own-joint count of JointNet) and n_out is
+    the size of its output. keep [B, T1, N, K] bool as in `unroll`. `alt`: other token tensors of the
+    same shapes, stepped alongside with the same histories, whose outputs are returned but whose
+    histories are dropped: net(tau_t, x_alt) where tau_{t-1} was built from `tokens` (the critic's
+    value of another action after the dataset's history). Returns (out [B, T1, N, n_out], out of alt
+    or None) in the model's dtype, zero where t >= n_steps[b]. precision "bf16" runs the network under
+    bf16 autocast (its matmuls in bfloat16; see `autocast`), outputs still come back in the model's
+    dtype, so the mixer, TD targets and losses stay in full precision.
 
     No work is done for padded steps: episodes are sorted by length, so the episodes still running
     at step t are a prefix of the sorted batch and each step processes only those rows.
     """
-    if own.dim() != 4:
-        raise ValueError(f"own must have shape [B, T1, N, d_own] in unroll, got {tuple(own.shape)}")
-    agent.check_inputs(own, oa, en)
+    net.check_inputs(*tokens)
+    own = tokens[0]
     B, T1, N = own.shape[:3]
-    Ke, D = en.shape[-2], agent.cfg.embed_dim
+    D = net.cfg.embed_dim
     if n_steps.shape != (B,) or int(n_steps.max()) > T1 or int(n_steps.min()) < 0:
         raise ValueError(f"n_steps must be [B={B}] with values in [0, T1={T1}], got {n_steps.tolist()}")
     order = torch.argsort(n_steps, descending=True, stable=True)                # sorted position -> episode
@@ -414,31 +456,36 @@ def unroll(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.T
     tt, bb = (lens[None, :] > torch.arange(T1, device=own.device)[:, None]).nonzero(as_tuple=True)
     src = order[bb] * T1 + tt                                                    # [S] index into B*T1
     n_active = torch.bincount(tt, minlength=T1).tolist()                        # [T1] episodes at step t
-    qs = []
+    pack = lambda x: x.reshape(B * T1, N, *x.shape[3:])[src]                    # [B, T1, N, ...] -> [S, N, ...]
+    variants = [tokens] + ([] if alt is None else [alt])
+    outs = [[] for _ in variants]
     with autocast(precision, own.device):
-        e = agent.embed(own.reshape(B * T1, N, -1)[src],                             # [B*T1, N, d] -> [S, N, d]
-                        oa.reshape(B * T1, N, *oa.shape[-2:])[src],
-                        en.reshape(B * T1, N, *en.shape[-2:])[src])                  # eq. (2): [S, N, K, D]
-        K = e.shape[-2]
-        e_steps = e.split(n_active)                                                  # per step: [n_t, N, K, D]
+        e = [net.embed(*map(pack, x)) for x in variants]                         # eq. (2): [S, N, K, D] each
+        K = e[0].shape[-2]
+        e_steps = [x.split(n_active) for x in e]                                  # per step: [n_t, N, K, D]
         bias_steps = None if keep is None else attention_bias(                      # [S*N, 1, 1 or L, L] per step
-            keep.reshape(B * T1, N, K)[src].reshape(-1, K), agent.cfg.n_his, agent.cfg.dropout_mode
+            pack(keep).reshape(-1, K), net.cfg.n_his, net.cfg.dropout_mode
         ).split([n * N for n in n_active])
-        h_L, h_H = agent.initial_history(B * N, own.device)                          # [B*N, D]
+        h_L, h_H = net.initial_history(B * N, own.device)                          # [B*N, D]
+        V = len(variants)
         for t, n_t in enumerate(n_active):
             if n_t == 0:
                 break
             R = n_t * N
-            out = agent.step(e_steps[t].reshape(R, K, D), Ke,                        # [n_t, N, K, D] -> [R, K, D]
-                             h_L[:R], None if h_H is None else h_H[:R], t,
-                             None if bias_steps is None else bias_steps[t])
-            h_L, h_H = out.h_L, out.h_H
-            qs.append(out.q.view(n_t, N, -1))                                        # [R, A] -> [n_t, N, A]
-    A = agent.n_actions(Ke)
-    q = torch.zeros(B * T1, N, A, device=own.device, dtype=agent.W_own.weight.dtype)
-    if qs:
-        q = q.index_copy(0, src, torch.cat(qs).to(q.dtype))                      # scatter packed rows back
-    return q.view(B, T1, N, A)                                                   # [B*T1, N, A] -> [B, T1, N, A]
+            rep = lambda x: x if x is None or V == 1 else x.repeat(V, *[1] * (x.dim() - 1))  # [R, ...] -> [V*R, ...]
+            out = net.step(torch.cat([x[t].reshape(R, K, D) for x in e_steps]), n_head,  # [V*R, K, D]
+                           rep(h_L[:R]), rep(None if h_H is None else h_H[:R]), t,
+                           None if bias_steps is None else rep(bias_steps[t]))
+            h_L, h_H = out.h_L[:R], None if out.h_H is None else out.h_H[:R]     # histories of `tokens` only
+            for acc, q in zip(outs, out.q.split(R)):
+                acc.append(q.view(n_t, N, -1))                                   # [R, n_out] -> [n_t, N, n_out]
+    result = []
+    for acc in outs:
+        q = torch.zeros(B * T1, N, n_out, device=own.device, dtype=net.dtype)
+        if acc:
+            q = q.index_copy(0, src, torch.cat(acc).to(q.dtype))                 # scatter packed rows back
+        result.append(q.view(B, T1, N, n_out))                                   # [B*T1, N, n_out] -> [B, T1, N, n_out]
+    return result[0], (result[1] if alt is not None else None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -614,6 +661,34 @@ BATCH_LAYOUT = {
 }
 
 
+def check_fields(batch: NamedTuple, layout: dict, sizes: dict, derive=None, note=None) -> dict:
+    """The shape and dtype checks of `check_batch` for any batch type and its layout (field -> (dims,
+    dtype kind)): every field a tensor of the layout's rank whose named dims agree with `sizes` and
+    with each other (the first field that has a dim fixes it) and of its dtype kind; else a ValueError
+    "<Type>.<field> must have ..." naming the expected and the given shape or dtype. derive(sizes)
+    runs before each field (sizes that follow from others); note(dims, sizes) adds to a shape error.
+    Returns the sizes found."""
+    kind_name = type(batch).__name__
+    for name, (dims, kind) in layout.items():
+        x = getattr(batch, name)
+        if not isinstance(x, torch.Tensor):
+            raise ValueError(f"{kind_name}.{name} must be a torch.Tensor, got {type(x).__name__}")
+        if derive is not None:
+            derive(sizes)
+        if x.dim() == len(dims):
+            for d, n in zip(dims, x.shape):
+                sizes.setdefault(d, n)
+        if x.dim() != len(dims) or any(sizes[d] != n for d, n in zip(dims, x.shape)):
+            want = ", ".join(f"{d}={sizes[d]}" if d in sizes else d for d in dims)
+            raise ValueError(f"{kind_name}.{name} must have shape [{want}]{note(dims, sizes) if note else ''}, "
+                             f"got {tuple(x.shape)}")
+        ok = {"float": x.is_floating_point(), "long": x.dtype == torch.long, "bool": x.dtype == torch.bool}[kind]
+        if not ok:
+            want = {"float": "a floating-point dtype", "long": "dtype torch.long", "bool": "dtype torch.bool"}[kind]
+            raise ValueError(f"{kind_name}.{name} must have {want}, got {x.dtype}")
+    return sizes
+
+
 def check_batch(batch: Batch, cfg: StairsConfig):
     """Raise a ValueError naming the field, its shape and the expected shape when a field of `batch`
     has the wrong rank, leading dims (B, T1, N shared by all), entity counts (Ka, Ke), feature size
@@ -622,24 +697,15 @@ def check_batch(batch: Batch, cfg: StairsConfig):
     is out of [0, A) on a real step. Shapes and dtypes only (it runs at every update)."""
     sizes = {"d_own": cfg.d_own, "d_oa": cfg.d_oa, "d_en": cfg.d_en}
     sizes.update({k: d for k, d in (("d_sa", cfg.d_state_ally), ("d_se", cfg.d_state_en)) if d >= 1})
-    for name, (dims, kind) in BATCH_LAYOUT.items():
-        x = getattr(batch, name)
-        if not isinstance(x, torch.Tensor):
-            raise ValueError(f"Batch.{name} must be a torch.Tensor, got {type(x).__name__}")
-        if "Ke" in sizes:                                                     # A follows from Ke
+
+    def derive(sizes):                                                        # A follows from Ke
+        if "Ke" in sizes:
             sizes.setdefault("A", cfg.n_base_actions + (sizes["Ke"] if cfg.entity_actions else 0))
-        if x.dim() == len(dims):
-            for d, n in zip(dims, x.shape):
-                sizes.setdefault(d, n)
-        if x.dim() != len(dims) or any(sizes[d] != n for d, n in zip(dims, x.shape)):
-            want = ", ".join(f"{d}={sizes[d]}" if d in sizes else d for d in dims)
-            note = (f" (A = n_base_actions + Ke = {cfg.n_base_actions} + {sizes.get('Ke', 'Ke')})"
-                    if "A" in dims and cfg.entity_actions else "")
-            raise ValueError(f"Batch.{name} must have shape [{want}]{note}, got {tuple(x.shape)}")
-        ok = {"float": x.is_floating_point(), "long": x.dtype == torch.long, "bool": x.dtype == torch.bool}[kind]
-        if not ok:
-            want = {"float": "a floating-point dtype", "long": "dtype torch.long", "bool": "dtype torch.bool"}[kind]
-            raise ValueError(f"Batch.{name} must have {want}, got {x.dtype}")
+
+    def note(dims, sizes):
+        return (f" (A = n_base_actions + Ke = {cfg.n_base_actions} + {sizes.get('Ke', 'Ke')})"
+                if "A" in dims and cfg.entity_actions else "")
+    check_fields(batch, BATCH_LAYOUT, sizes, derive, note)
     A = sizes["A"]
     real = batch.actions[batch.filled]
     if real.numel() and (int(real.min()) < 0 or int(real.max()) >= A):
