@@ -56,6 +56,40 @@ all switched on together by `public_code=True`, or one at a time from `PUBLIC_CO
     `double_q`: the public code takes the TD target's argmax from a no-dropout online pass
         (double Q); the paper writes a plain max over the target network.            [§3.4]
 
+Continuous control: MaMuJoCo HalfCheetah with TD3+BC (appendix "MaMuJoCo"; `make_td3bc_config`)
+The appendix says only: joints are tokens of (qpos, qvel), "the first tokens up to the number of
+joints assigned to the agent are treated as the agent's own observations and the remaining tokens
+correspond to observations of other agents", TD3+BC (Fujimoto & Gu 2021), "the same hyper-parameters
+as SMAC". The project's reading (Ko, Kx: own / other joint tokens of an agent, padded per batch):
+    tokens   one per joint, (qpos, qvel); an agent's own tokens are its own joints (k_own >= 1, the
+             discrete model has one), the others the joints it observes (agent_obsk = 1), then the
+             history tokens. W_own embeds own joints, W_oa the others (eq. 2); the trunk (Spatial-
+             Former, recursion, dual FFN, T_H-periodic GRU) and token dropout are the discrete
+             model's code (`SpatioTemporal`, `token_keep_mask(n_own=Ko)`); dropout never drops an
+             own joint (the action heads live there), as the discrete model never drops its own token.
+    actor    `JointNet`: a_j = tanh(Linear(D, 1)) of own token j's final embedding, one per own joint.
+    critic   a second JointNet whose own tokens carry the joint's action, (qpos, qvel, a_j);
+             Q_i = Linear(D, 1) of the mean of the own-joint outputs (not of h_L: the actions enter
+             through the own tokens, whose outputs are the most direct path from a_j to Q_i; the
+             mean keeps Q_i's scale independent of the joint count, and it is the same per-token
+             head as the actor's). Its histories are built from the dataset's actions; Q(tau_t, a')
+             of another action (the policy's, the smoothed target's) is evaluated on the same history
+             (`unroll_tokens(alt=...)`). Twin critics (TD3), each with its own mixer.
+    Q_tot    the Qatten mixer of the discrete model over {Q_i} with the state's joint entities
+             (monotone, same code): the reading taken is FACMAC-style mixing of per-agent critics,
+             as in the discrete model, rather than one centralised critic of the joint action.
+    losses   `critic_loss`: sum over the twins of the TD error of Q_tot against
+             y = r + gamma (1 - d) min_k Q_tot^k'(s', tau', clip(pi'(tau') + clip(N(0, 0.2^2), +-0.5), +-1));
+             `actor_loss`: -lambda mean Q_tot^1(s, pi(tau)) + mean (pi(tau) - a)^2, lambda = alpha /
+             mean |Q_tot^1| detached, alpha = 2.5 (TD3+BC; the floor 1e-6 on mean |Q| is ours); the
+             critic and mixer receive no gradient from it (`frozen`). `td3bc_update`: the actor and
+             the targets every policy_delay = 2 critic updates.
+    targets  target actor, critics and mixers. `target_update="polyak"` (TD3, tau = 0.005 at every
+             actor update; default) or "hard" (the SMAC model's copy every target_interval updates).
+    configs  "stairs", the Table-4 ablations and "updet-bc" (UPDeT + TD3+BC, the appendix's baseline:
+             UPDeT-m's architecture, TD3+BC's loss). The public code's options (a)-(f) have no
+             MaMuJoCo counterpart there and are not offered.
+
 Why the BC term is a cross-entropy: the paper writes the regulariser as -lambda/N sum_i Q_i(a_i).
 That term is unbounded below for a Q-network (adding a constant to every Q_i(.) lowers the loss
 forever, only the TD term pushes back), so it is not well-posed on its own; TD3+BC for discrete
