@@ -46,7 +46,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 QUALITIES = ("expert", "medium", "medium-expert", "medium-replay")
-ENVS = ("smax", "smac", "grid", "mpe")
+ENVS = ("smax", "smac", "grid", "mpe", "mamujoco")
 CN_ENVS = ("grid", "mpe")           # the two cooperative-navigation worlds
 DATA_KEYS = ("obs", "state", "actions", "actions_onehot", "avail_actions", "reward", "terminated", "filled")
 
@@ -69,13 +69,26 @@ TASK_SETS: dict[str, TaskSet] = {
         "stalker_zealot", ("2s3z", "2s4z", "3s5z"),
         tuple(f"{s}s{z}z" for s in range(1, 5) for z in range(3, 6)) + ("4s6z",), "smax"),
     "cn": TaskSet("cn", ("cn-2", "cn-4"), ("cn-2", "cn-3", "cn-4", "cn-5"), "grid"),
+    # appendix "MaMuJoCo": joint partitions of HalfCheetah, sources then the unseen ones (MamujocoTask)
+    "halfcheetah": TaskSet(
+        "halfcheetah", ("hc-3-3", "hc-2-2-2", "hc-1-1-1-1-1-1"),
+        ("hc-3-3", "hc-2-2-2", "hc-1-1-1-1-1-1", "hc-6", "hc-2-4", "hc-1-2-3", "hc-1-1-4", "hc-1-1-2-2", "hc-1-1-1-3"),
+        "mamujoco"),
 }
 CN_QUALITIES = ("expert", "medium")
+MAMUJOCO_QUALITIES = ("medium",)    # the paper's HalfCheetah data: 100 medium trajectories per source task
+
+
+def env_family(env: str) -> str:
+    """The kind of world a simulator is: "starcraft" (smax, smac), "cn" (grid, mpe) or "mamujoco";
+    simulators of one family run the same task names."""
+    return "cn" if env in CN_ENVS else "mamujoco" if env == "mamujoco" else "starcraft"
 
 
 def env_qualities(env: str) -> tuple[str, ...]:
-    """The dataset qualities of a simulator: CN worlds have expert and medium only (paper, CN table)."""
-    return CN_QUALITIES if env in CN_ENVS else QUALITIES
+    """The dataset qualities of a simulator: CN worlds have expert and medium only (paper, CN table),
+    MaMuJoCo medium only (paper, HalfCheetah data table)."""
+    return {"cn": CN_QUALITIES, "mamujoco": MAMUJOCO_QUALITIES}.get(env_family(env), QUALITIES)
 
 
 def _choice(value, valid, what: str):
@@ -775,9 +788,163 @@ class GridParallelEnv(ParallelEnv):
         return self._state[0]
 
 
+# ---- MaMuJoCo HalfCheetah (the paper's appendix "MaMuJoCo") -----------------------------------
+# The six joints in the paper's order ('bfoot', 'bshin', 'bthigh', 'ffoot', 'fshin', 'fthigh'), which is
+# also the order of assignment: a task (a, b, ...) gives agent 0 the first a joints, agent 1 the next b,
+# ... This order (not the robot's chain bthigh, bshin, bfoot, fthigh, fshin, ffoot) is the one whose
+# observation sizes are the paper's task table for all nine partitions (a test checks it).
+HC_JOINTS = ("bfoot", "bshin", "bthigh", "ffoot", "fshin", "fthigh")
+# the kinematic graph of gymnasium_robotics' HalfCheetah (get_parts_and_edges; a test checks it matches)
+HC_EDGES = (("bfoot", "bshin"), ("bshin", "bthigh"), ("bthigh", "fthigh"), ("fthigh", "fshin"), ("fshin", "ffoot"))
+HC_QPOS = {j: 8 + q for j, q in zip(("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"), range(-6, 0))}
+# index of a joint's qpos in HalfCheetah-v5's observation (qpos without root x: 8, then qvel: 9);
+# its qvel is at HC_QPOS[j] + 9. Root entities of the state: (qpos, qvel) of root z and root angle
+# and, for root x, whose position the observation leaves out, (0, qvel).
+HC_ROOT = (("root_x", None, 8), ("root_z", 0, 9), ("root_y", 1, 10))
+
+
+def hc_partition(groups) -> tuple[tuple[str, ...], ...]:
+    """Validate a HalfCheetah partition: one tuple of joint names per agent, every joint of
+    ``HC_JOINTS`` in exactly one of them. Each agent's joints come back in ``HC_JOINTS`` order (the
+    order in which MaMuJoCo lists them in its observation, so own token j carries action j).
+    ValueError naming an unknown joint, a joint given twice, a joint given to nobody or an empty agent."""
+    seen = {}
+    for i, group in enumerate(groups):
+        if not group:
+            raise ValueError(f"agent {i} of the partition has no joint; each agent needs at least one")
+        for j in group:
+            _choice(j, HC_JOINTS, "HalfCheetah joint")
+            if j in seen:
+                raise ValueError(f"joint {j!r} is in the partition twice (agents {seen[j]} and {i})")
+            seen[j] = i
+    if missing := [j for j in HC_JOINTS if j not in seen]:
+        raise ValueError(f"joints {', '.join(missing)} belong to no agent; a partition covers all of {', '.join(HC_JOINTS)}")
+    return tuple(tuple(j for j in HC_JOINTS if j in group) for group in groups)
+
+
+def hc_groups(name: str) -> tuple[tuple[str, ...], ...]:
+    """The partition of a task name ``hc-a-b-...``: agents get a, b, ... joints in ``HC_JOINTS`` order."""
+    m = re.fullmatch(r"hc((?:-[1-6])+)", name)
+    sizes = [int(x) for x in m[1][1:].split("-")] if m else []
+    if not m or sum(sizes) != len(HC_JOINTS):
+        raise ValueError(f"{name!r} is not a HalfCheetah partition name hc-a-b-... with sizes summing to 6")
+    ends = np.cumsum(sizes)
+    return hc_partition([HC_JOINTS[e - n:e] for n, e in zip(sizes, ends)])
+
+
+class MamujocoTask(Task):
+    """hc-a-b-...: gymnasium_robotics ``mamujoco_v1`` HalfCheetah (Gymnasium MuJoCo v5, 1000 steps,
+    no termination) with the joints split among agents as the name says (``hc_groups``), agent_obsk = 1.
+
+    Observation of agent i (``make_env``: local_categories (qpos, qvel) at both depths, no global
+    categories): (qpos, qvel) of each own joint, then of each joint one edge away, each group in
+    ``HC_JOINTS`` order, i.e. 2 x (own + neighbours) values, the sizes of the paper's task table. The
+    agents' sizes differ; the dataset stores them zero-padded to ``obs_dim`` (the largest).
+    Tokens (``split_obs``): own [..., N, Ko, 2] and other [..., N, Kx, 2] joints, padded to the largest
+    counts of the task with ``own_mask`` [N, Ko] / ``other_mask`` [N, Kx] marking the real ones.
+    Actions: agent i's vector has one entry per own joint, in own-token order (padded to Ko in files).
+    State (``split_state``, for the mixer): the single-agent observation (17); entities = the six
+    joints and the three root coordinates (``HC_ROOT``) as (qpos, qvel); agent i's ally features =
+    mean qpos and mean qvel of its joints and its share of the joints (n_i / 6).
+    What the paper's observation lacks and this one too: the torso (root) state; agents see joints only.
+    """
+
+    env = "mamujoco"
+    continuous = True
+    n_base_actions = 0
+    entity_actions = False
+    episode_limit = 1000
+    d_state_ally, d_state_en = 3, 2
+    state_dim = 17
+
+    def __init__(self, name: str, groups=None):
+        self.name = name
+        self.groups = hc_groups(name) if groups is None else hc_partition(groups)
+        self.n_agents, self.n_entities = len(self.groups), len(HC_JOINTS) + len(HC_ROOT)
+        adjacent = lambda j: {b for a, b in HC_EDGES if a == j} | {a for a, b in HC_EDGES if b == j}
+        self.neighbours = tuple(tuple(j for j in HC_JOINTS if j not in g and any(j in adjacent(k) for k in g))
+                                for g in self.groups)
+        self.obs_sizes = tuple(2 * (len(g) + len(nb)) for g, nb in zip(self.groups, self.neighbours))
+        self.obs_dim = max(self.obs_sizes)
+        Ko, Kx = max(map(len, self.groups)), max(map(len, self.neighbours))
+        self.own_mask = np.array([[k < len(g) for k in range(Ko)] for g in self.groups], bool).reshape(self.n_agents, Ko)
+        self.other_mask = np.array([[k < len(nb) for k in range(Kx)] for nb in self.neighbours], bool).reshape(self.n_agents, Kx)
+        # obs index of token k's (qpos, qvel): [N, Ko, 2] / [N, Kx, 2]; padded slots read index 0 and are zeroed
+        self.own_idx = (2 * np.arange(Ko)[None, :, None] + np.arange(2)) * self.own_mask[..., None]
+        n_own = np.array([len(g) for g in self.groups])[:, None, None]
+        self.oa_idx = (2 * (n_own + np.arange(Kx)[None, :, None]) + np.arange(2)) * self.other_mask[..., None]
+        self.en_idx = np.array([[HC_QPOS[j], HC_QPOS[j] + 9] for j in HC_JOINTS]
+                               + [[0 if q is None else q, v] for _, q, v in HC_ROOT])          # [9, 2]
+        self.en_keep = np.array([[1.0, 1.0]] * len(HC_JOINTS) + [[float(q is not None), 1.0] for _, q, _ in HC_ROOT])
+        member = np.array([[j in g for j in HC_JOINTS] for g in self.groups], float)         # [N, 6]
+        self.ally_weights = member / member.sum(1, keepdims=True)
+
+    @property
+    def n_actions(self) -> int:
+        return self.own_mask.shape[1]
+
+    @property
+    def d_own(self) -> int:
+        return 2
+
+    @property
+    def d_oa(self) -> int:
+        return 2
+
+    @property
+    def d_en(self) -> int:
+        return 0
+
+    def split_obs(self, obs):
+        """obs [..., N, obs_dim] (zero-padded) -> own [..., N, Ko, 2], other [..., N, Kx, 2], zero on
+        padded slots (numpy or torch)."""
+        rows = np.arange(self.n_agents)[:, None, None]
+        out = []
+        for idx, mask in ((self.own_idx, self.own_mask), (self.oa_idx, self.other_mask)):
+            if isinstance(obs, np.ndarray):
+                out.append(obs[..., rows, idx] * mask[..., None])
+            else:
+                import torch
+                t = lambda a: torch.as_tensor(a, device=obs.device)
+                out.append(obs[..., t(rows), t(idx)] * t(mask[..., None]).to(obs.dtype))
+        return tuple(out)
+
+    def split_state(self, state):
+        """state [..., 17] -> ally [..., N, 3] (mean qpos, mean qvel of the agent's joints, n_i / 6),
+        entities [..., 9, 2] (the joints, then root x / z / angle; root x's position is 0)."""
+        keep, w = self.en_keep, self.ally_weights
+        if not isinstance(state, np.ndarray):
+            import torch
+            keep, w = (torch.as_tensor(a, dtype=state.dtype, device=state.device) for a in (keep, w))
+        ent = _gather(state, self.en_idx) * keep                                   # [..., 9, 2]
+        joints = ent[..., :len(HC_JOINTS), :]                                      # [..., 6, 2]
+        share = (w > 0).sum(-1) / len(HC_JOINTS)                                   # [N]
+        ally = w @ joints                                                          # [N, 6] @ [..., 6, 2] -> [..., N, 2]
+        share = share + 0 * ally[..., 0]                                           # [N] -> [..., N]
+        cat = np.concatenate if isinstance(state, np.ndarray) else __import__("torch").cat
+        return cat([ally, share[..., None]], -1), ent
+
+    def make_env(self):
+        """The MaMuJoCo env of this partition (a PettingZoo ParallelEnv; agent i = ``agent_i``)."""
+        from gymnasium_robotics import mamujoco_v1
+        parts, edges, globals_ = mamujoco_v1.get_parts_and_edges("HalfCheetah", None)
+        node = {n.label: n for n in parts[0]}
+        partition = [tuple(node[j] for j in g) for g in self.groups]
+        return mamujoco_v1.parallel_env("HalfCheetah", "custom", agent_obsk=1,
+                                        agent_factorization={"partition": partition, "edges": edges, "globals": globals_},
+                                        local_categories=[["qpos", "qvel"], ["qpos", "qvel"]], global_categories=())
+
+    def pad_obs(self, obs_dict: dict, agents) -> np.ndarray:
+        """One step's observations {agent: [obs_size_i]} -> [N, obs_dim], zero-padded."""
+        out = np.zeros((self.n_agents, self.obs_dim), np.float32)
+        for i, a in enumerate(agents):
+            out[i, :len(obs_dict[a])] = obs_dict[a]
+        return out
+
+
 @functools.lru_cache(maxsize=None)
 def _make_task(name: str, env: str) -> Task:
-    return {"smax": SmaxTask, "smac": SmacTask, "grid": GridTask, "mpe": MpeTask}[env](name)
+    return {"smax": SmaxTask, "smac": SmacTask, "grid": GridTask, "mpe": MpeTask, "mamujoco": MamujocoTask}[env](name)
 
 
 def get_task_set(name: str) -> TaskSet:
@@ -787,10 +954,10 @@ def get_task_set(name: str) -> TaskSet:
 
 def task_names(env: str) -> tuple[str, ...]:
     """The maps simulator ``env`` offers: every StarCraft map of the task sets (smax, smac), cn-2 ..
-    cn-5 (mpe), every map of ``GRID_TASKS`` (grid)."""
+    cn-5 (mpe), every map of ``GRID_TASKS`` (grid), the HalfCheetah partitions (mamujoco)."""
     if _choice(env, ENVS, "env") == "grid":
         return tuple(GRID_TASKS)
-    names = {t for s in TASK_SETS.values() if (s.env in CN_ENVS) == (env in CN_ENVS) for t in s.train + s.eval}
+    names = {t for s in TASK_SETS.values() if env_family(s.env) == env_family(env) for t in s.train + s.eval}
     return tuple(sorted(names))
 
 
