@@ -8,13 +8,16 @@ one interface for every simulator (the trainer never branches on it):
 * ``TASK_SETS`` / ``get_task``: the task sets and one :class:`Task` per map.  A task knows how to cut
   an agent's observation into tokens -- own, other agents, entities (enemies or landmarks) -- and the
   global state into ally / entity vectors for the mixer, and it runs batched episodes.
-* four adapters: **SMAX** (jaxmarl, the embedded StarCraft stand-in, default), **SMAC** (the real
+* five adapters: **SMAX** (jaxmarl, the embedded StarCraft stand-in, default), **SMAC** (the real
   StarCraft II, decomposition of the ODIS files; needs ``smac``), **grid** CN (the paper's and the
-  ODIS files' grid world, SPEC-NOTES sec. 5; numpy, default for ``cn``) and **MPE** CN (mpe2's
-  continuous ``simple_spread``).
+  ODIS files' grid world, SPEC-NOTES sec. 5; numpy, default for ``cn``), **MPE** CN (mpe2's
+  continuous ``simple_spread``) and **MaMuJoCo** HalfCheetah (gymnasium_robotics; the task set
+  ``halfcheetah`` of joint partitions, continuous actions, :class:`MamujocoTask`; its tokens are
+  joints and it has its own ``split_obs`` / ``split_state`` signatures, for stairs.JointBatch).
 * scripted behaviour policies (expert, medium, medium-replay) replacing the paper's QMIX policies.
 * datasets in the ODIS/PyMARL HDF5 layout: generation (cached, deterministic, atomic), loading,
-  and the dataset-properties table.
+  and the dataset-properties table; continuous tasks store float actions and no one-hot / available
+  actions (:data:`CONTINUOUS_KEYS`), recorded from single-agent trajectories (``MamujocoTask.record``).
 
 Where the public code (the ODIS/STAIRS grid world) is followed rather than the paper, which is
 silent on it: grid CN marks the timeout step ``terminated`` too (``GRID_TIMEOUT_TERMINATES``; PyMARL's
@@ -49,6 +52,8 @@ QUALITIES = ("expert", "medium", "medium-expert", "medium-replay")
 ENVS = ("smax", "smac", "grid", "mpe", "mamujoco")
 CN_ENVS = ("grid", "mpe")           # the two cooperative-navigation worlds
 DATA_KEYS = ("obs", "state", "actions", "actions_onehot", "avail_actions", "reward", "terminated", "filled")
+# continuous actions (MaMuJoCo): no one-hot, no available actions; actions [E, T1, N, Ko] float
+CONTINUOUS_KEYS = ("obs", "state", "actions", "reward", "terminated", "filled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +145,8 @@ class Task:
     en_idx: np.ndarray
     d_state_ally: int
     d_state_en: int
+    continuous = False
+    data_keys = DATA_KEYS
 
     @property
     def n_actions(self) -> int:
@@ -796,7 +803,8 @@ class GridParallelEnv(ParallelEnv):
 HC_JOINTS = ("bfoot", "bshin", "bthigh", "ffoot", "fshin", "fthigh")
 # the kinematic graph of gymnasium_robotics' HalfCheetah (get_parts_and_edges; a test checks it matches)
 HC_EDGES = (("bfoot", "bshin"), ("bshin", "bthigh"), ("bthigh", "fthigh"), ("fthigh", "fshin"), ("fshin", "ffoot"))
-HC_QPOS = {j: 8 + q for j, q in zip(("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"), range(-6, 0))}
+HC_CHAIN = ("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot")   # the robot's order: actuators 0..5
+HC_QPOS = {j: 2 + i for i, j in enumerate(HC_CHAIN)}
 # index of a joint's qpos in HalfCheetah-v5's observation (qpos without root x: 8, then qvel: 9);
 # its qvel is at HC_QPOS[j] + 9. Root entities of the state: (qpos, qvel) of root z and root angle
 # and, for root x, whose position the observation leaves out, (0, qvel).
@@ -851,6 +859,7 @@ class MamujocoTask(Task):
 
     env = "mamujoco"
     continuous = True
+    data_keys = CONTINUOUS_KEYS
     n_base_actions = 0
     entity_actions = False
     episode_limit = 1000
@@ -933,6 +942,38 @@ class MamujocoTask(Task):
         return mamujoco_v1.parallel_env("HalfCheetah", "custom", agent_obsk=1,
                                         agent_factorization={"partition": partition, "edges": edges, "globals": globals_},
                                         local_categories=[["qpos", "qvel"], ["qpos", "qvel"]], global_categories=())
+
+    def local_obs(self, state: np.ndarray) -> np.ndarray:
+        """What the agents of ``make_env`` observe, from the single-agent observation: state
+        [..., 17] -> obs [..., N, obs_dim], zero-padded (each agent's (qpos, qvel) of its own joints,
+        then of its neighbours). Every partition's data is cut from the same states this way."""
+        idx = np.zeros((self.n_agents, self.obs_dim), np.int64)
+        for i, joints in enumerate(g + nb for g, nb in zip(self.groups, self.neighbours)):
+            idx[i, :2 * len(joints)] = [k for j in joints for k in (HC_QPOS[j], HC_QPOS[j] + 9)]
+        real = np.arange(self.obs_dim)[None] < np.array(self.obs_sizes)[:, None]     # [N, obs_dim]
+        return state[..., idx] * real
+
+    def local_actions(self, action: np.ndarray) -> np.ndarray:
+        """The robot's action [..., 6] (actuators in ``HC_CHAIN`` order) -> agents' [..., N, Ko], 0 on padded slots."""
+        idx = np.array([[HC_CHAIN.index(g[k]) if k < len(g) else 0 for k in range(self.n_actions)] for g in self.groups])
+        return action[..., idx] * self.own_mask
+
+    def record(self, states: np.ndarray, actions: np.ndarray, rewards: np.ndarray, lengths: np.ndarray) -> dict:
+        """Episodes of the single-agent robot in this partition's dataset layout (:data:`CONTINUOUS_KEYS`).
+
+        states [E, T1, 17] (slot t < len: the observation the action of step t saw; slot len: the one
+        after the last step), actions [E, T1, 6], rewards [E, T1], lengths [E]. As in the discrete
+        files: slots 0..len filled, everything later zero, actions and rewards on slots t < len,
+        ``terminated`` never set (HalfCheetah has no terminal state; an episode ends at its limit)."""
+        T1 = states.shape[1]
+        upto = np.arange(T1)[None] <= lengths[:, None]                  # [E, T1] observations t <= len
+        real = np.arange(T1)[None] < lengths[:, None]                   # [E, T1] transitions t < len
+        return {"obs": (self.local_obs(states) * upto[..., None, None]).astype(np.float32),
+                "state": (states * upto[..., None]).astype(np.float32),
+                "actions": (self.local_actions(actions) * real[..., None, None]).astype(np.float32),
+                "reward": (rewards * real)[..., None].astype(np.float32),
+                "terminated": np.zeros((*upto.shape, 1), np.uint8),
+                "filled": upto[..., None].astype(np.int64)}
 
     def pad_obs(self, obs_dict: dict, agents) -> np.ndarray:
         """One step's observations {agent: [obs_size_i]} -> [N, obs_dim], zero-padded."""
@@ -1324,10 +1365,11 @@ def behaviour_tag(task: Task, quality: str) -> str:
 # ----------------------------------------------------------------------------------------------
 # Datasets (ODIS / PyMARL HDF5 layout)
 # ----------------------------------------------------------------------------------------------
-def save_dataset(path, episodes: dict, attrs: dict | None = None) -> None:
-    """Write ``episodes`` (the keys of :data:`DATA_KEYS`) as gzip HDF5, atomically: into a temp
-    file in the same folder, then ``os.replace``; a failure leaves no partial file behind.
-    ``attrs`` (metadata such as per-episode wins) go to the file's HDF5 attributes."""
+def save_dataset(path, episodes: dict, attrs: dict | None = None, keys: tuple[str, ...] = DATA_KEYS) -> None:
+    """Write ``episodes`` (the ``keys``: :data:`DATA_KEYS`, or a continuous task's
+    :data:`CONTINUOUS_KEYS`) as gzip HDF5, atomically: into a temp file in the same folder, then
+    ``os.replace``; a failure leaves no partial file behind. ``attrs`` (metadata such as per-episode
+    wins) go to the file's HDF5 attributes."""
     import h5py
 
     path = Path(path)
@@ -1336,7 +1378,7 @@ def save_dataset(path, episodes: dict, attrs: dict | None = None) -> None:
     os.close(fd)
     try:
         with h5py.File(tmp, "w") as f:
-            for k in DATA_KEYS:
+            for k in keys:
                 f.create_dataset(k, data=np.asarray(episodes[k]), compression="gzip")
             for k, v in (attrs or {}).items():
                 f.attrs[k] = v
@@ -1347,25 +1389,31 @@ def save_dataset(path, episodes: dict, attrs: dict | None = None) -> None:
 
 
 def _data_shapes(task: Task, E: int, T1: int) -> dict[str, tuple[int, ...]]:
-    """The array shapes a dataset of ``E`` episodes, ``T1`` slots long, has for ``task``."""
+    """The array shapes a dataset of ``E`` episodes, ``T1`` slots long, has for ``task`` (continuous:
+    obs zero-padded to the largest agent's, one action per own joint padded to the most joints)."""
     N, A = task.n_agents, task.n_actions
+    if task.continuous:
+        return {"actions": (E, T1, N, A), "obs": (E, T1, N, task.obs_dim), "state": (E, T1, task.state_dim)}
     return {"obs": (E, T1, N, task.obs_dim), "state": (E, T1, task.state_dim), "avail_actions": (E, T1, N, A),
             "actions_onehot": (E, T1, N, A), "actions": (E, T1, N, 1)}
 
 
 def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
-    """Read an ODIS-layout file.  With ``task``, refuse a file of another world or size: one whose
-    observation size, agent count, action count or state size differs from the task's (ValueError
-    naming both shapes and the tasks the file would fit), whose episodes outlast the task's limit, or
-    that this project generated for another simulator or task."""
+    """Read an ODIS-layout file (or its continuous-action form, :data:`CONTINUOUS_KEYS`).  With
+    ``task``, refuse a file of another world or size: one whose observation size, agent count, action
+    count or state size differs from the task's (ValueError naming both shapes and the tasks the file
+    would fit), whose episodes outlast the task's limit, or that this project generated for another
+    simulator or task; for a continuous task also one whose actions are not float or do not match the
+    partition (another partition stored, or an action on a joint slot the agent does not own)."""
     import h5py
 
     with h5py.File(path, "r") as f:
-        for k in DATA_KEYS:
+        keys = task.data_keys if task is not None else DATA_KEYS if "avail_actions" in f else CONTINUOUS_KEYS
+        for k in keys:
             if k not in f:
-                raise KeyError(f"{path}: dataset has no key {k!r} (needs {', '.join(DATA_KEYS)})")
-        data = {k: f[k][()] for k in DATA_KEYS}
-        made = {k: f.attrs[k] for k in ("env", "task") if k in f.attrs}
+                raise KeyError(f"{path}: dataset has no key {k!r} (needs {', '.join(keys)})")
+        data = {k: f[k][()] for k in keys}
+        made = {k: f.attrs[k] for k in ("env", "task", "partition") if k in f.attrs}
     E, T1 = data["filled"].shape[:2]
     for k, v in data.items():
         if v.shape[:2] != (E, T1):
@@ -1376,17 +1424,40 @@ def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
     for k, shape in _data_shapes(task, E, T1).items():
         if data[k].shape != shape:
             fits = [f"{name} ({env})" for env in ENVS for name in task_names(env)
-                    if all(data[j].shape == s for j, s in _data_shapes(get_task(name, env), E, T1).items())]
+                    if all(j in data and data[j].shape == s for j, s in _data_shapes(get_task(name, env), E, T1).items())]
+            dims = f", per-agent action dims {', '.join(str(len(g)) for g in task.groups)}" if task.continuous else ""
             raise ValueError(f"{path}: {k} has shape {data[k].shape} but task {task.name} ({task.env}) needs "
-                             f"{shape} (n_agents={N}, obs_dim={D}, n_actions={A}, state_dim={task.state_dim}); "
+                             f"{shape} (n_agents={N}, obs_dim={D}, n_actions={A}{dims}, state_dim={task.state_dim}); "
                              f"the file fits {', '.join(fits) or 'no task of any simulator'}")
-    if made and (made.get("env"), made.get("task")) != (task.env, task.name):
+    if task.continuous:
+        _check_joint_actions(path, task, data, made.get("partition"))
+    if made.keys() & {"env", "task"} and (made.get("env"), made.get("task")) != (task.env, task.name):
         raise ValueError(f"{path}: generated for task {made.get('task')} ({made.get('env')}), not {task.name} ({task.env})")
     longest = int(episode_lengths(data).max(initial=0))
     if 0 < task.episode_limit < longest:
         raise ValueError(f"{path}: an episode lasts {longest} steps, but task {task.name} ({task.env}) ends "
                          f"after {task.episode_limit}")
     return data
+
+
+def partition_tag(task: Task) -> str:
+    """A partition as stored in a file's attributes: agents' joints, "bfoot,bshin|bthigh,..."."""
+    return "|".join(",".join(g) for g in task.groups)
+
+
+def _check_joint_actions(path, task: Task, data: dict, stored: str | None) -> None:
+    """A continuous dataset's actions against ``task``'s partition (load_dataset)."""
+    if not np.issubdtype(data["actions"].dtype, np.floating):
+        raise ValueError(f"{path}: actions are {data['actions'].dtype}, but task {task.name} has continuous "
+                         f"actions (float, one per own joint)")
+    if stored is not None and stored != partition_tag(task):
+        raise ValueError(f"{path}: the file's partition is {stored}, not task {task.name}'s {partition_tag(task)}")
+    extra = np.abs(data["actions"]).max(axis=(0, 1)) * ~task.own_mask              # [N, Ko]
+    if extra.any():
+        i, j = np.argwhere(extra)[0]
+        raise ValueError(f"{path}: agent {i} of task {task.name} owns {len(task.groups[i])} joints "
+                         f"({', '.join(task.groups[i])}), but the file has actions in its action dim {j}: "
+                         f"the file's action dims do not match the partition")
 
 
 def read_attrs(path) -> dict:

@@ -620,6 +620,9 @@ def check_args(args: Args) -> tuple[envs.TaskSet, str]:
     cannot run the set, a bad --cfg or --attention-task; returns (task set, simulator)."""
     task_set = envs.TASK_SETS[args.task_set]
     env = args.env or task_set.env
+    if envs.env_family(env) == "mamujoco":
+        fail(f"--task-set {task_set.name}: continuous control (stairs.make_td3bc_config, TD3+BC) is not wired "
+             f"into train.py yet (issue 13); the model and the {env} adapter are in stairs.py and envs.py")
     qualities = envs.env_qualities(env)
     if args.quality not in qualities:
         fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")

@@ -38,12 +38,12 @@ def test_task_sets_match_the_paper_tables():
 @pytest.mark.parametrize("env", envs.ENVS)
 def test_token_sizes_identical_within_a_task_set(env):
     for ts in envs.TASK_SETS.values():
-        if (ts.env in envs.CN_ENVS) != (env in envs.CN_ENVS):
+        if envs.env_family(ts.env) != envs.env_family(env):
             continue
         tasks = [envs.get_task(n, env) for n in ts.eval]
         sizes = {(t.d_own, t.d_oa, t.d_en, t.d_state_ally, t.d_state_en, t.n_base_actions) for t in tasks}
         assert len(sizes) == 1, (ts.name, sizes)
-        assert all(t.n_actions == t.n_base_actions + t.n_entities * t.entity_actions for t in tasks)
+        assert all(t.continuous or t.n_actions == t.n_base_actions + t.n_entities * t.entity_actions for t in tasks)
 
 
 @settings(deadline=None, max_examples=60)

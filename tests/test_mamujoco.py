@@ -1,0 +1,255 @@
+"""Tests of the MaMuJoCo HalfCheetah adapter of envs.py (the paper's appendix "MaMuJoCo"): the
+partitions and observation sizes of the paper's task table, the token decomposition checked against
+the real simulator's joint values for every partition, actions reaching the named joints, the
+recording of single-agent trajectories through each partition and the continuous dataset files."""
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from gymnasium_robotics import mamujoco_v1
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import envs  # noqa: E402
+
+HC = envs.TASK_SETS["halfcheetah"]
+# the paper's table "Descriptions of 'HalfCheetah'": observation sizes per agent
+PAPER_OBS = {"hc-3-3": (8, 8), "hc-2-2-2": (6, 10, 8), "hc-1-1-1-1-1-1": (4, 6, 6, 4, 6, 6), "hc-6": (12,),
+             "hc-2-4": (6, 10), "hc-1-2-3": (4, 8, 8), "hc-1-1-4": (4, 6, 10), "hc-1-1-2-2": (4, 6, 10, 8),
+             "hc-1-1-1-3": (4, 6, 6, 8)}
+
+
+def task(name):
+    return envs.get_task(name, "mamujoco")
+
+
+def joint_values(env, name):
+    """(qpos, qvel) of the MuJoCo joint `name`, read from the simulator's data by its name."""
+    inner = env.single_agent_env.unwrapped
+    jid = mujoco.mj_name2id(inner.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+    return np.array([inner.data.qpos[inner.model.jnt_qposadr[jid]], inner.data.qvel[inner.model.jnt_dofadr[jid]]])
+
+
+def random_steps(env, n, seed):
+    """Reset with `seed`, then n steps of seeded random actions; yields (observations, action dict)."""
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    for _ in range(n):
+        act = {a: rng.uniform(-1, 1, env.action_space(a).shape).astype(np.float32) for a in env.possible_agents}
+        yield obs, act
+        obs, *_ = env.step(act)
+    yield obs, None
+
+
+def test_task_set_and_graph_match_the_paper_and_gymnasium_robotics():
+    """Sources (3,3), (2,2,2), (1x6); unseen (6), (2,4), (1,2,3), (1,1,4), (1,1,2,2), (1,1,1,3). The
+    hard-coded graph, joint order and actuator order are gymnasium_robotics' HalfCheetah."""
+    assert HC.train == ("hc-3-3", "hc-2-2-2", "hc-1-1-1-1-1-1") and set(HC.eval) == set(PAPER_OBS) and HC.env == "mamujoco"
+    parts, edges, globals_ = mamujoco_v1.get_parts_and_edges("HalfCheetah", None)
+    assert tuple(n.label for n in parts[0]) == envs.HC_CHAIN and [n.act_ids for n in parts[0]] == list(range(6))
+    assert {frozenset(n.label for n in e.nodes) for e in edges} == {frozenset(e) for e in envs.HC_EDGES}
+    assert envs.HC_JOINTS == tuple(sorted(envs.HC_CHAIN))               # the paper's order is MaMuJoCo's label order
+    assert [g.label for g in globals_] == [r for r, _, _ in envs.HC_ROOT]
+    assert envs.env_qualities("mamujoco") == ("medium",)
+
+
+@pytest.mark.parametrize("name", HC.eval)
+def test_observation_sizes_are_the_papers_table(name):
+    """With (qpos, qvel) at depth 0 and 1 and no global categories, every partition's per-agent
+    observation sizes are exactly the paper's table (the real env's spaces too); the action sizes are
+    the joint counts of the name."""
+    t = task(name)
+    env = t.make_env()
+    assert t.obs_sizes == PAPER_OBS[name]
+    assert tuple(env.observation_space(a).shape[0] for a in env.possible_agents) == PAPER_OBS[name]
+    sizes = tuple(int(x) for x in name.split("-")[1:])
+    assert tuple(env.action_space(a).shape[0] for a in env.possible_agents) == sizes == tuple(map(len, t.groups))
+    assert t.own_mask.sum(1).tolist() == list(sizes) and t.n_actions == max(sizes) and t.obs_dim == max(PAPER_OBS[name])
+    env.close()
+
+
+@pytest.mark.parametrize("name", HC.eval)
+def test_tokens_are_the_named_joints_of_the_raw_observation(name):
+    """Token decomposition against the simulator: over a random episode, own token k of agent i is
+    (qpos, qvel) of its k-th joint and other token k that of its k-th neighbour, read from MuJoCo's data
+    by joint name; padded slots are zero; the neighbours are the joints one edge away; the observation
+    cut from the single-agent state (`local_obs`, used for recording) is the env's, padded."""
+    t = task(name)
+    env = t.make_env()
+    for obs, _ in random_steps(env, 6, seed=3):
+        raw = t.pad_obs(obs, env.possible_agents)
+        np.testing.assert_array_equal(t.local_obs(env.state()).astype(np.float32), raw)
+        own, other = t.split_obs(raw)
+        assert own.shape == (t.n_agents, *t.own_mask.shape[1:], 2) and other.shape == (t.n_agents, *t.other_mask.shape[1:], 2)
+        for i, (g, nb) in enumerate(zip(t.groups, t.neighbours)):
+            for tokens, joints, mask in ((own[i], g, t.own_mask[i]), (other[i], nb, t.other_mask[i])):
+                assert mask.sum() == len(joints) and mask[:len(joints)].all()
+                for k, j in enumerate(joints):
+                    np.testing.assert_allclose(tokens[k], joint_values(env, j), rtol=1e-6, atol=1e-6)
+                assert not tokens[len(joints):].any()
+            edge = {a for e in envs.HC_EDGES if set(e) & set(g) for a in e} - set(g)
+            assert set(nb) == edge
+    env.close()
+
+
+@pytest.mark.parametrize("name", HC.eval)
+def test_actions_reach_the_named_joints(name):
+    """Agent i's action k drives the actuator of its k-th joint (the joint of own token k); local_actions
+    is the inverse map from the robot's action."""
+    t = task(name)
+    env = t.make_env()
+    inner = env.single_agent_env.unwrapped
+    for i, g in enumerate(t.groups):
+        for k, j in enumerate(g):
+            act = {a: np.zeros(len(h), np.float32) for a, h in zip(env.possible_agents, t.groups)}
+            act[env.possible_agents[i]][k] = 0.5
+            glob = env.map_local_actions_to_global_action(act)
+            (hot,) = np.flatnonzero(glob)
+            assert mujoco.mj_id2name(inner.model, mujoco.mjtObj.mjOBJ_ACTUATOR, hot) == j
+            local = t.local_actions(glob)
+            assert local[i, k] == 0.5 and np.count_nonzero(local) == 1
+    env.close()
+
+
+def test_state_entities_and_ally_features():
+    """split_state: the six joints' (qpos, qvel) (by name), root x (0, velocity), root z and angle;
+    agent features = mean qpos, mean qvel of its joints, its share of the six joints; torch = numpy."""
+    torch = pytest.importorskip("torch")
+    t = task("hc-1-2-3")
+    env = t.make_env()
+    for _ in random_steps(env, 4, seed=1):
+        pass
+    state = env.state()
+    ally, ent = t.split_state(state)
+    inner = env.single_agent_env.unwrapped
+    for k, j in enumerate(envs.HC_JOINTS):
+        np.testing.assert_allclose(ent[k], joint_values(env, j), rtol=1e-6)
+    np.testing.assert_allclose(ent[6:], [[0.0, inner.data.qvel[0]], [inner.data.qpos[1], inner.data.qvel[1]],
+                                         [inner.data.qpos[2], inner.data.qvel[2]]], rtol=1e-6)
+    for i, g in enumerate(t.groups):
+        vals = np.array([joint_values(env, j) for j in g])
+        np.testing.assert_allclose(ally[i], [*vals.mean(0), len(g) / 6], rtol=1e-6)
+    for a, b in zip(t.split_state(state) + t.split_obs(t.local_obs(state)),
+                    t.split_state(torch.from_numpy(state)) + t.split_obs(torch.from_numpy(t.local_obs(state)))):
+        np.testing.assert_allclose(a, b.numpy(), rtol=1e-6)
+    env.close()
+
+
+def single_agent_episodes(n_episodes, steps, seed):
+    """Random-action episodes of the single-agent HalfCheetah-v5 (what every partition's data is cut
+    from), truncated after `steps`: states [E, T1, 17], actions [E, T1, 6], rewards [E, T1], lengths [E]."""
+    import gymnasium as gym
+    env, rng = gym.make("HalfCheetah-v5"), np.random.default_rng(seed)
+    S, A, R = np.zeros((n_episodes, steps + 1, 17)), np.zeros((n_episodes, steps + 1, 6)), np.zeros((n_episodes, steps + 1))
+    for e in range(n_episodes):
+        S[e, 0], _ = env.reset(seed=seed + e)
+        for t_ in range(steps):
+            A[e, t_] = rng.uniform(-1, 1, 6)
+            S[e, t_ + 1], R[e, t_], *_ = env.step(A[e, t_])
+    return S, A, R, np.full(n_episodes, steps)
+
+
+def test_recorded_partitions_see_the_same_robot(tmp_path):
+    """One single-agent trajectory recorded through every partition equals what that partition's
+    MaMuJoCo env observes and rewards under the same actions from the same seed; the dataset file
+    (same writer / loader as the discrete ones, float actions) reads back identically."""
+    S, A, R, lens = single_agent_episodes(1, 8, seed=5)
+    for name in HC.eval:
+        t = task(name)
+        ep = t.record(S, A, R, lens)
+        env = t.make_env()
+        obs, _ = env.reset(seed=5)
+        for step in range(9):
+            np.testing.assert_allclose(ep["obs"][0, step], t.pad_obs(obs, env.possible_agents), rtol=1e-5, atol=1e-6)
+            if step < 8:
+                act = {a: ep["actions"][0, step, i, :len(g)] for i, (a, g) in enumerate(zip(env.possible_agents, t.groups))}
+                np.testing.assert_allclose(env.map_local_actions_to_global_action(act), A[0, step], rtol=1e-6)
+                obs, rew, *_ = env.step(act)
+                assert abs(rew[env.possible_agents[0]] - ep["reward"][0, step, 0]) < 1e-4
+        env.close()
+        assert ep["filled"][0, :, 0].tolist() == [1] * 9 and not ep["terminated"].any()
+        path = tmp_path / f"{name}.h5"
+        envs.save_dataset(path, ep, {"task": name, "env": "mamujoco", "partition": envs.partition_tag(t)}, keys=t.data_keys)
+        back = envs.load_dataset(path, t)
+        assert set(back) == set(envs.CONTINUOUS_KEYS) and back["actions"].dtype == np.float32
+        for k in envs.CONTINUOUS_KEYS:
+            np.testing.assert_array_equal(back[k], ep[k])
+        assert envs.episode_lengths(back).tolist() == [8]
+
+
+def _episodes(name):
+    S, A, R, lens = single_agent_episodes(2, 3, seed=0)
+    return task(name).record(S, A, R, lens)
+
+
+@pytest.mark.parametrize("case", ["unknown joint", "joint twice", "joint missing", "empty agent", "bad name", "unknown task"])
+def test_bad_partitions_name_the_problem(case):
+    fn, match = {
+        "unknown joint": (lambda: envs.hc_partition([("bfoot", "bknee"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
+                          r"unknown HalfCheetah joint 'bknee'; valid: bfoot, bshin, bthigh, ffoot, fshin, fthigh"),
+        "joint twice": (lambda: envs.hc_partition([("bfoot", "bshin"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
+                        r"joint 'bshin' is in the partition twice \(agents 0 and 1\)"),
+        "joint missing": (lambda: envs.hc_partition([("bfoot", "bshin"), ("bthigh", "ffoot")]),
+                          r"joints fshin, fthigh belong to no agent"),
+        "empty agent": (lambda: envs.hc_partition([(), envs.HC_JOINTS]), r"agent 0 of the partition has no joint"),
+        "bad name": (lambda: envs.hc_groups("hc-3-4"), r"'hc-3-4' is not a HalfCheetah partition name"),
+        "unknown task": (lambda: envs.get_task("hc-4-2", "mamujoco"), r"unknown mamujoco task 'hc-4-2'; valid: .*hc-1-1-1-3"),
+    }[case]
+    with pytest.raises(ValueError, match=match):
+        fn()
+
+
+def test_custom_partition_sorts_each_agents_joints():
+    """A partition given by names, in any order within an agent: the joints come back in the order
+    MaMuJoCo's observation lists them, so own token k still carries action k."""
+    t = envs.MamujocoTask("custom", [("fthigh", "bfoot"), ("ffoot", "bshin", "bthigh", "fshin")])
+    assert t.groups == (("bfoot", "fthigh"), ("bshin", "bthigh", "ffoot", "fshin"))
+    env = t.make_env()
+    obs, _ = env.reset(seed=0)
+    assert tuple(len(obs[a]) for a in env.possible_agents) == t.obs_sizes
+    own, _ = t.split_obs(t.pad_obs(obs, env.possible_agents))
+    np.testing.assert_allclose(own[0, 1], joint_values(env, "fthigh"), rtol=1e-6)
+    env.close()
+
+
+@pytest.mark.parametrize("case", ["other partition's shapes", "other partition stored", "action on an unowned slot",
+                                  "integer actions", "discrete loader key"])
+def test_bad_datasets_name_the_problem(tmp_path, case):
+    """A file whose action dims do not match the partition is refused with the reason."""
+    t = task("hc-3-3")
+    ep = _episodes("hc-3-3")
+    path, attrs = tmp_path / "x.h5", {"task": "hc-3-3", "env": "mamujoco", "partition": envs.partition_tag(t)}
+    loader_task, match = t, None
+    if case == "other partition's shapes":
+        ep, attrs = _episodes("hc-2-4"), {}
+        match = r"actions has shape \(2, 4, 2, 4\) but task hc-3-3 \(mamujoco\) needs \(2, 4, 2, 3\).*fits hc-2-4 \(mamujoco\)"
+    elif case == "other partition stored":
+        attrs["partition"] = "bfoot,bshin|bthigh,ffoot,fshin,fthigh"
+        match = r"the file's partition is bfoot,bshin\|bthigh,ffoot,fshin,fthigh, not task hc-3-3's"
+    elif case == "action on an unowned slot":
+        t2 = task("hc-1-2-3")
+        ep, attrs, loader_task = _episodes("hc-1-2-3"), {}, t2
+        ep["actions"][0, 0, 0, 2] = 0.3
+        match = r"agent 0 of task hc-1-2-3 owns 1 joints \(bfoot\), but the file has actions in its action dim 2"
+    elif case == "integer actions":
+        ep["actions"] = ep["actions"].astype(np.int64)
+        match = r"actions are int64, but task hc-3-3 has continuous actions"
+    envs.save_dataset(path, ep, attrs, keys=envs.CONTINUOUS_KEYS)
+    if case == "discrete loader key":
+        with pytest.raises(KeyError, match=r"dataset has no key 'actions_onehot'"):
+            envs.load_dataset(path, envs.get_task("3m", "smax"))
+        assert set(envs.load_dataset(path)) == set(envs.CONTINUOUS_KEYS)
+        return
+    with pytest.raises(ValueError, match=match):
+        envs.load_dataset(path, loader_task)
+    assert [p.name for p in tmp_path.iterdir()] == ["x.h5"]                # no partial file left behind
+
+
+def test_train_cli_refuses_the_continuous_task_set_for_now():
+    """train.py does not train continuous control yet: a clear error (exit 2), not a crash in make_config."""
+    import subprocess
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--steps", "1"], cwd=root,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "error: --task-set halfcheetah: continuous control" in r.stderr, r.stderr[-2000:]
