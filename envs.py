@@ -1484,6 +1484,12 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
     the union of the expert and medium files (2 x n_episodes), as in the paper.
     """
     path = dataset_path(data_dir, task.name, _choice(quality, env_qualities(task.env), f"quality for {task.env}"), task.env)
+    if task.continuous and not path.exists():
+        raise ValueError(f"{path}: no dataset; {task.env} data come from a trained behaviour policy, not a scripted "
+                         f"one: python hc_behaviour.py train --out runs/hc-td3, then python hc_behaviour.py record "
+                         f"--policy runs/hc-td3 --data-dir {data_dir}")
+    if task.continuous:
+        return path
     tag = behaviour_tag(task, quality)
     if path.exists():
         made = read_attrs(path)
