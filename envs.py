@@ -227,7 +227,9 @@ class _Simulator(Protocol):
 
 
 def _run_batch(task: Task, sim: _Simulator, policy: "Policy", seed: int, ids: np.ndarray):
-    """One lock-step batch of episodes; steps only until the longest one ends (no fixed padding)."""
+    """One lock-step batch of episodes; steps only until the longest one ends (no fixed padding).
+    A continuous task's policy returns float actions [E, N, Ko] (avail: the agents' real action
+    slots) and the batch has the keys of :data:`CONTINUOUS_KEYS`."""
     E, N, A = sim.n_envs, task.n_agents, task.n_actions
     obs, state, avail = sim.reset(seed, ids)
     rec = {k: [] for k in ("obs", "state", "avail_actions", "actions", "reward", "terminated")}
@@ -237,9 +239,11 @@ def _run_batch(task: Task, sim: _Simulator, policy: "Policy", seed: int, ids: np
     won = np.zeros(E, bool)
     t = 0
     while active.any() and t < task.episode_limit:
-        actions = np.asarray(policy.act(obs, state, avail, t, active.copy()), np.int64)
-        chosen = np.take_along_axis(avail, actions[..., None], -1)[..., 0]
-        if not (chosen[active] > 0).all():
+        actions = np.asarray(policy.act(obs, state, avail, t, active.copy()), np.float32 if task.continuous else np.int64)
+        if task.continuous:
+            if not (np.abs(actions[active]) <= 1).all() or (actions * (avail == 0))[active].any():
+                raise RuntimeError(f"{task.name}: policy gave an action outside [-1, 1] or on a padded slot at step {t}")
+        elif not (np.take_along_axis(avail, actions[..., None], -1)[..., 0][active] > 0).all():
             raise RuntimeError(f"{task.name}: policy chose an unavailable action at step {t}")
         for k, x in (("obs", obs), ("state", state), ("avail_actions", avail), ("actions", actions)):
             rec[k].append(x)
@@ -259,6 +263,13 @@ def _run_batch(task: Task, sim: _Simulator, policy: "Policy", seed: int, ids: np
     upto = steps <= length[:, None]                    # observations t <= len
     stack = {k: np.stack(v, 1) for k, v in rec.items()}
     pad1 = lambda x: np.concatenate([x, np.zeros_like(x[:, :1])], 1)   # actions etc. have T entries
+    if task.continuous:                                # float actions [E, T+1, N, Ko]; no one-hot, no avail
+        return {"obs": np.where(upto[..., None, None], stack["obs"], 0).astype(np.float32),
+                "state": np.where(upto[..., None], stack["state"], 0).astype(np.float32),
+                "actions": np.where(real[..., None, None], pad1(stack["actions"]), 0).astype(np.float32),
+                "reward": (pad1(stack["reward"]) * real)[..., None].astype(np.float32),
+                "terminated": (pad1(stack["terminated"]) & real)[..., None].astype(np.uint8),
+                "filled": upto[..., None].astype(np.int64)}, ret, won, length
     actions = np.where(real[..., None], pad1(stack["actions"]), 0)
     batch = {
         "obs": np.where(upto[..., None, None], stack["obs"], 0).astype(np.float32),
@@ -277,7 +288,7 @@ def _concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """Concatenate episode dicts along episodes, zero-padding time to the longest (filled=0 there)."""
     T = max(p["filled"].shape[1] for p in parts)
     out = {}
-    for k in DATA_KEYS:
+    for k in parts[0]:
         arrs = [p[k] for p in parts]
         arrs = [np.pad(a, [(0, 0), (0, T - a.shape[1])] + [(0, 0)] * (a.ndim - 2)) for a in arrs]
         out[k] = np.concatenate(arrs, 0)
@@ -975,12 +986,47 @@ class MamujocoTask(Task):
                 "terminated": np.zeros((*upto.shape, 1), np.uint8),
                 "filled": upto[..., None].astype(np.int64)}
 
+    def _simulator(self, n_envs: int):
+        return _MamujocoSimulator(self, n_envs)
+
     def pad_obs(self, obs_dict: dict, agents) -> np.ndarray:
         """One step's observations {agent: [obs_size_i]} -> [N, obs_dim], zero-padded."""
         out = np.zeros((self.n_agents, self.obs_dim), np.float32)
         for i, a in enumerate(agents):
             out[i, :len(obs_dict[a])] = obs_dict[a]
         return out
+
+
+class _MamujocoSimulator:
+    """A list of MaMuJoCo parallel envs stepped in lock-step; actions [E, N, Ko] float, one per own joint."""
+
+    def __init__(self, task: MamujocoTask, n_envs: int):
+        self.task, self.n_envs = task, n_envs
+        self.envs = [task.make_env() for _ in range(n_envs)]
+        self.agents = self.envs[0].possible_agents
+        self.avail = np.broadcast_to(task.own_mask.astype(np.int32), (n_envs, *task.own_mask.shape))
+
+    def _view(self):
+        obs = np.stack([self.task.pad_obs(o, self.agents) for o in self.last])
+        return obs, np.stack([env.state() for env in self.envs]).astype(np.float32), self.avail
+
+    def reset(self, seed, ids):
+        self.last = [env.reset(seed=int(seed * 1_000_003 + i) % 2**31)[0] for env, i in zip(self.envs, ids)]
+        return self._view()
+
+    def step(self, actions):
+        reward, done, ended = np.zeros(self.n_envs), np.zeros(self.n_envs, bool), np.zeros(self.n_envs, bool)
+        for k, env in enumerate(self.envs):
+            if env.agents:
+                obs, rew, term, trunc, _ = env.step({a: actions[k, i, :len(g)] for i, (a, g) in
+                                                     enumerate(zip(self.agents, self.task.groups))})
+                self.last[k], reward[k] = obs, rew[self.agents[0]]                 # one shared reward
+                ended[k], done[k] = term[self.agents[0]], term[self.agents[0]] or trunc[self.agents[0]]
+        return (*self._view(), reward, done, ended, np.zeros(self.n_envs, bool))
+
+    def close(self):
+        for env in self.envs:
+            env.close()
 
 
 @functools.lru_cache(maxsize=None)

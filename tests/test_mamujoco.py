@@ -136,14 +136,15 @@ def test_state_entities_and_ally_features():
     env.close()
 
 
-def single_agent_episodes(n_episodes, steps, seed):
+def single_agent_episodes(n_episodes, steps, seed, reset_seeds=None):
     """Random-action episodes of the single-agent HalfCheetah-v5 (what every partition's data is cut
-    from), truncated after `steps`: states [E, T1, 17], actions [E, T1, 6], rewards [E, T1], lengths [E]."""
+    from), truncated after `steps`: states [E, T1, 17], actions [E, T1, 6], rewards [E, T1], lengths [E].
+    Episode e starts from reset seed reset_seeds[e] (default seed + e)."""
     import gymnasium as gym
     env, rng = gym.make("HalfCheetah-v5"), np.random.default_rng(seed)
     S, A, R = np.zeros((n_episodes, steps + 1, 17)), np.zeros((n_episodes, steps + 1, 6)), np.zeros((n_episodes, steps + 1))
     for e in range(n_episodes):
-        S[e, 0], _ = env.reset(seed=seed + e)
+        S[e, 0], _ = env.reset(seed=seed + e if reset_seeds is None else reset_seeds[e])
         for t_ in range(steps):
             A[e, t_] = rng.uniform(-1, 1, 6)
             S[e, t_ + 1], R[e, t_], *_ = env.step(A[e, t_])
@@ -253,3 +254,46 @@ def test_train_cli_refuses_the_continuous_task_set_for_now():
     r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--steps", "1"], cwd=root,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "error: --task-set halfcheetah: continuous control" in r.stderr, r.stderr[-2000:]
+
+
+class Replay:
+    """An envs.Policy that plays given robot actions [E, T1, 6] through a task's partition."""
+    def __init__(self, task, actions):
+        self.task, self.actions = task, actions
+
+    def reset(self, n_envs):
+        pass
+
+    def act(self, obs, state, avail, t, active):
+        return self.task.local_actions(self.actions[:, t]).astype(np.float32)
+
+
+@pytest.mark.parametrize("name", ["hc-1-2-3", "hc-6"])
+def test_multi_agent_rollout_equals_the_recorded_single_agent_episodes(name):
+    """Task.rollout in the MaMuJoCo env (lock-step envs, float actions one per own joint) playing the
+    actions of single-agent episodes gives exactly those episodes recorded through the partition
+    (`record`): the two paths to a dataset agree."""
+    t = envs.MamujocoTask(name)
+    t.episode_limit = 8                                      # short episodes: the rollout stops there
+    seed = 4
+    S, A, R, lens = single_agent_episodes(2, 8, seed=1, reset_seeds=[(seed * 1_000_003 + i) % 2**31 for i in range(2)])
+    episodes, stats = t.rollout(Replay(t, A), 2, seed, progress=False, n_envs=2)
+    want = t.record(S, A, R, lens)
+    assert set(episodes) == set(envs.CONTINUOUS_KEYS)
+    for k in envs.CONTINUOUS_KEYS:
+        np.testing.assert_allclose(episodes[k], want[k], rtol=1e-6, atol=1e-6, err_msg=k)
+    np.testing.assert_allclose(stats["returns"], R.sum(1), rtol=1e-5)
+
+
+def test_rollout_refuses_an_action_on_a_padded_slot():
+    t = envs.MamujocoTask("hc-1-2-3")
+    t.episode_limit = 3
+    bad = np.zeros((1, 4, 6))
+
+    class Padded(Replay):
+        def act(self, obs, state, avail, t_, active):
+            a = super().act(obs, state, avail, t_, active)
+            a[:, 0, 2] = 0.5                                 # agent 0 owns one joint
+            return a
+    with pytest.raises(RuntimeError, match="outside \\[-1, 1\\] or on a padded slot"):
+        t.rollout(Padded(t, bad), 1, 0, progress=False, n_envs=1)
