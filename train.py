@@ -162,7 +162,8 @@ def pick_device(name: str) -> torch.device:
 
 class EpisodeStore:
     """All episodes of one task's dataset, packed row-wise: episode e owns rows
-    start[e] .. start[e] + len[e] (its len[e] real steps and the bootstrap step)."""
+    start[e] .. start[e] + len[e] (its len[e] real steps and the bootstrap step). A continuous task's
+    (MaMuJoCo) store has float actions, no available actions, and gives stairs.JointBatch batches."""
 
     def __init__(self, task: envs.Task, data: dict, device):
         self.task, self.device = task, device
@@ -172,21 +173,31 @@ class EpisodeStore:
         t = lambda x, dt: torch.as_tensor(np.ascontiguousarray(x[keep]), dtype=dt, device=device)
         self.obs = t(data["obs"], torch.float32)                                  # [S, N, obs_dim]
         self.state = t(data["state"], torch.float32)                              # [S, state_dim]
-        self.actions = t(data["actions"][..., 0], torch.long)                     # [S, N]
-        self.avail = t(data["avail_actions"], torch.bool)                         # [S, N, A]
+        if task.continuous:
+            self.actions, self.avail = t(data["actions"], torch.float32), None     # [S, N, Ko]
+        else:
+            self.actions = t(data["actions"][..., 0], torch.long)                 # [S, N]
+            self.avail = t(data["avail_actions"], torch.bool)                     # [S, N, A]
         self.reward = t(data["reward"][..., 0], torch.float32)                    # [S]
         self.terminated = t(data["terminated"][..., 0], torch.bool)               # [S]
 
     def __len__(self):
         return len(self.len)
 
-    def batch(self, ep: np.ndarray) -> stairs.Batch:
+    def batch(self, ep: np.ndarray) -> stairs.Batch | stairs.JointBatch:
         lens, start = self.len[ep], self.start[ep]
         T1 = int(lens.max()) + 1
         t = np.arange(T1)[None, :]
         flat = torch.as_tensor(start[:, None] + np.minimum(t, lens[:, None]), device=self.device)  # [B, T1]
         stored = torch.as_tensor(t <= lens[:, None], device=self.device)         # [B, T1] slot holds data
         filled = torch.as_tensor(t < lens[:, None], device=self.device)          # [B, T1] real step
+        if self.task.continuous:
+            own, other = self.task.split_obs(self.obs[flat])                      # [B, T1, N, Ko | Kx, 2]
+            ally, joints = self.task.split_state(self.state[flat])                # [B, T1, N, d_sa], [B, T1, Ke, d_se]
+            mask = lambda m: torch.as_tensor(m, device=self.device).expand(len(ep), *m.shape)  # [N, K] -> [B, N, K]
+            return stairs.JointBatch(own, other, mask(self.task.own_mask), mask(self.task.other_mask), ally, joints,
+                                     self.actions[flat] * filled[..., None, None], self.reward[flat] * filled,
+                                     self.terminated[flat] & filled, filled, stored)
         own, oa, en = self.task.split_obs(self.obs[flat])                         # [B, T1, N, ...]
         ally, enemy = self.task.split_state(self.state[flat])                     # [B, T1, N, d_sa], [B, T1, Ke, d_se]
         return stairs.Batch(own, oa, en, ally, enemy, self.actions[flat] * filled[..., None],
@@ -241,6 +252,28 @@ class GreedyPolicy:
         mask = torch.as_tensor(avail, device=self.device).reshape(E * N, -1).bool()
         _, a = stairs.masked_max(out.q, mask)
         return a.view(E, N).cpu().numpy()                                          # [E*N] -> [E, N]
+
+
+class ActorPolicy:
+    """A JointNet actor as an envs.Policy of a continuous task: one action per own joint (padded slots
+    0, padded tokens masked), histories carried; the online counterpart of stairs.joint_unroll."""
+
+    def __init__(self, actor: stairs.JointNet, task: envs.Task, device):
+        self.actor, self.task, self.device = actor, task, device
+        pad = np.concatenate([task.own_mask, task.other_mask], -1)                # [N, Ko + Kx]
+        self.keep, self.own_mask = (torch.as_tensor(m, device=device) for m in (pad, task.own_mask))
+
+    def reset(self, n_envs: int):
+        self.h_L, self.h_H = self.actor.initial_history(n_envs * self.task.n_agents, self.device)
+
+    @torch.no_grad()
+    def act(self, obs, state, avail, t, active):
+        E, N = obs.shape[:2]
+        own, other = self.task.split_obs(torch.as_tensor(obs, device=self.device))   # [E, N, Ko | Kx, 2]
+        out = self.actor(own.flatten(0, 1), other.flatten(0, 1), self.h_L, self.h_H, t,   # [E*N, K, 2]
+                         self.keep.repeat(E, 1))
+        self.h_L, self.h_H = out.h_L, out.h_H
+        return (out.q.view(E, N, -1) * self.own_mask).cpu().numpy()                # [E*N, Ko] -> [E, N, Ko]
 
 
 def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device) -> dict:
