@@ -810,7 +810,8 @@ class GridParallelEnv(ParallelEnv):
 # The six joints in the paper's order ('bfoot', 'bshin', 'bthigh', 'ffoot', 'fshin', 'fthigh'), which is
 # also the order of assignment: a task (a, b, ...) gives agent 0 the first a joints, agent 1 the next b,
 # ... This order (not the robot's chain bthigh, bshin, bfoot, fthigh, fshin, ffoot) is the one whose
-# observation sizes are the paper's task table for all nine partitions (a test checks it).
+# observation sizes are the paper's task table for all nine partitions (a test checks it; the chain
+# order would give (2,4) 8, 12 and (1,2,3) 6, 6, 8 where the paper has 6, 10 and 4, 8, 8).
 HC_JOINTS = ("bfoot", "bshin", "bthigh", "ffoot", "fshin", "fthigh")
 # the kinematic graph of gymnasium_robotics' HalfCheetah (get_parts_and_edges; a test checks it matches)
 HC_EDGES = (("bfoot", "bshin"), ("bshin", "bthigh"), ("bthigh", "fthigh"), ("fthigh", "fshin"), ("fshin", "ffoot"))
@@ -1612,6 +1613,9 @@ PAPER_DATASETS = {
              "medium-replay": (6172, None, None)},
     "3s5z": {"expert": (2000, 19.79, 0.95), "medium": (2000, 16.31, 0.31), "medium-expert": (4000, 18.05, 0.63),
              "medium-replay": (11528, None, None)},
+    # appendix "MaMuJoCo", table "Properties of offline datasets on 'HalfCheetah'" (no win rate there)
+    "hc-3-3": {"medium": (100, 5043.32, None)}, "hc-2-2-2": {"medium": (100, 5074.4, None)},
+    "hc-1-1-1-1-1-1": {"medium": (100, 4076.55, None)},
     "cn-2": {"expert": (2000, 1.0, 1.0), "medium": (2000, 0.6152, 0.6152)},
     "cn-4": {"expert": (2000, 0.7173, 0.7173), "medium": (2000, 0.4273, 0.4273)},
 }
@@ -1644,7 +1648,10 @@ def main(argv=None) -> None:
                 if (name, env, quality) in seen:                     # 3m is in two task sets
                     continue
                 seen.add((name, env, quality))
-                path = ensure_dataset(args.data_dir, task, quality, args.episodes, args.seed)
+                try:
+                    path = ensure_dataset(args.data_dir, task, quality, args.episodes, args.seed)
+                except ValueError as e:                              # a quality the world lacks, no MaMuJoCo data
+                    parser.error(str(e))
                 data = load_dataset(path, task)
                 wins = dataset_wins(path, task, data)
                 props = dataset_properties(data, wins)

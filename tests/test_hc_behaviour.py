@@ -54,6 +54,15 @@ def test_train_then_record_every_source_partition(tmp_path):
         assert envs.read_attrs(files[n])["partition"] == envs.partition_tag(task)
         assert f"mean return {envs.dataset_properties(d)['return']:.1f}" in r.stdout
     assert "td3 ckpt_" in envs.read_attrs(files["hc-3-3"])["behaviour"]
+    table = subprocess.run([sys.executable, "envs.py", "--task-set", "halfcheetah", "--data-dir", tmp_path / "data"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert table.returncode == 0, table.stderr[-3000:]
+    row = next(line for line in table.stdout.splitlines() if line.startswith("hc-3-3"))
+    ret = envs.dataset_properties(loaded["hc-3-3"])["return"]
+    assert row.split()[:4] == ["hc-3-3", "medium", "2", f"{ret:.2f}"] and "5043.32" in row   # the paper's beside
+    missing = subprocess.run([sys.executable, "envs.py", "--task-set", "halfcheetah", "--data-dir", tmp_path / "none"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert missing.returncode == 2 and "hc_behaviour.py train" in missing.stderr
 
 
 def test_medium_is_the_checkpoint_nearest_half_the_best(tmp_path):

@@ -52,6 +52,8 @@ def test_task_set_and_graph_match_the_paper_and_gymnasium_robotics():
     assert envs.HC_JOINTS == tuple(sorted(envs.HC_CHAIN))               # the paper's order is MaMuJoCo's label order
     assert [g.label for g in globals_] == [r for r, _, _ in envs.HC_ROOT]
     assert envs.env_qualities("mamujoco") == ("medium",)
+    chain = lambda sizes: envs.MamujocoTask("chain", [envs.HC_CHAIN[e - n:e] for n, e in zip(sizes, np.cumsum(sizes))])
+    assert chain([2, 4]).obs_sizes == (8, 12) and chain([1, 2, 3]).obs_sizes == (6, 6, 8)   # not the paper's table
 
 
 @pytest.mark.parametrize("name", HC.eval)
