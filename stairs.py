@@ -1076,7 +1076,7 @@ def critic_loss(nets: nn.ModuleDict, batch: JointBatch, generator: torch.Generat
         tds.append((((q_tot - y) * m_td) ** 2).sum() / n_td)
         q_tots.append(q_tot.detach())
     loss = sum(tds)
-    info = {"critic_loss": loss.detach(), "q_taken": (q_tots[0] * m_td).sum() / n_td,
+    info = {"td": loss.detach(), "q_taken": (q_tots[0] * m_td).sum() / n_td,
             "target": (y * m_td).sum() / n_td}
     return loss, info
 
@@ -1105,7 +1105,7 @@ def actor_loss(nets: nn.ModuleDict, batch: JointBatch, generator: torch.Generato
     jm = (batch.filled[:, :-1, None, None] & batch.own_mask[:, None]).to(pi.dtype)  # [B, T, N, Ko]
     bc = (((pi[:, :-1] - batch.actions[:, :-1]) ** 2) * jm).sum() / jm.sum().clamp(min=1.0)
     loss = -lam * q_mean + bc
-    return loss, {"actor_loss": loss.detach(), "bc": bc.detach(), "q_pi": q_mean.detach(), "lambda": lam}
+    return loss, {"actor_loss": loss.detach(), "reg": bc.detach(), "q_pi": q_mean.detach(), "lambda": lam}
 
 
 def polyak_update(target: nn.Module, online: nn.Module, tau: float):
@@ -1119,9 +1119,13 @@ def td3bc_update(nets: nn.ModuleDict, opts: dict, batch: JointBatch, update: int
                  generator: torch.Generator | None = None, precision: str = "fp32") -> dict:
     """Update number `update` (0, 1, ...) of TD3+BC: one critic step; on every policy_delay-th update
     ((update + 1) % policy_delay == 0) one actor step and, with target_update "polyak", the soft
-    update of every target network; with "hard" a copy of all of them every target_interval updates."""
+    update of every target network; with "hard" a copy of all of them every target_interval updates.
+    Returns the diagnostics of both losses: "loss" and "td" the critic loss, "reg" the BC term (NaN on
+    an update without an actor step), "actor_loss", "q_taken", "q_pi", "target", "lambda"."""
     cfg = nets["actor"].cfg
     loss, info = critic_loss(nets, batch, generator, precision=precision)
+    nan = torch.full_like(loss.detach(), float("nan"))
+    info.update(loss=info["td"], reg=nan, actor_loss=nan, q_pi=nan, **{"lambda": nan})
     opts["critic"].zero_grad(set_to_none=True)
     loss.backward()
     opts["critic"].step()

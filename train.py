@@ -14,6 +14,12 @@ Ctrl-C or SIGTERM (kill, a SLURM time limit) stops after the current update with
 prints the command that resumes it exactly (exit status 128 + signal number: 130, 143).
 A run directory holds config.json, metrics.jsonl, ckpt.pt, results.{md,csv,json},
 learning_curve.png and attention.png.
+
+`--task-set halfcheetah` (MaMuJoCo, continuous actions) trains the TD3+BC actor-critic of
+stairs.make_td3bc_config instead (`--algo updet-bc` for the UPDeT + TD3+BC baseline): one
+`stairs.td3bc_update` per task per step (critics every update, actor and Polyak targets every second;
+--grad-clip and --target-interval do not apply), evaluation of the deterministic actor
+(`ActorPolicy`), results as episode returns; its datasets come from hc_behaviour.py, no attention.png.
 """
 from __future__ import annotations
 
@@ -45,7 +51,8 @@ class Args:
     """Command-line arguments (each field is a flag: `task_set` -> `--task-set`)."""
     task_set: str = field(default="marine_easy", metadata={"help": "task set: " + ", ".join(envs.TASK_SETS)})
     quality: str = field(default="medium", metadata={"help": "dataset quality: " + ", ".join(envs.QUALITIES)})
-    algo: str = field(default="stairs", metadata={"help": "stairs, a Table-4 ablation or the baseline: " + ", ".join(stairs.ALGOS)})
+    algo: str = field(default="stairs", metadata={"help": "stairs, a Table-4 ablation or the baseline: " + ", ".join(stairs.ALGOS)
+                                                   + " (halfcheetah: updet-bc = UPDeT + TD3+BC instead of updet-m)"})
     seed: list = field(default_factory=lambda: [0], metadata={"help": "one or more seeds; several give mean +- std"})
     steps: int = field(default=30000, metadata={"help": "training steps; one step = one update per training task "
                                                 "(paper: 30,000; the public code's total of 30,000 updates = 10,000 here)"})
@@ -77,7 +84,8 @@ class Args:
 def add_args(p: argparse.ArgumentParser, several=(), skip=()) -> None:
     """One flag per Args field (`task_set` -> `--task-set`); the fields named in `several` take one
     or more values (sweep.py's grid), those in `skip` get no flag."""
-    choices = {"task_set": list(envs.TASK_SETS), "quality": list(envs.QUALITIES), "algo": list(stairs.ALGOS),
+    choices = {"task_set": list(envs.TASK_SETS), "quality": list(envs.QUALITIES),
+               "algo": list(dict.fromkeys(stairs.ALGOS + stairs.TD3BC_ALGOS)),
                "precision": list(stairs.PRECISIONS),
                "env": ["", *envs.ENVS], "device": ["auto", "cpu", "cuda"]}
     for f in fields(Args):
@@ -142,10 +150,23 @@ def task_sizes(task: envs.Task) -> dict:
 
 
 def model_config(args: Args, task: envs.Task) -> stairs.StairsConfig:
+    """The model of --algo for the task set: the discrete Q-network, or for a continuous task
+    (MaMuJoCo) the TD3+BC actor-critic of stairs.make_td3bc_config."""
     try:
+        if task.continuous:
+            if args.public_code:
+                fail("--public-code: the authors' public code has no MaMuJoCo model (stairs.py docstring)")
+            return stairs.make_td3bc_config(args.algo, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en,
+                                            **parse_overrides(args.cfg))
         return stairs.make_config(args.algo, args.public_code, **task_sizes(task), **parse_overrides(args.cfg))
     except ValueError as e:
         fail(str(e))
+
+
+def metric(task: envs.Task) -> tuple[str, str, float]:
+    """What evaluation reports for a task set: (key of evaluate's results, label, display scale):
+    the win rate in % (StarCraft, CN), the episode return (MaMuJoCo, as the paper's table)."""
+    return ("return", "return", 1.0) if task.continuous else ("win_rate", "win rate %", 100.0)
 
 
 def pick_device(name: str) -> torch.device:
@@ -218,7 +239,10 @@ def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tupl
     stores, props = {}, {}
     for name in task_set.train:
         task = envs.get_task(name, env)
-        path = envs.ensure_dataset(data_dir, task, args.quality, n_episodes=args.episodes, seed=0)
+        try:
+            path = envs.ensure_dataset(data_dir, task, args.quality, n_episodes=args.episodes, seed=0)
+        except ValueError as e:                                 # MaMuJoCo: no dataset and no scripted policy
+            fail(str(e))
         data = envs.load_dataset(path, task)
         props[name] = envs.dataset_properties(data, envs.dataset_wins(path, task, data))
         stores[name] = EpisodeStore(task, data, device)
@@ -277,7 +301,8 @@ class ActorPolicy:
 
 
 def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device) -> dict:
-    """Greedy win rate and return per task; deterministic for a seed."""
+    """Greedy win rate and return per task (`agent`: the Q-network, or a continuous task's actor);
+    deterministic for a seed."""
     agent.eval()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)          # small batches; leaves the other core to the simulator
@@ -286,7 +311,8 @@ def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device) ->
         for k, name in enumerate(task_names):
             task = envs.get_task(name, env)
             torch.manual_seed(seed + k)
-            _, stats = task.rollout(GreedyPolicy(agent, task, device), n_episodes, seed=seed * 1000 + k, progress=False)
+            policy = ActorPolicy(agent, task, device) if task.continuous else GreedyPolicy(agent, task, device)
+            _, stats = task.rollout(policy, n_episodes, seed=seed * 1000 + k, progress=False)
             out[name] = {"win_rate": float(stats["win_rate"]), "return": float(stats["return"]),
                          "length": float(stats["length"])}
     finally:
@@ -310,12 +336,18 @@ def comparable(cfg: dict) -> dict:
 
 
 def save_checkpoint(path: Path, nets, opt, args: dict, cfg, update, order, np_rng, gen, history):
+    """The run's state; a continuous model's (TD3+BC) keeps all its networks under "nets", its actor
+    also as "model" (what --eval-only reads) and its two optimisers under "optimizer"."""
     tmp = path.with_suffix(".tmp")
+    if cfg.action_space == "continuous":
+        weights = {"model": nets["actor"].state_dict(), "mixer": nets["mixer"].state_dict(), "nets": nets.state_dict(),
+                   "optimizer": {k: o.state_dict() for k, o in opt.items()}}
+    else:
+        weights = {"model": nets["agent"].state_dict(), "mixer": nets["mixer"].state_dict(),
+                   "target_model": nets["target_agent"].state_dict(),
+                   "target_mixer": nets["target_mixer"].state_dict(), "optimizer": opt.state_dict()}
     try:
-        torch.save({"model": nets["agent"].state_dict(), "mixer": nets["mixer"].state_dict(),
-                    "target_model": nets["target_agent"].state_dict(),
-                    "target_mixer": nets["target_mixer"].state_dict(), "optimizer": opt.state_dict(),
-                    "args": args, "config": asdict(cfg), "update": update, "order": order,
+        torch.save({**weights, "args": args, "config": asdict(cfg), "update": update, "order": order,
                     "rng": rng_state(np_rng, gen), "history": history}, tmp)
     except BaseException:                                                          # also a second Ctrl-C / SIGTERM
         tmp.unlink(missing_ok=True)
@@ -368,7 +400,12 @@ class StopRequest:
 def train_update(nets: dict, opt, params: list, batch: stairs.Batch, gen, update: int, args: Args):
     """Update number `update` (0-based) on one batch: the loss (§3.4), one clipped Adam step, and the
     hard target copy every `target_interval` updates. With `EpisodeStore.batch` this is the whole
-    per-update work of the training loop; bench.py times exactly `train_update(.., store.batch(ep), ..)`."""
+    per-update work of the training loop; bench.py times exactly `train_update(.., store.batch(ep), ..)`.
+    A continuous model (TD3+BC) makes `stairs.td3bc_update` instead (its own target schedule, no
+    gradient clipping, as TD3+BC); its gradient norm is reported as NaN."""
+    if isinstance(batch, stairs.JointBatch):
+        info = stairs.td3bc_update(nets, opt, batch, update, gen, precision=args.precision)
+        return info, float("nan")
     loss, info = stairs.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
                                     batch, gen, precision=args.precision, overlap=args.overlap)
     opt.zero_grad(set_to_none=True)
@@ -382,6 +419,8 @@ def train_update(nets: dict, opt, params: list, batch: stairs.Batch, gen, update
 
 
 def build_nets(cfg, device):
+    if cfg.action_space == "continuous":                    # actor, twin critics + mixers, their targets
+        return stairs.build_td3bc(cfg).to(device)
     agent, mixer = stairs.StairsAgent(cfg).to(device), stairs.make_mixer(cfg).to(device)
     target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
     for p in [*target_agent.parameters(), *target_mixer.parameters()]:
@@ -406,7 +445,10 @@ def dormant_ratio(agent, store: EpisodeStore, ep, tau: float = 0.05) -> float:
              for m in agent.modules() if isinstance(m, torch.nn.ReLU)]
     b = store.batch(ep)
     with torch.no_grad():
-        stairs.unroll(agent, b.own, b.oa, b.en, b.filled.sum(1))
+        if isinstance(b, stairs.JointBatch):
+            stairs.joint_unroll(agent, b, b.filled.sum(1))
+        else:
+            stairs.unroll(agent, b.own, b.oa, b.en, b.filled.sum(1))
     for h in hooks:
         h.remove()
     per_mod = {}
@@ -433,8 +475,11 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
     first = next(iter(stores.values())).task
     cfg = model_config(args, first)
     nets = build_nets(cfg, device)
-    params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    continuous = cfg.action_space == "continuous"
+    policy = nets["actor"] if continuous else nets["agent"]                   # what acts in evaluation
+    params = [*policy.parameters(), *nets["mixer"].parameters()]
+    opt = stairs.td3bc_optimisers(nets) if continuous else torch.optim.Adam(params, lr=cfg.lr)
+    key, label, scale = metric(first)
     np_rng, gen = np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed)
     update, order, history = 0, [], []
     names = list(task_set.train)
@@ -444,15 +489,20 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
                           if resume["config"].get(k) != asdict(cfg).get(k))
             diff += sorted(k for k, v in comparable(resume["args"]).items() if comparable(asdict(args)).get(k) != v)
             fail(f"--resume {args.resume}: checkpoint was made with another configuration (differs in: {', '.join(diff)})")
-        for k, key in (("agent", "model"), ("mixer", "mixer"), ("target_agent", "target_model"), ("target_mixer", "target_mixer")):
-            nets[k].load_state_dict(resume[key])
-        opt.load_state_dict(resume["optimizer"])
+        if continuous:
+            nets.load_state_dict(resume["nets"])
+            for k, o in opt.items():
+                o.load_state_dict(resume["optimizer"][k])
+        else:
+            for k, ck in (("agent", "model"), ("mixer", "mixer"), ("target_agent", "target_model"), ("target_mixer", "target_mixer")):
+                nets[k].load_state_dict(resume[ck])
+            opt.load_state_dict(resume["optimizer"])
         update, order, history = resume["update"], resume["order"], resume["history"]
         np_rng.bit_generator.state = resume["rng"]["numpy"]
         torch.set_rng_state(resume["rng"]["torch"]), random.setstate(resume["rng"]["python"])
         gen.set_state(resume["rng"]["dropout"])
     (run_dir / "config.json").write_text(json.dumps({"args": asdict(args) | {"seed": seed}, "model": asdict(cfg),
-                                                     "parameters": {"agent": stairs.count_parameters(nets["agent"]),
+                                                     "parameters": {"agent": stairs.count_parameters(policy),
                                                                     "mixer": stairs.count_parameters(nets["mixer"])},
                                                      "datasets": props}, indent=2, default=str))
     ckpt_path, total = run_dir / "ckpt.pt", args.steps * len(names)
@@ -488,18 +538,19 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
                 bar.set_postfix(loss=f"{rec['loss']:.3f}", td=f"{rec['td']:.3f}", ups=f"{ups:.2f}")
             if (eval_every and update % eval_every == 0) or update == total:
                 t_eval = time.perf_counter()
-                res = evaluate(nets["agent"], env, task_set.eval, args.eval_episodes, seed, device)
+                res = evaluate(policy, env, task_set.eval, args.eval_episodes, seed, device)
                 t_eval = time.perf_counter() - t_eval
                 t_last += t_eval                                                   # updates/s excludes evaluation
                 eps = args.eval_episodes * len(task_set.eval) / t_eval
                 history.append({"update": update, "results": res})
                 log.write(json.dumps({"update": update, "eval": res, "eval_episodes_per_s": eps}) + "\n")
                 log.flush()
-                src = np.mean([res[n]["win_rate"] for n in task_set.train])
-                uns = [res[n]["win_rate"] for n in task_set.eval if n not in task_set.train]
-                bar.write(f"[eval {update}/{total}] source win {100 * src:.1f}%  unseen win "
-                          f"{100 * np.mean(uns) if uns else float('nan'):.1f}%  "
-                          + " ".join(f"{n}:{100 * res[n]['win_rate']:.0f}" for n in task_set.eval)
+                src = np.mean([res[n][key] for n in task_set.train])
+                uns = [res[n][key] for n in task_set.eval if n not in task_set.train]
+                what, pct = ("win", "%") if key == "win_rate" else (key, "")
+                bar.write(f"[eval {update}/{total}] source {what} {scale * src:.1f}{pct}  unseen {what} "
+                          f"{scale * np.mean(uns) if uns else float('nan'):.1f}{pct}  "
+                          + " ".join(f"{n}:{scale * res[n][key]:.0f}" for n in task_set.eval)
                           + f"  ({eps:.1f} episodes/s)")
             if update % (args.save_interval * len(names)) == 0:
                 save()
@@ -515,10 +566,11 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
         log.close()
     final = history[-1]["results"]
     any_store = next(iter(stores.values()))
-    extras = {"dormant_ratio": dormant_ratio(nets["agent"], any_store, np.arange(min(64, len(any_store)))),
+    extras = {"dormant_ratio": dormant_ratio(policy, any_store, np.arange(min(64, len(any_store)))),
               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    plot_learning_curve(history, task_set, run_dir / "learning_curve.png", run_dir / "metrics.jsonl")
-    plot_attention(nets["agent"], env, attention_tasks(args, task_set), device, run_dir / "attention.png")
+    plot_learning_curve(history, task_set, run_dir / "learning_curve.png", run_dir / "metrics.jsonl", metric(first))
+    if not continuous:                                  # attention pictures: the discrete model's token layout only
+        plot_attention(policy, env, attention_tasks(args, task_set), device, run_dir / "attention.png")
     (run_dir / "summary.json").write_text(json.dumps({"results": final, **extras}, indent=2))
     print(f"seed {seed}: dormant-neuron ratio (tau=0.05) {extras['dormant_ratio']:.3f}, peak RSS {extras['peak_rss_mb']:.0f} MB")
     return {"results": final, **extras}
@@ -537,7 +589,8 @@ def attention_tasks(args: Args, task_set) -> list[str]:
 # pictures
 
 
-def plot_learning_curve(history, task_set, path: Path, metrics: Path):
+def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=("win_rate", "win rate %", 100.0)):
+    """Evaluation (`what` = train.metric) and loss terms over updates."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -546,8 +599,8 @@ def plot_learning_curve(history, task_set, path: Path, metrics: Path):
     unseen = [n for n in task_set.eval if n not in task_set.train]
     for label, names in (("source avg", task_set.train), ("unseen avg", unseen)):
         if names:
-            ax1.plot(upd, [100 * np.mean([h["results"][n]["win_rate"] for n in names]) for h in history], "o-", label=label)
-    ax1.set(xlabel="update", ylabel="win rate %", title="greedy evaluation", ylim=(-2, 102))
+            ax1.plot(upd, [what[2] * np.mean([h["results"][n][what[0]] for n in names]) for h in history], "o-", label=label)
+    ax1.set(xlabel="update", ylabel=what[1], title="greedy evaluation", **({"ylim": (-2, 102)} if what[0] == "win_rate" else {}))
     ax1.legend()
     recs = [json.loads(line) for line in open(metrics) if '"loss"' in line]
     ax2.plot([r["update"] for r in recs], [r["td"] for r in recs], label="TD")
@@ -598,7 +651,10 @@ def plot_attention(agent, env: str, task_names, device, path: Path, n_times: int
 
 def behaviour_reference(args: Args, env: str, task_set, props: dict) -> dict:
     """Win rate of the data's behaviour policy: dataset statistics on source tasks, a rollout of the
-    same scripted policy on unseen tasks (expert and medium only)."""
+    same scripted policy on unseen tasks (expert and medium only). MaMuJoCo: the datasets' mean
+    return on the source tasks (its behaviour policy is a trained one, not part of a run)."""
+    if envs.get_task(task_set.train[0], env).continuous:
+        return {n: props[n]["return"] for n in task_set.train if n in props}
     ref = {n: props[n]["win_rate"] for n in task_set.train if n in props}
     if args.quality in ("expert", "medium"):
         for k, name in enumerate(n for n in task_set.eval if n not in ref):
@@ -609,30 +665,34 @@ def behaviour_reference(args: Args, env: str, task_set, props: dict) -> dict:
     return ref
 
 
-def results_table(per_seed: list[dict], task_set, reference: dict, title: str) -> tuple[str, list[dict]]:
-    """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- std over seeds."""
+def results_table(per_seed: list[dict], task_set, reference: dict, title: str,
+                  what=("win_rate", "win rate %", 100.0)) -> tuple[str, list[dict]]:
+    """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- std over seeds.
+    `what` (train.metric): the win rate in %, or the return of a MaMuJoCo task set."""
+    key, label_, scale = what
     rows = []
     def fmt(vals):
-        vals = 100 * np.asarray(vals)
+        vals = scale * np.asarray(vals)
         return f"{vals.mean():.1f} ± {vals.std():.1f}" if len(vals) > 1 else f"{vals.mean():.1f}"
-    lines = [f"### {title}", "", "| task | win rate % | behaviour policy % |", "|---|---|---|"]
+    pct = " %" if key == "win_rate" else ""
+    lines = [f"### {title}", "", f"| task | {label_} | behaviour policy{pct} |", "|---|---|---|"]
     groups = [("Source", list(task_set.train)), ("Unseen", [n for n in task_set.eval if n not in task_set.train])]
     for label, names in groups:
         if not names:
             continue
         lines.append(f"| **{label} tasks** | | |")
         for n in names:
-            vals = [r["results"][n]["win_rate"] for r in per_seed]
+            vals = [r["results"][n][key] for r in per_seed]
             ref = reference.get(n)
-            lines.append(f"| {n} | {fmt(vals)} | {'n/a' if ref is None else f'{100 * ref:.1f}'} |")
-            rows.append({"task": n, "group": label.lower(), "win_rate_mean": float(np.mean(vals)),
-                         "win_rate_std": float(np.std(vals)), "seeds": len(vals), "behaviour_win_rate": ref})
+            lines.append(f"| {n} | {fmt(vals)} | {'n/a' if ref is None else f'{scale * ref:.1f}'} |")
+            rows.append({"task": n, "group": label.lower(), f"{key}_mean": float(np.mean(vals)),
+                         f"{key}_std": float(np.std(vals)), "seeds": len(vals), f"behaviour_{key}": ref})
     for label, names in groups + [("Overall", list(task_set.eval))]:
         if names:
-            per = [np.mean([r["results"][n]["win_rate"] for n in names]) for r in per_seed]
+            per = [np.mean([r["results"][n][key] for n in names]) for r in per_seed]
             lines.append(f"| *{label} avg* | {fmt(per)} | |")
-            rows.append({"task": f"{label.lower()}_avg", "group": "avg", "win_rate_mean": float(np.mean(per)),
-                         "win_rate_std": float(np.std(per)), "seeds": len(per), "behaviour_win_rate": None})
+            rows.append({"task": f"{label.lower()}_avg", "group": "avg", f"{key}_mean": float(np.mean(per)),
+                         f"{key}_std": float(np.std(per)), "seeds": len(per), f"behaviour_{key}": None})
     return "\n".join(lines), rows
 
 
@@ -653,9 +713,6 @@ def check_args(args: Args) -> tuple[envs.TaskSet, str]:
     cannot run the set, a bad --cfg or --attention-task; returns (task set, simulator)."""
     task_set = envs.TASK_SETS[args.task_set]
     env = args.env or task_set.env
-    if envs.env_family(env) == "mamujoco":
-        fail(f"--task-set {task_set.name}: continuous control (stairs.make_td3bc_config, TD3+BC) is not wired "
-             f"into train.py yet (issue 13); the model and the {env} adapter are in stairs.py and envs.py")
     qualities = envs.env_qualities(env)
     if args.quality not in qualities:
         fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
@@ -678,11 +735,13 @@ def main(argv=None):
         saved = Args(**ckpt["args"])
         task_set = envs.TASK_SETS[saved.task_set]
         env = args.env or saved.env or task_set.env
-        agent = stairs.StairsAgent(stairs.StairsConfig(**{**ckpt["config"], "nu": tuple(ckpt["config"]["nu"])})).to(device)
+        cfg = stairs.StairsConfig(**{**ckpt["config"], "nu": tuple(ckpt["config"]["nu"])})
+        agent = (stairs.JointNet(cfg) if cfg.action_space == "continuous" else stairs.StairsAgent(cfg)).to(device)
         agent.load_state_dict(ckpt["model"])
         res = evaluate(agent, env, task_set.eval, args.eval_episodes, args.seed[0], device)
         md, rows = results_table([{"results": res}], task_set, {},
-                                 f"{saved.algo} on {task_set.name} ({saved.quality}), {args.eval_only}")
+                                 f"{saved.algo} on {task_set.name} ({saved.quality}), {args.eval_only}",
+                                 metric(envs.get_task(task_set.train[0], env)))
         print(md)
         return
     task_set, env = check_args(args)
@@ -697,7 +756,7 @@ def main(argv=None):
                 for s in args.seed]
     reference = behaviour_reference(args, env, task_set, props)
     title = f"{args.algo} on {task_set.name}, {args.quality} data, {args.steps} steps, seeds {args.seed} ({env})"
-    md, rows = results_table(per_seed, task_set, reference, title)
+    md, rows = results_table(per_seed, task_set, reference, title, metric(envs.get_task(task_set.train[0], env)))
     write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
     print("\n" + md + f"\n\nrun directory: {run_root}")
 

@@ -2,6 +2,7 @@
 partitions and observation sizes of the paper's task table, the token decomposition checked against
 the real simulator's joint values for every partition, actions reaching the named joints, the
 recording of single-agent trajectories through each partition and the continuous dataset files."""
+import json
 import sys
 from pathlib import Path
 
@@ -249,13 +250,46 @@ def test_bad_datasets_name_the_problem(tmp_path, case):
     assert [p.name for p in tmp_path.iterdir()] == ["x.h5"]                # no partial file left behind
 
 
-def test_train_cli_refuses_the_continuous_task_set_for_now():
-    """train.py does not train continuous control yet: a clear error (exit 2), not a crash in make_config."""
+def test_train_cli_end_to_end(tmp_path):
+    """python train.py --task-set halfcheetah: a couple of TD3+BC updates per source task on small
+    recorded datasets, evaluation of the actor on all nine partitions in the real MaMuJoCo env (1000
+    steps), the returns table with the datasets' returns beside, a checkpoint that --eval-only reads."""
     import subprocess
+    import torch
     root = Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--steps", "1"], cwd=root,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 2 and "error: --task-set halfcheetah: continuous control" in r.stderr, r.stderr[-2000:]
+    S, A, R, lens = single_agent_episodes(3, 20, seed=0)
+    for name in HC.train:
+        t = task(name)
+        envs.save_dataset(envs.dataset_path(tmp_path / "data", name, "medium", "mamujoco"), t.record(S, A, R, lens),
+                          {"task": name, "env": "mamujoco", "quality": "medium", "partition": envs.partition_tag(t)},
+                          keys=t.data_keys)
+    small = [w for kv in ("embed_dim=16", "ffn_mult=2", "mixer_dim=8", "mixer_heads=2") for w in ("--cfg", kv)]
+    r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--steps", "2", "--batch-size", "2",
+                        "--eval-episodes", "1", "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "runs"), *small],
+                       cwd=root, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    (run,) = (tmp_path / "runs").iterdir()
+    rows = {row["task"]: row for row in json.loads((run / "results.json").read_text())["rows"]}
+    assert set(HC.eval) <= set(rows) and all(np.isfinite(rows[n]["return_mean"]) for n in HC.eval)
+    ret = float(R.sum(1).mean())
+    assert all(abs(rows[n]["behaviour_return"] - ret) < 1e-3 for n in HC.train)    # the datasets' return beside
+    md = (run / "results.md").read_text()
+    assert "| task | return | behaviour policy |" in md and "| hc-1-1-1-3 |" in md
+    ckpt = torch.load(run / "seed0" / "ckpt.pt", weights_only=False)
+    assert ckpt["update"] == 2 * len(HC.train) and set(ckpt["nets"]) and ckpt["config"]["action_space"] == "continuous"
+    assert (run / "seed0" / "learning_curve.png").is_file() and not (run / "seed0" / "attention.png").exists()
+    ev = subprocess.run([sys.executable, "train.py", "--eval-only", str(run / "seed0" / "ckpt.pt"), "--eval-episodes", "1"],
+                        cwd=root, capture_output=True, text=True, timeout=600)
+    assert ev.returncode == 0 and "| hc-6 |" in ev.stdout, ev.stderr[-3000:]
+    final = json.loads((run / "seed0" / "summary.json").read_text())["results"]
+    assert f"| hc-6 | {final['hc-6']['return']:.1f} |" in ev.stdout                  # the same deterministic evaluation
+
+
+def test_train_cli_names_a_missing_dataset(tmp_path):
+    import subprocess
+    r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--data-dir", str(tmp_path)],
+                       cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "error: " in r.stderr and "hc_behaviour.py train" in r.stderr, r.stderr[-2000:]
 
 
 class Replay:

@@ -322,7 +322,8 @@ def test_every_configuration_trains(algo):
     b = b._replace(**{k: v.float() for k, v in b._asdict().items() if v.dtype == torch.float64})
     for u in range(2):
         info = stairs.td3bc_update(nets, opts, b, u, torch.Generator().manual_seed(0))
-        assert all(torch.isfinite(v) for v in info.values())
+        actor_step = u % 2 == 1                                               # policy_delay 2
+        assert all(torch.isfinite(v) == (actor_step or k in ("loss", "td", "q_taken", "target")) for k, v in info.items())
     sizes = {a: stairs.count_parameters(stairs.JointNet(stairs.make_td3bc_config(a, **MIX))) for a in stairs.TD3BC_ALGOS}
     assert sizes["updet-bc"] == min(sizes.values())
 
