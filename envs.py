@@ -1455,7 +1455,8 @@ def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
     import h5py
 
     with h5py.File(path, "r") as f:
-        keys = task.data_keys if task is not None else DATA_KEYS if "avail_actions" in f else CONTINUOUS_KEYS
+        float_actions = "actions" in f and f["actions"].dtype.kind == "f"     # without a task: the actions tell
+        keys = task.data_keys if task is not None else CONTINUOUS_KEYS if float_actions else DATA_KEYS
         for k in keys:
             if k not in f:
                 raise KeyError(f"{path}: dataset has no key {k!r} (needs {', '.join(keys)})")

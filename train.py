@@ -484,9 +484,10 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
     update, order, history = 0, [], []
     names = list(task_set.train)
     if resume is not None:
-        if comparable(resume["args"]) != comparable(asdict(args) | {"seed": seed}) or resume["config"] != asdict(cfg):
-            diff = sorted(k for k in set(resume["config"]) | set(asdict(cfg))
-                          if resume["config"].get(k) != asdict(cfg).get(k))
+        # a checkpoint made before a config field existed ran with that field's default
+        saved = {**{f.name: f.default for f in fields(stairs.StairsConfig) if f.default is not MISSING}, **resume["config"]}
+        if comparable(resume["args"]) != comparable(asdict(args) | {"seed": seed}) or saved != asdict(cfg):
+            diff = sorted(k for k in set(saved) | set(asdict(cfg)) if saved.get(k) != asdict(cfg).get(k))
             diff += sorted(k for k, v in comparable(resume["args"]).items() if comparable(asdict(args)).get(k) != v)
             fail(f"--resume {args.resume}: checkpoint was made with another configuration (differs in: {', '.join(diff)})")
         if continuous:
