@@ -283,6 +283,20 @@ def test_train_cli_end_to_end(tmp_path):
     assert ev.returncode == 0 and "| hc-6 |" in ev.stdout, ev.stderr[-3000:]
     final = json.loads((run / "seed0" / "summary.json").read_text())["results"]
     assert f"| hc-6 | {final['hc-6']['return']:.1f} |" in ev.stdout                  # the same deterministic evaluation
+    # --resume is exact: 1 step, then resumed to 2, gives the uninterrupted run's networks and optimisers
+    common = ["--task-set", "halfcheetah", "--batch-size", "2", "--eval-episodes", "1", "--data-dir", str(tmp_path / "data"), *small]
+    r1 = subprocess.run([sys.executable, "train.py", *common, "--steps", "1", "--out", str(tmp_path / "half")],
+                        cwd=root, capture_output=True, text=True, timeout=600)
+    assert r1.returncode == 0, r1.stderr[-3000:]
+    (half,) = (tmp_path / "half").iterdir()
+    r2 = subprocess.run([sys.executable, "train.py", *common, "--steps", "2", "--resume", str(half / "seed0" / "ckpt.pt")],
+                        cwd=root, capture_output=True, text=True, timeout=600)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    resumed = torch.load(half / "seed0" / "ckpt.pt", weights_only=False)
+    assert resumed["update"] == ckpt["update"] and set(resumed["nets"]) == set(ckpt["nets"])
+    assert all(torch.equal(resumed["nets"][k], ckpt["nets"][k]) for k in ckpt["nets"])
+    assert all(torch.equal(a, b) for k in ("actor", "critic")
+               for a, b in zip(resumed["optimizer"][k]["state"][0].values(), ckpt["optimizer"][k]["state"][0].values()))
 
 
 def test_train_cli_names_a_missing_dataset(tmp_path):
