@@ -8,13 +8,16 @@ one interface for every simulator (the trainer never branches on it):
 * ``TASK_SETS`` / ``get_task``: the task sets and one :class:`Task` per map.  A task knows how to cut
   an agent's observation into tokens -- own, other agents, entities (enemies or landmarks) -- and the
   global state into ally / entity vectors for the mixer, and it runs batched episodes.
-* four adapters: **SMAX** (jaxmarl, the embedded StarCraft stand-in, default), **SMAC** (the real
+* five adapters: **SMAX** (jaxmarl, the embedded StarCraft stand-in, default), **SMAC** (the real
   StarCraft II, decomposition of the ODIS files; needs ``smac``), **grid** CN (the paper's and the
-  ODIS files' grid world, SPEC-NOTES sec. 5; numpy, default for ``cn``) and **MPE** CN (mpe2's
-  continuous ``simple_spread``).
+  ODIS files' grid world, SPEC-NOTES sec. 5; numpy, default for ``cn``), **MPE** CN (mpe2's
+  continuous ``simple_spread``) and **MaMuJoCo** HalfCheetah (gymnasium_robotics; the task set
+  ``halfcheetah`` of joint partitions, continuous actions, :class:`MamujocoTask`; its tokens are
+  joints and it has its own ``split_obs`` / ``split_state`` signatures, for stairs.JointBatch).
 * scripted behaviour policies (expert, medium, medium-replay) replacing the paper's QMIX policies.
 * datasets in the ODIS/PyMARL HDF5 layout: generation (cached, deterministic, atomic), loading,
-  and the dataset-properties table.
+  and the dataset-properties table; continuous tasks store float actions and no one-hot / available
+  actions (:data:`CONTINUOUS_KEYS`), recorded from single-agent trajectories (``MamujocoTask.record``).
 
 Where the public code (the ODIS/STAIRS grid world) is followed rather than the paper, which is
 silent on it: grid CN marks the timeout step ``terminated`` too (``GRID_TIMEOUT_TERMINATES``; PyMARL's
@@ -57,9 +60,11 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 QUALITIES = ("expert", "medium", "medium-expert", "medium-replay")
-ENVS = ("smax", "smac", "grid", "mpe")
+ENVS = ("smax", "smac", "grid", "mpe", "mamujoco")
 CN_ENVS = ("grid", "mpe")           # the two cooperative-navigation worlds
 DATA_KEYS = ("obs", "state", "actions", "actions_onehot", "avail_actions", "reward", "terminated", "filled")
+# continuous actions (MaMuJoCo): no one-hot, no available actions; actions [E, T1, N, Ko] float
+CONTINUOUS_KEYS = ("obs", "state", "actions", "reward", "terminated", "filled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,8 +85,20 @@ TASK_SETS: dict[str, TaskSet] = {
         "stalker_zealot", ("2s3z", "2s4z", "3s5z"),
         tuple(f"{s}s{z}z" for s in range(1, 5) for z in range(3, 6)) + ("4s6z",), "smax"),
     "cn": TaskSet("cn", ("cn-2", "cn-4"), ("cn-2", "cn-3", "cn-4", "cn-5"), "grid"),
+    # appendix "MaMuJoCo": joint partitions of HalfCheetah, sources then the unseen ones (MamujocoTask)
+    "halfcheetah": TaskSet(
+        "halfcheetah", ("hc-3-3", "hc-2-2-2", "hc-1-1-1-1-1-1"),
+        ("hc-3-3", "hc-2-2-2", "hc-1-1-1-1-1-1", "hc-6", "hc-2-4", "hc-1-2-3", "hc-1-1-4", "hc-1-1-2-2", "hc-1-1-1-3"),
+        "mamujoco"),
 }
 CN_QUALITIES = ("expert", "medium")
+MAMUJOCO_QUALITIES = ("medium",)    # the paper's HalfCheetah data: 100 medium trajectories per source task
+
+
+def env_family(env: str) -> str:
+    """The kind of world a simulator is: "starcraft" (smax, smac), "cn" (grid, mpe) or "mamujoco";
+    simulators of one family run the same task names."""
+    return "cn" if env in CN_ENVS else "mamujoco" if env == "mamujoco" else "starcraft"
 
 # SMAC-v2 on SMAX (paper appendix "SMAC-V2", tables tab:smacv2_race_configs and tab:smacv2): a race's
 # unit types drawn per episode with these weights, the same types for the enemies, SMAX's
@@ -100,8 +117,9 @@ TASK_SETS.update({race: TaskSet(race, tuple(f"{race}_{n}_vs_{n}" for n in (3, 5,
 
 
 def env_qualities(env: str) -> tuple[str, ...]:
-    """The dataset qualities of a simulator: CN worlds have expert and medium only (paper, CN table)."""
-    return CN_QUALITIES if env in CN_ENVS else QUALITIES
+    """The dataset qualities of a simulator: CN worlds have expert and medium only (paper, CN table),
+    MaMuJoCo medium only (paper, HalfCheetah data table)."""
+    return {"cn": CN_QUALITIES, "mamujoco": MAMUJOCO_QUALITIES}.get(env_family(env), QUALITIES)
 
 
 def task_qualities(task: "Task") -> tuple[str, ...]:
@@ -159,6 +177,8 @@ class Task:
     en_idx: np.ndarray
     d_state_ally: int
     d_state_en: int
+    continuous = False
+    data_keys = DATA_KEYS
 
     @property
     def n_actions(self) -> int:
@@ -239,7 +259,9 @@ class _Simulator(Protocol):
 
 
 def _run_batch(task: Task, sim: _Simulator, policy: "Policy", seed: int, ids: np.ndarray):
-    """One lock-step batch of episodes; steps only until the longest one ends (no fixed padding)."""
+    """One lock-step batch of episodes; steps only until the longest one ends (no fixed padding).
+    A continuous task's policy returns float actions [E, N, Ko] (avail: the agents' real action
+    slots) and the batch has the keys of :data:`CONTINUOUS_KEYS`."""
     E, N, A = sim.n_envs, task.n_agents, task.n_actions
     obs, state, avail = sim.reset(seed, ids)
     rec = {k: [] for k in ("obs", "state", "avail_actions", "actions", "reward", "terminated")}
@@ -249,9 +271,11 @@ def _run_batch(task: Task, sim: _Simulator, policy: "Policy", seed: int, ids: np
     won = np.zeros(E, bool)
     t = 0
     while active.any() and t < task.episode_limit:
-        actions = np.asarray(policy.act(obs, state, avail, t, active.copy()), np.int64)
-        chosen = np.take_along_axis(avail, actions[..., None], -1)[..., 0]
-        if not (chosen[active] > 0).all():
+        actions = np.asarray(policy.act(obs, state, avail, t, active.copy()), np.float32 if task.continuous else np.int64)
+        if task.continuous:
+            if not (np.abs(actions[active]) <= 1).all() or (actions * (avail == 0))[active].any():
+                raise RuntimeError(f"{task.name}: policy gave an action outside [-1, 1] or on a padded slot at step {t}")
+        elif not (np.take_along_axis(avail, actions[..., None], -1)[..., 0][active] > 0).all():
             raise RuntimeError(f"{task.name}: policy chose an unavailable action at step {t}")
         for k, x in (("obs", obs), ("state", state), ("avail_actions", avail), ("actions", actions)):
             rec[k].append(x)
@@ -271,6 +295,13 @@ def _run_batch(task: Task, sim: _Simulator, policy: "Policy", seed: int, ids: np
     upto = steps <= length[:, None]                    # observations t <= len
     stack = {k: np.stack(v, 1) for k, v in rec.items()}
     pad1 = lambda x: np.concatenate([x, np.zeros_like(x[:, :1])], 1)   # actions etc. have T entries
+    if task.continuous:                                # float actions [E, T+1, N, Ko]; no one-hot, no avail
+        return {"obs": np.where(upto[..., None, None], stack["obs"], 0).astype(np.float32),
+                "state": np.where(upto[..., None], stack["state"], 0).astype(np.float32),
+                "actions": np.where(real[..., None, None], pad1(stack["actions"]), 0).astype(np.float32),
+                "reward": (pad1(stack["reward"]) * real)[..., None].astype(np.float32),
+                "terminated": (pad1(stack["terminated"]) & real)[..., None].astype(np.uint8),
+                "filled": upto[..., None].astype(np.int64)}, ret, won, length
     actions = np.where(real[..., None], pad1(stack["actions"]), 0)
     batch = {
         "obs": np.where(upto[..., None, None], stack["obs"], 0).astype(np.float32),
@@ -289,7 +320,7 @@ def _concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """Concatenate episode dicts along episodes, zero-padding time to the longest (filled=0 there)."""
     T = max(p["filled"].shape[1] for p in parts)
     out = {}
-    for k in DATA_KEYS:
+    for k in parts[0]:
         arrs = [p[k] for p in parts]
         arrs = [np.pad(a, [(0, 0), (0, T - a.shape[1])] + [(0, 0)] * (a.ndim - 2)) for a in arrs]
         out[k] = np.concatenate(arrs, 0)
@@ -852,9 +883,233 @@ class GridParallelEnv(ParallelEnv):
         return self._state[0]
 
 
+# ---- MaMuJoCo HalfCheetah (the paper's appendix "MaMuJoCo") -----------------------------------
+# The six joints in the paper's order ('bfoot', 'bshin', 'bthigh', 'ffoot', 'fshin', 'fthigh'), which is
+# also the order of assignment: a task (a, b, ...) gives agent 0 the first a joints, agent 1 the next b,
+# ... This order (not the robot's chain bthigh, bshin, bfoot, fthigh, fshin, ffoot) is the one whose
+# observation sizes are the paper's task table for all nine partitions (a test checks it; the chain
+# order would give (2,4) 8, 12 and (1,2,3) 6, 6, 8 where the paper has 6, 10 and 4, 8, 8).
+HC_JOINTS = ("bfoot", "bshin", "bthigh", "ffoot", "fshin", "fthigh")
+# the kinematic graph of gymnasium_robotics' HalfCheetah (get_parts_and_edges; a test checks it matches)
+HC_EDGES = (("bfoot", "bshin"), ("bshin", "bthigh"), ("bthigh", "fthigh"), ("fthigh", "fshin"), ("fshin", "ffoot"))
+HC_CHAIN = ("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot")   # the robot's order: actuators 0..5
+HC_QPOS = {j: 2 + i for i, j in enumerate(HC_CHAIN)}
+# index of a joint's qpos in HalfCheetah-v5's observation (qpos without root x: 8, then qvel: 9);
+# its qvel is at HC_QPOS[j] + 9. Root entities of the state: (qpos, qvel) of root z and root angle
+# and, for root x, whose position the observation leaves out, (0, qvel).
+HC_ROOT = (("root_x", None, 8), ("root_z", 0, 9), ("root_y", 1, 10))
+
+
+def hc_partition(groups) -> tuple[tuple[str, ...], ...]:
+    """Validate a HalfCheetah partition: one tuple of joint names per agent, every joint of
+    ``HC_JOINTS`` in exactly one of them. Each agent's joints come back in ``HC_JOINTS`` order (the
+    order in which MaMuJoCo lists them in its observation, so own token j carries action j).
+    ValueError naming an unknown joint, a joint given twice, a joint given to nobody or an empty agent."""
+    seen = {}
+    for i, group in enumerate(groups):
+        if not group:
+            raise ValueError(f"agent {i} of the partition has no joint; each agent needs at least one")
+        for j in group:
+            _choice(j, HC_JOINTS, "HalfCheetah joint")
+            if j in seen:
+                raise ValueError(f"joint {j!r} is in the partition twice (agents {seen[j]} and {i})")
+            seen[j] = i
+    if missing := [j for j in HC_JOINTS if j not in seen]:
+        raise ValueError(f"joints {', '.join(missing)} belong to no agent; a partition covers all of {', '.join(HC_JOINTS)}")
+    return tuple(tuple(j for j in HC_JOINTS if j in group) for group in groups)
+
+
+def hc_groups(name: str) -> tuple[tuple[str, ...], ...]:
+    """The partition of a task name ``hc-a-b-...``: agents get a, b, ... joints in ``HC_JOINTS`` order."""
+    m = re.fullmatch(r"hc((?:-[1-6])+)", name)
+    sizes = [int(x) for x in m[1][1:].split("-")] if m else []
+    if not m or sum(sizes) != len(HC_JOINTS):
+        raise ValueError(f"{name!r} is not a HalfCheetah partition name hc-a-b-... with sizes summing to 6")
+    ends = np.cumsum(sizes)
+    return hc_partition([HC_JOINTS[e - n:e] for n, e in zip(sizes, ends)])
+
+
+class MamujocoTask(Task):
+    """hc-a-b-...: gymnasium_robotics ``mamujoco_v1`` HalfCheetah (Gymnasium MuJoCo v5, 1000 steps,
+    no termination) with the joints split among agents as the name says (``hc_groups``), agent_obsk = 1.
+
+    Observation of agent i (``make_env``: local_categories (qpos, qvel) at both depths, no global
+    categories): (qpos, qvel) of each own joint, then of each joint one edge away, each group in
+    ``HC_JOINTS`` order, i.e. 2 x (own + neighbours) values, the sizes of the paper's task table. The
+    agents' sizes differ; the dataset stores them zero-padded to ``obs_dim`` (the largest).
+    Tokens (``split_obs``): own [..., N, Ko, 2] and other [..., N, Kx, 2] joints, padded to the largest
+    counts of the task with ``own_mask`` [N, Ko] / ``other_mask`` [N, Kx] marking the real ones.
+    Actions: agent i's vector has one entry per own joint, in own-token order (padded to Ko in files).
+    State (``split_state``, for the mixer): the single-agent observation (17); entities = the six
+    joints and the three root coordinates (``HC_ROOT``) as (qpos, qvel); agent i's ally features =
+    mean qpos and mean qvel of its joints and its share of the joints (n_i / 6).
+    What the paper's observation lacks and this one too: the torso (root) state; agents see joints only.
+    """
+
+    env = "mamujoco"
+    continuous = True
+    data_keys = CONTINUOUS_KEYS
+    n_base_actions = 0
+    entity_actions = False
+    episode_limit = 1000
+    d_state_ally, d_state_en = 3, 2
+    state_dim = 17
+
+    def __init__(self, name: str, groups=None):
+        self.name = name
+        self.groups = hc_groups(name) if groups is None else hc_partition(groups)
+        self.n_agents, self.n_entities = len(self.groups), len(HC_JOINTS) + len(HC_ROOT)
+        adjacent = lambda j: {b for a, b in HC_EDGES if a == j} | {a for a, b in HC_EDGES if b == j}
+        self.neighbours = tuple(tuple(j for j in HC_JOINTS if j not in g and any(j in adjacent(k) for k in g))
+                                for g in self.groups)
+        self.obs_sizes = tuple(2 * (len(g) + len(nb)) for g, nb in zip(self.groups, self.neighbours))
+        self.obs_dim = max(self.obs_sizes)
+        Ko, Kx = max(map(len, self.groups)), max(map(len, self.neighbours))
+        self.own_mask = np.array([[k < len(g) for k in range(Ko)] for g in self.groups], bool).reshape(self.n_agents, Ko)
+        self.other_mask = np.array([[k < len(nb) for k in range(Kx)] for nb in self.neighbours], bool).reshape(self.n_agents, Kx)
+        # obs index of token k's (qpos, qvel): [N, Ko, 2] / [N, Kx, 2]; padded slots read index 0 and are zeroed
+        self.own_idx = (2 * np.arange(Ko)[None, :, None] + np.arange(2)) * self.own_mask[..., None]
+        n_own = np.array([len(g) for g in self.groups])[:, None, None]
+        self.oa_idx = (2 * (n_own + np.arange(Kx)[None, :, None]) + np.arange(2)) * self.other_mask[..., None]
+        self.en_idx = np.array([[HC_QPOS[j], HC_QPOS[j] + 9] for j in HC_JOINTS]
+                               + [[0 if q is None else q, v] for _, q, v in HC_ROOT])          # [9, 2]
+        self.en_keep = np.array([[1.0, 1.0]] * len(HC_JOINTS) + [[float(q is not None), 1.0] for _, q, _ in HC_ROOT])
+        member = np.array([[j in g for j in HC_JOINTS] for g in self.groups], float)         # [N, 6]
+        self.ally_weights = member / member.sum(1, keepdims=True)
+
+    @property
+    def n_actions(self) -> int:
+        return self.own_mask.shape[1]
+
+    @property
+    def d_own(self) -> int:
+        return 2
+
+    @property
+    def d_oa(self) -> int:
+        return 2
+
+    @property
+    def d_en(self) -> int:
+        return 0
+
+    def split_obs(self, obs):
+        """obs [..., N, obs_dim] (zero-padded) -> own [..., N, Ko, 2], other [..., N, Kx, 2], zero on
+        padded slots (numpy or torch)."""
+        rows = np.arange(self.n_agents)[:, None, None]
+        out = []
+        for idx, mask in ((self.own_idx, self.own_mask), (self.oa_idx, self.other_mask)):
+            if isinstance(obs, np.ndarray):
+                out.append(obs[..., rows, idx] * mask[..., None])
+            else:
+                import torch
+                t = lambda a: torch.as_tensor(a, device=obs.device)
+                out.append(obs[..., t(rows), t(idx)] * t(mask[..., None]).to(obs.dtype))
+        return tuple(out)
+
+    def split_state(self, state):
+        """state [..., 17] -> ally [..., N, 3] (mean qpos, mean qvel of the agent's joints, n_i / 6),
+        entities [..., 9, 2] (the joints, then root x / z / angle; root x's position is 0)."""
+        keep, w = self.en_keep, self.ally_weights
+        if not isinstance(state, np.ndarray):
+            import torch
+            keep, w = (torch.as_tensor(a, dtype=state.dtype, device=state.device) for a in (keep, w))
+        ent = _gather(state, self.en_idx) * keep                                   # [..., 9, 2]
+        joints = ent[..., :len(HC_JOINTS), :]                                      # [..., 6, 2]
+        share = (w > 0).sum(-1) / len(HC_JOINTS)                                   # [N]
+        ally = w @ joints                                                          # [N, 6] @ [..., 6, 2] -> [..., N, 2]
+        share = share + 0 * ally[..., 0]                                           # [N] -> [..., N]
+        cat = np.concatenate if isinstance(state, np.ndarray) else __import__("torch").cat
+        return cat([ally, share[..., None]], -1), ent
+
+    def make_env(self):
+        """The MaMuJoCo env of this partition (a PettingZoo ParallelEnv; agent i = ``agent_i``)."""
+        from gymnasium_robotics import mamujoco_v1
+        parts, edges, globals_ = mamujoco_v1.get_parts_and_edges("HalfCheetah", None)
+        node = {n.label: n for n in parts[0]}
+        partition = [tuple(node[j] for j in g) for g in self.groups]
+        return mamujoco_v1.parallel_env("HalfCheetah", "custom", agent_obsk=1,
+                                        agent_factorization={"partition": partition, "edges": edges, "globals": globals_},
+                                        local_categories=[["qpos", "qvel"], ["qpos", "qvel"]], global_categories=())
+
+    def local_obs(self, state: np.ndarray) -> np.ndarray:
+        """What the agents of ``make_env`` observe, from the single-agent observation: state
+        [..., 17] -> obs [..., N, obs_dim], zero-padded (each agent's (qpos, qvel) of its own joints,
+        then of its neighbours). Every partition's data is cut from the same states this way."""
+        idx = np.zeros((self.n_agents, self.obs_dim), np.int64)
+        for i, joints in enumerate(g + nb for g, nb in zip(self.groups, self.neighbours)):
+            idx[i, :2 * len(joints)] = [k for j in joints for k in (HC_QPOS[j], HC_QPOS[j] + 9)]
+        real = np.arange(self.obs_dim)[None] < np.array(self.obs_sizes)[:, None]     # [N, obs_dim]
+        return state[..., idx] * real
+
+    def local_actions(self, action: np.ndarray) -> np.ndarray:
+        """The robot's action [..., 6] (actuators in ``HC_CHAIN`` order) -> agents' [..., N, Ko], 0 on padded slots."""
+        idx = np.array([[HC_CHAIN.index(g[k]) if k < len(g) else 0 for k in range(self.n_actions)] for g in self.groups])
+        return action[..., idx] * self.own_mask
+
+    def record(self, states: np.ndarray, actions: np.ndarray, rewards: np.ndarray, lengths: np.ndarray) -> dict:
+        """Episodes of the single-agent robot in this partition's dataset layout (:data:`CONTINUOUS_KEYS`).
+
+        states [E, T1, 17] (slot t < len: the observation the action of step t saw; slot len: the one
+        after the last step), actions [E, T1, 6], rewards [E, T1], lengths [E]. As in the discrete
+        files: slots 0..len filled, everything later zero, actions and rewards on slots t < len,
+        ``terminated`` never set (HalfCheetah has no terminal state; an episode ends at its limit)."""
+        T1 = states.shape[1]
+        upto = np.arange(T1)[None] <= lengths[:, None]                  # [E, T1] observations t <= len
+        real = np.arange(T1)[None] < lengths[:, None]                   # [E, T1] transitions t < len
+        return {"obs": (self.local_obs(states) * upto[..., None, None]).astype(np.float32),
+                "state": (states * upto[..., None]).astype(np.float32),
+                "actions": (self.local_actions(actions) * real[..., None, None]).astype(np.float32),
+                "reward": (rewards * real)[..., None].astype(np.float32),
+                "terminated": np.zeros((*upto.shape, 1), np.uint8),
+                "filled": upto[..., None].astype(np.int64)}
+
+    def _simulator(self, n_envs: int):
+        return _MamujocoSimulator(self, n_envs)
+
+    def pad_obs(self, obs_dict: dict, agents) -> np.ndarray:
+        """One step's observations {agent: [obs_size_i]} -> [N, obs_dim], zero-padded."""
+        out = np.zeros((self.n_agents, self.obs_dim), np.float32)
+        for i, a in enumerate(agents):
+            out[i, :len(obs_dict[a])] = obs_dict[a]
+        return out
+
+
+class _MamujocoSimulator:
+    """A list of MaMuJoCo parallel envs stepped in lock-step; actions [E, N, Ko] float, one per own joint."""
+
+    def __init__(self, task: MamujocoTask, n_envs: int):
+        self.task, self.n_envs = task, n_envs
+        self.envs = [task.make_env() for _ in range(n_envs)]
+        self.agents = self.envs[0].possible_agents
+        self.avail = np.broadcast_to(task.own_mask.astype(np.int32), (n_envs, *task.own_mask.shape))
+
+    def _view(self):
+        obs = np.stack([self.task.pad_obs(o, self.agents) for o in self.last])
+        return obs, np.stack([env.state() for env in self.envs]).astype(np.float32), self.avail
+
+    def reset(self, seed, ids):
+        self.last = [env.reset(seed=int(seed * 1_000_003 + i) % 2**31)[0] for env, i in zip(self.envs, ids)]
+        return self._view()
+
+    def step(self, actions):
+        reward, done, ended = np.zeros(self.n_envs), np.zeros(self.n_envs, bool), np.zeros(self.n_envs, bool)
+        for k, env in enumerate(self.envs):
+            if env.agents:
+                obs, rew, term, trunc, _ = env.step({a: actions[k, i, :len(g)] for i, (a, g) in
+                                                     enumerate(zip(self.agents, self.task.groups))})
+                self.last[k], reward[k] = obs, rew[self.agents[0]]                 # one shared reward
+                ended[k], done[k] = term[self.agents[0]], term[self.agents[0]] or trunc[self.agents[0]]
+        return (*self._view(), reward, done, ended, np.zeros(self.n_envs, bool))
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
 @functools.lru_cache(maxsize=None)
 def _make_task(name: str, env: str) -> Task:
-    return {"smax": SmaxTask, "smac": SmacTask, "grid": GridTask, "mpe": MpeTask}[env](name)
+    return {"smax": SmaxTask, "smac": SmacTask, "grid": GridTask, "mpe": MpeTask, "mamujoco": MamujocoTask}[env](name)
 
 
 def get_task_set(name: str) -> TaskSet:
@@ -864,11 +1119,11 @@ def get_task_set(name: str) -> TaskSet:
 
 def task_names(env: str) -> tuple[str, ...]:
     """The maps simulator ``env`` offers: every StarCraft map of the task sets (smax; smac all but the
-    SMAC-v2 ones), cn-2 ..
-    cn-5 (mpe), every map of ``GRID_TASKS`` (grid)."""
+    SMAC-v2 ones), cn-2 .. cn-5 (mpe), every map of ``GRID_TASKS`` (grid), the HalfCheetah partitions
+    (mamujoco)."""
     if _choice(env, ENVS, "env") == "grid":
         return tuple(GRID_TASKS)
-    names = {t for s in TASK_SETS.values() if (s.env in CN_ENVS) == (env in CN_ENVS)
+    names = {t for s in TASK_SETS.values() if env_family(s.env) == env_family(env)
              and (env == "smax" or s.name not in SMACV2_RACES) for t in s.train + s.eval}
     return tuple(sorted(names))
 
@@ -1272,10 +1527,11 @@ def behaviour_tag(task: Task, quality: str) -> str:
 # ----------------------------------------------------------------------------------------------
 # Datasets (ODIS / PyMARL HDF5 layout)
 # ----------------------------------------------------------------------------------------------
-def save_dataset(path, episodes: dict, attrs: dict | None = None) -> None:
-    """Write ``episodes`` (the keys of :data:`DATA_KEYS`) as gzip HDF5, atomically: into a temp
-    file in the same folder, then ``os.replace``; a failure leaves no partial file behind.
-    ``attrs`` (metadata such as per-episode wins) go to the file's HDF5 attributes."""
+def save_dataset(path, episodes: dict, attrs: dict | None = None, keys: tuple[str, ...] = DATA_KEYS) -> None:
+    """Write ``episodes`` (the ``keys``: :data:`DATA_KEYS`, or a continuous task's
+    :data:`CONTINUOUS_KEYS`) as gzip HDF5, atomically: into a temp file in the same folder, then
+    ``os.replace``; a failure leaves no partial file behind. ``attrs`` (metadata such as per-episode
+    wins) go to the file's HDF5 attributes."""
     import h5py
 
     path = Path(path)
@@ -1284,7 +1540,7 @@ def save_dataset(path, episodes: dict, attrs: dict | None = None) -> None:
     os.close(fd)
     try:
         with h5py.File(tmp, "w") as f:
-            for k in DATA_KEYS:
+            for k in keys:
                 f.create_dataset(k, data=np.asarray(episodes[k]), compression="gzip")
             for k, v in (attrs or {}).items():
                 f.attrs[k] = v
@@ -1295,25 +1551,32 @@ def save_dataset(path, episodes: dict, attrs: dict | None = None) -> None:
 
 
 def _data_shapes(task: Task, E: int, T1: int) -> dict[str, tuple[int, ...]]:
-    """The array shapes a dataset of ``E`` episodes, ``T1`` slots long, has for ``task``."""
+    """The array shapes a dataset of ``E`` episodes, ``T1`` slots long, has for ``task`` (continuous:
+    obs zero-padded to the largest agent's, one action per own joint padded to the most joints)."""
     N, A = task.n_agents, task.n_actions
+    if task.continuous:
+        return {"actions": (E, T1, N, A), "obs": (E, T1, N, task.obs_dim), "state": (E, T1, task.state_dim)}
     return {"obs": (E, T1, N, task.obs_dim), "state": (E, T1, task.state_dim), "avail_actions": (E, T1, N, A),
             "actions_onehot": (E, T1, N, A), "actions": (E, T1, N, 1)}
 
 
 def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
-    """Read an ODIS-layout file.  With ``task``, refuse a file of another world or size: one whose
-    observation size, agent count, action count or state size differs from the task's (ValueError
-    naming both shapes and the tasks the file would fit), whose episodes outlast the task's limit, or
-    that this project generated for another simulator or task."""
+    """Read an ODIS-layout file (or its continuous-action form, :data:`CONTINUOUS_KEYS`).  With
+    ``task``, refuse a file of another world or size: one whose observation size, agent count, action
+    count or state size differs from the task's (ValueError naming both shapes and the tasks the file
+    would fit), whose episodes outlast the task's limit, or that this project generated for another
+    simulator or task; for a continuous task also one whose actions are not float or do not match the
+    partition (another partition stored, or an action on a joint slot the agent does not own)."""
     import h5py
 
     with h5py.File(path, "r") as f:
-        for k in DATA_KEYS:
+        float_actions = "actions" in f and f["actions"].dtype.kind == "f"     # without a task: the actions tell
+        keys = task.data_keys if task is not None else CONTINUOUS_KEYS if float_actions else DATA_KEYS
+        for k in keys:
             if k not in f:
-                raise KeyError(f"{path}: dataset has no key {k!r} (needs {', '.join(DATA_KEYS)})")
-        data = {k: f[k][()] for k in DATA_KEYS}
-        made = {k: f.attrs[k] for k in ("env", "task") if k in f.attrs}
+                raise KeyError(f"{path}: dataset has no key {k!r} (needs {', '.join(keys)})")
+        data = {k: f[k][()] for k in keys}
+        made = {k: f.attrs[k] for k in ("env", "task", "partition") if k in f.attrs}
     E, T1 = data["filled"].shape[:2]
     for k, v in data.items():
         if v.shape[:2] != (E, T1):
@@ -1324,17 +1587,40 @@ def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
     for k, shape in _data_shapes(task, E, T1).items():
         if data[k].shape != shape:
             fits = [f"{name} ({env})" for env in ENVS for name in task_names(env)
-                    if all(data[j].shape == s for j, s in _data_shapes(get_task(name, env), E, T1).items())]
+                    if all(j in data and data[j].shape == s for j, s in _data_shapes(get_task(name, env), E, T1).items())]
+            dims = f", per-agent action dims {', '.join(str(len(g)) for g in task.groups)}" if task.continuous else ""
             raise ValueError(f"{path}: {k} has shape {data[k].shape} but task {task.name} ({task.env}) needs "
-                             f"{shape} (n_agents={N}, obs_dim={D}, n_actions={A}, state_dim={task.state_dim}); "
+                             f"{shape} (n_agents={N}, obs_dim={D}, n_actions={A}{dims}, state_dim={task.state_dim}); "
                              f"the file fits {', '.join(fits) or 'no task of any simulator'}")
-    if made and (made.get("env"), made.get("task")) != (task.env, task.name):
+    if task.continuous:
+        _check_joint_actions(path, task, data, made.get("partition"))
+    if made.keys() & {"env", "task"} and (made.get("env"), made.get("task")) != (task.env, task.name):
         raise ValueError(f"{path}: generated for task {made.get('task')} ({made.get('env')}), not {task.name} ({task.env})")
     longest = int(episode_lengths(data).max(initial=0))
     if 0 < task.episode_limit < longest:
         raise ValueError(f"{path}: an episode lasts {longest} steps, but task {task.name} ({task.env}) ends "
                          f"after {task.episode_limit}")
     return data
+
+
+def partition_tag(task: Task) -> str:
+    """A partition as stored in a file's attributes: agents' joints, "bfoot,bshin|bthigh,..."."""
+    return "|".join(",".join(g) for g in task.groups)
+
+
+def _check_joint_actions(path, task: Task, data: dict, stored: str | None) -> None:
+    """A continuous dataset's actions against ``task``'s partition (load_dataset)."""
+    if not np.issubdtype(data["actions"].dtype, np.floating):
+        raise ValueError(f"{path}: actions are {data['actions'].dtype}, but task {task.name} has continuous "
+                         f"actions (float, one per own joint)")
+    if stored is not None and stored != partition_tag(task):
+        raise ValueError(f"{path}: the file's partition is {stored}, not task {task.name}'s {partition_tag(task)}")
+    extra = np.abs(data["actions"]).max(axis=(0, 1)) * ~task.own_mask              # [N, Ko]
+    if extra.any():
+        i, j = np.argwhere(extra)[0]
+        raise ValueError(f"{path}: agent {i} of task {task.name} owns {len(task.groups[i])} joints "
+                         f"({', '.join(task.groups[i])}), but the file has actions in its action dim {j}: "
+                         f"the file's action dims do not match the partition")
 
 
 def read_attrs(path) -> dict:
@@ -1361,6 +1647,12 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
     the union of the expert and medium files (2 x n_episodes), as in the paper.
     """
     path = dataset_path(data_dir, task.name, _choice(quality, task_qualities(task), f"quality for {task.name} ({task.env})"), task.env)
+    if task.continuous and not path.exists():
+        raise ValueError(f"{path}: no dataset; {task.env} data come from a trained behaviour policy, not a scripted "
+                         f"one: python hc_behaviour.py train --out runs/hc-td3, then python hc_behaviour.py record "
+                         f"--policy runs/hc-td3 --data-dir {data_dir}")
+    if task.continuous:
+        return path
     tag = behaviour_tag(task, quality)
     if path.exists():
         made = read_attrs(path)
@@ -1443,6 +1735,9 @@ PAPER_DATASETS = {
                           ("protoss", ((3, 16.44, 0.42), (5, 17.98, 0.41), (10, 19.12, 0.42))),
                           ("zerg", ((3, 9.75, 0.43), (5, 13.53, 0.41), (10, 13.56, 0.40))))
        for n, ret, win in rows},
+    # appendix "MaMuJoCo", table "Properties of offline datasets on 'HalfCheetah'" (no win rate there)
+    "hc-3-3": {"medium": (100, 5043.32, None)}, "hc-2-2-2": {"medium": (100, 5074.4, None)},
+    "hc-1-1-1-1-1-1": {"medium": (100, 4076.55, None)},
     "cn-2": {"expert": (2000, 1.0, 1.0), "medium": (2000, 0.6152, 0.6152)},
     "cn-4": {"expert": (2000, 0.7173, 0.7173), "medium": (2000, 0.4273, 0.4273)},
 }
@@ -1477,7 +1772,10 @@ def main(argv=None) -> None:
                 if (name, env, quality) in seen:                     # 3m is in two task sets
                     continue
                 seen.add((name, env, quality))
-                path = ensure_dataset(args.data_dir, task, quality, args.episodes, args.seed)
+                try:
+                    path = ensure_dataset(args.data_dir, task, quality, args.episodes, args.seed)
+                except ValueError as e:                              # a quality the world lacks, no MaMuJoCo data
+                    parser.error(str(e))
                 data = load_dataset(path, task)
                 wins = dataset_wins(path, task, data)
                 props = dataset_properties(data, wins)
