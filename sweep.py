@@ -340,12 +340,16 @@ def cell(row: dict) -> str:
     return f"{m:.1f} ± {s:.1f}" if row["seeds"] > 1 else f"{m:.1f}"
 
 
+def average_tasks(rows: list[dict]) -> dict[str, list[str]]:
+    """The tasks each average row of `rows` (train.results_table's) is taken over."""
+    names = {f"{g}_avg": [r["task"] for r in rows if r["group"] == g] for g in ("source", "unseen")}
+    return {**names, "overall_avg": names["source_avg"] + names["unseen_avg"]}
+
+
 def behaviour_column(ref: dict, rows: list[dict]) -> list[str]:
     """The behaviour policy's win rate per task (n/a where it was not measured) and its averages
     over the same tasks as our average rows (blank unless every task has one)."""
-    names = {"source_avg": [r["task"] for r in rows if r["group"] == "source"],
-             "unseen_avg": [r["task"] for r in rows if r["group"] == "unseen"]}
-    names["overall_avg"] = names["source_avg"] + names["unseen_avg"]
+    names = average_tasks(rows)
     def avg(task):
         vals = [ref.get(n) for n in names[task]]
         return "" if not vals or None in vals else f"*{100 * np.mean(vals):.1f}*"
@@ -356,9 +360,8 @@ def behaviour_column(ref: dict, rows: list[dict]) -> list[str]:
 def paper_column(per_task: dict, rows: list[dict]) -> list[str]:
     """The paper's numbers for one (task set, quality, method), aligned with our `rows`: per-task
     means, source / unseen averages of those, and the paper's own Avg row as the overall average."""
-    groups = {g: [per_task[r["task"]][0] for r in rows if r["group"] == g] for g in ("source", "unseen")}
-    avg = {"source_avg": np.mean(groups["source"]), "unseen_avg": np.mean(groups["unseen"]),
-           "overall_avg": per_task["avg"][0]}
+    avg = {k: np.mean([per_task[n][0] for n in names]) for k, names in average_tasks(rows).items()}
+    avg["overall_avg"] = per_task["avg"][0]
     return [f"{per_task[r['task']][0]:.1f}" if r["group"] != "avg" else f"*{avg[r['task']]:.1f}*" for r in rows]
 
 
