@@ -129,8 +129,8 @@ def trial_state(t: Trial) -> str:
     cfg = t.dir / "config.json"
     if cfg.exists():
         saved = json.loads(cfg.read_text())["args"]
-        want = train.comparable(asdict(t.args) | {"seed": t.seed})
-        diff = sorted(k for k in set(want) | set(train.comparable(saved)) if saved.get(k) != want.get(k))
+        want, had = train.comparable(asdict(t.args) | {"seed": t.seed}), train.comparable(saved)
+        diff = sorted(k for k in set(want) | set(had) if had.get(k) != want.get(k))
         if diff:
             train.fail(f"{t.dir} was made with another configuration (differs in: {', '.join(diff)}); "
                        f"use another --out")

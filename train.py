@@ -64,6 +64,11 @@ class Args:
     resume: str = field(default="", metadata={"help": "continue a run from its ckpt.pt (exact: same RNG streams)"})
     eval_only: str = field(default="", metadata={"help": "evaluate this checkpoint and print the table; no training"})
     batch_size: int = field(default=32, metadata={"help": "whole episodes per update"})
+    window: int = field(default=0, metadata={"help": "train on windows of at most this many steps, one per sampled "
+                                             "episode, starting at a multiple of T_H, histories from zero at the "
+                                             "window's start (R2D2's zero start state), instead of whole episodes; "
+                                             "0 = whole episodes (the paper). For HalfCheetah's 1000-step episodes "
+                                             "on a CPU (README)"})
     target_interval: int = field(default=80, metadata={"help": "updates between hard target-network copies"})
     grad_clip: float = field(default=10.0, metadata={"help": "gradient-norm clip"})
     eval_interval: int = field(default=500, metadata={"help": "training steps between evaluations (0: only at the end)"})
@@ -205,8 +210,25 @@ class EpisodeStore:
     def __len__(self):
         return len(self.len)
 
-    def batch(self, ep: np.ndarray) -> stairs.Batch | stairs.JointBatch:
+    def windows(self, ep: np.ndarray, window: int, period: int, rng: np.random.Generator) -> np.ndarray:
+        """One window start per episode for `batch(ep, offset, window)`: uniform over the multiples of
+        `period` (T_H) before the episode's end, so the T_H-periodic history updates (eq. 4) fall on
+        the same steps of the episode as in a whole-episode batch. [B] long."""
+        if window <= 0 or period <= 0:
+            raise ValueError(f"window and period must be positive, got window={window}, period={period}")
+        n_starts = -(-self.len[ep] // period)                                      # ceil(len / T_H) >= 1
+        return period * (rng.random(len(ep)) * n_starts).astype(np.int64)
+
+    def batch(self, ep: np.ndarray, offset: np.ndarray | None = None, window: int = 0) -> stairs.Batch | stairs.JointBatch:
+        """Episodes `ep` padded to the longest; with `offset` [B] and `window`, only steps offset[b] ..
+        offset[b] + window - 1 of each (and the slot after them for the TD bootstrap), as a batch whose
+        step 0 is the window's first step."""
         lens, start = self.len[ep], self.start[ep]
+        if offset is not None:
+            if window <= 0 or offset.shape != lens.shape or (offset < 0).any() or (offset >= np.maximum(lens, 1)).any():
+                raise ValueError(f"offset must be [B={len(ep)}] steps inside the episodes and window positive, "
+                                 f"got offset {offset.tolist()}, window {window}, lengths {lens.tolist()}")
+            lens, start = np.minimum(window, lens - offset), start + offset   # the window's transitions
         T1 = int(lens.max()) + 1
         t = np.arange(T1)[None, :]
         flat = torch.as_tensor(start[:, None] + np.minimum(t, lens[:, None]), device=self.device)  # [B, T1]
@@ -331,8 +353,11 @@ def rng_state(np_rng, gen):
 
 
 def comparable(cfg: dict) -> dict:
-    return {k: v for k, v in cfg.items() if k not in ("steps", "eval_only", "resume", "out", "eval_interval",
-                                                        "save_interval", "threads", "device", "seed")}
+    """The arguments that must agree to resume a run; one saved before an Args field existed ran with
+    that field's default."""
+    defaults = {f.name: f.default for f in fields(Args) if f.default is not MISSING}
+    return {k: v for k, v in {**defaults, **cfg}.items() if k not in ("steps", "eval_only", "resume", "out", "eval_interval",
+                                                                      "save_interval", "threads", "device", "seed")}
 
 
 def save_checkpoint(path: Path, nets, opt, args: dict, cfg, update, order, np_rng, gen, history):
@@ -526,7 +551,9 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
             name = order[update % len(names)]
             store = stores[name]
             ep = np_rng.choice(len(store), size=min(args.batch_size, len(store)), replace=False)
-            info, gnorm = train_update(nets, opt, params, store.batch(ep), gen, update, args)
+            batch = store.batch(ep, store.windows(ep, args.window, cfg.T_H, np_rng), args.window) if args.window \
+                else store.batch(ep)
+            info, gnorm = train_update(nets, opt, params, batch, gen, update, args)
             update += 1
             bar.update(1)
             if update % 20 == 0 or update == total:
@@ -714,6 +741,8 @@ def check_args(args: Args) -> tuple[envs.TaskSet, str]:
     cannot run the set, a bad --cfg or --attention-task; returns (task set, simulator)."""
     task_set = envs.TASK_SETS[args.task_set]
     env = args.env or task_set.env
+    if args.window < 0:
+        fail(f"--window {args.window}: must be 0 (whole episodes) or a positive number of steps")
     try:
         first = envs.get_task(task_set.train[0], env)
     except ValueError as e:

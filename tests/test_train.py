@@ -2,6 +2,7 @@
 evaluation, the mixer a configuration builds, and the promised messages for bad input. Runs on
 cooperative navigation (the grid world, numpy: no JIT compilation; one run in the MPE world) with
 tiny datasets so the whole file stays around a minute."""
+import dataclasses
 import json
 import re
 import shlex
@@ -13,6 +14,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, strategies as st
 
 import envs
 import stairs
@@ -181,6 +183,7 @@ def test_evaluation_is_deterministic_for_a_seed():
     (["--task-set", "cn", "--quality", "expert", "--cfg", "mixer=qmix"], "mixer must be one of qatten, mt_qattn"),
     (["--device", "cuda"], "no CUDA device is available"),
     (["--eval-only", "/nonexistent/ckpt.pt"], "does not exist"),
+    (["--task-set", "cn", "--quality", "expert", "--window", "-1"], "--window -1: must be 0 (whole episodes) or a positive"),
 ])
 def test_bad_input_names_the_problem(argv, message, capfd, data_dir):
     if "--device" in argv and torch.cuda.is_available():
@@ -203,3 +206,61 @@ def test_unwritable_data_dir_and_foreign_checkpoint(tmp_path, capfd, data_dir):
         train.main([*TINY, "--steps", "2", "--data-dir", str(data_dir), "--algo", "updet-m", "--resume", str(ckpt)])
     err = capfd.readouterr().err
     assert "another configuration" in err and "algo" in err
+
+
+@pytest.fixture(scope="module")
+def cn_store(data_dir):
+    args = train.Args(task_set="cn", quality="expert", episodes=12, data_dir=str(data_dir))
+    stores, _ = train.load_task_data(args, "grid", envs.TASK_SETS["cn"], torch.device("cpu"))
+    return stores["cn-4"]
+
+
+@given(window=st.integers(1, 30), period=st.integers(1, 8), seed=st.integers(0, 2**16))
+def test_a_window_batch_is_its_slice_of_the_whole_episode_batch(cn_store, window, period, seed):
+    """--window: each episode's window starts at a multiple of T_H inside the episode and holds its next
+    min(window, len - offset) transitions and the bootstrap slot after them, every field equal to the
+    whole-episode batch's at the same steps; the rest is padding, as in any batch."""
+    rng = np.random.default_rng(seed)
+    ep = rng.choice(len(cn_store), 4, replace=False)
+    offset = cn_store.windows(ep, window, period, rng)
+    full, win = cn_store.batch(ep), cn_store.batch(ep, offset, window)
+    lens = cn_store.len[ep]
+    assert (offset % period == 0).all() and (offset >= 0).all() and (offset < lens).all()
+    w_lens = np.minimum(window, lens - offset)
+    assert win.filled.sum(1).tolist() == w_lens.tolist() and win.filled.shape[1] == w_lens.max() + 1
+    for b in range(len(ep)):
+        o, n = int(offset[b]), int(w_lens[b])
+        for name in ("own", "oa", "en", "state_ally", "state_en", "avail"):            # the n steps and the bootstrap slot
+            assert torch.equal(getattr(win, name)[b, :n + 1], getattr(full, name)[b, o:o + n + 1]), (name, b)
+        for name in ("actions", "reward", "terminated"):                               # the n transitions
+            assert torch.equal(getattr(win, name)[b, :n], getattr(full, name)[b, o:o + n]), (name, b)
+        assert not win.actions[b, n:].any() and not win.reward[b, n:].any()           # the bootstrap slot is no step
+
+
+def test_window_offsets_are_uniform_over_the_multiples_of_T_H(cn_store):
+    ep = np.zeros(20_000, np.int64)                                               # one episode, many draws
+    n = int(cn_store.len[0])
+    offsets = cn_store.windows(ep, 1, 3, np.random.default_rng(0))
+    starts, counts = np.unique(offsets, return_counts=True)
+    assert starts.tolist() == list(range(0, n, 3))
+    assert counts.min() > 0.8 * counts.mean()
+    with pytest.raises(ValueError, match="window and period must be positive"):
+        cn_store.windows(ep, 0, 3, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="offset must be"):
+        cn_store.batch(ep[:2], np.array([0, n]), 4)
+
+
+def test_window_trains_on_windows_and_old_runs_still_resume(tmp_path, data_dir, monkeypatch):
+    """--window 3: every update's batch is at most 3 steps (+ the bootstrap slot) long; without it the
+    whole episodes. A checkpoint's arguments saved before the option existed compare as window 0."""
+    seen = []
+    real = train.train_update
+    monkeypatch.setattr(train, "train_update", lambda nets, opt, p, batch, *a: (seen.append(batch.filled.shape[1]), real(nets, opt, p, batch, *a))[1])
+    train.main([*TINY, "--steps", "2", "--window", "3", "--data-dir", str(data_dir), "--out", str(tmp_path / "w")])
+    assert len(seen) == 4 and max(seen) <= 4
+    seen.clear()
+    train.main([*TINY, "--steps", "2", "--data-dir", str(data_dir), "--out", str(tmp_path / "e")])
+    assert max(seen) > 4                                                          # whole episodes are longer
+    args = dataclasses.asdict(train.Args())
+    old = {k: v for k, v in args.items() if k != "window"}
+    assert train.comparable(old) == train.comparable(args) != train.comparable({**args, "window": 3})
