@@ -66,7 +66,7 @@ import train
 
 ROOT = Path(__file__).resolve().parent
 PAPER = ROOT / "results" / "paper.json"      # the paper's result tables, transcribed (checked against the .tex)
-PAPER_ALGOS = ("stairs", "updet-m")          # its methods that this project also runs
+PAPER_ALGOS = ("stairs", "updet-m", "updet-bc")  # its methods that this project also runs
 README_BLOCK = re.compile(r"(<!-- report: (\S+) -->\n).*?(\n<!-- /report -->)", re.S)
 SHIPPED_EXCLUDES = ["data", "runs", "sweeps", "**/__pycache__", ".pytest_cache", ".hypothesis"]
 
@@ -292,7 +292,8 @@ def execute(pending: list[Trial], ns, out: Path) -> tuple[dict, dict]:
                 if res["resumed_from"] is not None:
                     resumed[t.name] = res["resumed_from"]
                 r, ts = res["summary"]["results"], envs.TASK_SETS[t.args.task_set]
-                bar.write(f"{t.name}: done, source win {100 * np.mean([r[n]['win_rate'] for n in ts.train]):.1f}%")
+                key, label, scale = metric(ts)
+                bar.write(f"{t.name}: done, source {label} {scale * np.mean([r[n][key] for n in ts.train]):.1f}")
             bar.update(1)
     except KeyboardInterrupt:
         bar.write("interrupted: cancelling the running trials (each checkpoints); rerun the same command to resume")
@@ -335,8 +336,14 @@ def finished(out: Path) -> dict:
     return groups
 
 
-def cell(row: dict) -> str:
-    m, s = 100 * row["win_rate_mean"], 100 * row["win_rate_std"]
+def metric(ts: envs.TaskSet) -> tuple[str, str, float]:
+    """What a task set's tables show (train.metric): win rate % (StarCraft, CN) or return (MaMuJoCo)."""
+    return train.metric(envs.get_task(ts.train[0], ts.env))
+
+
+def cell(row: dict, what=("win_rate", "win rate %", 100.0)) -> str:
+    key, _, scale = what
+    m, s = scale * row[f"{key}_mean"], scale * row[f"{key}_std"]
     return f"{m:.1f} ± {s:.1f}" if row["seeds"] > 1 else f"{m:.1f}"
 
 
@@ -346,15 +353,15 @@ def average_tasks(rows: list[dict]) -> dict[str, list[str]]:
     return {**names, "overall_avg": names["source_avg"] + names["unseen_avg"]}
 
 
-def behaviour_column(ref: dict, rows: list[dict]) -> list[str]:
-    """The behaviour policy's win rate per task (n/a where it was not measured) and its averages
-    over the same tasks as our average rows (blank unless every task has one)."""
+def behaviour_column(ref: dict, rows: list[dict], scale: float = 100.0) -> list[str]:
+    """The behaviour policy's win rate (x `scale`: %) or return per task (n/a where it was not
+    measured) and its averages over the same tasks as our average rows (blank unless every task has one)."""
     names = average_tasks(rows)
     def avg(task):
         vals = [ref.get(n) for n in names[task]]
-        return "" if not vals or None in vals else f"*{100 * np.mean(vals):.1f}*"
+        return "" if not vals or None in vals else f"*{scale * np.mean(vals):.1f}*"
     return [avg(r["task"]) if r["group"] == "avg" else "n/a" if ref.get(r["task"]) is None
-            else f"{100 * ref[r['task']]:.1f}" for r in rows]
+            else f"{scale * ref[r['task']]:.1f}" for r in rows]
 
 
 def paper_column(per_task: dict, rows: list[dict]) -> list[str]:
@@ -365,15 +372,16 @@ def paper_column(per_task: dict, rows: list[dict]) -> list[str]:
     return [f"{per_task[r['task']][0]:.1f}" if r["group"] != "avg" else f"*{avg[r['task']]:.1f}*" for r in rows]
 
 
-def averages_table(title: str, q: str, table: dict, labels: list[str], table4: dict | None = None) -> str:
+def averages_table(title: str, q: str, table: dict, labels: list[str], table4: dict | None = None,
+                   what=("win_rate", "win rate %", 100.0)) -> str:
     """Table 4's layout for one quality: the averages of each configuration; with `table4` (the
     paper's ablation numbers of this task set) those beside."""
     head = ["configuration", "source avg", "unseen avg", "overall avg"]
     head += ["paper Table 4: seen", "paper Table 4: unseen"] if table4 is not None else []
-    lines = [f"### {title}, average win rate % (mean ± std over seeds)", "",
+    lines = [f"### {title}, average {what[1]} (mean ± std over seeds)", "",
              "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for label in labels:
-        avg = {r["task"]: cell(r) for r in table[(q, label)] if r["group"] == "avg"}
+        avg = {r["task"]: cell(r, what) for r in table[(q, label)] if r["group"] == "avg"}
         cells = [label, avg["source_avg"], avg["unseen_avg"], avg["overall_avg"]]
         if table4 is not None:
             cells += [str(table4.get(label, {}).get(k, "")) for k in ("source_avg", "unseen_avg")]
@@ -398,8 +406,10 @@ def report(out: Path) -> str:
     mds = []
     for ts_name in sorted({k[0] for k in groups}, key=list(envs.TASK_SETS).index):
         ts, ts_dir = envs.TASK_SETS[ts_name], out / ts_name
+        what = metric(ts)
         columns = sorted((k[1], k[2]) for k in groups if k[0] == ts_name)
-        columns.sort(key=lambda c: (envs.QUALITIES.index(c[0]), stairs.ALGOS.index(c[1].split("+")[0]), c[1]))
+        order = list(dict.fromkeys(stairs.ALGOS + stairs.TD3BC_ALGOS))                # STAIRS, ablations, baselines
+        columns.sort(key=lambda c: (envs.QUALITIES.index(c[0]), order.index(c[1].split("+")[0]), c[1]))
         qualities = list(dict.fromkeys(q for q, _ in columns))
         algos = {q: [a for qq, a in columns if qq == q] for q in qualities}
         refs = {}
@@ -411,7 +421,7 @@ def report(out: Path) -> str:
             runs = groups[(ts_name, q, algo)]
             steps = sorted({r["steps"] for r in runs})
             title = f"{algo} on {ts_name}, {q} data, {'/'.join(map(str, steps))} steps, seeds {[r['seed'] for r in runs]}"
-            md, rows = train.results_table([r["summary"] for r in runs], ts, refs[q], title)
+            md, rows = train.results_table([r["summary"] for r in runs], ts, refs[q], title, what)
             train.write_results(out / f"{ts_name}-{q}-{algo}", md, rows, {"seeds": [r["seed"] for r in runs]})
             table[(q, algo)] = rows
             long_rows += [{"quality": q, "algo": algo, **row} for row in rows]
@@ -421,15 +431,15 @@ def report(out: Path) -> str:
             n_seeds = max(r["seeds"] for a in algos[q] for r in table[(q, a)])
             for algo in algos[q]:
                 header.append(f"{q}: {algo}")
-                cols.append([cell(r) + ("" if r["seeds"] == n_seeds else f" (n={r['seeds']})") for r in table[(q, algo)]])
+                cols.append([cell(r, what) + ("" if r["seeds"] == n_seeds else f" (n={r['seeds']})") for r in table[(q, algo)]])
             header.append(f"{q}: behaviour")
-            cols.append(behaviour_column(refs[q], first))
+            cols.append(behaviour_column(refs[q], first, what[2]))
             for algo in PAPER_ALGOS:
                 per_task = paper["per_task"].get(ts_name, {}).get(q, {}).get(algo)
                 if algo in algos[q] and per_task:
                     header.append(f"{q}: {algo} (paper)")
                     cols.append(paper_column(per_task, first))
-        lines = [f"### {ts_name}: win rate %, mean ± std over seeds", "",
+        lines = [f"### {ts_name}: {what[1]}, mean ± std over seeds", "",
                  "| task | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
         for i, row in enumerate(first):
             if i == 0 or (row["group"] != first[i - 1]["group"] and row["group"] != "avg"):
@@ -440,11 +450,11 @@ def report(out: Path) -> str:
             ablations = [a for a in algos[q] if a in stairs.ALGOS[:7]]
             if len(ablations) > 1:
                 lines += ["", averages_table(f"{ts_name}: ablations on {q} data", q, table, ablations,
-                                             paper["ablation"].get(ts_name, {}))]
+                                             paper["ablation"].get(ts_name, {}), what)]
             options = [a for a in algos[q] if a.startswith("stairs+public_")]
             if options and "stairs" in algos[q]:
                 lines += ["", averages_table(f"{ts_name}: the public code's options one at a time, {q} data", q,
-                                             table, ["stairs", *options])]
+                                             table, ["stairs", *options], what=what)]
         lines += ["", "Training speed per trial (mean over its logged windows, updates/s): " + "; ".join(
             f"{a} ({q}) {np.mean([np.mean(r['updates_per_s']) for r in groups[(ts_name, q, a)]]):.2f}"
             for q, a in columns) + "."]
@@ -457,14 +467,15 @@ def report(out: Path) -> str:
         md = "\n".join(lines)
         train.write_results(ts_dir, md, long_rows, {"task_set": ts_name, "columns": [list(c) for c in columns],
                                                     "unfinished": unfinished})
-        plot_curves({c: groups[(ts_name, *c)] for c in columns}, ts, refs, ts_dir / "learning_curve.png")
+        plot_curves({c: groups[(ts_name, *c)] for c in columns}, ts, refs, ts_dir / "learning_curve.png", what)
         mds.append(md)
     return "\n\n".join(mds)
 
 
-def plot_curves(configs: dict, ts, refs: dict, path: Path):
-    """Source and unseen average win rate vs update, mean (line) and std (band) over seeds; the
-    behaviour policy's average of each quality as a dashed line."""
+def plot_curves(configs: dict, ts, refs: dict, path: Path, what=("win_rate", "win rate %", 100.0)):
+    """Source and unseen average win rate (or return: `what`, train.metric) vs update, mean (line) and
+    std (band) over seeds; the behaviour policy's average of each quality as a dashed line."""
+    key, label, scale = what
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -473,17 +484,18 @@ def plot_curves(configs: dict, ts, refs: dict, path: Path):
     for (q, algo), runs in configs.items():
         updates = sorted(set.intersection(*[{e["update"] for e in r["evals"]} for r in runs]))
         for ax, names in zip(axes, (ts.train, unseen)):
-            per = np.array([[np.mean([e["eval"][n]["win_rate"] for n in names])
-                             for e in r["evals"] if e["update"] in updates] for r in runs]) * 100   # [seeds, evals]
+            per = np.array([[np.mean([e["eval"][n][key] for n in names])
+                             for e in r["evals"] if e["update"] in updates] for r in runs]) * scale  # [seeds, evals]
             ax.plot(updates, per.mean(0), "o-", ms=3, label=f"{algo} ({q})")
             ax.fill_between(updates, per.mean(0) - per.std(0), per.mean(0) + per.std(0), alpha=0.2)
     for q, ref in refs.items():
         for ax, names in zip(axes, (ts.train, unseen)):
             if ref and all(n in ref for n in names):
-                ax.axhline(100 * np.mean([ref[n] for n in names]), ls="--", lw=1, color="gray")
-                ax.annotate(f"behaviour ({q})", (0, 100 * np.mean([ref[n] for n in names])), xycoords=("axes fraction", "data"),
+                ax.axhline(scale * np.mean([ref[n] for n in names]), ls="--", lw=1, color="gray")
+                ax.annotate(f"behaviour ({q})", (0, scale * np.mean([ref[n] for n in names])), xycoords=("axes fraction", "data"),
                             fontsize=7, color="gray", va="bottom")
-    axes[0].set(title=f"{ts.name}: source tasks (avg)", xlabel="update", ylabel="win rate %", ylim=(-2, 102))
+    axes[0].set(title=f"{ts.name}: source tasks (avg)", xlabel="update", ylabel=label,
+                **({"ylim": (-2, 102)} if key == "win_rate" else {}))
     axes[1].set(title=f"{ts.name}: unseen tasks (avg)", xlabel="update")
     axes[1].legend(fontsize=8)
     fig.tight_layout()

@@ -68,6 +68,16 @@ def test_paper_numbers_are_the_papers_tables():
         assert PAPER["per_task"][ts] == parse_tex_table(tex, label)[label], ts
     races = parse_tex_table(tex, "tab:smacv2")
     assert races == {race: PAPER["per_task"][race] for race in ("terran", "protoss", "zerg")}
+    hc = tex[tex.index(r"\label{tab:mamujoco}"):]                                   # returns, one quality
+    hc = hc[: hc.index(r"\end{table*}")]
+    partition = lambda name: "avg" if "Avg" in name else "hc-" + "-".join(re.findall(r"\d", name))
+    got = {}
+    for row in re.findall(r"\\taskrow\{(.*)\}\s*$", hc, re.M):
+        name, *cells = [c.strip() for c in row.split("&")]
+        for method, c in zip(("updet-bc", "odis", "stairs"), cells):
+            got.setdefault(method, {})[partition(name)] = [float(x) for x in re.findall(r"-?\d+\.\d+", c)]
+    assert PAPER["per_task"]["halfcheetah"] == {"medium": got}
+    assert got["stairs"]["hc-1-1-1-1-1-1"] == [1006.0, 420.4] and got["updet-bc"]["avg"] == [-6.1]
     table4 = tex[tex.index(r"\label{tab:ablation}"):tex.index(r"\label{tab:ablation}") + 3000]
     seen, unseen = table4.split("{Unseen}")[0], table4.split("{Unseen}")[1]
     for ts, row in [("marine_hard", "Marine-Hard"), ("marine_easy", "Marine-Easy"), ("stalker_zealot", "Stalker-Zealot")]:
@@ -78,7 +88,7 @@ def test_paper_numbers_are_the_papers_tables():
             assert [PAPER["ablation"][ts][a][key] for a in algos] == values, (ts, key)
 
 
-@pytest.mark.parametrize("ts", ["marine_easy", "marine_hard", "stalker_zealot", "terran", "protoss", "zerg"])
+@pytest.mark.parametrize("ts", ["marine_easy", "marine_hard", "stalker_zealot", "terran", "protoss", "zerg", "halfcheetah"])
 def test_paper_tables_cover_our_task_sets(ts):
     """Every method and quality of the paper's table names exactly this project's tasks of the set."""
     for methods in PAPER["per_task"][ts].values():
@@ -145,3 +155,36 @@ def test_behaviour_column_averages_only_complete_groups():
     assert sweep.behaviour_column({"a": 0.5, "b": 0.25, "c": 1.0}, rows) == \
         ["50.0", "25.0", "100.0", "*37.5*", "*100.0*", "*58.3*"]
     assert sweep.behaviour_column({"a": 0.5, "b": 0.25}, rows) == ["50.0", "25.0", "n/a", "*37.5*", "", ""]
+
+
+def test_halfcheetah_report_shows_returns_beside_the_papers(tmp_path):
+    """A MaMuJoCo sweep's tables are episode returns (not win rates x 100): mean ± std over seeds, the
+    datasets' return as the behaviour column, and the paper's STAIRS and UPDeT-BC numbers beside."""
+    ts = envs.TASK_SETS["halfcheetah"]
+    out = tmp_path / "sweep"
+    (out / "halfcheetah").mkdir(parents=True)
+    (out / "halfcheetah" / "behaviour-medium.json").write_text(json.dumps({"reference": {n: 2000.0 + k for k, n in enumerate(ts.train)}}))
+    returns = {}
+    for algo in ("stairs", "updet-bc"):
+        for seed in (0, 1):
+            d = out / f"halfcheetah-medium-{algo}" / f"seed{seed}"
+            d.mkdir(parents=True)
+            r = {n: {"win_rate": 0.0, "return": 100.0 * k + 10 * seed + (algo == "stairs"), "length": 1000.0}
+                 for k, n in enumerate(ts.eval)}
+            returns[(algo, seed)] = r
+            (d / "config.json").write_text(json.dumps({"args": {"task_set": "halfcheetah", "quality": "medium",
+                                                                "seed": seed, "steps": 4}}))
+            (d / "metrics.jsonl").write_text(json.dumps({"update": 12, "updates_per_s": 0.5}) + "\n"
+                                             + json.dumps({"update": 12, "eval": r}) + "\n")
+            (d / "summary.json").write_text(json.dumps({"results": r}))
+    md = sweep.report(out)
+    assert "### halfcheetah: return, mean ± std over seeds" in md
+    header = next(x for x in md.splitlines() if x.startswith("| task |"))
+    assert header == ("| task | medium: stairs | medium: updet-bc | medium: behaviour | medium: stairs (paper) "
+                      "| medium: updet-bc (paper) |")
+    row = next(x for x in md.splitlines() if x.startswith("| hc-2-2-2 |")).split(" | ")
+    k = ts.eval.index("hc-2-2-2")
+    assert row[1:] == [f"{100.0 * k + 6:.1f} ± 5.0", f"{100.0 * k + 5:.1f} ± 5.0", "2001.0", "1410.6", "-66.4 |"]
+    overall = next(x for x in md.splitlines() if x.startswith("| *Overall avg* |")).split(" | ")
+    assert overall[1] == f"{np.mean([returns[('stairs', s)][n]['return'] for s in (0, 1) for n in ts.eval]):.1f} ± 5.0"
+    assert overall[-1] == "*-6.1* |" and (out / "halfcheetah" / "learning_curve.png").stat().st_size > 0
