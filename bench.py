@@ -5,12 +5,17 @@
     python bench.py speed --batches 3m --config paper --precision fp32 bf16 --threads 1 2 --busy
     python bench.py scaling                      # cost per update against T and against N = Ke
     python bench.py speed --device cuda          # s/update and peak GPU memory
+    python bench.py speed --batches halfcheetah --config paper --window 0 50 --batch-size 1 8 32
     python bench.py markdown results/bench/*.json  # the README's table from saved rows (speed --json)
 
 `speed` times the trainer's own update, `train.train_update(.., store.batch(ep), ..)`, on
   * `3m`: the real ODIS file ../shared/data/odis/3m/medium/part_0.h5 (SMAC layout), batch 32;
   * `marine_easy`: the trainer's marine_easy medium datasets (SMAX; generated into --data-dir on
-    first use), 3m / 5m / 10m batches in turn as the trainer draws them.
+    first use), 3m / 5m / 10m batches in turn as the trainer draws them;
+  * `halfcheetah`: the MaMuJoCo medium datasets in --data-dir (made by hc_behaviour.py; 1000-step
+    episodes), the three source partitions in turn, TD3+BC updates (critics every update, the actor
+    every second); `--window W` cuts each sampled episode to a window of W steps as train.py --window.
+`--batch-size` sets the episodes per update (the trainer's 32 by default).
 Every row runs in a fresh process (peak RSS is per row: datasets + model + one update's graph);
 "busy" rows run one other CPU-bound process for the whole row. GFLOP/update is counted by torch's
 FlopCounterMode on the timed batches; the matmul peak is measured in the row's process at the
@@ -95,8 +100,9 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def load_batches(kind: str, data_dir: str, device):
-    """(task sizes, a function i -> the i-th Batch the way the trainer draws it)."""
+def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window: int = 0, period: int = 1):
+    """(first task, a function i -> the i-th batch the way the trainer draws it: `batch_size` episodes,
+    with `window` > 0 a window of each starting at a multiple of `period` = T_H, as train.py --window)."""
     rng = np.random.default_rng(0)
     if kind == "3m":
         if not ODIS_3M.is_file():
@@ -104,26 +110,35 @@ def load_batches(kind: str, data_dir: str, device):
         task = envs.get_task("3m", env="smac")
         stores = [train.EpisodeStore(task, envs.load_dataset(ODIS_3M, task), device)]
     else:
-        args = train.Args(task_set="marine_easy", quality="medium", data_dir=data_dir)
-        loaded, _ = train.load_task_data(args, "smax", envs.TASK_SETS["marine_easy"], device)
-        stores = list(loaded.values())                                      # 3m, 5m, 10m in turn
+        args = train.Args(task_set=kind, quality="medium", data_dir=data_dir)
+        loaded, _ = train.load_task_data(args, envs.TASK_SETS[kind].env, envs.TASK_SETS[kind], device)
+        stores = list(loaded.values())                                      # the source tasks in turn
         task = stores[0].task
-    draws = [(stores[i % len(stores)], rng.choice(len(stores[i % len(stores)]), 32, replace=False)) for i in range(64)]
-    return train.task_sizes(task), lambda i: draws[i][0].batch(draws[i][1])
+    draws = []
+    for i in range(64):
+        store = stores[i % len(stores)]
+        ep = rng.choice(len(store), min(batch_size, len(store)), replace=False)
+        draws.append((store, ep, store.windows(ep, window, period, rng) if window else None))
+    return task, lambda i: draws[i][0].batch(draws[i][1], draws[i][2], window)
 
 
 def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_updates: int, data_dir: str,
-        device_name: str) -> dict:
+        device_name: str, batch_size: int = 32, window: int = 0) -> dict:
     torch.set_num_threads(threads)
     device = torch.device(device_name)
-    sizes, batch = load_batches(kind, data_dir, device)
-    cfg = stairs.make_config("stairs", config == "public", **sizes)
+    args = train.Args(task_set="marine_easy" if kind == "3m" else kind, precision=precision, overlap=overlap,
+                      public_code=config == "public", batch_size=batch_size, window=window)
+    T_H = stairs.StairsConfig.T_H                                            # the paper's (no --cfg here)
+    task, batch = load_batches(kind, data_dir, device, batch_size, window, T_H)
+    cfg = train.model_config(args, task)
     torch.manual_seed(0)
     nets = train.build_nets(cfg, device)
-    params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
-    opt = torch.optim.Adam(params, lr=cfg.lr)
+    if task.continuous:                                                      # TD3+BC: its own two optimisers
+        params, opt = None, stairs.td3bc_optimisers(nets)
+    else:
+        params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
+        opt = torch.optim.Adam(params, lr=cfg.lr)
     gen = torch.Generator(device=device).manual_seed(0)
-    args = train.Args(precision=precision, overlap=overlap)
     warm = 3                                                                 # one batch of each task
     for i in range(warm):
         train.train_update(nets, opt, params, batch(i), gen, i, args)
@@ -140,7 +155,7 @@ def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_u
             train.train_update(nets, opt, params, batch(i), gen, i, dataclasses.replace(args, overlap=False))
     flops = fc.get_total_flops() / n_updates
     out = {"batches": kind, "config": config, "precision": precision, "threads": threads, "overlap": overlap,
-           "device": device_name,
+           "device": device_name, "batch_size": batch_size, "window": window,
            "s_per_update": dt, "gflop_per_update": flops / 1e9, "matmul_peak_gflops": matmul_gflops(precision, device),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     if device.type == "cuda":
@@ -162,13 +177,14 @@ def run_row(spec: dict, busy: bool) -> dict:
     return {**json.loads(res.stdout.strip().splitlines()[-1]), "busy": busy}
 
 
-HEADER = (f"{'batches':<12}{'config':<8}{'prec':<6}{'thr':>4}{'ovl':>4}{'load':>6}{'s/update':>10}{'upd/s':>8}"
+HEADER = (f"{'batches':<12}{'config':<8}{'prec':<6}{'thr':>4}{'ovl':>4}{'B':>4}{'win':>5}{'load':>6}{'s/update':>10}{'upd/s':>8}"
           f"{'GFLOP/upd':>11}{'% matmul':>10}{'RSS MB':>8}{'GPU MiB':>9}")
 
 
 def format_row(r: dict) -> str:
     share = 100 * r["gflop_per_update"] / r["s_per_update"] / r["matmul_peak_gflops"]
     return (f"{r['batches']:<12}{r['config']:<8}{r['precision']:<6}{r['threads']:>4}{'yes' if r.get('overlap') else '':>4}"
+            f"{r.get('batch_size', 32):>4}{r.get('window', 0) or '':>5}"
             f"{'busy' if r['busy'] else 'idle':>6}"
             f"{r['s_per_update']:>10.3f}{1 / r['s_per_update']:>8.2f}{r['gflop_per_update']:>11.1f}{share:>9.1f}%"
             f"{r['peak_rss_mb']:>8.0f}{r.get('peak_gpu_mib', float('nan')):>9.0f}")
@@ -176,24 +192,27 @@ def format_row(r: dict) -> str:
 
 def markdown(paths: list[str]):
     """The README's speed table from the JSON files of `speed --json`."""
-    print("| batches | configuration | precision | threads | overlap | machine | s/update | updates/s | GFLOP/update "
-          "| % of matmul peak | peak RSS (GB) |\n|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| batches | episodes per update | configuration | precision | threads | overlap | machine | s/update | updates/s "
+          "| GFLOP/update | % of matmul peak | peak RSS (GB) |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
     for path in paths:
         for r in json.loads(Path(path).read_text()):
             share = 100 * r["gflop_per_update"] / r["s_per_update"] / r["matmul_peak_gflops"]
-            print(f"| {r['batches']} | {r['config']} | {r['precision']} | {r['threads']} | {'yes' if r.get('overlap') else ''} | "
+            episodes = f"{r.get('batch_size', 32)}" + (f" x {r['window']} steps" if r.get("window") else "")
+            print(f"| {r['batches']} | {episodes} | {r['config']} | {r['precision']} | {r['threads']} | {'yes' if r.get('overlap') else ''} | "
                   f"{'one core busy' if r['busy'] else 'idle'} | {r['s_per_update']:.3f} | {1 / r['s_per_update']:.2f} | "
                   f"{r['gflop_per_update']:.1f} | {share:.1f}% | {r['peak_rss_mb'] / 1024:.1f} |")
 
 
 def speed(a):
     rows = []
+    if "halfcheetah" in a.batches and "public" in a.config:
+        raise SystemExit("--batches halfcheetah: the continuous model has no public-code configuration; use --config paper")
     specs = list(itertools.product(a.batches, a.config, a.precision, a.threads, [False, True] if a.overlap else [False],
-                                   [False, True] if a.busy else [False]))
+                                   a.batch_size, a.window, [False, True] if a.busy else [False]))
     print(f"torch {torch.__version__}, {len(specs)} rows, {a.updates} timed updates each, device {a.device}\n{HEADER}")
-    for kind, config, precision, threads, overlap, busy in specs:
+    for kind, config, precision, threads, overlap, batch_size, window, busy in specs:
         spec = dict(kind=kind, config=config, precision=precision, threads=threads, overlap=overlap, n_updates=a.updates,
-                    data_dir=a.data_dir, device_name=a.device)
+                    data_dir=a.data_dir, device_name=a.device, batch_size=batch_size, window=window)
         rows.append(run_row(spec, busy))
         print(format_row(rows[-1]), flush=True)
     if a.json:
@@ -230,12 +249,14 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=["params", "speed", "scaling", "markdown"])
     p.add_argument("files", nargs="*", help="markdown: JSON files written by speed --json")
-    p.add_argument("--batches", nargs="+", default=["3m", "marine_easy"], choices=["3m", "marine_easy"])
+    p.add_argument("--batches", nargs="+", default=["3m", "marine_easy"], choices=["3m", "marine_easy", "halfcheetah"])
     p.add_argument("--config", nargs="+", default=["paper", "public"], choices=["paper", "public"])
     p.add_argument("--precision", nargs="+", default=list(stairs.PRECISIONS), choices=list(stairs.PRECISIONS))
     p.add_argument("--threads", nargs="+", type=int, default=[2])
     p.add_argument("--busy", action="store_true", help="also run every row with one other CPU-bound process")
     p.add_argument("--overlap", action="store_true", help="also run every row with train.py's --overlap")
+    p.add_argument("--batch-size", nargs="+", type=int, default=[32], help="episodes per update")
+    p.add_argument("--window", nargs="+", type=int, default=[0], help="steps per episode window (0: whole episodes)")
     p.add_argument("--updates", type=int, default=9, help="timed updates per row (a multiple of 3: 3m / 5m / 10m)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--data-dir", default="data", help="where the marine_easy medium datasets are (generated if missing)")
