@@ -1782,13 +1782,13 @@ def main(argv=None) -> None:
                 paper = PAPER_DATASETS.get(name, {}).get(quality, (None, None, None))
                 rows.append((name, quality, props, stream_quarters(wins) if quality == "medium-replay" else "-",
                              paper, float(read_attrs(path).get("generation_seconds", float("nan")))))
-    fmt = lambda x, spec: "N/A" if x is None else format(x, spec)
+    fmt = lambda x, spec: "N/A" if x is None or x != x else format(x, spec)     # none, or NaN (MaMuJoCo: no wins)
     print(f"\n{'Task':<17}{'Quality':<15}{'# Traj.':>8}{'Return':>8}{'Win rate':>10}{'Length':>8}"
           f"{'Win rate by quarter':>22}{'Paper # traj.':>15}{'Paper return':>14}{'Paper win rate':>16}{'Gen. s':>8}")
     for name, quality, p, quarters, (p_traj, p_ret, p_win), seconds in rows:
-        print(f"{name:<17}{quality:<15}{p['trajectories']:>8}{p['return']:>8.2f}{p['win_rate']:>10.2f}"
+        print(f"{name:<17}{quality:<15}{p['trajectories']:>8}{p['return']:>8.2f}{fmt(p['win_rate'], '.2f'):>10}"
               f"{p['length']:>8.1f}{quarters:>22}{fmt(p_traj, 'd'):>15}{fmt(p_ret, '.2f'):>14}"
-              f"{fmt(p_win, '.2f'):>16}{seconds:>8.1f}")
+              f"{fmt(p_win, '.2f'):>16}{fmt(seconds, '.1f'):>8}")
 
 
 if __name__ == "__main__":
