@@ -67,7 +67,7 @@ import train
 ROOT = Path(__file__).resolve().parent
 PAPER = ROOT / "results" / "paper.json"      # the paper's result tables, transcribed (checked against the .tex)
 PAPER_ALGOS = ("stairs", "updet-m", "updet-bc")  # its methods that this project also runs
-README_BLOCK = re.compile(r"(<!-- report: (\S+) -->\n).*?(\n<!-- /report -->)", re.S)
+README_BLOCK = re.compile(r"(<!-- report: (\S+) -->\n)(.*?)(<!-- /report -->)", re.S)   # a block may be empty
 SHIPPED_EXCLUDES = ["data", "runs", "sweeps", "**/__pycache__", ".pytest_cache", ".hypothesis"]
 
 
@@ -510,7 +510,7 @@ def readme(path: Path) -> int:
     blocks = README_BLOCK.findall(text)
     if not blocks:
         train.fail(f"--readme {path}: no '<!-- report: DIR -->' ... '<!-- /report -->' blocks in it")
-    new = README_BLOCK.sub(lambda m: m[1] + report(path.parent / m[2]) + m[3], text)
+    new = README_BLOCK.sub(lambda m: m[1] + report(path.parent / m[2]) + "\n" + m[4], text)
     atomic_write(path, new)
     return len(blocks)
 

@@ -28,6 +28,17 @@ def test_readme_tables_are_the_reports_of_the_committed_results(tmp_path):
         "README's result tables differ from the committed results: run `python sweep.py --readme README.md`"
 
 
+def test_an_empty_readme_block_is_filled_and_the_text_after_it_kept(tmp_path):
+    shutil.copytree(ROOT / "results", tmp_path / "results")
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- report: results/cn-sweep -->\n<!-- /report -->\nbetween\n"
+                      "<!-- report: results/cn-sweep -->\nold table\n<!-- /report -->\nend\n")
+    assert sweep.readme(readme) == 2
+    table = sweep.report(tmp_path / "results" / "cn-sweep")
+    block = f"<!-- report: results/cn-sweep -->\n{table}\n<!-- /report -->"
+    assert readme.read_text() == f"intro\n{block}\nbetween\n{block}\nend\n"
+
+
 def test_readme_without_blocks_is_an_error(tmp_path):
     (tmp_path / "notes.md").write_text("# no result blocks here\n")
     with pytest.raises(SystemExit):
