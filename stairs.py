@@ -135,6 +135,7 @@ ABLATIONS = {
     "updet-bc": dict(temporal=False, nu=(1,), p_drop=0.0, dual_ffn=False),
 }
 TD3BC_ALGOS = ALGOS[:-1] + ("updet-bc",)
+ALL_ALGOS = tuple(dict.fromkeys(ALGOS + TD3BC_ALGOS))   # every --algo: STAIRS, ablations, baselines
 ACTION_SPACES = ("discrete", "continuous")
 MIXERS = ("qatten", "mt_qattn")
 JOINT_FEATURES = 2                          # a MaMuJoCo joint token: (qpos, qvel)

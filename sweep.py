@@ -341,7 +341,7 @@ def metric(ts: envs.TaskSet) -> tuple[str, str, float]:
     return train.metric(envs.get_task(ts.train[0], ts.env))
 
 
-def cell(row: dict, what=("win_rate", "win rate %", 100.0)) -> str:
+def cell(row: dict, what=train.WIN_RATE) -> str:
     key, _, scale = what
     m, s = scale * row[f"{key}_mean"], scale * row[f"{key}_std"]
     return f"{m:.1f} ± {s:.1f}" if row["seeds"] > 1 else f"{m:.1f}"
@@ -373,7 +373,7 @@ def paper_column(per_task: dict, rows: list[dict]) -> list[str]:
 
 
 def averages_table(title: str, q: str, table: dict, labels: list[str], table4: dict | None = None,
-                   what=("win_rate", "win rate %", 100.0)) -> str:
+                   what=train.WIN_RATE) -> str:
     """Table 4's layout for one quality: the averages of each configuration; with `table4` (the
     paper's ablation numbers of this task set) those beside."""
     head = ["configuration", "source avg", "unseen avg", "overall avg"]
@@ -408,8 +408,7 @@ def report(out: Path) -> str:
         ts, ts_dir = envs.TASK_SETS[ts_name], out / ts_name
         what = metric(ts)
         columns = sorted((k[1], k[2]) for k in groups if k[0] == ts_name)
-        order = list(dict.fromkeys(stairs.ALGOS + stairs.TD3BC_ALGOS))                # STAIRS, ablations, baselines
-        columns.sort(key=lambda c: (envs.QUALITIES.index(c[0]), order.index(c[1].split("+")[0]), c[1]))
+        columns.sort(key=lambda c: (envs.QUALITIES.index(c[0]), stairs.ALL_ALGOS.index(c[1].split("+")[0]), c[1]))
         qualities = list(dict.fromkeys(q for q, _ in columns))
         algos = {q: [a for qq, a in columns if qq == q] for q in qualities}
         refs = {}
@@ -472,7 +471,7 @@ def report(out: Path) -> str:
     return "\n\n".join(mds)
 
 
-def plot_curves(configs: dict, ts, refs: dict, path: Path, what=("win_rate", "win rate %", 100.0)):
+def plot_curves(configs: dict, ts, refs: dict, path: Path, what=train.WIN_RATE):
     """Source and unseen average win rate (or return: `what`, train.metric) vs update, mean (line) and
     std (band) over seeds; the behaviour policy's average of each quality as a dashed line."""
     key, label, scale = what

@@ -90,7 +90,7 @@ def add_args(p: argparse.ArgumentParser, several=(), skip=()) -> None:
     """One flag per Args field (`task_set` -> `--task-set`); the fields named in `several` take one
     or more values (sweep.py's grid), those in `skip` get no flag."""
     choices = {"task_set": list(envs.TASK_SETS), "quality": list(envs.QUALITIES),
-               "algo": list(dict.fromkeys(stairs.ALGOS + stairs.TD3BC_ALGOS)),
+               "algo": list(stairs.ALL_ALGOS),
                "precision": list(stairs.PRECISIONS),
                "env": ["", *envs.ENVS], "device": ["auto", "cpu", "cuda"]}
     for f in fields(Args):
@@ -168,10 +168,13 @@ def model_config(args: Args, task: envs.Task) -> stairs.StairsConfig:
         fail(str(e))
 
 
+WIN_RATE, RETURN = ("win_rate", "win rate %", 100.0), ("return", "return", 1.0)   # (results key, label, display scale)
+
+
 def metric(task: envs.Task) -> tuple[str, str, float]:
     """What evaluation reports for a task set: (key of evaluate's results, label, display scale):
     the win rate in % (StarCraft, CN), the episode return (MaMuJoCo, as the paper's table)."""
-    return ("return", "return", 1.0) if task.continuous else ("win_rate", "win rate %", 100.0)
+    return RETURN if task.continuous else WIN_RATE
 
 
 def pick_device(name: str) -> torch.device:
@@ -352,11 +355,15 @@ def rng_state(np_rng, gen):
             "dropout": gen.get_state()}
 
 
+def field_defaults(cls) -> dict:
+    """A dataclass's fields that have a plain default, with it: what a run saved before a field
+    existed ran with."""
+    return {f.name: f.default for f in fields(cls) if f.default is not MISSING}
+
+
 def comparable(cfg: dict) -> dict:
-    """The arguments that must agree to resume a run; one saved before an Args field existed ran with
-    that field's default."""
-    defaults = {f.name: f.default for f in fields(Args) if f.default is not MISSING}
-    return {k: v for k, v in {**defaults, **cfg}.items() if k not in ("steps", "eval_only", "resume", "out", "eval_interval",
+    """The arguments that must agree to resume a run (`field_defaults` for those saved before they existed)."""
+    return {k: v for k, v in {**field_defaults(Args), **cfg}.items() if k not in ("steps", "eval_only", "resume", "out", "eval_interval",
                                                                       "save_interval", "threads", "device", "seed")}
 
 
@@ -504,13 +511,13 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
     policy = nets["actor"] if continuous else nets["agent"]                   # what acts in evaluation
     params = [*policy.parameters(), *nets["mixer"].parameters()]
     opt = stairs.td3bc_optimisers(nets) if continuous else torch.optim.Adam(params, lr=cfg.lr)
-    key, label, scale = metric(first)
+    what = metric(first)
+    key, _, scale = what
     np_rng, gen = np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed)
     update, order, history = 0, [], []
     names = list(task_set.train)
     if resume is not None:
-        # a checkpoint made before a config field existed ran with that field's default
-        saved = {**{f.name: f.default for f in fields(stairs.StairsConfig) if f.default is not MISSING}, **resume["config"]}
+        saved = {**field_defaults(stairs.StairsConfig), **resume["config"]}
         if comparable(resume["args"]) != comparable(asdict(args) | {"seed": seed}) or saved != asdict(cfg):
             diff = sorted(k for k in set(saved) | set(asdict(cfg)) if saved.get(k) != asdict(cfg).get(k))
             diff += sorted(k for k, v in comparable(resume["args"]).items() if comparable(asdict(args)).get(k) != v)
@@ -575,8 +582,8 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
                 log.flush()
                 src = np.mean([res[n][key] for n in task_set.train])
                 uns = [res[n][key] for n in task_set.eval if n not in task_set.train]
-                what, pct = ("win", "%") if key == "win_rate" else (key, "")
-                bar.write(f"[eval {update}/{total}] source {what} {scale * src:.1f}{pct}  unseen {what} "
+                word, pct = ("win", "%") if key == "win_rate" else (key, "")
+                bar.write(f"[eval {update}/{total}] source {word} {scale * src:.1f}{pct}  unseen {word} "
                           f"{scale * np.mean(uns) if uns else float('nan'):.1f}{pct}  "
                           + " ".join(f"{n}:{scale * res[n][key]:.0f}" for n in task_set.eval)
                           + f"  ({eps:.1f} episodes/s)")
@@ -596,7 +603,7 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
     any_store = next(iter(stores.values()))
     extras = {"dormant_ratio": dormant_ratio(policy, any_store, np.arange(min(64, len(any_store)))),
               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    plot_learning_curve(history, task_set, run_dir / "learning_curve.png", run_dir / "metrics.jsonl", metric(first))
+    plot_learning_curve(history, task_set, run_dir / "learning_curve.png", run_dir / "metrics.jsonl", what)
     if not continuous:                                  # attention pictures: the discrete model's token layout only
         plot_attention(policy, env, attention_tasks(args, task_set), device, run_dir / "attention.png")
     (run_dir / "summary.json").write_text(json.dumps({"results": final, **extras}, indent=2))
@@ -617,7 +624,7 @@ def attention_tasks(args: Args, task_set) -> list[str]:
 # pictures
 
 
-def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=("win_rate", "win rate %", 100.0)):
+def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=WIN_RATE):
     """Evaluation (`what` = train.metric) and loss terms over updates."""
     import matplotlib
     matplotlib.use("Agg")
@@ -694,7 +701,7 @@ def behaviour_reference(args: Args, env: str, task_set, props: dict) -> dict:
 
 
 def results_table(per_seed: list[dict], task_set, reference: dict, title: str,
-                  what=("win_rate", "win rate %", 100.0)) -> tuple[str, list[dict]]:
+                  what=WIN_RATE) -> tuple[str, list[dict]]:
     """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- std over seeds.
     `what` (train.metric): the win rate in %, or the return of a MaMuJoCo task set."""
     key, label_, scale = what
