@@ -36,7 +36,8 @@ Layout of --out DIR (deterministic, so a second invocation finds everything):
                                                  tasks, averages; columns = quality x algorithm
                                                  (mean +- std over seeds), the behaviour policy and
                                                  the paper's number where it has one; a Table-4
-                                                 layout when ablations ran; training speed
+                                                 layout when ablations ran; the averages over
+                                                 the last 3 evaluations; training speed
     DIR/<task_set>/learning_curve.png            source / unseen average vs update, mean +- std over
                                                  seeds, the behaviour policy's level dashed
     DIR/<task_set>/behaviour-<quality>.json      train.py's behaviour_reference, computed once
@@ -392,13 +393,45 @@ def averages_table(title: str, q: str, table: dict, labels: list[str], table4: d
     return "\n".join(lines)
 
 
+LATE = 3   # evaluations in the late average: the final one alone is one noisy point of a curve
+
+
+def late_average(runs: list[dict], names: list[str], key: str, k: int = LATE) -> tuple[np.ndarray, list[int]]:
+    """Per seed, the mean over the last `k` evaluations that every seed has of the average over the
+    tasks `names` of metric `key`; returns that [seeds] array and the updates it covers."""
+    updates = sorted(set.intersection(*[{e["update"] for e in r["evals"]} for r in runs]))[-k:]
+    per = [np.mean([np.mean([e["eval"][n][key] for n in names]) for e in r["evals"] if e["update"] in updates])
+           for r in runs]
+    return np.array(per), updates
+
+
+def late_table(ts, configs: dict, what=train.WIN_RATE) -> str:
+    """The source / unseen / overall averages of each configuration over the last LATE evaluations
+    (late_average), mean ± std over seeds: a level less sensitive to where a noisy curve ends."""
+    key, label, scale = what
+    groups = {"source avg": list(ts.train), "unseen avg": [n for n in ts.eval if n not in ts.train],
+              "overall avg": list(ts.eval)}
+    lines = []
+    for (q, algo), runs in configs.items():
+        cells = []
+        for names in groups.values():
+            per, updates = late_average(runs, names, key)
+            m, s = scale * per.mean(), scale * per.std()
+            cells.append(f"{m:.1f} ± {s:.1f}" if len(per) > 1 else f"{m:.1f}")
+        lines.append(f"| {algo} ({q}) | {', '.join(map(str, updates))} | " + " | ".join(cells) + " |")
+    return "\n".join([f"### {ts.name}: average {label} over the last {LATE} evaluations (mean ± std over seeds)", "",
+                      "| configuration | updates | " + " | ".join(groups) + " |", "|---" * (len(groups) + 2) + "|",
+                      *lines])
+
+
 def report(out: Path) -> str:
     """Write every table and learning curve of `out` from its finished trials; returns the Markdown.
 
     Beside our columns: the behaviour policy's win rate (computed by the sweep's driver) and, where
     the paper reports the same task set, quality and method, the paper's number (results/paper.json);
     with two or more of STAIRS and its ablations on one quality, a Table-4 layout, and with public-code
-    options, their averages beside STAIRS's; then the training speed of every configuration."""
+    options, their averages beside STAIRS's; then every configuration's averages over its last
+    evaluations (late_table) and its training speed."""
     groups = finished(out)
     if not groups:
         train.fail(f"--report {out}: no finished trials there (looked for */seed*/summary.json)")
@@ -454,6 +487,7 @@ def report(out: Path) -> str:
             if options and "stairs" in algos[q]:
                 lines += ["", averages_table(f"{ts_name}: the public code's options one at a time, {q} data", q,
                                              table, ["stairs", *options], what=what)]
+        lines += ["", late_table(ts, {c: groups[(ts_name, *c)] for c in columns}, what)]
         lines += ["", "Training speed per trial (mean over its logged windows, updates/s): " + "; ".join(
             f"{a} ({q}) {np.mean([np.mean(r['updates_per_s']) for r in groups[(ts_name, q, a)]]):.2f}"
             for q, a in columns) + "."]

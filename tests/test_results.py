@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import envs
 import stairs
@@ -199,3 +201,41 @@ def test_halfcheetah_report_shows_returns_beside_the_papers(tmp_path):
     overall = next(x for x in md.splitlines() if x.startswith("| *Overall avg* |")).split(" | ")
     assert overall[1] == f"{np.mean([returns[('stairs', s)][n]['return'] for s in (0, 1) for n in ts.eval]):.1f} ± 5.0"
     assert overall[-1] == "*-6.1* |" and (out / "halfcheetah" / "learning_curve.png").stat().st_size > 0
+
+
+@given(st.lists(st.lists(st.floats(0, 1), min_size=6, max_size=6), min_size=2, max_size=4),
+       st.integers(1, 5), st.integers(0, 4))
+@settings(deadline=None)
+def test_late_average_is_the_mean_of_the_last_common_evaluations(values, k, missing):
+    """Oracle: per seed, the last k updates that every seed evaluated (seed 0 skips one update),
+    averaged over the named tasks, by an explicit loop."""
+    names = ["a", "b"]
+    runs = []
+    for s, vals in enumerate(values):
+        updates = [u for u in range(0, 60, 10) if not (s == 0 and u == 10 * missing)]
+        runs.append({"evals": [{"update": u, "eval": {"a": {"win_rate": vals[u // 10]}, "b": {"win_rate": 1 - vals[u // 10] / 2},
+                                                     "c": {"win_rate": 7.0}}} for u in updates]})
+    common = [u for u in range(0, 60, 10) if u != 10 * missing]
+    want_updates = common[-k:]
+    want = []
+    for vals in values:
+        total = 0.0
+        for u in want_updates:
+            total += (vals[u // 10] + (1 - vals[u // 10] / 2)) / 2
+        want.append(total / len(want_updates))
+    per, updates = sweep.late_average(runs, names, "win_rate", k)
+    assert updates == want_updates
+    np.testing.assert_allclose(per, want, rtol=1e-12)
+
+
+def test_report_has_the_late_averages_of_the_committed_marine_hard_trials():
+    """The late table's overall row equals late_average over the committed trials' metrics."""
+    out = ROOT / "results" / "medium-comparisons"
+    groups = sweep.finished(out)
+    ts = envs.TASK_SETS["marine_hard"]
+    md = sweep.late_table(ts, {("medium", "stairs"): groups[("marine_hard", "medium", "stairs")]})
+    per, updates = sweep.late_average(groups[("marine_hard", "medium", "stairs")], ts.eval, "win_rate")
+    assert len(updates) == sweep.LATE and len(per) == 3
+    row = next(x for x in md.splitlines() if x.startswith("| stairs (medium) |")).split(" | ")
+    assert row[1] == ", ".join(map(str, updates))
+    assert row[-1] == f"{100 * per.mean():.1f} ± {100 * per.std():.1f} |"
