@@ -20,6 +20,7 @@ stairs.make_td3bc_config instead (`--algo updet-bc` for the UPDeT + TD3+BC basel
 `stairs.td3bc_update` per task per step (critics every update, actor and Polyak targets every second;
 --grad-clip and --target-interval do not apply), evaluation of the deterministic actor
 (`ActorPolicy`), results as episode returns; its datasets come from hc_behaviour.py, no attention.png.
+`--obs-norm` adds TD3+BC's state normalisation (`obs_stats`; off by default: the paper does not say).
 """
 from __future__ import annotations
 
@@ -84,6 +85,10 @@ class Args:
     precision: str = field(default="fp32", metadata={"help": "compute precision of the agents: fp32 (paper) or bf16 "
                                                        "(autocast: AMX on recent x86 CPUs, tensor cores on CUDA)"})
     save_interval: int = field(default=250, metadata={"help": "training steps between checkpoints"})
+    obs_norm: bool = field(default=False, metadata={"help": "continuous task sets: TD3+BC's state normalisation "
+                                                    "(Fujimoto & Gu 2021, sec. 5; the paper does not say): joint tokens' "
+                                                    "(qpos, qvel) and the mixer's state to zero mean and unit std over "
+                                                    "the source datasets (obs_stats)"})
 
 
 def add_args(p: argparse.ArgumentParser, several=(), skip=()) -> None:
@@ -194,8 +199,8 @@ class EpisodeStore:
     start[e] .. start[e] + len[e] (its len[e] real steps and the bootstrap step). A continuous task's
     (MaMuJoCo) store has float actions, no available actions, and gives stairs.JointBatch batches."""
 
-    def __init__(self, task: envs.Task, data: dict, device):
-        self.task, self.device = task, device
+    def __init__(self, task: envs.Task, data: dict, device, norm: dict | None = None):
+        self.task, self.device, self.norm = task, device, norm
         self.len = envs.episode_lengths(data)                                     # [E] transitions
         keep = data["filled"][..., 0].astype(bool)                                 # [E, T1] slots 0..len
         self.start = np.concatenate([[0], np.cumsum(self.len + 1)[:-1]])
@@ -209,6 +214,8 @@ class EpisodeStore:
             self.avail = t(data["avail_actions"], torch.bool)                     # [S, N, A]
         self.reward = t(data["reward"][..., 0], torch.float32)                    # [S]
         self.terminated = t(data["terminated"][..., 0], torch.bool)               # [S]
+        if norm is not None:
+            self.obs, self.state = normalise_obs(self.obs, norm), normalise_state(self.state, norm)
 
     def __len__(self):
         return len(self.len)
@@ -251,8 +258,36 @@ class EpisodeStore:
                             self.terminated[flat] & filled, filled)
 
 
+def obs_stats(task: envs.Task, datas: list[dict]) -> dict:
+    """TD3+BC's normalisation statistics of a continuous task set over its source datasets' real
+    steps: "token" [2, 2] = mean and std of a joint's (qpos, qvel), pooled over the six joints (one
+    pair for every joint, so a normalised token is still the same function of its joint whatever the
+    partition: the model's equivariance over joints holds); "state" [2, state_dim] = mean and std of
+    each state feature (the mixer's input). Stds get + 1e-3, as in TD3+BC."""
+    steps = [d["filled"][..., 0].astype(bool) for d in datas]
+    state = np.concatenate([d["state"][keep] for d, keep in zip(datas, steps)])  # [S, state_dim]
+    _, ent = task.split_state(state)                                           # [S, 9, 2]: 6 joints, then the root
+    joints = ent[:, :len(envs.HC_JOINTS)].reshape(-1, 2)                       # [S * 6, 2]
+    pair = lambda x: torch.tensor(np.stack([x.mean(0), x.std(0) + 1e-3]), dtype=torch.float32)
+    return {"token": pair(joints), "state": pair(state)}
+
+
+def normalise_obs(obs: torch.Tensor, norm: dict) -> torch.Tensor:
+    """obs [..., obs_dim] of a MaMuJoCo agent, (qpos, qvel) pairs token after token (envs' layout),
+    each pair scaled by norm["token"]. Padded slots become non-zero; split_obs zeroes them again."""
+    mean, std = norm["token"].to(obs.device)                                    # [2], [2]
+    pairs = obs.unflatten(-1, (-1, 2))                                         # [..., obs_dim] -> [..., obs_dim / 2, 2]
+    return ((pairs - mean) / std).flatten(-2)                                  # -> [..., obs_dim]
+
+
+def normalise_state(state: torch.Tensor, norm: dict) -> torch.Tensor:
+    mean, std = norm["state"].to(state.device)                                  # [state_dim] each
+    return (state - mean) / std
+
+
 def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tuple[dict, dict]:
-    """Generate (first use) and load the training datasets; returns stores and dataset properties."""
+    """Generate (first use) and load the training datasets; returns stores and dataset properties
+    (with --obs-norm every store holds normalised observations and the statistics, `store.norm`)."""
     data_dir = Path(args.data_dir)
     try:
         data_dir.mkdir(parents=True, exist_ok=True)
@@ -261,16 +296,17 @@ def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tupl
         probe.unlink()
     except OSError as e:
         fail(f"--data-dir {data_dir}: cannot write there ({e.strerror}); choose a writable folder")
-    stores, props = {}, {}
+    datas, props = {}, {}
     for name in task_set.train:
         task = envs.get_task(name, env)
         try:
             path = envs.ensure_dataset(data_dir, task, args.quality, n_episodes=args.episodes, seed=0)
         except ValueError as e:                                 # MaMuJoCo: no dataset and no scripted policy
             fail(str(e))
-        data = envs.load_dataset(path, task)
-        props[name] = envs.dataset_properties(data, envs.dataset_wins(path, task, data))
-        stores[name] = EpisodeStore(task, data, device)
+        datas[name] = envs.load_dataset(path, task)
+        props[name] = envs.dataset_properties(datas[name], envs.dataset_wins(path, task, datas[name]))
+    norm = obs_stats(task, list(datas.values())) if args.obs_norm else None
+    stores = {name: EpisodeStore(envs.get_task(name, env), data, device, norm) for name, data in datas.items()}
     return stores, props
 
 
@@ -307,8 +343,8 @@ class ActorPolicy:
     """A JointNet actor as an envs.Policy of a continuous task: one action per own joint (padded slots
     0, padded tokens masked), histories carried; the online counterpart of stairs.joint_unroll."""
 
-    def __init__(self, actor: stairs.JointNet, task: envs.Task, device):
-        self.actor, self.task, self.device = actor, task, device
+    def __init__(self, actor: stairs.JointNet, task: envs.Task, device, norm: dict | None = None):
+        self.actor, self.task, self.device, self.norm = actor, task, device, norm
         pad = np.concatenate([task.own_mask, task.other_mask], -1)                # [N, Ko + Kx]
         self.keep, self.own_mask = (torch.as_tensor(m, device=device) for m in (pad, task.own_mask))
 
@@ -318,16 +354,17 @@ class ActorPolicy:
     @torch.no_grad()
     def act(self, obs, state, avail, t, active):
         E, N = obs.shape[:2]
-        own, other = self.task.split_obs(torch.as_tensor(obs, device=self.device))   # [E, N, Ko | Kx, 2]
+        x = torch.as_tensor(obs, device=self.device)                              # [E, N, obs_dim]
+        own, other = self.task.split_obs(x if self.norm is None else normalise_obs(x, self.norm))  # [E, N, Ko | Kx, 2]
         out = self.actor(own.flatten(0, 1), other.flatten(0, 1), self.h_L, self.h_H, t,   # [E*N, K, 2]
                          self.keep.repeat(E, 1))
         self.h_L, self.h_H = out.h_L, out.h_H
         return (out.q.view(E, N, -1) * self.own_mask).cpu().numpy()                # [E*N, Ko] -> [E, N, Ko]
 
 
-def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device) -> dict:
-    """Greedy win rate and return per task (`agent`: the Q-network, or a continuous task's actor);
-    deterministic for a seed."""
+def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device, norm: dict | None = None) -> dict:
+    """Greedy win rate and return per task (`agent`: the Q-network, or a continuous task's actor,
+    which sees observations normalised by `norm`, obs_stats, if given); deterministic for a seed."""
     agent.eval()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)          # small batches; leaves the other core to the simulator
@@ -336,7 +373,7 @@ def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device) ->
         for k, name in enumerate(task_names):
             task = envs.get_task(name, env)
             torch.manual_seed(seed + k)
-            policy = ActorPolicy(agent, task, device) if task.continuous else GreedyPolicy(agent, task, device)
+            policy = ActorPolicy(agent, task, device, norm) if task.continuous else GreedyPolicy(agent, task, device)
             _, stats = task.rollout(policy, n_episodes, seed=seed * 1000 + k, progress=False)
             out[name] = {"win_rate": float(stats["win_rate"]), "return": float(stats["return"]),
                          "length": float(stats["length"])}
@@ -367,13 +404,14 @@ def comparable(cfg: dict) -> dict:
                                                                       "save_interval", "threads", "device", "seed")}
 
 
-def save_checkpoint(path: Path, nets, opt, args: dict, cfg, update, order, np_rng, gen, history):
+def save_checkpoint(path: Path, nets, opt, args: dict, cfg, update, order, np_rng, gen, history, norm=None):
     """The run's state; a continuous model's (TD3+BC) keeps all its networks under "nets", its actor
-    also as "model" (what --eval-only reads) and its two optimisers under "optimizer"."""
+    also as "model" (what --eval-only reads), its two optimisers under "optimizer" and, with
+    --obs-norm, the statistics its actor needs (obs_stats) under "obs_norm"."""
     tmp = path.with_suffix(".tmp")
     if cfg.action_space == "continuous":
         weights = {"model": nets["actor"].state_dict(), "mixer": nets["mixer"].state_dict(), "nets": nets.state_dict(),
-                   "optimizer": {k: o.state_dict() for k, o in opt.items()}}
+                   "optimizer": {k: o.state_dict() for k, o in opt.items()}, "obs_norm": norm}
     else:
         weights = {"model": nets["agent"].state_dict(), "mixer": nets["mixer"].state_dict(),
                    "target_model": nets["target_agent"].state_dict(),
@@ -543,8 +581,9 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
     log = open(run_dir / "metrics.jsonl", "a")
     bar = tqdm(total=total, initial=update, desc=f"train seed {seed}", unit="upd", dynamic_ncols=True)
     t_last, u_last = time.perf_counter(), update
+    norm = next(iter(stores.values())).norm                                    # --obs-norm: obs_stats, else None
     save = lambda: save_checkpoint(ckpt_path, nets, opt, asdict(args) | {"seed": seed}, cfg, update, order,
-                                   np_rng, gen, history)
+                                   np_rng, gen, history, norm)
     stop = StopRequest()
     try:
         while update < total:
@@ -573,7 +612,7 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
                 bar.set_postfix(loss=f"{rec['loss']:.3f}", td=f"{rec['td']:.3f}", ups=f"{ups:.2f}")
             if (eval_every and update % eval_every == 0) or update == total:
                 t_eval = time.perf_counter()
-                res = evaluate(policy, env, task_set.eval, args.eval_episodes, seed, device)
+                res = evaluate(policy, env, task_set.eval, args.eval_episodes, seed, device, norm)
                 t_eval = time.perf_counter() - t_eval
                 t_last += t_eval                                                   # updates/s excludes evaluation
                 eps = args.eval_episodes * len(task_set.eval) / t_eval
@@ -754,6 +793,9 @@ def check_args(args: Args) -> tuple[envs.TaskSet, str]:
         first = envs.get_task(task_set.train[0], env)
     except ValueError as e:
         fail(f"--env {env} does not run {task_set.name}: {e}")
+    if args.obs_norm and not first.continuous:
+        fail(f"--obs-norm: TD3+BC's normalisation is for the continuous task sets "
+             f"({', '.join(n for n, ts in envs.TASK_SETS.items() if ts.env == 'mamujoco')}), not {task_set.name}")
     qualities = envs.task_qualities(first)
     if args.quality not in qualities:
         fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
@@ -775,7 +817,7 @@ def main(argv=None):
         cfg = stairs.StairsConfig(**{**ckpt["config"], "nu": tuple(ckpt["config"]["nu"])})
         agent = (stairs.JointNet(cfg) if cfg.action_space == "continuous" else stairs.StairsAgent(cfg)).to(device)
         agent.load_state_dict(ckpt["model"])
-        res = evaluate(agent, env, task_set.eval, args.eval_episodes, args.seed[0], device)
+        res = evaluate(agent, env, task_set.eval, args.eval_episodes, args.seed[0], device, ckpt.get("obs_norm"))
         md, rows = results_table([{"results": res}], task_set, {},
                                  f"{saved.algo} on {task_set.name} ({saved.quality}), {args.eval_only}",
                                  metric(envs.get_task(task_set.train[0], env)))

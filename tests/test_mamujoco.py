@@ -349,12 +349,13 @@ def test_rollout_refuses_an_action_on_a_padded_slot():
         t.rollout(Padded(t, bad), 1, 0, progress=False, n_envs=1)
 
 
-@pytest.mark.parametrize("name", ["hc-1-2-3", "hc-2-2-2"])
-def test_actor_policy_online_equals_the_offline_unroll(name):
+@pytest.mark.parametrize("name,obs_norm", [("hc-1-2-3", False), ("hc-2-2-2", False), ("hc-1-2-3", True)])
+def test_actor_policy_online_equals_the_offline_unroll(name, obs_norm):
     """train.ActorPolicy acting in the MaMuJoCo env (tokens from raw observations, histories carried)
     and stairs.joint_unroll over the recorded episodes through train.EpisodeStore (the training
-    batches) give the same actions at every step: the online and offline paths agree; the batch is
-    a valid JointBatch that the TD3+BC losses take."""
+    batches) give the same actions at every step: the online and offline paths agree, also with
+    --obs-norm's statistics (the policy normalises raw observations, the store its dataset); the batch
+    is a valid JointBatch that the TD3+BC losses take."""
     import stairs
     import torch
     import train
@@ -364,8 +365,9 @@ def test_actor_policy_online_equals_the_offline_unroll(name):
     cfg = stairs.make_td3bc_config(d_state_ally=t.d_state_ally, d_state_en=t.d_state_en, embed_dim=16, ffn_mult=2,
                                    mixer_dim=8, mixer_heads=2, T_H=2)
     nets = stairs.build_td3bc(cfg)
-    episodes, _ = t.rollout(train.ActorPolicy(nets["actor"], t, torch.device("cpu")), 3, seed=2, progress=False, n_envs=2)
-    store = train.EpisodeStore(t, episodes, torch.device("cpu"))
+    norm = train.obs_stats(t, [_episodes("hc-6")]) if obs_norm else None
+    episodes, _ = t.rollout(train.ActorPolicy(nets["actor"], t, torch.device("cpu"), norm), 3, seed=2, progress=False, n_envs=2)
+    store = train.EpisodeStore(t, episodes, torch.device("cpu"), norm)
     b = store.batch(np.arange(3))
     stairs.check_joint_batch(b, cfg)
     pi, _ = stairs.joint_unroll(nets["actor"], b, b.filled.sum(1))
@@ -374,3 +376,69 @@ def test_actor_policy_online_equals_the_offline_unroll(name):
     assert (b.actions[~real] == 0).all() and b.observed[:, -1].all() and not b.filled[:, -1].any()
     for loss in (stairs.critic_loss, stairs.actor_loss):
         assert torch.isfinite(loss(nets, b, torch.Generator().manual_seed(0))[0])
+
+
+def test_obs_norm_scales_every_joint_token_and_the_state_by_the_pooled_statistics():
+    """--obs-norm (TD3+BC's normalisation): obs_stats equals an explicit loop over the state's joints
+    (the same numbers from every partition of the same robot episodes); EpisodeStore's tokens are the
+    raw tokens scaled by them on real slots and zero on padded ones, its state scaled per feature."""
+    import torch
+    import train
+    S, A, R, lens = single_agent_episodes(2, 6, seed=3)
+    qpos = [S[e, :7, envs.HC_QPOS[j]] for e in range(2) for j in envs.HC_JOINTS]      # state: qpos[1:] (8), qvel (9)
+    qvel = [S[e, :7, envs.HC_QPOS[j] + 9] for e in range(2) for j in envs.HC_JOINTS]
+    want = np.array([[np.mean(qpos), np.mean(qvel)], [np.std(qpos) + 1e-3, np.std(qvel) + 1e-3]])
+    stats = {}
+    for name in ("hc-1-2-3", "hc-6", "hc-1-1-1-1-1-1"):
+        t = task(name)
+        data = t.record(S, A, R, lens)
+        stats[name] = norm = train.obs_stats(t, [data])
+        np.testing.assert_allclose(norm["token"].numpy(), want, rtol=1e-5)
+        np.testing.assert_allclose(norm["state"].numpy(), [S[:, :7].reshape(-1, 17).mean(0), S[:, :7].reshape(-1, 17).std(0) + 1e-3], rtol=1e-4, atol=1e-6)
+        raw = train.EpisodeStore(t, data, torch.device("cpu")).batch(np.arange(2))
+        scaled = train.EpisodeStore(t, data, torch.device("cpu"), norm).batch(np.arange(2))
+        mean, std = norm["token"]
+        for a, b, mask in ((raw.own, scaled.own, raw.own_mask), (raw.other, scaled.other, raw.other_mask)):
+            real = mask[:, None, :, :, None].expand_as(a) & raw.observed[:, :, None, None, None].expand_as(a)
+            torch.testing.assert_close(b[real], ((a - mean) / std)[real])
+            assert (b[~mask[:, None, :, :, None].expand_as(a)] == 0).all()
+        _, ent = t.split_state(train.normalise_state(torch.as_tensor(S[:, :7].reshape(-1, 17), dtype=torch.float32), norm))
+        assert ent[:, :6].reshape(-1, 2).mean(0).abs().max() < 1e-4                   # normalised joints: zero mean
+    assert all(torch.equal(stats["hc-6"]["token"], s_["token"]) for s_ in stats.values())
+
+
+def test_obs_norm_is_for_continuous_task_sets_only():
+    import subprocess
+    r = subprocess.run([sys.executable, "train.py", "--task-set", "marine_easy", "--obs-norm", "--steps", "1"],
+                       cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "--obs-norm" in r.stderr and "halfcheetah" in r.stderr, r.stderr[-2000:]
+
+
+def test_obs_norm_checkpoint_carries_the_statistics_that_eval_only_uses(tmp_path):
+    """train.py --obs-norm: the checkpoint holds obs_stats of the source datasets, and --eval-only
+    (which reads no dataset) reproduces the run's own final evaluation with them."""
+    import subprocess
+    import torch
+    import train
+    root = Path(__file__).resolve().parents[1]
+    S, A, R, lens = single_agent_episodes(3, 20, seed=0)
+    datas = []
+    for name in HC.train:
+        t = task(name)
+        datas.append(t.record(S, A, R, lens))
+        envs.save_dataset(envs.dataset_path(tmp_path / "data", name, "medium", "mamujoco"), datas[-1],
+                          {"task": name, "env": "mamujoco", "quality": "medium", "partition": envs.partition_tag(t)},
+                          keys=t.data_keys)
+    small = [w for kv in ("embed_dim=16", "ffn_mult=2", "mixer_dim=8", "mixer_heads=2") for w in ("--cfg", kv)]
+    r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--obs-norm", "--steps", "1", "--batch-size", "2",
+                        "--eval-episodes", "1", "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "runs"), *small],
+                       cwd=root, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    (run,) = (tmp_path / "runs").iterdir()
+    ckpt = torch.load(run / "seed0" / "ckpt.pt", weights_only=False)
+    want = train.obs_stats(task(HC.train[0]), datas)
+    assert all(torch.equal(ckpt["obs_norm"][k], want[k]) for k in ("token", "state"))
+    ev = subprocess.run([sys.executable, "train.py", "--eval-only", str(run / "seed0" / "ckpt.pt"), "--eval-episodes", "1"],
+                        cwd=root, capture_output=True, text=True, timeout=600)
+    final = json.loads((run / "seed0" / "summary.json").read_text())["results"]
+    assert ev.returncode == 0 and f"| hc-6 | {final['hc-6']['return']:.1f} |" in ev.stdout, ev.stderr[-3000:]
