@@ -305,7 +305,7 @@ def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tupl
             fail(str(e))
         datas[name] = envs.load_dataset(path, task)
         props[name] = envs.dataset_properties(datas[name], envs.dataset_wins(path, task, datas[name]))
-    norm = obs_stats(task, list(datas.values())) if args.obs_norm else None
+    norm = obs_stats(envs.get_task(task_set.train[0], env), list(datas.values())) if args.obs_norm else None
     stores = {name: EpisodeStore(envs.get_task(name, env), data, device, norm) for name, data in datas.items()}
     return stores, props
 
