@@ -396,19 +396,25 @@ def averages_table(title: str, q: str, table: dict, labels: list[str], table4: d
 LATE = 3   # evaluations in the late average: the final one alone is one noisy point of a curve
 
 
+def curve(runs: list[dict], names: list[str], key: str) -> tuple[list[int], np.ndarray]:
+    """The updates that every seed evaluated and, at each, every seed's average over the tasks
+    `names` of metric `key`: ([evals], [seeds, evals])."""
+    updates = sorted(set.intersection(*[{e["update"] for e in r["evals"]} for r in runs]))
+    per = [[np.mean([e["eval"][n][key] for n in names]) for e in r["evals"] if e["update"] in updates] for r in runs]
+    return updates, np.array(per)
+
+
 def late_average(runs: list[dict], names: list[str], key: str, k: int = LATE) -> tuple[np.ndarray, list[int]]:
-    """Per seed, the mean over the last `k` evaluations that every seed has of the average over the
-    tasks `names` of metric `key`; returns that [seeds] array and the updates it covers."""
-    updates = sorted(set.intersection(*[{e["update"] for e in r["evals"]} for r in runs]))[-k:]
-    per = [np.mean([np.mean([e["eval"][n][key] for n in names]) for e in r["evals"] if e["update"] in updates])
-           for r in runs]
-    return np.array(per), updates
+    """Per seed, the mean over the last `k` evaluations of its `curve`; returns that [seeds] array
+    and the updates it covers."""
+    updates, per = curve(runs, names, key)
+    return per[:, -k:].mean(1), updates[-k:]
 
 
 def late_table(ts, configs: dict, what=train.WIN_RATE) -> str:
     """The source / unseen / overall averages of each configuration over the last LATE evaluations
     (late_average), mean ± std over seeds: a level less sensitive to where a noisy curve ends."""
-    key, label, scale = what
+    key, label, _ = what
     groups = {"source avg": list(ts.train), "unseen avg": [n for n in ts.eval if n not in ts.train],
               "overall avg": list(ts.eval)}
     lines = []
@@ -416,8 +422,7 @@ def late_table(ts, configs: dict, what=train.WIN_RATE) -> str:
         cells = []
         for names in groups.values():
             per, updates = late_average(runs, names, key)
-            m, s = scale * per.mean(), scale * per.std()
-            cells.append(f"{m:.1f} ± {s:.1f}" if len(per) > 1 else f"{m:.1f}")
+            cells.append(cell({f"{key}_mean": per.mean(), f"{key}_std": per.std(), "seeds": len(per)}, what))
         lines.append(f"| {algo} ({q}) | {', '.join(map(str, updates))} | " + " | ".join(cells) + " |")
     return "\n".join([f"### {ts.name}: average {label} over the last {LATE} evaluations (mean ± std over seeds)", "",
                       "| configuration | updates | " + " | ".join(groups) + " |", "|---" * (len(groups) + 2) + "|",
@@ -487,7 +492,8 @@ def report(out: Path) -> str:
             if options and "stairs" in algos[q]:
                 lines += ["", averages_table(f"{ts_name}: the public code's options one at a time, {q} data", q,
                                              table, ["stairs", *options], what=what)]
-        lines += ["", late_table(ts, {c: groups[(ts_name, *c)] for c in columns}, what)]
+        configs = {c: groups[(ts_name, *c)] for c in columns}
+        lines += ["", late_table(ts, configs, what)]
         lines += ["", "Training speed per trial (mean over its logged windows, updates/s): " + "; ".join(
             f"{a} ({q}) {np.mean([np.mean(r['updates_per_s']) for r in groups[(ts_name, q, a)]]):.2f}"
             for q, a in columns) + "."]
@@ -500,7 +506,7 @@ def report(out: Path) -> str:
         md = "\n".join(lines)
         train.write_results(ts_dir, md, long_rows, {"task_set": ts_name, "columns": [list(c) for c in columns],
                                                     "unfinished": unfinished})
-        plot_curves({c: groups[(ts_name, *c)] for c in columns}, ts, refs, ts_dir / "learning_curve.png", what)
+        plot_curves(configs, ts, refs, ts_dir / "learning_curve.png", what)
         mds.append(md)
     return "\n\n".join(mds)
 
@@ -515,10 +521,9 @@ def plot_curves(configs: dict, ts, refs: dict, path: Path, what=train.WIN_RATE):
     unseen = [n for n in ts.eval if n not in ts.train]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
     for (q, algo), runs in configs.items():
-        updates = sorted(set.intersection(*[{e["update"] for e in r["evals"]} for r in runs]))
         for ax, names in zip(axes, (ts.train, unseen)):
-            per = np.array([[np.mean([e["eval"][n][key] for n in names])
-                             for e in r["evals"] if e["update"] in updates] for r in runs]) * scale  # [seeds, evals]
+            updates, per = curve(runs, names, key)
+            per = per * scale                                                          # [seeds, evals]
             ax.plot(updates, per.mean(0), "o-", ms=3, label=f"{algo} ({q})")
             ax.fill_between(updates, per.mean(0) - per.std(0), per.mean(0) + per.std(0), alpha=0.2)
     for q, ref in refs.items():
