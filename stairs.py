@@ -299,6 +299,13 @@ class SpatialLayer(nn.Module):
         H = self.H
         q, k, v = self.qkv(z).view(R, L, 3, H, D // H).transpose(1, 3).unbind(2)      # [R, H, 3, L, Dh] -> 3 x [R, H, L, Dh]
         mask = None if bias is None else bias.to(q.dtype)
+        if mask is not None and mask.shape[-2] > 1:
+            # A pair bias ("attn_mask", public code (d)) masks every key of a dropped token's row. The
+            # public code's masked_fill(-1e9) makes such a row uniform over all L tokens, with no gradient
+            # to q or k; a zero query on an unmasked row is exactly that. Left fully masked, the fused
+            # kernel's backward is wrong there (torch 2.13 CPU: gradient norms up to 1e7 in training).
+            empty = (mask < 0).all(-1, keepdim=True)                                    # [R, 1, L, 1] fully masked rows
+            mask, q = mask.masked_fill(empty, 0.0), q.masked_fill(empty, 0.0)
         attn = None
         if want_attn:
             scores = (q @ k.transpose(-1, -2)) * self.scale                             # [R, H, L, L]

@@ -388,6 +388,38 @@ def test_attention_weights_for_inspection(nu, R, Ka, Ke, n_heads, tau, mode, see
     close(full, (q_ @ k_.transpose(-1, -2) / (tau * math.sqrt(agent.cfg.embed_dim // n_heads))).softmax(-1))
 
 
+@given(R=st.integers(1, 4), K=st.integers(1, 6), n_heads=st.sampled_from([1, 2]), p=st.floats(0.0, 0.9),
+       mode=st.sampled_from(["remove", "attn_mask"]), want_attn=st.booleans(), seed=seeds)
+def test_layer_gradients_equal_the_public_codes_masked_fill_attention(R, K, n_heads, p, mode, want_attn, seed):
+    """Oracle, forward *and* backward: a Spatial-Former layer under a dropout bias equals the same layer
+    written as the public code writes attention, softmax(masked_fill(q k^T * scale, mask == 0, -1e9)) v,
+    where in "attn_mask" mode a dropped token's row is masked entirely (uniform, no gradient to q or k).
+    float32, the training dtype: the fused kernel's backward on fully masked rows was wrong there."""
+    torch.manual_seed(seed)
+    cfg = stairs.make_config("stairs", **{**SIZES, **SMALL, "n_heads": n_heads})
+    layer = stairs.SpatialLayer(cfg)
+    n_his, D, H = cfg.n_his, cfg.embed_dim, n_heads
+    L = K + n_his
+    gen = torch.Generator().manual_seed(seed)
+    keep = torch.rand(R, K, generator=gen) >= p
+    keep[:, 0] = True                                                         # the own token, never dropped
+    z = torch.randn(R, L, D, generator=gen, requires_grad=True)
+    w = torch.randn(R, L, D, generator=gen)                                   # a weighted sum: LayerNorm rows sum to 0
+    params = [z, *layer.parameters()]
+    y, _ = layer(z, stairs.attention_bias(keep, n_his, mode), want_attn)
+    g = torch.autograd.grad((y * w).sum(), params)
+    q, k, v = layer.qkv(z).view(R, L, 3, H, D // H).transpose(1, 3).unbind(2)  # [R, H, L, Dh] each
+    kept = torch.cat([keep, torch.ones(R, n_his, dtype=torch.bool)], 1)       # [R, L]
+    pair = kept[:, None, :] & (kept[:, :, None] if mode == "attn_mask" else True)  # [R, query, key]
+    a = (q @ k.transpose(-1, -2) * layer.scale).masked_fill(~pair[:, None], -1e9).softmax(-1)
+    x = layer.ln1(z + layer.proj((a @ v).transpose(1, 2).reshape(R, L, D)))   # [R, H, L, Dh] -> [R, L, D]
+    y_ref = layer.ln2(x + torch.cat([layer.ffn_obs(x[:, :-n_his]), layer.ffn_his(x[:, -n_his:])], 1))
+    g_ref = torch.autograd.grad((y_ref * w).sum(), params)
+    torch.testing.assert_close(y, y_ref, atol=1e-5, rtol=1e-4)
+    for name, a_, b_ in zip(["z", *(n for n, _ in layer.named_parameters())], g, g_ref):
+        torch.testing.assert_close(a_, b_, atol=1e-4, rtol=1e-3, msg=lambda m: f"d/d{name}: {m}")
+
+
 # ----------------------------------------------------------------------------------------------
 # Token dropout (§3.3)
 
