@@ -162,6 +162,14 @@ def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):
     assert header.split(" | ")[1:4] == ["medium: stairs", "medium: stairs+public_b", "medium: wo_std"]
 
 
+def test_report_columns_follow_the_algorithms_then_the_public_options_order():
+    """Columns: stairs.ALL_ALGOS's order, each algorithm's public-code options after it in
+    stairs.PUBLIC_CODE's order (not alphabetical, which would put double_q between d and e)."""
+    labels = ["updet-m", "stairs+public_double_q", "wo_std", "stairs+public_e", "stairs", "stairs+public_d"]
+    assert sorted(labels, key=sweep.column_order) == [
+        "stairs", "stairs+public_d", "stairs+public_e", "stairs+public_double_q", "wo_std", "updet-m"]
+
+
 def test_behaviour_column_averages_only_complete_groups():
     rows = [{"task": "a", "group": "source"}, {"task": "b", "group": "source"}, {"task": "c", "group": "unseen"},
             *[{"task": f"{g}_avg", "group": "avg"} for g in ("source", "unseen", "overall")]]
