@@ -303,7 +303,7 @@ class SpatialLayer(nn.Module):
             # A pair bias ("attn_mask", public code (d)) masks every key of a dropped token's row. The
             # public code's masked_fill(-1e9) makes such a row uniform over all L tokens, with no gradient
             # to q or k; a zero query on an unmasked row is exactly that. Left fully masked, the fused
-            # kernel's backward is wrong there (torch 2.13 CPU: gradient norms up to 1e7 in training).
+            # kernel's backward is wrong there (torch 2.13 CPU: gradient norms near 1e8 in training).
             empty = (mask < 0).all(-1, keepdim=True)                                    # [R, 1, L, 1] fully masked rows
             mask, q = mask.masked_fill(empty, 0.0), q.masked_fill(empty, 0.0)
         attn = None

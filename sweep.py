@@ -445,8 +445,8 @@ def report(out: Path) -> str:
     for ts_name in sorted({k[0] for k in groups}, key=list(envs.TASK_SETS).index):
         ts, ts_dir = envs.TASK_SETS[ts_name], out / ts_name
         what = metric(ts)
-        columns = sorted((k[1], k[2]) for k in groups if k[0] == ts_name)
-        columns.sort(key=lambda c: (envs.QUALITIES.index(c[0]), *column_order(c[1])))
+        columns = sorted(((k[1], k[2]) for k in groups if k[0] == ts_name),
+                         key=lambda c: (envs.QUALITIES.index(c[0]), *column_order(c[1])))
         qualities = list(dict.fromkeys(q for q, _ in columns))
         algos = {q: [a for qq, a in columns if qq == q] for q in qualities}
         refs = {}
@@ -515,7 +515,7 @@ def column_order(label: str) -> tuple[int, int]:
     """Sort key of a report column: the algorithm's place in stairs.ALL_ALGOS, then its public-code
     option ("stairs" before "stairs+public_a" ... "stairs+public_double_q", in stairs.PUBLIC_CODE's order)."""
     algo, _, option = label.partition("+public_")
-    return stairs.ALL_ALGOS.index(algo), list(stairs.PUBLIC_CODE).index(option) + 1 if option else 0
+    return stairs.ALL_ALGOS.index(algo), (list(stairs.PUBLIC_CODE).index(option) + 1 if option else 0)
 
 
 def plot_curves(configs: dict, ts, refs: dict, path: Path, what=train.WIN_RATE):
