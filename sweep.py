@@ -377,13 +377,13 @@ def averages_table(title: str, q: str, table: dict, labels: list[str], table4: d
                    what=train.WIN_RATE) -> str:
     """Table 4's layout for one quality: the averages of each configuration; with `table4` (the
     paper's ablation numbers of this task set) those beside."""
-    head = ["configuration", "source avg", "unseen avg", "overall avg"]
+    head = ["configuration", "seeds", "source avg", "unseen avg", "overall avg"]
     head += ["paper Table 4: seen", "paper Table 4: unseen"] if table4 is not None else []
     lines = [f"### {title}, average {what[1]} (mean ± std over seeds)", "",
              "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for label in labels:
-        avg = {r["task"]: cell(r, what) for r in table[(q, label)] if r["group"] == "avg"}
-        cells = [label, avg["source_avg"], avg["unseen_avg"], avg["overall_avg"]]
+        avg = {r["task"]: r for r in table[(q, label)] if r["group"] == "avg"}
+        cells = [label, str(avg["overall_avg"]["seeds"]), *(cell(avg[k], what) for k in ("source_avg", "unseen_avg", "overall_avg"))]
         if table4 is not None:
             cells += [str(table4.get(label, {}).get(k, "")) for k in ("source_avg", "unseen_avg")]
         lines.append("| " + " | ".join(cells) + " |")
@@ -423,9 +423,9 @@ def late_table(ts, configs: dict, what=train.WIN_RATE) -> str:
         for names in groups.values():
             per, updates = late_average(runs, names, key)
             cells.append(cell({f"{key}_mean": per.mean(), f"{key}_std": per.std(), "seeds": len(per)}, what))
-        lines.append(f"| {algo} ({q}) | {', '.join(map(str, updates))} | " + " | ".join(cells) + " |")
+        lines.append(f"| {algo} ({q}) | {len(runs)} | {', '.join(map(str, updates))} | " + " | ".join(cells) + " |")
     return "\n".join([f"### {ts.name}: average {label} over the last {LATE} evaluations (mean ± std over seeds)", "",
-                      "| configuration | updates | " + " | ".join(groups) + " |", "|---" * (len(groups) + 2) + "|",
+                      "| configuration | seeds | updates | " + " | ".join(groups) + " |", "|---" * (len(groups) + 3) + "|",
                       *lines])
 
 

@@ -155,7 +155,7 @@ def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):
         shutil.copytree(out / "marine_easy-medium-stairs", out / f"marine_easy-medium-{label}")
     md = sweep.report(out)
     stairs_row = next(x for x in md.splitlines() if x.startswith("| stairs | "))
-    same = "| " + " | ".join(stairs_row.split(" | ")[1:4])
+    same = "| " + " | ".join(stairs_row.split(" | ")[1:5])
     assert f"| wo_std {same} | 87.9 | 79.7 |" in md
     assert f"| stairs+public_b {same} |" in md
     header = next(x for x in md.splitlines() if x.startswith("| task |"))
@@ -245,5 +245,5 @@ def test_report_has_the_late_averages_of_the_committed_marine_hard_trials():
     per, updates = sweep.late_average(groups[("marine_hard", "medium", "stairs")], ts.eval, "win_rate")
     assert len(updates) == sweep.LATE and len(per) == 3
     row = next(x for x in md.splitlines() if x.startswith("| stairs (medium) |")).split(" | ")
-    assert row[1] == ", ".join(map(str, updates))
+    assert row[1:3] == ["3", ", ".join(map(str, updates))]
     assert row[-1] == f"{100 * per.mean():.1f} ± {100 * per.std():.1f} |"
