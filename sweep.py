@@ -375,15 +375,16 @@ def paper_column(per_task: dict, rows: list[dict]) -> list[str]:
 
 def averages_table(title: str, q: str, table: dict, labels: list[str], table4: dict | None = None,
                    what=train.WIN_RATE) -> str:
-    """Table 4's layout for one quality: the averages of each configuration; with `table4` (the
-    paper's ablation numbers of this task set) those beside."""
+    """Table 4's layout for one quality: each configuration's number of seeds and averages; with
+    `table4` (the paper's ablation numbers of this task set) those beside."""
     head = ["configuration", "seeds", "source avg", "unseen avg", "overall avg"]
     head += ["paper Table 4: seen", "paper Table 4: unseen"] if table4 is not None else []
     lines = [f"### {title}, average {what[1]} (mean ± std over seeds)", "",
              "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for label in labels:
         avg = {r["task"]: r for r in table[(q, label)] if r["group"] == "avg"}
-        cells = [label, str(avg["overall_avg"]["seeds"]), *(cell(avg[k], what) for k in ("source_avg", "unseen_avg", "overall_avg"))]
+        cells = [label, str(avg["overall_avg"]["seeds"]),
+                 *(cell(avg[k], what) for k in ("source_avg", "unseen_avg", "overall_avg"))]
         if table4 is not None:
             cells += [str(table4.get(label, {}).get(k, "")) for k in ("source_avg", "unseen_avg")]
         lines.append("| " + " | ".join(cells) + " |")
@@ -412,8 +413,9 @@ def late_average(runs: list[dict], names: list[str], key: str, k: int = LATE) ->
 
 
 def late_table(ts, configs: dict, what=train.WIN_RATE) -> str:
-    """The source / unseen / overall averages of each configuration over the last LATE evaluations
-    (late_average), mean ± std over seeds: a level less sensitive to where a noisy curve ends."""
+    """The number of seeds and the source / unseen / overall averages of each configuration over the
+    last LATE evaluations (late_average), mean ± std over seeds: a level less sensitive to where a
+    noisy curve ends."""
     key, label, _ = what
     groups = {"source avg": list(ts.train), "unseen avg": [n for n in ts.eval if n not in ts.train],
               "overall avg": list(ts.eval)}
