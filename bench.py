@@ -39,6 +39,8 @@ from torch.utils.flop_counter import FlopCounterMode
 
 import envs
 import stairs
+import stairs_public
+import stairs_td3bc
 import train
 
 ODIS_3M = Path(__file__).resolve().parent.parent / "shared" / "data" / "odis" / "3m" / "medium" / "part_0.h5"
@@ -56,8 +58,8 @@ def params():
     paper = {"stairs": "220,023", "updet-m": "79,095"}
     for algo, public, sizes in [("stairs", False, MARINE), ("stairs", True, MARINE_PUBLIC),
                                 ("updet-m", False, MARINE), *[(a, False, MARINE) for a in stairs.ALGOS[1:-1]]]:
-        cfg = stairs.make_config(algo, public, **sizes)
-        a, m = stairs.count_parameters(stairs.StairsAgent(cfg)), stairs.count_parameters(stairs.make_mixer(cfg))
+        cfg = stairs_public.make_config(algo, public, **sizes)
+        a, m = stairs.count_parameters(stairs_public.make_agent(cfg)), stairs.count_parameters(stairs_public.make_mixer(cfg))
         label = algo + (f" (public-code options, {cfg.mixer})" if public else "")
         ref = ("agent 197,190 + mixer 22,833" if public else paper.get(algo, ""))
         print(f"{label:<42}{a:>10,}{m:>10,}{a + m:>10,}   {ref}")
@@ -134,7 +136,7 @@ def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_u
     torch.manual_seed(0)
     nets = train.build_nets(cfg, device)
     if task.continuous:                                                      # TD3+BC: its own two optimisers
-        params, opt = None, stairs.td3bc_optimisers(nets)
+        params, opt = None, stairs_td3bc.td3bc_optimisers(nets)
     else:
         params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
         opt = torch.optim.Adam(params, lr=cfg.lr)

@@ -15,7 +15,7 @@ while recording, so the 100 episodes differ (seed per episode).
     python hc_behaviour.py record --policy runs/hc-td3 --data-dir data      # 100 trajectories per source task
 
 TD3's published settings: MLPs 256-256, Adam 3e-4, batch 256, gamma 0.99, Polyak 0.005, target
-smoothing 0.2 clipped at 0.5 (`stairs.smoothing_noise`), actor every 2 updates, exploration noise
+smoothing 0.2 clipped at 0.5 (`stairs_td3bc.smoothing_noise`), actor every 2 updates, exploration noise
 0.1, the first 25,000 steps random. Checkpoints and datasets are written atomically.
 """
 from __future__ import annotations
@@ -34,10 +34,10 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import envs
-import stairs
+import stairs_td3bc
 
 OBS, ACT = 17, 6                       # HalfCheetah-v5 observation and action sizes
-TD3 = types.SimpleNamespace(policy_noise=0.2, noise_clip=0.5)   # what stairs.smoothing_noise reads
+TD3 = types.SimpleNamespace(policy_noise=0.2, noise_clip=0.5)   # what stairs_td3bc.smoothing_noise reads
 
 
 def mlp(d_in: int, d_out: int, hidden: int = 256) -> nn.Sequential:
@@ -78,7 +78,7 @@ def td3_update(nets: dict, opts: dict, batch, it: int, gen: torch.Generator, gam
     """One TD3 update on (s, a, r, s', not_done) [M, ...] tensors; the actor and the targets every 2nd."""
     s, a, r, s2, not_done = batch
     with torch.no_grad():
-        a2 = (nets["target_actor"](s2) + stairs.smoothing_noise(a.shape, TD3, gen)).clamp(-1, 1)
+        a2 = (nets["target_actor"](s2) + stairs_td3bc.smoothing_noise(a.shape, TD3, gen)).clamp(-1, 1)
         y = r + gamma * not_done * torch.minimum(*nets["target_critic"](s2, a2))
     q1, q2 = nets["critic"](s, a)
     opts["critic"].zero_grad()
@@ -89,7 +89,7 @@ def td3_update(nets: dict, opts: dict, batch, it: int, gen: torch.Generator, gam
         (-nets["critic"](s, nets["actor"](s))[0].mean()).backward()
         opts["actor"].step()
         for name in ("actor", "critic"):
-            stairs.polyak_update(nets[f"target_{name}"], nets[name], 0.005)
+            stairs_td3bc.polyak_update(nets[f"target_{name}"], nets[name], 0.005)
 
 
 def evaluate(actor: Actor, episodes: int, seed: int, episode_steps: int) -> float:

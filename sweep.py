@@ -63,6 +63,8 @@ from tqdm import tqdm
 
 import envs
 import stairs
+import stairs_public
+import stairs_td3bc
 import train
 
 ROOT = Path(__file__).resolve().parent
@@ -93,8 +95,8 @@ def parse_args(argv=None):
     p.add_argument("--num-cpus", type=int, default=os.cpu_count(), help="CPUs of the local Ray")
     p.add_argument("--cpus-per-trial", type=int, default=1, help="CPUs Ray reserves per trial (= its torch threads)")
     p.add_argument("--gpus-per-trial", type=float, default=1.0, help="GPUs per trial when it runs on cuda (0.5: two per GPU)")
-    p.add_argument("--public-option", nargs="+", default=["none"], choices=["none", *stairs.PUBLIC_CODE],
-                   help="an axis of the grid: the public code's options (stairs.PUBLIC_CODE, SPEC-NOTES §2 (a)-(f) "
+    p.add_argument("--public-option", nargs="+", default=["none"], choices=["none", *stairs_public.PUBLIC_CODE],
+                   help="an axis of the grid: the public code's options (stairs_public.PUBLIC_CODE, SPEC-NOTES §2 (a)-(f) "
                         "and double_q) switched on one at a time, 'none' = the paper (default); a trial with "
                         "option x runs in <task_set>-<quality>-<algo>+public_x")
     p.add_argument("--report", metavar="DIR", default="", help="only rebuild DIR's tables from its finished trials")
@@ -116,7 +118,7 @@ def make_trials(ns) -> list[Trial]:
     base.update(data_dir=str(Path(ns.data_dir).resolve()), out=str(out), threads=ns.threads or ns.cpus_per_trial)
     trials = []
     for ts, q, algo, option in itertools.product(ns.task_set, ns.quality, ns.algo, ns.public_option):
-        extra = [f"{k}={v}" for k, v in stairs.PUBLIC_CODE.get(option, {}).items()]
+        extra = [f"{k}={v}" for k, v in stairs_public.PUBLIC_CODE.get(option, {}).items()]
         args = train.Args(**{**base, "task_set": ts, "quality": q, "algo": algo, "cfg": [*ns.cfg, *extra]})
         train.check_args(args)
         label = algo if option == "none" else f"{algo}+public_{option}"
@@ -514,10 +516,10 @@ def report(out: Path) -> str:
 
 
 def column_order(label: str) -> tuple[int, int]:
-    """Sort key of a report column: the algorithm's place in stairs.ALL_ALGOS, then its public-code
-    option ("stairs" before "stairs+public_a" ... "stairs+public_double_q", in stairs.PUBLIC_CODE's order)."""
+    """Sort key of a report column: the algorithm's place in stairs_td3bc.ALL_ALGOS, then its public-code
+    option ("stairs" before "stairs+public_a" ... "stairs+public_double_q", in stairs_public.PUBLIC_CODE's order)."""
     algo, _, option = label.partition("+public_")
-    return stairs.ALL_ALGOS.index(algo), (list(stairs.PUBLIC_CODE).index(option) + 1 if option else 0)
+    return stairs_td3bc.ALL_ALGOS.index(algo), (list(stairs_public.PUBLIC_CODE).index(option) + 1 if option else 0)
 
 
 def plot_curves(configs: dict, ts, refs: dict, path: Path, what=train.WIN_RATE):

@@ -16,8 +16,8 @@ A run directory holds config.json, metrics.jsonl, ckpt.pt, results.{md,csv,json}
 learning_curve.png and attention.png.
 
 `--task-set halfcheetah` (MaMuJoCo, continuous actions) trains the TD3+BC actor-critic of
-stairs.make_td3bc_config instead (`--algo updet-bc` for the UPDeT + TD3+BC baseline): one
-`stairs.td3bc_update` per task per step (critics every update, actor and Polyak targets every second;
+stairs_td3bc.make_td3bc_config instead (`--algo updet-bc` for the UPDeT + TD3+BC baseline): one
+`stairs_td3bc.td3bc_update` per task per step (critics every update, actor and Polyak targets every second;
 --grad-clip and --target-interval do not apply), evaluation of the deterministic actor
 (`ActorPolicy`), results as episode returns; its datasets come from hc_behaviour.py, no attention.png.
 `--obs-norm` adds TD3+BC's state normalisation (`obs_stats`; off by default: the paper does not say).
@@ -45,6 +45,8 @@ from tqdm import tqdm
 
 import envs
 import stairs
+import stairs_public
+import stairs_td3bc
 
 
 @dataclass
@@ -95,7 +97,7 @@ def add_args(p: argparse.ArgumentParser, several=(), skip=()) -> None:
     """One flag per Args field (`task_set` -> `--task-set`); the fields named in `several` take one
     or more values (sweep.py's grid), those in `skip` get no flag."""
     choices = {"task_set": list(envs.TASK_SETS), "quality": list(envs.QUALITIES),
-               "algo": list(stairs.ALL_ALGOS),
+               "algo": list(stairs_td3bc.ALL_ALGOS),
                "precision": list(stairs.PRECISIONS),
                "env": ["", *envs.ENVS], "device": ["auto", "cpu", "cuda"]}
     for f in fields(Args):
@@ -161,14 +163,14 @@ def task_sizes(task: envs.Task) -> dict:
 
 def model_config(args: Args, task: envs.Task) -> stairs.StairsConfig:
     """The model of --algo for the task set: the discrete Q-network, or for a continuous task
-    (MaMuJoCo) the TD3+BC actor-critic of stairs.make_td3bc_config."""
+    (MaMuJoCo) the TD3+BC actor-critic of stairs_td3bc.make_td3bc_config."""
     try:
         if task.continuous:
             if args.public_code:
-                fail("--public-code: the authors' public code has no MaMuJoCo model (stairs.py docstring)")
-            return stairs.make_td3bc_config(args.algo, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en,
+                fail("--public-code: the authors' public code has no MaMuJoCo model (stairs_td3bc.py docstring)")
+            return stairs_td3bc.make_td3bc_config(args.algo, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en,
                                             **parse_overrides(args.cfg))
-        return stairs.make_config(args.algo, args.public_code, **task_sizes(task), **parse_overrides(args.cfg))
+        return stairs_public.make_config(args.algo, args.public_code, **task_sizes(task), **parse_overrides(args.cfg))
     except ValueError as e:
         fail(str(e))
 
@@ -197,7 +199,7 @@ def pick_device(name: str) -> torch.device:
 class EpisodeStore:
     """All episodes of one task's dataset, packed row-wise: episode e owns rows
     start[e] .. start[e] + len[e] (its len[e] real steps and the bootstrap step). A continuous task's
-    (MaMuJoCo) store has float actions, no available actions, and gives stairs.JointBatch batches."""
+    (MaMuJoCo) store has float actions, no available actions, and gives stairs_td3bc.JointBatch batches."""
 
     def __init__(self, task: envs.Task, data: dict, device, norm: dict | None = None):
         self.task, self.device, self.norm = task, device, norm
@@ -229,7 +231,7 @@ class EpisodeStore:
         n_starts = -(-self.len[ep] // period)                                      # ceil(len / T_H) >= 1
         return period * (rng.random(len(ep)) * n_starts).astype(np.int64)
 
-    def batch(self, ep: np.ndarray, offset: np.ndarray | None = None, window: int = 0) -> stairs.Batch | stairs.JointBatch:
+    def batch(self, ep: np.ndarray, offset: np.ndarray | None = None, window: int = 0) -> stairs.Batch | stairs_td3bc.JointBatch:
         """Episodes `ep` padded to the longest; with `offset` [B] and `window`, only steps offset[b] ..
         offset[b] + window - 1 of each (and the slot after them for the TD bootstrap), as a batch whose
         step 0 is the window's first step."""
@@ -248,7 +250,7 @@ class EpisodeStore:
             own, other = self.task.split_obs(self.obs[flat])                      # [B, T1, N, Ko | Kx, 2]
             ally, joints = self.task.split_state(self.state[flat])                # [B, T1, N, d_sa], [B, T1, Ke, d_se]
             mask = lambda m: torch.as_tensor(m, device=self.device).expand(len(ep), *m.shape)  # [N, K] -> [B, N, K]
-            return stairs.JointBatch(own, other, mask(self.task.own_mask), mask(self.task.other_mask), ally, joints,
+            return stairs_td3bc.JointBatch(own, other, mask(self.task.own_mask), mask(self.task.other_mask), ally, joints,
                                      self.actions[flat] * filled[..., None, None], self.reward[flat] * filled,
                                      self.terminated[flat] & filled, filled, stored)
         own, oa, en = self.task.split_obs(self.obs[flat])                         # [B, T1, N, ...]
@@ -341,9 +343,9 @@ class GreedyPolicy:
 
 class ActorPolicy:
     """A JointNet actor as an envs.Policy of a continuous task: one action per own joint (padded slots
-    0, padded tokens masked), histories carried; the online counterpart of stairs.joint_unroll."""
+    0, padded tokens masked), histories carried; the online counterpart of stairs_td3bc.joint_unroll."""
 
-    def __init__(self, actor: stairs.JointNet, task: envs.Task, device, norm: dict | None = None):
+    def __init__(self, actor: stairs_td3bc.JointNet, task: envs.Task, device, norm: dict | None = None):
         self.actor, self.task, self.device, self.norm = actor, task, device, norm
         pad = np.concatenate([task.own_mask, task.other_mask], -1)                # [N, Ko + Kx]
         self.keep, self.own_mask = (torch.as_tensor(m, device=device) for m in (pad, task.own_mask))
@@ -471,12 +473,12 @@ def train_update(nets: dict, opt, params: list, batch: stairs.Batch, gen, update
     """Update number `update` (0-based) on one batch: the loss (§3.4), one clipped Adam step, and the
     hard target copy every `target_interval` updates. With `EpisodeStore.batch` this is the whole
     per-update work of the training loop; bench.py times exactly `train_update(.., store.batch(ep), ..)`.
-    A continuous model (TD3+BC) makes `stairs.td3bc_update` instead (its own target schedule, no
+    A continuous model (TD3+BC) makes `stairs_td3bc.td3bc_update` instead (its own target schedule, no
     gradient clipping, as TD3+BC); its gradient norm is reported as NaN."""
-    if isinstance(batch, stairs.JointBatch):
-        info = stairs.td3bc_update(nets, opt, batch, update, gen, precision=args.precision)
+    if isinstance(batch, stairs_td3bc.JointBatch):
+        info = stairs_td3bc.td3bc_update(nets, opt, batch, update, gen, precision=args.precision)
         return info, float("nan")
-    loss, info = stairs.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
+    loss, info = stairs_public.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
                                     batch, gen, precision=args.precision, overlap=args.overlap)
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -490,8 +492,8 @@ def train_update(nets: dict, opt, params: list, batch: stairs.Batch, gen, update
 
 def build_nets(cfg, device):
     if cfg.action_space == "continuous":                    # actor, twin critics + mixers, their targets
-        return stairs.build_td3bc(cfg).to(device)
-    agent, mixer = stairs.StairsAgent(cfg).to(device), stairs.make_mixer(cfg).to(device)
+        return stairs_td3bc.build_td3bc(cfg).to(device)
+    agent, mixer = stairs_public.make_agent(cfg).to(device), stairs_public.make_mixer(cfg).to(device)
     target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
     for p in [*target_agent.parameters(), *target_mixer.parameters()]:
         p.requires_grad_(False)
@@ -515,8 +517,8 @@ def dormant_ratio(agent, store: EpisodeStore, ep, tau: float = 0.05) -> float:
              for m in agent.modules() if isinstance(m, torch.nn.ReLU)]
     b = store.batch(ep)
     with torch.no_grad():
-        if isinstance(b, stairs.JointBatch):
-            stairs.joint_unroll(agent, b, b.filled.sum(1))
+        if isinstance(b, stairs_td3bc.JointBatch):
+            stairs_td3bc.joint_unroll(agent, b, b.filled.sum(1))
         else:
             stairs.unroll(agent, b.own, b.oa, b.en, b.filled.sum(1))
     for h in hooks:
@@ -548,7 +550,7 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
     continuous = cfg.action_space == "continuous"
     policy = nets["actor"] if continuous else nets["agent"]                   # what acts in evaluation
     params = [*policy.parameters(), *nets["mixer"].parameters()]
-    opt = stairs.td3bc_optimisers(nets) if continuous else torch.optim.Adam(params, lr=cfg.lr)
+    opt = stairs_td3bc.td3bc_optimisers(nets) if continuous else torch.optim.Adam(params, lr=cfg.lr)
     what = metric(first)
     key, _, scale = what
     np_rng, gen = np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed)
@@ -815,7 +817,7 @@ def main(argv=None):
         task_set = envs.TASK_SETS[saved.task_set]
         env = args.env or saved.env or task_set.env
         cfg = stairs.StairsConfig(**{**ckpt["config"], "nu": tuple(ckpt["config"]["nu"])})
-        agent = (stairs.JointNet(cfg) if cfg.action_space == "continuous" else stairs.StairsAgent(cfg)).to(device)
+        agent = (stairs_td3bc.JointNet(cfg) if cfg.action_space == "continuous" else stairs_public.make_agent(cfg)).to(device)
         agent.load_state_dict(ckpt["model"])
         res = evaluate(agent, env, task_set.eval, args.eval_episodes, args.seed[0], device, ckpt.get("obs_norm"))
         md, rows = results_table([{"results": res}], task_set, {},
