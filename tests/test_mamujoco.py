@@ -352,29 +352,29 @@ def test_rollout_refuses_an_action_on_a_padded_slot():
 @pytest.mark.parametrize("name,obs_norm", [("hc-1-2-3", False), ("hc-2-2-2", False), ("hc-1-2-3", True)])
 def test_actor_policy_online_equals_the_offline_unroll(name, obs_norm):
     """train.ActorPolicy acting in the MaMuJoCo env (tokens from raw observations, histories carried)
-    and stairs.joint_unroll over the recorded episodes through train.EpisodeStore (the training
+    and stairs_td3bc.joint_unroll over the recorded episodes through train.EpisodeStore (the training
     batches) give the same actions at every step: the online and offline paths agree, also with
     --obs-norm's statistics (the policy normalises raw observations, the store its dataset); the batch
     is a valid JointBatch that the TD3+BC losses take."""
-    import stairs
+    import stairs_td3bc
     import torch
     import train
     t = envs.MamujocoTask(name)
     t.episode_limit = 6
     torch.manual_seed(0)
-    cfg = stairs.make_td3bc_config(d_state_ally=t.d_state_ally, d_state_en=t.d_state_en, embed_dim=16, ffn_mult=2,
+    cfg = stairs_td3bc.make_td3bc_config(d_state_ally=t.d_state_ally, d_state_en=t.d_state_en, embed_dim=16, ffn_mult=2,
                                    mixer_dim=8, mixer_heads=2, T_H=2)
-    nets = stairs.build_td3bc(cfg)
+    nets = stairs_td3bc.build_td3bc(cfg)
     norm = train.obs_stats(t, [_episodes("hc-6")]) if obs_norm else None
     episodes, _ = t.rollout(train.ActorPolicy(nets["actor"], t, torch.device("cpu"), norm), 3, seed=2, progress=False, n_envs=2)
     store = train.EpisodeStore(t, episodes, torch.device("cpu"), norm)
     b = store.batch(np.arange(3))
-    stairs.check_joint_batch(b, cfg)
-    pi, _ = stairs.joint_unroll(nets["actor"], b, b.filled.sum(1))
+    stairs_td3bc.check_joint_batch(b, cfg)
+    pi, _ = stairs_td3bc.joint_unroll(nets["actor"], b, b.filled.sum(1))
     real = b.filled[..., None, None] & b.own_mask[:, None]
     torch.testing.assert_close(pi[real], b.actions[real], rtol=1e-5, atol=1e-6)
     assert (b.actions[~real] == 0).all() and b.observed[:, -1].all() and not b.filled[:, -1].any()
-    for loss in (stairs.critic_loss, stairs.actor_loss):
+    for loss in (stairs_td3bc.critic_loss, stairs_td3bc.actor_loss):
         assert torch.isfinite(loss(nets, b, torch.Generator().manual_seed(0))[0])
 
 

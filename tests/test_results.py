@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 import envs
 import stairs
+import stairs_public
 import sweep
 import train
 from conftest import ROOT
@@ -133,16 +134,16 @@ def test_paper_column_averages_its_tasks():
 
 def test_public_options_are_one_grid_axis_each_alone(tmp_path):
     ns = sweep.parse_args(["--task-set", "marine_easy", "--quality", "medium", "--algo", "stairs", "--seed", "0", "1",
-                           "--public-option", "none", *stairs.PUBLIC_CODE, "--cfg", "lr=0.001", "--out", str(tmp_path)])
+                           "--public-option", "none", *stairs_public.PUBLIC_CODE, "--cfg", "lr=0.001", "--out", str(tmp_path)])
     trials = sweep.make_trials(ns)
     assert [t.dir.relative_to(tmp_path).as_posix() for t in trials[::2]] == ["marine_easy-medium-stairs/seed0"] + [
-        f"marine_easy-medium-stairs+public_{o}/seed0" for o in stairs.PUBLIC_CODE]
+        f"marine_easy-medium-stairs+public_{o}/seed0" for o in stairs_public.PUBLIC_CODE]
     sizes = dict(d_own=10, d_oa=13, d_en=13, n_base_actions=5)
-    for t, option in zip(trials[::2], ["none", *stairs.PUBLIC_CODE]):
+    for t, option in zip(trials[::2], ["none", *stairs_public.PUBLIC_CODE]):
         cfg = stairs.make_config("stairs", **sizes, **train.parse_overrides(t.args.cfg))
-        assert cfg == stairs.make_config("stairs", **sizes, lr=0.001, **stairs.PUBLIC_CODE.get(option, {}))
-    everything = {k: v for o in stairs.PUBLIC_CODE.values() for k, v in o.items()}
-    assert stairs.make_config("stairs", True, **sizes) == stairs.make_config("stairs", **sizes, **everything)
+        assert cfg == stairs.make_config("stairs", **sizes, lr=0.001, **stairs_public.PUBLIC_CODE.get(option, {}))
+    everything = {k: v for o in stairs_public.PUBLIC_CODE.values() for k, v in o.items()}
+    assert stairs_public.make_config("stairs", True, **sizes) == stairs.make_config("stairs", **sizes, **everything)
 
 
 def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):
@@ -164,7 +165,7 @@ def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):
 
 def test_report_columns_follow_the_algorithms_then_the_public_options_order():
     """Columns: stairs.ALL_ALGOS's order, each algorithm's public-code options after it in
-    stairs.PUBLIC_CODE's order (not alphabetical, which would put double_q between d and e)."""
+    stairs_public.PUBLIC_CODE's order (not alphabetical, which would put double_q between d and e)."""
     labels = ["updet-m", "stairs+public_double_q", "wo_std", "stairs+public_e", "stairs", "stairs+public_d"]
     assert sorted(labels, key=sweep.column_order) == [
         "stairs", "stairs+public_d", "stairs+public_e", "stairs+public_double_q", "wo_std", "updet-m"]
