@@ -2,9 +2,11 @@
 
 Each test is a property over hypothesis-drawn sizes and cites the section / equation it checks:
 eq. (2) entity embeddings, eq. (3) recursive Spatial-Former, eq. (4) temporal module, eq. (5)
-dual FFN, §3.3 token dropout, §3.4 mixers (Qatten; the public code's mt_qattn) and TD + BC loss,
-the Batch validation of check_batch. Comparisons against oracles
-written out here run in float64 (modules and inputs are `.double()`d).
+dual FFN, §4.3 token dropout, §4.4 Qatten mixer and TD + BC loss, the Batch validation of
+check_batch. Comparisons against oracles written out here run in float64 (modules and inputs are
+`.double()`d). The configuration under test is `make_config` and `build_agent`, `build_mixer`,
+`stairs_loss` below (the paper's); test_stairs_public.py runs the same properties on the public
+code's variants by swapping them, so the oracles read the options they implement from the config.
 """
 import contextlib
 import functools
@@ -24,16 +26,24 @@ seeds = st.integers(0, 2**16)
 close = torch.testing.assert_close  # float64 defaults: rtol 1e-7, atol 1e-7
 
 
-def make_agent(algo="stairs", public_code=False, seed=0, **overrides):
+def make_config(algo="stairs", **overrides):
+    """The configuration under test: `algo` with the sizes above and `overrides`."""
+    return stairs.make_config(algo, **{**SIZES, **overrides})
+
+
+build_agent, build_mixer, stairs_loss = stairs.StairsAgent, stairs.make_mixer, stairs.stairs_loss
+
+
+def make_agent(algo="stairs", seed=0, **overrides):
     """A float64 agent with small dims; `overrides` go to make_config."""
     torch.manual_seed(seed)
-    return stairs.StairsAgent(stairs.make_config(algo, public_code, **{**SIZES, **SMALL, **overrides})).double()
+    return build_agent(make_config(algo, **{**SMALL, **overrides})).double()
 
 
 def make_mixer(cfg, seed=0):
     """A float64 mixer of the kind cfg.mixer names."""
     torch.manual_seed(seed)
-    return stairs.make_mixer(cfg).double()
+    return build_mixer(cfg).double()
 
 
 def randn(gen, *shape):
@@ -82,9 +92,9 @@ def make_batch(cfg, episodes, N, Ka, Ke, seed, extra_pad=0):
 episodes_st = st.lists(st.tuples(st.integers(1, 4), st.booleans(), st.booleans()), min_size=1, max_size=3)
 
 
-def networks(algo, public_code, seed, **overrides):
+def networks(algo, seed, **overrides):
     """Online and target agent + mixer (different weights, so the target really is another network)."""
-    agent, target = (make_agent(algo, public_code, seed + i, **overrides) for i in (0, 1))
+    agent, target = (make_agent(algo, seed + i, **overrides) for i in (0, 1))
     return agent, make_mixer(agent.cfg, seed + 2), target, make_mixer(agent.cfg, seed + 3)
 
 
@@ -114,15 +124,15 @@ def step_loop(agent, own, oa, en, n, keep=None):
 
 
 # ----------------------------------------------------------------------------------------------
-# Entity tokens: permutations, any counts, padding (eq. 2, §3.1)
+# Entity tokens: permutations, any counts, padding (eq. 2)
 
 
 @given(R=st.integers(1, 3), Ka=st.integers(0, 4), Ke=st.integers(0, 4), t=st.integers(0, 6),
-       public_code=st.booleans(), seed=seeds)
-def test_token_order_is_irrelevant_one_step(R, Ka, Ke, t, public_code, seed):
+       seed=seeds)
+def test_token_order_is_irrelevant_one_step(R, Ka, Ke, t, seed):
     """eq. (2)-(3): the tokens form a set. Permuting oa tokens changes no Q-value; permuting en tokens
     permutes the entity-action values Q[n_base + j] the same way; base-action values and histories stay."""
-    agent, gen = make_agent(public_code=public_code, seed=seed), torch.Generator().manual_seed(seed)
+    agent, gen = make_agent(seed=seed), torch.Generator().manual_seed(seed)
     own, oa, en = tokens(gen, (R,), Ka, Ke)
     h_L, h_H = histories(agent, gen, R)
     pa, pe = torch.randperm(Ka, generator=gen), torch.randperm(Ke, generator=gen)
@@ -136,12 +146,12 @@ def test_token_order_is_irrelevant_one_step(R, Ka, Ke, t, public_code, seed):
 
 
 @given(episodes=episodes_st, N=st.integers(1, 3), Ka=st.integers(0, 3), Ke=st.integers(1, 3),
-       public_code=st.booleans(), seed=seeds)
-def test_token_order_is_irrelevant_whole_episode(episodes, N, Ka, Ke, public_code, seed):
+       seed=seeds)
+def test_token_order_is_irrelevant_whole_episode(episodes, N, Ka, Ke, seed):
     """eq. (2)-(4) over an unrolled episode: a different random token order at every step, agent and
     episode leaves the base-action Q unchanged and permutes the entity-action Q with the en tokens
     (so the histories carried between steps are permutation-invariant too)."""
-    agent, gen = make_agent(public_code=public_code, seed=seed), torch.Generator().manual_seed(seed)
+    agent, gen = make_agent(seed=seed), torch.Generator().manual_seed(seed)
     b = make_batch(agent.cfg, episodes, N, Ka, Ke, seed)
     lens = b.filled.sum(1)
     pa = torch.rand(*b.oa.shape[:-1], generator=gen).argsort(-1)            # [B, T1, N, Ka]
@@ -156,7 +166,7 @@ def test_token_order_is_irrelevant_whole_episode(episodes, N, Ka, Ke, public_cod
 
 @given(R=st.integers(1, 3), Ka=st.integers(0, 4), Ke=st.integers(0, 4), entity_actions=st.booleans(), seed=seeds)
 def test_one_set_of_weights_for_any_entity_count(R, Ka, Ke, entity_actions, seed):
-    """§3.1: one linear map per entity type, so the same weights take any Ka, Ke (also Ka = 0, Ke = 0);
+    """eq. (2): one linear map per entity type, so the same weights take any Ka, Ke (also Ka = 0, Ke = 0);
     A = n_base + Ke with entity actions (UPDeT head), n_base without; the parameter count is fixed
     by the config alone."""
     agent, gen = make_agent(seed=seed, entity_actions=entity_actions), torch.Generator().manual_seed(seed)
@@ -170,11 +180,11 @@ def test_one_set_of_weights_for_any_entity_count(R, Ka, Ke, entity_actions, seed
 
 
 @given(R=st.integers(1, 3), Ka=st.integers(0, 3), Ke=st.integers(0, 3), Pa=st.integers(0, 2), Pe=st.integers(0, 2),
-       t=st.integers(0, 5), mode=st.sampled_from(["remove", "attn_mask"]), seed=seeds)
-def test_padded_tokens_change_nothing_one_step(R, Ka, Ke, Pa, Pe, t, mode, seed):
+       t=st.integers(0, 5), seed=seeds)
+def test_padded_tokens_change_nothing_one_step(R, Ka, Ke, Pa, Pe, t, seed):
     """Padding mask (keep=False): junk oa/en tokens appended to a real observation give the same
-    base-action Q, the same Q for the real entities and the same histories, in both dropout modes."""
-    agent, gen = make_agent(seed=seed, dropout_mode=mode), torch.Generator().manual_seed(seed)
+    base-action Q, the same Q for the real entities and the same histories."""
+    agent, gen = make_agent(seed=seed), torch.Generator().manual_seed(seed)
     own, oa, en = tokens(gen, (R,), Ka, Ke)
     _, junk_oa, junk_en = tokens(gen, (R,), Pa, Pe)
     h_L, h_H = histories(agent, gen, R)
@@ -207,13 +217,13 @@ def test_padded_tokens_change_nothing_whole_episode(episodes, N, Ka, Ke, Pa, Pe,
 # Temporal module (eq. 4)
 
 
-@given(T=st.integers(1, 7), T_H=st.integers(1, 9), R=st.integers(1, 2), before=st.booleans(), seed=seeds)
-def test_history_schedule(T, T_H, R, before, seed):
+@given(T=st.integers(1, 7), T_H=st.integers(1, 9), R=st.integers(1, 2), seed=seeds)
+def test_history_schedule(T, T_H, R, seed):
     """eq. (4): h_L_t = z_sp[-2] changes every step; h_H_t = GRU(h_H_{t-1}, h_L_t) exactly when
     t mod T_H == 0, else h_H_{t-1} (also T_H = 1 and T_H > T); both histories are zero at t = 0.
-    Public-code option (c) `gru_before_spatial`: the GRU runs on h_L_{t-1} before the spatial pass
+    With the public code's `gru_before_spatial` the GRU runs on h_L_{t-1} before the spatial pass
     (also at t = 0, on zeros) and its output is the h_H token of the same step."""
-    agent, gen = make_agent(seed=seed, T_H=T_H, gru_before_spatial=before), torch.Generator().manual_seed(seed)
+    agent, gen = make_agent(seed=seed, T_H=T_H), torch.Generator().manual_seed(seed)
     own, oa, en = tokens(gen, (T, R), 2, 2)
     h_L, h_H = agent.initial_history(R)
     assert not h_L.any() and not h_H.any()                                   # zero at t = 0
@@ -226,7 +236,7 @@ def test_history_schedule(T, T_H, R, before, seed):
         assert (out.h_L != h_L).any(-1).all(), f"h_L did not change at t={t}"
         if not fires:
             assert torch.equal(out.h_H, h_H), f"h_H changed at t={t}, T_H={T_H}"
-        elif before:
+        elif agent.cfg.gru_before_spatial:
             close(out.h_H, agent.gru(h_L, h_H))
             if T_H > 1:  # the fresh h_H is the token of this step: same Q as a non-firing step fed it
                 close(out.q, agent(own[t], oa[t], en[t], h_L, agent.gru(h_L, h_H), 1).q)
@@ -238,11 +248,11 @@ def test_history_schedule(T, T_H, R, before, seed):
 
 
 @given(episodes=episodes_st, N=st.integers(1, 2), cut=st.integers(0, 3), algo=st.sampled_from(stairs.ALGOS),
-       public_code=st.booleans(), seed=seeds)
-def test_causality(episodes, N, cut, algo, public_code, seed):
+       seed=seeds)
+def test_causality(episodes, N, cut, algo, seed):
     """eq. (4) is a recurrence: Q at step t depends on inputs at steps <= t only. Changing every
     input after step `cut` leaves Q at steps <= cut unchanged (and does change Q after it)."""
-    agent, gen = make_agent(algo, public_code, seed), torch.Generator().manual_seed(seed)
+    agent, gen = make_agent(algo, seed), torch.Generator().manual_seed(seed)
     b = make_batch(agent.cfg, episodes, N, 2, 2, seed)
     lens = b.filled.sum(1)
     later = torch.arange(b.own.shape[1]) > cut                                # [T1]
@@ -264,7 +274,8 @@ def test_causality(episodes, N, cut, algo, public_code, seed):
 def spatial_oracle(agent, own, oa, en, h_L, h_H):
     """eq. (2)-(4) written out: z^0 = [e, h_L, h_H]; per layer l: z^l_0 = 0, z^l_{j+1} = f(z^l_j + z^{l-1}),
     z^l = z^l_{nu_l}; Q from the own token (base actions) and the en tokens; h_L = z_sp[-2] (or [-1]).
-    Public-code option (a) `one_step_grad`: no gradient through the first recursion of layer 1 (if nu_1 > 1)."""
+    The public code's `one_step_grad`: no gradient through the first recursion of layer 1 (if nu_1 > 1),
+    and its `out_proj` before the Q head."""
     e = torch.cat([agent.W_own(own)[:, None], agent.W_oa(oa), agent.W_en(en)], 1)        # eq. (2)
     z = torch.cat([e, h_L[:, None]] + ([h_H[:, None]] if h_H is not None else []), 1)    # z^0
     for l, nu_l in enumerate(agent.cfg.nu):
@@ -274,7 +285,7 @@ def spatial_oracle(agent, own, oa, en, h_L, h_H):
             if agent.cfg.one_step_grad and l == 0 and j == 0 and nu_l > 1:
                 z_l = z_l.detach()
         z = z_l
-    out = z if agent.out_proj is None else agent.out_proj(z)
+    out = z if getattr(agent, "out_proj", None) is None else agent.out_proj(z)
     Ke, K = en.shape[1], e.shape[1]
     q = agent.q_base(out[:, 0])
     if agent.cfg.entity_actions:
@@ -283,13 +294,13 @@ def spatial_oracle(agent, own, oa, en, h_L, h_H):
 
 
 @given(nu=st.lists(st.integers(1, 3), min_size=1, max_size=3), R=st.integers(1, 3), Ka=st.integers(0, 3),
-       Ke=st.integers(0, 3), temporal=st.booleans(), dual_ffn=st.booleans(), out_proj=st.booleans(),
-       one_step_grad=st.booleans(), n_heads=st.sampled_from([1, 2, 4]), t=st.integers(1, 5), seed=seeds)
-def test_spatial_former_equals_eq3_loop(nu, R, Ka, Ke, temporal, dual_ffn, out_proj, one_step_grad, n_heads, t, seed):
+       Ke=st.integers(0, 3), temporal=st.booleans(), dual_ffn=st.booleans(),
+       n_heads=st.sampled_from([1, 2, 4]), t=st.integers(1, 5), seed=seeds)
+def test_spatial_former_equals_eq3_loop(nu, R, Ka, Ke, temporal, dual_ffn, n_heads, t, seed):
     """Oracle for eq. (3): agent.forward equals the slow loop over recursions in spatial_oracle, for
     any nu = (nu_1, .., nu_M), in value and in the gradient of every parameter."""
-    agent = make_agent(seed=seed, nu=tuple(nu), temporal=temporal, dual_ffn=dual_ffn, out_proj=out_proj,
-                       one_step_grad=one_step_grad, n_heads=n_heads, T_H=100)   # t = 1..5: no GRU update here
+    agent = make_agent(seed=seed, nu=tuple(nu), temporal=temporal, dual_ffn=dual_ffn, n_heads=n_heads,
+                       T_H=100)                                     # t = 1..5: no GRU update here
     gen = torch.Generator().manual_seed(seed)
     own, oa, en = tokens(gen, (R,), Ka, Ke)
     h_L, h_H = histories(agent, gen, R)
@@ -308,12 +319,13 @@ def test_spatial_former_equals_eq3_loop(nu, R, Ka, Ke, temporal, dual_ffn, out_p
 
 @given(episodes=st.lists(st.tuples(st.integers(0, 5), st.booleans(), st.booleans()), min_size=1, max_size=4),
        N=st.integers(1, 3), Ka=st.integers(0, 2), Ke=st.integers(0, 2), p=st.sampled_from([0.0, 0.5]),
-       algo=st.sampled_from(stairs.ALGOS), public_code=st.booleans(), seed=seeds)
-def test_unroll_equals_step_loop(episodes, N, Ka, Ke, p, algo, public_code, seed):
+       algo=st.sampled_from(stairs.ALGOS), seed=seeds)
+def test_unroll_equals_plain_unroll_and_step_loop(episodes, N, Ka, Ke, p, algo, seed):
     """Oracle for the packing / sorting / scatter of unroll: Q of episodes of different lengths (also 0)
-    equals a per-episode loop of agent.forward from zero histories (eq. 4), with the same token keep
-    mask, and Q is exactly zero beyond n_steps."""
-    agent = make_agent(algo, public_code, seed)
+    equals stairs.unroll_plain (every row through every step) and a per-episode loop of agent.forward
+    from zero histories written here (eq. 4), with the same token keep mask; Q is exactly zero beyond
+    n_steps."""
+    agent = make_agent(algo, seed)
     gen = torch.Generator().manual_seed(seed)
     lens = torch.tensor([n for n, _, _ in episodes])
     B, T1 = len(episodes), int(lens.max()) + 1
@@ -321,6 +333,7 @@ def test_unroll_equals_step_loop(episodes, N, Ka, Ke, p, algo, public_code, seed
     keep = stairs.token_keep_mask((B, T1, N), Ka, Ke, p, generator=gen)
     q = stairs.unroll(agent, own, oa, en, lens, keep)
     assert q.shape == (B, T1, N, agent.n_actions(Ke))
+    close(q, stairs.unroll_plain(agent, own, oa, en, lens, keep))
     for b in range(B):
         n = int(lens[b])
         for t, q_t in enumerate(step_loop(agent, own[b], oa[b], en[b], n, keep[b])):
@@ -352,12 +365,12 @@ def test_entity_outputs_ignore_ffn_his_with_one_layer_one_recursion():
 
 @given(nu=st.lists(st.integers(1, 2), min_size=1, max_size=2), R=st.integers(1, 3), Ka=st.integers(0, 2),
        Ke=st.integers(0, 3), n_heads=st.sampled_from([1, 2]), tau=st.sampled_from([1.0, 0.5, 0.1]),
-       mode=st.sampled_from(["remove", "attn_mask"]), seed=seeds)
-def test_attention_weights_for_inspection(nu, R, Ka, Ke, n_heads, tau, mode, seed):
-    """Attention maps (Appendix figures, attention sharpening): want_attn=True returns one [R, H, L, L]
+       seed=seeds)
+def test_attention_weights_for_inspection(nu, R, Ka, Ke, n_heads, tau, seed):
+    """Attention maps (appendix figures, attention sharpening): want_attn=True returns one [R, H, L, L]
     tensor per layer application; rows are softmax(q k^T / (tau sqrt(Dh))) and sum to 1; a dropped key
-    column is exactly zero; in "attn_mask" mode a dropped token's own row is uniform (SPEC-NOTES 2d)."""
-    agent = make_agent(seed=seed, nu=tuple(nu), n_heads=n_heads, tau=tau, dropout_mode=mode)
+    column is exactly zero (with the public code's "attn_mask" a dropped token's own row is uniform)."""
+    agent = make_agent(seed=seed, nu=tuple(nu), n_heads=n_heads, tau=tau)
     gen = torch.Generator().manual_seed(seed)
     own, oa, en = tokens(gen, (R,), Ka, Ke)
     h_L, h_H = histories(agent, gen, R)
@@ -372,7 +385,7 @@ def test_attention_weights_for_inspection(nu, R, Ka, Ke, n_heads, tau, mode, see
         kept_query = keep_all[:, None, :, None].expand_as(a)
         dropped_key = ~keep_all[:, None, None, :].expand_as(a)
         assert not a[kept_query & dropped_key].any()
-        if mode == "remove":
+        if agent.cfg.dropout_mode == "remove":
             assert not a[dropped_key].any()
         else:
             close(a[~kept_query], torch.full_like(a[~kept_query], 1 / L))
@@ -389,15 +402,15 @@ def test_attention_weights_for_inspection(nu, R, Ka, Ke, n_heads, tau, mode, see
 
 
 @given(R=st.integers(1, 4), K=st.integers(1, 6), n_heads=st.sampled_from([1, 2]), p=st.floats(0.0, 0.9),
-       mode=st.sampled_from(["remove", "attn_mask"]), want_attn=st.booleans(), seed=seeds)
-def test_layer_gradients_equal_the_public_codes_masked_fill_attention(R, K, n_heads, p, mode, want_attn, seed):
+       want_attn=st.booleans(), seed=seeds)
+def test_layer_gradients_equal_masked_fill_attention(R, K, n_heads, p, want_attn, seed):
     """Oracle, forward *and* backward: a Spatial-Former layer under a dropout bias equals the same layer
-    written as the public code writes attention, softmax(masked_fill(q k^T * scale, mask == 0, -1e9)) v,
-    where in "attn_mask" mode a dropped token's row is masked entirely (uniform, no gradient to q or k).
-    float32, the training dtype: the fused kernel's backward on fully masked rows was wrong there."""
+    written with softmax(masked_fill(q k^T * scale, mask == 0, -1e9)) v (with the public code's
+    "attn_mask" a dropped token's row is masked entirely: uniform, no gradient to q or k). float32,
+    the training dtype."""
     torch.manual_seed(seed)
-    cfg = stairs.make_config("stairs", **{**SIZES, **SMALL, "n_heads": n_heads})
-    layer = stairs.SpatialLayer(cfg)
+    agent = build_agent(make_config(**SMALL, n_heads=n_heads))
+    cfg, layer, mode = agent.cfg, agent.layers[0], agent.cfg.dropout_mode
     n_his, D, H = cfg.n_his, cfg.embed_dim, n_heads
     L = K + n_his
     gen = torch.Generator().manual_seed(seed)
@@ -406,7 +419,7 @@ def test_layer_gradients_equal_the_public_codes_masked_fill_attention(R, K, n_he
     z = torch.randn(R, L, D, generator=gen, requires_grad=True)
     w = torch.randn(R, L, D, generator=gen)                                   # a weighted sum: LayerNorm rows sum to 0
     params = [z, *layer.parameters()]
-    y, _ = layer(z, stairs.attention_bias(keep, n_his, mode), want_attn)
+    y, _ = layer(z, agent.attention_bias(keep), want_attn)
     g = torch.autograd.grad((y * w).sum(), params)
     q, k, v = layer.qkv(z).view(R, L, 3, H, D // H).transpose(1, 3).unbind(2)  # [R, H, L, Dh] each
     kept = torch.cat([keep, torch.ones(R, n_his, dtype=torch.bool)], 1)       # [R, L]
@@ -421,13 +434,13 @@ def test_layer_gradients_equal_the_public_codes_masked_fill_attention(R, K, n_he
 
 
 # ----------------------------------------------------------------------------------------------
-# Token dropout (§3.3)
+# Token dropout (§4.3)
 
 
 @given(lead=st.tuples(st.integers(1, 50), st.integers(1, 4)), Ka=st.integers(0, 4), Ke=st.integers(0, 4),
-       p=st.floats(0.0, 0.99), mode=st.sampled_from(["remove", "attn_mask"]), seed=seeds)
-def test_dropout_exclusions(lead, Ka, Ke, p, mode, seed):
-    """§3.3: a token is never dropped if it is (1) the own token, (2) a history token (not part of the
+       p=st.floats(0.0, 0.99), seed=seeds)
+def test_dropout_exclusions(lead, Ka, Ke, p, seed):
+    """§4.3: a token is never dropped if it is (1) the own token, (2) a history token (not part of the
     keep mask: in attention_bias every kept query, history tokens included, masks exactly the dropped
     entity keys, never the last n_his columns), or (3) the entity token tied to the dataset action."""
     gen = torch.Generator().manual_seed(seed)
@@ -442,23 +455,22 @@ def test_dropout_exclusions(lead, Ka, Ke, p, mode, seed):
             flat = keep.reshape(-1, 1 + Ka + Ke)
             R, L = flat.shape[0], flat.shape[1] + n_his
             keep_all = torch.cat([flat, torch.ones(R, n_his, dtype=torch.bool)], 1)   # [R, L]
-            bias = stairs.attention_bias(flat, n_his, mode)
+            bias = stairs.attention_bias(flat, n_his)
             masked = (bias < -1e30).squeeze(1).expand(R, L, L)                         # [R, query, key]
             # every kept query (own, kept entities, history tokens) sees exactly the kept tokens
             assert torch.equal(masked[keep_all], (~keep_all)[:, None, :].expand(R, L, L)[keep_all])
-            if mode == "remove":
-                assert not bias[..., -n_his:].any()
+            assert not bias[..., -n_his:].any()
 
 
 def test_dropout_keeps_the_dataset_action_entity_inside_the_loss():
-    """§3.3 (3) inside stairs_loss: the keep mask passed to the online unroll keeps, at every real
+    """§4.3 (3) inside stairs_loss: the keep mask passed to the online unroll keeps, at every real
     step, the en token whose entity action is the dataset action (also with p close to 1); other
     tokens are dropped, which changes the training loss but not the evaluation loss."""
-    agent, mixer, target, target_mixer = networks("stairs", False, 0, p_drop=0.9)
+    agent, mixer, target, target_mixer = networks("stairs", 0, p_drop=0.9)
     b = make_batch(agent.cfg, [(4, True, False), (3, False, True)], 3, 2, 3, seed=0)
     with recording_unroll() as calls:
-        loss, _ = stairs.stairs_loss(agent, mixer, target, target_mixer, b, torch.Generator().manual_seed(0))
-    assert not torch.allclose(loss, stairs.stairs_loss(agent, mixer, target, target_mixer, b, train=False)[0])
+        loss, _ = stairs_loss(agent, mixer, target, target_mixer, b, torch.Generator().manual_seed(0))
+    assert not torch.allclose(loss, stairs_loss(agent, mixer, target, target_mixer, b, train=False)[0])
     keep = calls[0][1]                                        # [B, T1, N, K] of the online pass
     n, Ka = agent.cfg.n_base_actions, 2
     acts = b.actions[b.filled]
@@ -471,7 +483,7 @@ def test_dropout_keeps_the_dataset_action_entity_inside_the_loss():
 
 @pytest.mark.parametrize("p", [0.05, 0.1, 0.3, 0.7])
 def test_dropout_rate_matches_p(p):
-    """§3.3: every eligible token (oa, and en not tied to the action) is dropped with probability p.
+    """§4.3: every eligible token (oa, and en not tied to the action) is dropped with probability p.
     Fixed seed and a 6-sigma bound over 2.4e5 eligible draws: cannot flake."""
     gen = torch.Generator().manual_seed(1234)
     Ka, Ke, shape = 2, 3, (20000, 4)
@@ -487,27 +499,27 @@ def test_dropout_rate_matches_p(p):
 
 
 @given(episodes=episodes_st, N=st.integers(1, 2), Ka=st.integers(0, 2), Ke=st.integers(1, 2),
-       algo=st.sampled_from(["stairs", "wo_temporal", "wo_spatial"]), public_code=st.booleans(), seed=seeds)
-def test_no_dropout_at_evaluation(episodes, N, Ka, Ke, algo, public_code, seed):
-    """§3.3 dropout is for training only: stairs_loss(train=False) is deterministic (any generator)
+       algo=st.sampled_from(["stairs", "wo_temporal", "wo_spatial"]), seed=seeds)
+def test_no_dropout_at_evaluation(episodes, N, Ka, Ke, algo, seed):
+    """§4.3 dropout is for training only: stairs_loss(train=False) is deterministic (any generator)
     and equals the loss of the same weights with p_drop = 0, as does unroll without a keep mask."""
-    agent, mixer, target, target_mixer = nets = networks(algo, public_code, seed, p_drop=0.5)
+    agent, mixer, target, target_mixer = nets = networks(algo, seed, p_drop=0.5)
     b = make_batch(agent.cfg, episodes, N, Ka, Ke, seed)
-    evals = [stairs.stairs_loss(*nets, b, torch.Generator().manual_seed(s), train=False)[0] for s in (0, 1)]
-    no_drop = networks(algo, public_code, seed, p_drop=0.0)
+    evals = [stairs_loss(*nets, b, torch.Generator().manual_seed(s), train=False)[0] for s in (0, 1)]
+    no_drop = networks(algo, seed, p_drop=0.0)
     close(evals[0], evals[1], rtol=0, atol=0)
-    close(evals[0], stairs.stairs_loss(*no_drop, b, train=True)[0])
+    close(evals[0], stairs_loss(*no_drop, b, train=True)[0])
     lens = b.filled.sum(1)
     q, q_no_drop = (stairs.unroll(ag, b.own, b.oa, b.en, lens) for ag in (agent, no_drop[0]))
     close(q, q_no_drop, rtol=0, atol=0)
 
 
 @given(R=st.integers(1, 3), kept_oa=st.lists(st.booleans(), max_size=4), kept_en=st.lists(st.booleans(), max_size=4),
-       t=st.integers(0, 4), mode=st.sampled_from(["remove", "attn_mask"]), public_code=st.booleans(), seed=seeds)
-def test_dropping_by_mask_equals_removing_the_token(R, kept_oa, kept_en, t, mode, public_code, seed):
-    """§3.3: dropping tokens through the keep mask gives, for the kept tokens, the same outputs as
+       t=st.integers(0, 4), seed=seeds)
+def test_dropping_by_mask_equals_removing_the_token(R, kept_oa, kept_en, t, seed):
+    """§4.3: dropping tokens through the keep mask gives, for the kept tokens, the same outputs as
     physically removing them from the input: base-action Q, Q of kept entities, h_L and h_H."""
-    agent = make_agent(public_code=public_code, seed=seed, dropout_mode=mode)
+    agent = make_agent(seed=seed)
     gen = torch.Generator().manual_seed(seed)
     Ka, Ke = len(kept_oa), len(kept_en)
     own, oa, en = tokens(gen, (R,), Ka, Ke)
@@ -524,33 +536,32 @@ def test_dropping_by_mask_equals_removing_the_token(R, kept_oa, kept_en, t, mode
 
 
 # ----------------------------------------------------------------------------------------------
-# Qatten mixer (§3.4)
+# Qatten mixer (§4.4)
 
 
-def random_mixer(seed, kind="qatten"):
+def random_mixer(seed):
     """A mixer with large random weights (not just the initialisation)."""
-    mixer, gen = make_mixer(stairs.make_config(**SIZES, **SMALL, mixer=kind)), torch.Generator().manual_seed(seed)
+    mixer, gen = make_mixer(make_config(**SMALL)), torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for prm in mixer.parameters():
             prm.copy_(randn(gen, *prm.shape))
     return mixer
 
 
-@pytest.mark.parametrize("kind", stairs.MIXERS)
 @given(M=st.integers(1, 3), N=st.integers(1, 15), Ke=st.integers(0, 5), seed=seeds)
-def test_mixer_is_monotone(kind, M, N, Ke, seed):
-    """§3.4 monotonic mixing, for one set of weights and any N = 1..15, Ke = 0..5: dQ_tot/dQ_i >= 0 for
+def test_mixer_is_monotone(M, N, Ke, seed):
+    """§4.4 monotonic mixing, for one set of weights and any N = 1..15, Ke = 0..5: dQ_tot/dQ_i >= 0 for
     every agent (autograd, random weights and inputs). Qatten: Q_tot = c(s) + sum_h w_h(s) sum_i
-    lambda_ih(s) Q_i with w_h >= 0 is affine in the Q_i. mt_qattn (public code f): QMIX with |W1|, ELU,
-    |w2| is not affine, but the per-agent greedy actions still maximise Q_tot."""
-    mixer, gen = random_mixer(seed, kind), torch.Generator().manual_seed(seed)
+    lambda_ih(s) Q_i with w_h >= 0 is affine in the Q_i; the per-agent greedy actions maximise Q_tot
+    (also for the public code's mt_qattn, which is not affine)."""
+    mixer, gen = random_mixer(seed), torch.Generator().manual_seed(seed)
     q, ally, en = 10 * randn(gen, M, N), randn(gen, M, N, 3), randn(gen, M, Ke, 2)
     q.requires_grad_(True)
     (g,) = torch.autograd.grad(mixer(q, ally, en).sum(), q)
     assert (g >= 0).all()
     q2 = randn(gen, M, N)
     mixed = mixer(0.3 * q + 0.7 * q2, ally, en)
-    if kind == "qatten":
+    if isinstance(mixer, stairs.QattenMixer):
         close(mixed, 0.3 * mixer(q, ally, en) + 0.7 * mixer(q2, ally, en))
     table = randn(gen, M, N, 4)                                             # Q_i(a) for 4 actions
     best = mixer(table.max(-1).values, ally, en)
@@ -559,24 +570,22 @@ def test_mixer_is_monotone(kind, M, N, Ke, seed):
         assert (mixer(table.gather(-1, a)[..., 0], ally, en) <= best + 1e-9).all()
 
 
-@pytest.mark.parametrize("kind", stairs.MIXERS)
 @given(M=st.integers(1, 3), N=st.integers(1, 15), Ke=st.integers(0, 5), seed=seeds)
-def test_mixer_is_permutation_invariant(kind, M, N, Ke, seed):
+def test_mixer_is_permutation_invariant(M, N, Ke, seed):
     """Mixing over state entities: permuting the agents (jointly in Q_i and ally features) or the
     enemies / landmarks leaves Q_tot unchanged."""
-    mixer, gen = random_mixer(seed, kind), torch.Generator().manual_seed(seed)
+    mixer, gen = random_mixer(seed), torch.Generator().manual_seed(seed)
     q, ally, en = randn(gen, M, N), randn(gen, M, N, 3), randn(gen, M, Ke, 2)
     pa, pe = torch.randperm(N, generator=gen), torch.randperm(Ke, generator=gen)
     close(mixer(q[:, pa], ally[:, pa], en[:, pe]), mixer(q, ally, en))
 
 
-@pytest.mark.parametrize("kind", stairs.MIXERS)
 @given(M=st.integers(1, 3), N=st.integers(1, 12), Ke=st.integers(0, 4), Pn=st.integers(0, 3), Pe=st.integers(0, 3),
        seed=seeds)
-def test_mixer_padding_changes_nothing(kind, M, N, Ke, Pn, Pe, seed):
+def test_mixer_padding_changes_nothing(M, N, Ke, Pn, Pe, seed):
     """agent_mask / en_mask: padded agents and entities (any junk values) change neither Q_tot nor
     the gradient w.r.t. the real Q_i, and receive zero gradient themselves."""
-    mixer, gen = random_mixer(seed, kind), torch.Generator().manual_seed(seed)
+    mixer, gen = random_mixer(seed), torch.Generator().manual_seed(seed)
     q, ally, en = randn(gen, M, N), randn(gen, M, N, 3), randn(gen, M, Ke, 2)
     qp = torch.cat([q, 50 * randn(gen, M, Pn)], 1).requires_grad_(True)
     allyp, enp = torch.cat([ally, 50 * randn(gen, M, Pn, 3)], 1), torch.cat([en, 50 * randn(gen, M, Pe, 2)], 1)
@@ -590,52 +599,12 @@ def test_mixer_padding_changes_nothing(kind, M, N, Ke, Pn, Pe, seed):
     assert not gp[:, N:].any()
 
 
-def mt_qattn_oracle(mixer, q, ally, en):
-    """MTQattnMixer's docstring formula, one sample and one entity at a time."""
-    out = []
-    for m in range(q.shape[0]):
-        x = [mixer.W_sa(a) for a in ally[m]] + [mixer.W_se(e) for e in en[m]]
-        pooled = []
-        for xk in x:                                                        # entity k attends over all j
-            scores = torch.stack([mixer.W_q(xk) @ mixer.W_k(xj) for xj in x]) / math.sqrt(mixer.W_q.out_features)
-            pooled.append(sum(w * xj for w, xj in zip(scores.softmax(0), x)))
-        e_s = torch.stack(pooled).mean(0)
-        w1 = [mixer.hyper_w1(torch.cat([e_s, x[i]])).abs() for i in range(len(ally[m]))]  # agent i's weights
-        hidden = mixer.hyper_b1(e_s) + sum(q[m, i] * w for i, w in enumerate(w1))
-        out.append(mixer.hyper_w2(e_s).abs() @ torch.nn.functional.elu(hidden) + mixer.V(e_s)[0])
-    return torch.stack(out)
-
-
-@given(M=st.integers(1, 2), N=st.integers(1, 5), Ke=st.integers(0, 3), seed=seeds)
-def test_mt_qattn_equals_its_formula(M, N, Ke, seed):
-    """Public code (f), oracle: the batched mt_qattn equals its formula written as loops, in value
-    and in the gradient w.r.t. the Q_i; its parameter count is fixed by the config alone."""
-    mixer, gen = random_mixer(seed, "mt_qattn"), torch.Generator().manual_seed(seed)
-    q, ally, en = randn(gen, M, N).requires_grad_(True), randn(gen, M, N, 3), randn(gen, M, Ke, 2)
-    y, y_oracle = mixer(q, ally, en), mt_qattn_oracle(mixer, q, ally, en)
-    close(y, y_oracle)
-    close(torch.autograd.grad(y.sum(), q)[0], torch.autograd.grad(y_oracle.sum(), q)[0])
-
-
-def test_mt_qattn_layout_matches_the_public_code_count():
-    """Public code (f): with the public code's 3m sizes (ally entity: 4 state features + 6 last
-    non-attack actions + an "attacked" bit; enemy: 3) and its settings (entity embed 64, attention 8,
-    mixing embed 32, two-layer hypernetworks of 64), mt_qattn has the 22,833 parameters measured
-    from the public code on the real 3m file; Qatten is the paper's default and --cfg switches."""
-    sizes = dict(d_own=16, d_oa=5, d_en=6, n_base_actions=6, d_state_ally=11, d_state_en=3)
-    public = stairs.make_config("stairs", True, **sizes)
-    assert public.mixer == "mt_qattn" and isinstance(stairs.make_mixer(public), stairs.MTQattnMixer)
-    assert stairs.count_parameters(stairs.make_mixer(public)) == 22_833
-    assert isinstance(stairs.make_mixer(stairs.make_config("stairs", **sizes)), stairs.QattenMixer)
-    assert isinstance(stairs.make_mixer(stairs.make_config("stairs", True, **sizes, mixer="qatten")), stairs.QattenMixer)
-
-
 # ----------------------------------------------------------------------------------------------
-# Loss (§3.4)
+# Loss (§4.4)
 
 
 def loss_oracle(agent, mixer, target, target_mixer, b, keep):
-    """§3.4 written per episode and step from agent.forward and single mixer calls.
+    """§4.4 written per episode and step from agent.forward and single mixer calls.
 
     TD: y_t = r_t + gamma (1 - term_t) Q_tot_target(s_{t+1}, max over available a' of target Q at t+1)
     (double_q: a' = argmax of the no-dropout online Q); a step has a TD term iff it is real and it
@@ -700,16 +669,15 @@ def loss_oracle(agent, mixer, target, target_mixer, b, keep):
 
 @given(episodes=st.lists(st.tuples(st.integers(1, 6), st.booleans(), st.booleans()), min_size=1, max_size=4),
        N=st.integers(1, 3), Ka=st.integers(0, 2), Ke=st.integers(0, 3), extra=st.integers(0, 1),
-       algo=st.sampled_from(stairs.ALGOS), public_code=st.booleans(), train=st.booleans(),
-       entity_actions=st.booleans(), seed=seeds)
-def test_loss_equals_per_step_oracle(episodes, N, Ka, Ke, extra, algo, public_code, train, entity_actions, seed):
-    """§3.4: the batched stairs_loss equals loss_oracle, for every configuration (TD with max or double-Q
+       algo=st.sampled_from(stairs.ALGOS), train=st.booleans(), entity_actions=st.booleans(), seed=seeds)
+def test_loss_equals_per_step_oracle(episodes, N, Ka, Ke, extra, algo, train, entity_actions, seed):
+    """§4.4: the batched stairs_loss equals loss_oracle, for every configuration (TD with max or double-Q
     argmax, BC masked or not, conservative UPDeT-m term), with token dropout reproduced from the same
     generator seed when train=True."""
-    agent, mixer, target, target_mixer = nets = networks(algo, public_code, seed, entity_actions=entity_actions)
+    agent, mixer, target, target_mixer = nets = networks(algo, seed, entity_actions=entity_actions)
     cfg = agent.cfg
     b = make_batch(cfg, episodes, N, Ka, Ke, seed, extra)
-    loss, info = stairs.stairs_loss(*nets, b, torch.Generator().manual_seed(seed), train=train)
+    loss, info = stairs_loss(*nets, b, torch.Generator().manual_seed(seed), train=train)
     keep = None
     if train and cfg.p_drop > 0:
         tied = (b.actions - cfg.n_base_actions).clamp(min=-1) if cfg.entity_actions else torch.full_like(b.actions, -1)
@@ -719,12 +687,12 @@ def test_loss_equals_per_step_oracle(episodes, N, Ka, Ke, extra, algo, public_co
 
 
 @given(episodes=episodes_st, N=st.integers(1, 2), Ke=st.integers(1, 2), algo=st.sampled_from(stairs.ALGOS),
-       public_code=st.booleans(), train=st.booleans(), seed=seeds)
-def test_padded_steps_contribute_nothing(episodes, N, Ke, algo, public_code, train, seed):
-    """§3.4 masks: junk beyond the bootstrap slot (observations, states, actions - even out of range -,
+       train=st.booleans(), seed=seeds)
+def test_padded_steps_contribute_nothing(episodes, N, Ke, algo, train, seed):
+    """§4.4 masks: junk beyond the bootstrap slot (observations, states, actions - even out of range -,
     rewards, terminal flags, avail) and junk actions / rewards / terminal flags in the bootstrap slot
     itself change neither the loss nor any gradient."""
-    nets = networks(algo, public_code, seed)
+    nets = networks(algo, seed)
     b = make_batch(nets[0].cfg, episodes, N, 2, Ke, seed, extra_pad=1)
     gen = torch.Generator().manual_seed(seed + 7)
     T1 = b.own.shape[1]
@@ -746,7 +714,7 @@ def test_padded_steps_contribute_nothing(episodes, N, Ke, algo, public_code, tra
     def loss_and_grads(batch):
         for net in nets:
             net.zero_grad(set_to_none=True)
-        loss, _ = stairs.stairs_loss(*nets, batch, torch.Generator().manual_seed(seed), train=train)
+        loss, _ = stairs_loss(*nets, batch, torch.Generator().manual_seed(seed), train=train)
         loss.backward()
         return loss.detach(), [p.grad for p in [*nets[0].parameters(), *nets[1].parameters()]]
     (l0, g0), (l1, g1) = loss_and_grads(b), loss_and_grads(j)
@@ -757,49 +725,15 @@ def test_padded_steps_contribute_nothing(episodes, N, Ke, algo, public_code, tra
             close(c, a)
 
 
-def pad_time(b, k):
-    """The same episodes with k more empty slots at the end (zeros, action 0, nothing available)."""
-    def pad(x):
-        return torch.cat([x, torch.zeros(x.shape[0], k, *x.shape[2:], dtype=x.dtype)], 1)
-    return stairs.Batch(*(pad(x) for x in b))
-
-
-@given(episodes=episodes_st, N=st.integers(1, 2), Ke=st.integers(1, 2), k=st.integers(1, 2), seed=seeds)
-def test_public_bc_counts_the_padded_rows(episodes, N, Ke, k, seed):
-    """Public code (e) `bc_padded`: the rows of the bootstrap slot and of the padding enter the BC
-    sum and pass gradient, so k more empty slots at the end of the batch raise the BC term (the
-    divisor, real steps + non-terminal bootstrap slots, stays) and change the gradients, while TD
-    is unchanged. With the paper's masked mean (bc_padded=False) they change nothing."""
-    for bc_padded in (False, True):
-        nets = networks("stairs", True, seed, bc_padded=bc_padded)
-        b = make_batch(nets[0].cfg, episodes, N, 2, Ke, seed)
-
-        def loss_and_grads(batch):
-            for net in nets:
-                net.zero_grad(set_to_none=True)
-            loss, info = stairs.stairs_loss(*nets, batch, train=False)
-            loss.backward()
-            return info, [p.grad.clone() for p in nets[0].parameters() if p.grad is not None]
-        (info, g), (info_k, g_k) = loss_and_grads(b), loss_and_grads(pad_time(b, k))
-        close(info_k["td"], info["td"])
-        if bc_padded:
-            assert info_k["reg"] > info["reg"]
-            assert not all(torch.allclose(x, y) for x, y in zip(g, g_k))
-        else:
-            close(info_k["reg"], info["reg"])
-            for x, y in zip(g, g_k):
-                close(y, x)
-
-
-@given(algo=st.sampled_from(stairs.ALGOS), public_code=st.booleans(), seed=seeds)
-def test_no_gradient_reaches_the_target_network(algo, public_code, seed):
-    """§3.4: y_t is a constant. After backward the target agent and target mixer have no .grad,
+@given(algo=st.sampled_from(stairs.ALGOS), seed=seeds)
+def test_no_gradient_reaches_the_target_network(algo, seed):
+    """§4.4: y_t is a constant. After backward the target agent and target mixer have no .grad,
     and the target (and double-Q argmax) unrolls build no autograd graph; the online networks do get
     gradients."""
-    agent, mixer, target, target_mixer = nets = networks(algo, public_code, seed)
+    agent, mixer, target, target_mixer = nets = networks(algo, seed)
     b = make_batch(agent.cfg, [(4, False, True), (2, True, False)], 2, 1, 2, seed)
     with recording_unroll() as calls:
-        loss, _ = stairs.stairs_loss(*nets, b, torch.Generator().manual_seed(0))
+        loss, _ = stairs_loss(*nets, b, torch.Generator().manual_seed(0))
     loss.backward()
     assert all(p.grad is None for p in [*target.parameters(), *target_mixer.parameters()])
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.parameters())
@@ -809,11 +743,11 @@ def test_no_gradient_reaches_the_target_network(algo, public_code, seed):
 
 
 def test_conservative_regulariser_formula():
-    """UPDeT-m (public code): regulariser = mean over real steps of Q_tot(s, argmax over available a of
+    """UPDeT-m: regulariser = mean over real steps of Q_tot(s, argmax over available a of
     Q_i) - Q_tot(s, a_data), weight lambda = 5; >= 0 because the mixer is monotone."""
-    agent, mixer, target, target_mixer = nets = networks("updet-m", False, 3)
+    agent, mixer, target, target_mixer = nets = networks("updet-m", 3)
     b = make_batch(agent.cfg, [(4, True, False), (2, False, True), (3, False, False)], 3, 2, 2, seed=3)
-    loss, info = stairs.stairs_loss(*nets, b, train=False)
+    loss, info = stairs_loss(*nets, b, train=False)
     q = stairs.unroll(agent, b.own, b.oa, b.en, b.filled.sum(1))[:, :-1]
     avail, real = b.avail[:, :-1], b.filled[:, :-1]
     greedy = q.masked_fill(~avail, -math.inf).argmax(-1, keepdim=True)
@@ -839,7 +773,7 @@ def _bad_inputs():
     b = make_batch(a.cfg, [(3, True, False)], 2, 1, 2, seed=0)               # A = n_base + Ke = 6
     bad_action = b.actions.clone()
     bad_action[0, 1, 0] = 6
-    nets = networks("stairs", False, 0)
+    nets = networks("stairs", 0)
     return {
         "own rank": (lambda: a.check_inputs(own[0], oa, en), r"own must have shape \[\.\.\., d_own\]"),
         "oa features": (lambda: a.check_inputs(own, z(2, 1, 7), en), r"oa must have shape .*d_oa=4.*\(2, 1, 7\)"),
@@ -852,7 +786,7 @@ def _bad_inputs():
                                r"en must have shape .*d_en=5"),
         "n_steps range": (lambda: stairs.unroll(a, *ep, z(1, 2, 1, 1, 5), torch.tensor([3])),
                           r"n_steps must be \[B=1\] with values in \[0, T1=2\]"),
-        "action out of range": (lambda: stairs.stairs_loss(*nets, b._replace(actions=bad_action)),
+        "action out of range": (lambda: stairs_loss(*nets, b._replace(actions=bad_action)),
                                 r"actions must be in \[0, 6\) on real steps"),
         "T_H": (lambda: cfg(T_H=0), r"T_H must be an integer >= 1"),
         "p_drop = 1": (lambda: cfg(p_drop=1.0), r"p_drop must be in \[0, 1\)"),
@@ -867,10 +801,18 @@ def _bad_inputs():
         "dropout_mode": (lambda: cfg(dropout_mode="drop"), r"dropout_mode must be 'remove' or 'attn_mask'"),
         "mixer sizes": (lambda: stairs.QattenMixer(stairs.make_config(d_own=1, d_oa=1, d_en=1, n_base_actions=1)),
                         r"d_state_ally >= 1"),
-        "mt_qattn sizes": (lambda: stairs.make_mixer(stairs.make_config(d_own=1, d_oa=1, d_en=1, n_base_actions=1,
-                                                                       mixer="mt_qattn")), r"d_state_ally >= 1"),
         "mixer name": (lambda: cfg(mixer="qmix"), r"mixer must be one of qatten, mt_qattn, got 'qmix'"),
         "bc_padded masked": (lambda: cfg(bc_padded=True), r"bc_padded=True .* needs bc_masked=False"),
+        "plain unroll n_steps": (lambda: stairs.unroll_plain(a, *ep, z(1, 2, 1, 1, 5), torch.tensor([3])),
+                                 r"n_steps must be \[B=1\] with values in \[0, T1=2\]"),
+        # the paper's modules refuse the public code's options instead of ignoring them
+        "agent with (a)": (lambda: stairs.StairsAgent(cfg(one_step_grad=True)),
+                           r"StairsAgent is the paper's; one_step_grad=True selects the authors' public code"),
+        "agent with (d)": (lambda: stairs.StairsAgent(cfg(dropout_mode="attn_mask")), r"dropout_mode='attn_mask'"),
+        "mixer (f)": (lambda: stairs.make_mixer(cfg(mixer="mt_qattn")),
+                      r"make_mixer is the paper's; mixer='mt_qattn'"),
+        "loss with double Q": (lambda: stairs.stairs_loss(make_agent(double_q=True), *nets[1:], b),
+                               r"stairs_loss is the paper's; double_q=True"),
     }
 
 
@@ -923,11 +865,11 @@ def test_bad_batch_field_raises_naming_the_field(case):
     the entity counts, feature sizes against the config and dtypes. The message names the field,
     its shape and the expected shape; the unmodified batch passes."""
     field, value = _bad_batches()[case]
-    nets = networks("stairs", False, 0)
+    nets = networks("stairs", 0)
     b = make_batch(nets[0].cfg, [(3, False, True)], 2, 1, 2, seed=0)
-    stairs.stairs_loss(*nets, b)                                             # the valid batch passes
+    stairs_loss(*nets, b)                                             # the valid batch passes
     with pytest.raises(ValueError, match=rf"^Batch\.{field} must ") as e:
-        stairs.stairs_loss(*nets, b._replace(**{field: value}))
+        stairs_loss(*nets, b._replace(**{field: value}))
     msg = str(e.value)
     if " shape " in msg:                                      # the expected shape, then the one given
         assert msg.index("[B") < msg.index(f"got {tuple(value.shape)}")
@@ -938,69 +880,63 @@ def test_bad_batch_field_raises_naming_the_field(case):
 def test_odis_shaped_reward_raises_instead_of_a_wrong_loss():
     """The case of issue 7: reward [B, T1, 1] with B = 1, T1 = 4 broadcast inside the loss to [B, T, T]
     and gave another number without error; now it is a ValueError with both shapes."""
-    nets = networks("stairs", False, 0)
+    nets = networks("stairs", 0)
     b = make_batch(nets[0].cfg, [(3, False, True)], 2, 1, 2, seed=0)
     assert b.filled.tolist() == [[True, True, True, False]]
     with pytest.raises(ValueError, match=r"Batch\.reward must have shape \[B=1, T1=4\], got \(1, 4, 1\)"):
-        stairs.stairs_loss(*nets, b._replace(reward=b.reward[..., None]))
+        stairs_loss(*nets, b._replace(reward=b.reward[..., None]))
     with pytest.raises(ValueError, match=r"Batch\.avail must have shape \[B=1, T1=4, N=2, A=6\] "
                                          r"\(A = n_base_actions \+ Ke = 4 \+ 2\), got \(1, 4, 2, 5\)"):
         stairs.check_batch(b._replace(avail=b.avail[..., :-1]), nets[0].cfg)
 
 
 # ----------------------------------------------------------------------------------------------
-# Configurations (Appendix hyper-parameters, Table 4 ablations, UPDeT-m, SPEC-NOTES §2)
+# Configurations (appendix table "Hyper-parameters of STAIRS-Former", the ablations, UPDeT-m)
 
 
-def test_paper_and_public_code_defaults():
+def test_paper_defaults():
     """Appendix table: D = 64, 1 head, M = 2 with nu = (2, 1), T_H = 3, p = 0.1, tau = 1, lambda = 1,
-    gamma = 0.99, Adam 5e-4, Qatten; public_code=True switches on SPEC-NOTES §2 (a)-(f) and double Q."""
+    gamma = 0.99, Adam 5e-4, Qatten, and none of the public code's options."""
     c = stairs.make_config(**SIZES)
     assert (c.embed_dim, c.n_heads, c.nu, c.T_H, c.p_drop, c.tau) == (64, 1, (2, 1), 3, 0.1, 1.0)
     assert (c.lam, c.gamma, c.lr) == (1.0, 0.99, 5e-4)
     assert c.dual_ffn and c.temporal and c.n_his == 2 and c.dropout_mode == "remove" and c.regulariser == "bc"
     assert c.bc_masked and not (c.double_q or c.one_step_grad or c.out_proj or c.gru_before_spatial or c.bc_padded)
-    assert c.mixer == "qatten"
-    p = stairs.make_config(public_code=True, **SIZES)
-    assert p.T_H == 5 and p.one_step_grad and p.out_proj and p.gru_before_spatial and p.double_q
-    assert p.dropout_mode == "attn_mask" and not p.bc_masked and p.bc_padded and p.mixer == "mt_qattn"
-    assert stairs.make_config(public_code=True, **SIZES, mixer="qatten").mixer == "qatten"
+    assert c.mixer == "qatten" and all(getattr(c, k) == v for k, v in stairs.PAPER_VALUES.items())
     u = stairs.make_config("updet-m", **SIZES)
     assert len(u.nu) == 1 and u.nu == (1,) and u.n_his == 1 and not u.dual_ffn and u.p_drop == 0
     assert u.regulariser == "conservative" and u.lam == 5.0
     assert stairs.make_config("wo_dropout", **SIZES, T_H=4).T_H == 4           # overrides pass through
 
 
-@pytest.mark.parametrize("public_code", [False, True])
 @pytest.mark.parametrize("algo", stairs.ALGOS)
-def test_every_configuration_trains(algo, public_code):
-    """Every named configuration builds an agent and its mixer (Qatten; mt_qattn with the public-code
-    options) and runs one loss evaluation + backward (paper-size embed dim 64)."""
+def test_every_configuration_trains(algo):
+    """Every named configuration builds an agent and its mixer and runs one loss evaluation +
+    backward (paper-size embed dim 64)."""
     torch.manual_seed(0)
-    cfg = stairs.make_config(algo, public_code, **SIZES)
-    nets = [stairs.StairsAgent(cfg), stairs.make_mixer(cfg), stairs.StairsAgent(cfg), stairs.make_mixer(cfg)]
+    cfg = make_config(algo)
+    nets = [build_agent(cfg), build_mixer(cfg), build_agent(cfg), build_mixer(cfg)]
     b = make_batch(cfg, [(3, True, False), (2, False, True)], 3, 2, 3, seed=0)
     b = b._replace(**{k: v.float() for k, v in b._asdict().items() if v.dtype == torch.float64})
-    loss, info = stairs.stairs_loss(*nets, b, torch.Generator().manual_seed(0))
+    loss, info = stairs_loss(*nets, b, torch.Generator().manual_seed(0))
     loss.backward()
     assert torch.isfinite(loss) and all(torch.isfinite(v) for v in info.values())
     assert cfg.n_his == (1 if algo in ("wo_temporal", "wo_st", "wo_std", "updet-m") else 2)
 
 
-@pytest.mark.parametrize("public_code", [False, True])
 @pytest.mark.parametrize("algo", ["stairs", "updet-m"])
-def test_bf16_autocast_loss_is_close_to_fp32(algo, public_code):
+def test_bf16_autocast_loss_is_close_to_fp32(algo):
     """`precision="bf16"` (the trainer's `--precision bf16`; autocast, AMX on CPU): on a fixed batch and dropout draw
     the loss and its terms stay within 1% of fp32 and every gradient is finite (a fully masked
-    attention row of the public code's dropout stays uniform, not NaN: see `stairs.MASKED`)."""
+    attention row stays uniform, not NaN: see `stairs.MASKED`)."""
     torch.manual_seed(0)
-    cfg = stairs.make_config(algo, public_code, **SIZES, p_drop=0.5)
-    nets = [stairs.StairsAgent(cfg), stairs.make_mixer(cfg), stairs.StairsAgent(cfg), stairs.make_mixer(cfg)]
+    cfg = make_config(algo, p_drop=0.5)
+    nets = [build_agent(cfg), build_mixer(cfg), build_agent(cfg), build_mixer(cfg)]
     b = make_batch(cfg, [(6, True, False), (4, False, True), (5, True, False)], 3, 2, 3, seed=1)
     b = b._replace(**{k: v.float() for k, v in b._asdict().items() if v.dtype == torch.float64})
     infos = []
     for precision in stairs.PRECISIONS:
-        loss, info = stairs.stairs_loss(*nets, b, torch.Generator().manual_seed(0), precision=precision)
+        loss, info = stairs_loss(*nets, b, torch.Generator().manual_seed(0), precision=precision)
         assert loss.dtype == torch.float32
         grads = torch.autograd.grad(loss, list(nets[0].parameters()) + list(nets[1].parameters()))
         assert all(torch.isfinite(g).all() for g in grads)
@@ -1009,16 +945,15 @@ def test_bf16_autocast_loss_is_close_to_fp32(algo, public_code):
         close(infos[1][key], infos[0][key], rtol=0.01, atol=1e-3)
 
 
-@pytest.mark.parametrize("public_code", [False, True])
-def test_overlapped_target_pass_gives_the_same_loss_and_gradients(public_code):
+def test_overlapped_target_pass_gives_the_same_loss_and_gradients():
     """stairs_loss(overlap=True) runs the target (and double-Q) passes on a second thread while the
     online pass runs: same loss, diagnostics and gradients, bit for bit, and no gradient in them."""
-    agent, mixer, target, target_mixer = networks("stairs", public_code, 0)
+    agent, mixer, target, target_mixer = networks("stairs", 0)
     b = make_batch(agent.cfg, [(5, True, False), (3, False, True), (4, True, False)], 3, 2, 3, seed=2)
     out = []
     for overlap in (False, True):
-        loss, info = stairs.stairs_loss(agent, mixer, target, target_mixer, b, torch.Generator().manual_seed(0),
-                                        overlap=overlap)
+        loss, info = stairs_loss(agent, mixer, target, target_mixer, b, torch.Generator().manual_seed(0),
+                                 overlap=overlap)
         out.append((loss, info, torch.autograd.grad(loss, [*agent.parameters(), *mixer.parameters()])))
     (l0, i0, g0), (l1, i1, g1) = out
     assert torch.equal(l0, l1) and all(torch.equal(i0[k], i1[k]) for k in i0)
@@ -1027,19 +962,17 @@ def test_overlapped_target_pass_gives_the_same_loss_and_gradients(public_code):
 
 
 def test_parameter_counts_of_the_ablations():
-    """Table 4 / parameter table: recursions share weights (nu adds no parameters); w/o Spatial drops
-    one layer, w/o Temporal the GRU, w/o dual FFN one FFN per layer, w/o Dropout nothing; UPDeT-m is
-    the smallest; the public code's out_proj adds one Linear(D, D)."""
+    """The ablations: recursions share weights (nu adds no parameters); w/o Spatial drops one layer,
+    w/o Temporal the GRU, w/o dual FFN one FFN per layer, w/o Dropout nothing; UPDeT-m is the smallest."""
     D, m = 64, 4
-    n = {a: stairs.count_parameters(stairs.StairsAgent(stairs.make_config(a, **SIZES))) for a in stairs.ALGOS}
+    n = {a: stairs.count_parameters(build_agent(make_config(a))) for a in stairs.ALGOS}
     ffn = D * m * D + m * D + m * D * D + D
     layer = 3 * D * D + 3 * D + D * D + D + 4 * D + 2 * ffn               # qkv, proj, 2 LayerNorms, dual FFN
     gru = 6 * D * D + 6 * D
-    count = lambda **kw: stairs.count_parameters(stairs.StairsAgent(stairs.make_config(**SIZES, **kw)))
+    count = lambda **kw: stairs.count_parameters(build_agent(make_config(**kw)))
     assert count(nu=(1, 1)) == count(nu=(3, 2)) == n["stairs"]
     assert n["stairs"] - n["wo_spatial"] == layer
     assert n["stairs"] - n["wo_temporal"] == gru
     assert n["stairs"] - n["wo_dual_ffn"] == 2 * ffn
     assert n["wo_dropout"] == n["stairs"] and n["wo_std"] == n["wo_st"] == n["wo_spatial"] - gru
     assert n["updet-m"] == n["wo_st"] - ffn == min(n.values())
-    assert count(out_proj=True) - n["stairs"] == D * D + D
