@@ -1,4 +1,4 @@
-"""Executable specification of the continuous-control model of stairs.py (appendix "MaMuJoCo" with
+"""Executable specification of the continuous-control model of stairs_td3bc.py (appendix "MaMuJoCo" with
 TD3+BC, Fujimoto & Gu 2021): JointNet actor and critics on the discrete model's trunk, joint tokens
 (qpos, qvel), token dropout, the twin critics with the Qatten mixer and the TD3+BC losses.
 
@@ -12,6 +12,7 @@ import torch
 from hypothesis import given, strategies as st
 
 import stairs
+import stairs_td3bc
 
 torch.set_num_threads(1)
 
@@ -19,13 +20,13 @@ MIX = dict(d_state_ally=3, d_state_en=2)
 SMALL = dict(embed_dim=16, ffn_mult=2, mixer_dim=8, mixer_heads=2)
 seeds = st.integers(0, 2**16)
 close = torch.testing.assert_close
-J = stairs.JOINT_FEATURES
+J = stairs_td3bc.JOINT_FEATURES
 
 
 def make_nets(seed=0, algo="stairs", **overrides):
     """Float64 TD3+BC networks with small dims; targets with weights of their own (not the online copy)."""
     torch.manual_seed(seed)
-    nets = stairs.build_td3bc(stairs.make_td3bc_config(algo, **{**MIX, **SMALL, **overrides})).double()
+    nets = stairs_td3bc.build_td3bc(stairs_td3bc.make_td3bc_config(algo, **{**MIX, **SMALL, **overrides})).double()
     with torch.no_grad():
         for name in ("actor", "critic", "mixer"):
             for p in nets[f"target_{name}"].parameters():
@@ -57,7 +58,7 @@ def joint_batch(counts, episodes, seed, pad=(0, 0), Ke=9):
     for b, (n, term, stored) in enumerate(episodes):
         filled[b, :n], observed[b, :n + (1 if stored else 0)] = True, True
         terminated[b, n - 1] = term
-    return stairs.JointBatch(own, other, own_mask, other_mask, randn(gen, B, T1, N, 3), randn(gen, B, T1, Ke, 2),
+    return stairs_td3bc.JointBatch(own, other, own_mask, other_mask, randn(gen, B, T1, N, 3), randn(gen, B, T1, Ke, 2),
                              actions, randn(gen, B, T1), terminated, filled, observed)
 
 
@@ -65,7 +66,7 @@ partitions = st.lists(st.tuples(st.integers(1, 6), st.integers(0, 3)), min_size=
 episodes_st = st.lists(st.tuples(st.integers(1, 4), st.booleans(), st.booleans()), min_size=1, max_size=2)
 
 
-def permute_agents(b: stairs.JointBatch, perm):
+def permute_agents(b: stairs_td3bc.JointBatch, perm):
     """The same batch with agents listed in the order perm."""
     agent_dim = {"own": 2, "other": 2, "own_mask": 1, "other_mask": 1, "state_ally": 2, "actions": 2}
     return b._replace(**{k: getattr(b, k).index_select(d, perm) for k, d in agent_dim.items()})
@@ -105,36 +106,35 @@ def test_agent_order_is_irrelevant(counts, episodes, seed):
     perm = torch.randperm(len(counts), generator=gen)
     bp = permute_agents(b, perm)
     lens = b.filled.sum(1)
-    pi, pi_p = (stairs.joint_unroll(nets["actor"], x, lens)[0] for x in (b, bp))
+    pi, pi_p = (stairs_td3bc.joint_unroll(nets["actor"], x, lens)[0] for x in (b, bp))
     close(pi_p, pi[:, :, perm])
-    actions = stairs._real_actions(b)
-    u = stairs.joint_unroll(nets["critic"][0], b, lens, actions=actions)[0]
-    u_p = stairs.joint_unroll(nets["critic"][0], bp, lens, actions=actions[:, :, perm])[0]
-    q, q_p = stairs.agent_q(u, b.own_mask), stairs.agent_q(u_p, bp.own_mask)
+    actions = stairs_td3bc._real_actions(b)
+    u = stairs_td3bc.joint_unroll(nets["critic"][0], b, lens, actions=actions)[0]
+    u_p = stairs_td3bc.joint_unroll(nets["critic"][0], bp, lens, actions=actions[:, :, perm])[0]
+    q, q_p = stairs_td3bc.agent_q(u, b.own_mask), stairs_td3bc.agent_q(u_p, bp.own_mask)
     close(q_p, q[:, :, perm])
     close(stairs.mix(nets["mixer"][0], q_p, bp.state_ally, bp.state_en), stairs.mix(nets["mixer"][0], q, b.state_ally, b.state_en))
-    for loss in (stairs.critic_loss, stairs.actor_loss):
+    for loss in (stairs_td3bc.critic_loss, stairs_td3bc.actor_loss):
         close(loss(nets, bp, train=False)[0], loss(nets, b, train=False)[0])
 
 
-@given(counts=partitions, episodes=episodes_st, pad=st.tuples(st.integers(0, 2), st.integers(0, 2)),
-       mode=st.sampled_from(["remove", "attn_mask"]), seed=seeds)
-def test_any_partition_in_one_padded_batch(counts, episodes, pad, mode, seed):
+@given(counts=partitions, episodes=episodes_st, pad=st.tuples(st.integers(0, 2), st.integers(0, 2)), seed=seeds)
+def test_any_partition_in_one_padded_batch(counts, episodes, pad, seed):
     """Any partition (1 to 6 own joints, 0 to 3 other joints per agent, different counts in one batch):
     each agent's actions and critic values over whole unrolled episodes equal those of that agent
     alone with exactly its tokens (no padding), whatever the padded slots hold; padded action slots are 0."""
-    nets = make_nets(seed, dropout_mode=mode)
+    nets = make_nets(seed)
     b = joint_batch(counts, episodes, seed, pad)
     lens = b.filled.sum(1)
-    pi = stairs.joint_unroll(nets["actor"], b, lens)[0]
-    u, u_alt = stairs.joint_unroll(nets["critic"][0], b, lens, actions=b.actions, alt_actions=-b.actions)
+    pi = stairs_td3bc.joint_unroll(nets["actor"], b, lens)[0]
+    u, u_alt = stairs_td3bc.joint_unroll(nets["critic"][0], b, lens, actions=b.actions, alt_actions=-b.actions)
     assert not pi[~b.own_mask[:, None].expand_as(pi)].any()
     for i, (o, x) in enumerate(counts):
         alone = b._replace(own=b.own[:, :, i:i + 1, :o], other=b.other[:, :, i:i + 1, :x],
                            own_mask=b.own_mask[:, i:i + 1, :o], other_mask=b.other_mask[:, i:i + 1, :x],
                            actions=b.actions[:, :, i:i + 1, :o])
-        close(stairs.joint_unroll(nets["actor"], alone, lens)[0][:, :, 0], pi[:, :, i, :o])
-        ua, ua_alt = stairs.joint_unroll(nets["critic"][0], alone, lens, actions=alone.actions, alt_actions=-alone.actions)
+        close(stairs_td3bc.joint_unroll(nets["actor"], alone, lens)[0][:, :, 0], pi[:, :, i, :o])
+        ua, ua_alt = stairs_td3bc.joint_unroll(nets["critic"][0], alone, lens, actions=alone.actions, alt_actions=-alone.actions)
         close(ua[:, :, 0], u[:, :, i, :o])
         close(ua_alt[:, :, 0], u_alt[:, :, i, :o])
 
@@ -153,7 +153,7 @@ def test_actions_are_in_range(R, Ko, Kx, scale, seed):
 
 
 # ----------------------------------------------------------------------------------------------
-# Temporal module (eq. 4) and token dropout (§3.3): the discrete model's code
+# Temporal module (eq. 4) and token dropout (§4.3): the discrete model's code
 
 
 @given(T=st.integers(1, 7), T_H=st.integers(1, 5), critic=st.booleans(), seed=seeds)
@@ -176,12 +176,12 @@ def test_history_schedule(T, T_H, critic, seed):
 
 @given(counts=partitions, episodes=episodes_st, p=st.sampled_from([0.5, 0.9]), seed=seeds)
 def test_token_dropout_never_drops_own_joints(counts, episodes, p, seed):
-    """§3.3 (1): own-joint tokens (where the action heads live) are always kept; other joints are
+    """§4.3 (1): own-joint tokens (where the action heads live) are always kept; other joints are
     dropped (p = 0.9 drops some in any batch with other joints); a dropped token changes the output
     as a removed one does: the same as the agent with that token absent."""
     nets = make_nets(seed, p_drop=p)
     b = joint_batch(counts, episodes, seed)
-    keep = stairs.joint_dropout(b, nets["actor"].cfg, torch.Generator().manual_seed(seed))
+    keep = stairs_td3bc.joint_dropout(b, nets["actor"].cfg, torch.Generator().manual_seed(seed))
     Ko = b.own.shape[-2]
     assert keep.shape == (*b.own.shape[:3], Ko + b.other.shape[-2])
     assert keep[..., :Ko].all()
@@ -197,7 +197,7 @@ def slow_losses(nets, b, seed):
     """The TD3+BC losses written out per episode, step and agent with JointNet.forward on each agent's
     own tokens (no padding), the mixer on one step at a time; the smoothing noise drawn as the loss does."""
     cfg = nets["actor"].cfg
-    noise = stairs.smoothing_noise(b.actions.shape, cfg, torch.Generator().manual_seed(seed), dtype=torch.float64)
+    noise = stairs_td3bc.smoothing_noise(b.actions.shape, cfg, torch.Generator().manual_seed(seed), dtype=torch.float64)
     B, T1, N, _ = b.actions.shape
     crit = torch.zeros((), dtype=torch.float64)
     n_td, q_pi, q_abs, n_steps, bc, n_joints = 0, [], [], 0, 0.0, 0
@@ -263,8 +263,8 @@ def test_losses_equal_a_slow_loop(counts, episodes, seed):
     nets = make_nets(seed)
     b = joint_batch(counts, episodes, seed, pad=(1, 1))
     crit, act = slow_losses(nets, b, seed)
-    close(stairs.critic_loss(nets, b, torch.Generator().manual_seed(seed), train=False)[0], crit)
-    close(stairs.actor_loss(nets, b, train=False)[0], act)
+    close(stairs_td3bc.critic_loss(nets, b, torch.Generator().manual_seed(seed), train=False)[0], crit)
+    close(stairs_td3bc.actor_loss(nets, b, train=False)[0], act)
 
 
 def test_gradients_reach_only_what_they_should():
@@ -273,7 +273,7 @@ def test_gradients_reach_only_what_they_should():
     nets = make_nets(0)
     b = joint_batch([(3, 1), (2, 3), (1, 1)], [(4, False, True), (3, True, False)], 0)
     groups = {k: list(nets[k].parameters()) for k in nets}
-    for loss_fn, trained in ((stairs.actor_loss, ("actor",)), (stairs.critic_loss, ("critic", "mixer"))):
+    for loss_fn, trained in ((stairs_td3bc.actor_loss, ("actor",)), (stairs_td3bc.critic_loss, ("critic", "mixer"))):
         nets.zero_grad(set_to_none=True)
         loss_fn(nets, b, torch.Generator().manual_seed(0))[0].backward()
         for k, params in groups.items():
@@ -291,13 +291,13 @@ def test_update_schedule(mode):
     (policy_delay = 2); Polyak targets move by exactly tau = 0.005 towards the online nets at each actor
     update, hard targets are copies after every target_interval updates and unchanged in between."""
     nets = make_nets(0, target_update=mode, target_interval=3)
-    opts = stairs.td3bc_optimisers(nets)
+    opts = stairs_td3bc.td3bc_optimisers(nets)
     b = joint_batch([(3, 1), (3, 1)], [(4, False, True), (3, False, True)], 0)
     snap = lambda k: [p.detach().clone() for p in nets[k].parameters()]
     same = lambda x, y: all(torch.equal(p, q) for p, q in zip(x, y))
     for u in range(6):
         before = {k: snap(k) for k in nets}
-        stairs.td3bc_update(nets, opts, b, u, torch.Generator().manual_seed(u))
+        stairs_td3bc.td3bc_update(nets, opts, b, u, torch.Generator().manual_seed(u))
         assert not same(before["critic"], snap("critic")) and not same(before["mixer"], snap("mixer"))
         assert same(before["actor"], snap("actor")) == (u % 2 == 0)
         for k in ("actor", "critic", "mixer"):
@@ -310,28 +310,28 @@ def test_update_schedule(mode):
                 assert same(snap(f"target_{k}"), before[f"target_{k}"])
 
 
-@pytest.mark.parametrize("algo", stairs.TD3BC_ALGOS)
+@pytest.mark.parametrize("algo", stairs_td3bc.TD3BC_ALGOS)
 def test_every_configuration_trains(algo):
     """Every continuous configuration (STAIRS, the Table-4 ablations, UPDeT + TD3+BC) builds and makes
     two finite updates at the paper's embed dim 64; UPDeT-BC is the smallest actor."""
     torch.manual_seed(0)
-    cfg = stairs.make_td3bc_config(algo, **MIX)
-    nets = stairs.build_td3bc(cfg)
-    opts = stairs.td3bc_optimisers(nets)
+    cfg = stairs_td3bc.make_td3bc_config(algo, **MIX)
+    nets = stairs_td3bc.build_td3bc(cfg)
+    opts = stairs_td3bc.td3bc_optimisers(nets)
     b = joint_batch([(2, 1), (2, 3), (2, 2)], [(3, False, True), (2, True, False)], 0)
     b = b._replace(**{k: v.float() for k, v in b._asdict().items() if v.dtype == torch.float64})
     for u in range(2):
-        info = stairs.td3bc_update(nets, opts, b, u, torch.Generator().manual_seed(0))
+        info = stairs_td3bc.td3bc_update(nets, opts, b, u, torch.Generator().manual_seed(0))
         actor_step = u % 2 == 1                                               # policy_delay 2
         assert all(torch.isfinite(v) == (actor_step or k in ("loss", "td", "q_taken", "target")) for k, v in info.items())
-    sizes = {a: stairs.count_parameters(stairs.JointNet(stairs.make_td3bc_config(a, **MIX))) for a in stairs.TD3BC_ALGOS}
+    sizes = {a: stairs.count_parameters(stairs_td3bc.JointNet(stairs_td3bc.make_td3bc_config(a, **MIX))) for a in stairs_td3bc.TD3BC_ALGOS}
     assert sizes["updet-bc"] == min(sizes.values())
 
 
 def test_config_defaults():
     """The SMAC hyper-parameters (appendix: "the same as those used in SMAC") and TD3+BC's: alpha 2.5,
     noise 0.2 clipped at 0.5, policy delay 2, Polyak 0.005; joint tokens of 2 features, no entities."""
-    c = stairs.make_td3bc_config(**MIX)
+    c = stairs_td3bc.make_td3bc_config(**MIX)
     assert (c.embed_dim, c.n_heads, c.nu, c.T_H, c.p_drop, c.gamma, c.lr) == (64, 1, (2, 1), 3, 0.1, 0.99, 5e-4)
     assert (c.alpha, c.policy_noise, c.noise_clip, c.policy_delay, c.target_update, c.polyak) == (2.5, 0.2, 0.5, 2, "polyak", 0.005)
     assert (c.action_space, c.d_own, c.d_oa, c.d_en, c.n_base_actions, c.mixer) == ("continuous", 2, 2, 0, 0, "qatten")
@@ -343,22 +343,28 @@ def _bad():
     no_joint = b.own_mask.clone()
     no_joint[0, 1] = False
     return {
-        "action > 1": (lambda: stairs.critic_loss(nets, b._replace(actions=b.actions * 0 + 1.5)),
+        "action > 1": (lambda: stairs_td3bc.critic_loss(nets, b._replace(actions=b.actions * 0 + 1.5)),
                        r"actions must be in \[-1, 1\] on real steps and joints"),
-        "agent without joints": (lambda: stairs.actor_loss(nets, b._replace(own_mask=no_joint)),
+        "agent without joints": (lambda: stairs_td3bc.actor_loss(nets, b._replace(own_mask=no_joint)),
                                  r"every agent must own at least one joint"),
-        "3 features": (lambda: stairs.critic_loss(nets, b._replace(own=torch.cat([b.own, b.own[..., :1]], -1))),
+        "3 features": (lambda: stairs_td3bc.critic_loss(nets, b._replace(own=torch.cat([b.own, b.own[..., :1]], -1))),
                        r"^JointBatch\.own must have shape \[B=1, T1=4, N=2, Ko=2, d_own=2\], got \(1, 4, 2, 2, 3\)"),
-        "mask other N": (lambda: stairs.critic_loss(nets, b._replace(other_mask=b.other_mask[:, :1])),
+        "mask other N": (lambda: stairs_td3bc.critic_loss(nets, b._replace(other_mask=b.other_mask[:, :1])),
                          r"^JointBatch\.other_mask must have shape \[B=1, N=2, Kx=2\]"),
-        "observed long": (lambda: stairs.critic_loss(nets, b._replace(observed=b.observed.long())),
+        "observed long": (lambda: stairs_td3bc.critic_loss(nets, b._replace(observed=b.observed.long())),
                           r"^JointBatch\.observed must have dtype torch.bool"),
         "critic without action": (lambda: nets["critic"][0](b.own[0, 0], b.other[0, 0], *nets["actor"].initial_history(2), 0),
                                   r"own must have shape \[\.\.\., K, 3\] .*the last the action"),
-        "unknown algo": (lambda: stairs.make_td3bc_config("updet-m", **MIX), r"unknown continuous-control algo 'updet-m'; valid: stairs"),
-        "conservative": (lambda: stairs.make_td3bc_config(**MIX, regulariser="conservative"), r"TD3\+BC's"),
-        "policy_delay": (lambda: stairs.make_td3bc_config(**MIX, policy_delay=0), r"policy_delay must be an integer >= 1"),
-        "target_update": (lambda: stairs.make_td3bc_config(**MIX, target_update="soft"), r"target_update must be 'polyak' or 'hard'"),
+        "unknown algo": (lambda: stairs_td3bc.make_td3bc_config("updet-m", **MIX), r"unknown continuous-control algo 'updet-m'; valid: stairs"),
+        "conservative": (lambda: stairs_td3bc.make_td3bc_config(**MIX, regulariser="conservative"), r"TD3\+BC's"),
+        "policy_delay": (lambda: stairs_td3bc.make_td3bc_config(**MIX, policy_delay=0), r"policy_delay must be an integer >= 1"),
+        "target_update": (lambda: stairs_td3bc.make_td3bc_config(**MIX, target_update="soft"), r"target_update must be 'polyak' or 'hard'"),
+        "public option (d)": (lambda: stairs_td3bc.JointNet(stairs_td3bc.make_td3bc_config(**MIX, dropout_mode="attn_mask")),
+                              r"JointNet is the paper's; dropout_mode='attn_mask' selects the authors' public code"),
+        "public option (f)": (lambda: stairs_td3bc.build_td3bc(stairs_td3bc.make_td3bc_config(**MIX, mixer="mt_qattn")),
+                              r"build_td3bc\) is the paper's; mixer='mt_qattn'"),
+        "public option (e)": (lambda: stairs_td3bc.build_td3bc(stairs_td3bc.make_td3bc_config(**MIX, bc_masked=False)),
+                              r"bc_masked=False selects the authors' public code"),
         "discrete needs entities": (lambda: stairs.make_config(d_own=1, d_oa=1, d_en=0, n_base_actions=1), r"d_en must be an integer >= 1"),
     }
 
