@@ -1,15 +1,14 @@
 """STAIRS-Former: the paper's model, mixer and objective, in one importable file.
 
 Reference implementation of "STAIRS-Former: Spatio-Temporal Attention with Interleaved Recursive
-Structure Transformer for Offline Multi-task Multi-agent RL" (ICLR 2026), to be read beside the
-paper's section 4 (Method) from top to bottom: the configuration (appendix table "Hyper-parameters
-of STAIRS-Former", the ablations of the table "Ablation results on Seen and Unseen tasks", UPDeT-m),
-the Spatial-Former layer with the dual FFN of eq. (5), token dropout (§4.3), the local Q-network
-(eq. (2) embeddings, eq. (3) recursion, eq. (4) history, the Q head f_O), the per-step unroll of
-whole episodes, the Qatten mixer, and the objective of §4.4 (TD target eq. (6), loss eq. (7)).
-Only torch and the standard library are imported; there is no I/O in this module.
-The authors' public code differs from the paper in a few places: those variants are in
-`stairs_public.py`. The continuous-control model (MaMuJoCo, TD3+BC) is in `stairs_td3bc.py`.
+Structure Transformer for Offline Multi-task Multi-agent RL" (ICLR 2026), to be read top to bottom
+beside the paper's section 4: the configuration (appendix table "Hyper-parameters of STAIRS-Former",
+the ablations of the table "Ablation results on Seen and Unseen tasks", UPDeT-m), the Spatial-Former
+layer with the dual FFN of eq. (5), token dropout (§4.3), the local Q-network (eq. (2) embeddings,
+eq. (3) recursion, eq. (4) history, the Q head f_O), the per-step unroll of whole episodes, the
+Qatten mixer and the objective of §4.4 (TD target eq. (6), loss eq. (7)). torch and the standard
+library only, no I/O. The authors' public code's variants are in `stairs_public.py`, the
+continuous-control model (MaMuJoCo, TD3+BC) in `stairs_td3bc.py`.
 
 Legend of tensor dimensions (used in every shape comment)
     B   episodes in a batch               T1  time steps stored per episode (T real + 1 bootstrap)
@@ -184,9 +183,8 @@ class SpatialLayer(nn.Module):
         return self.ln2(x + f), attn
 
     def attend(self, q, k, v, mask, want_attn: bool):
-        """softmax(q k^T / (tau sqrt(Dh)) + mask) v, q/k/v [R, H, L, Dh] -> [R, H, L, Dh]. Torch's fused
-        scaled_dot_product_attention (about 2x faster than bmm + softmax + bmm on these tiny sequences,
-        forward + backward); `want_attn` computes the same explicitly to return the weights."""
+        """softmax(q k^T / (tau sqrt(Dh)) + mask) v, q/k/v [R, H, L, Dh] -> [R, H, L, Dh], by torch's fused
+        kernel; `want_attn` computes the same explicitly to return the weights."""
         if not want_attn:
             return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=self.scale), None
         scores = (q @ k.transpose(-1, -2)) * self.scale                                 # [R, H, L, L]
@@ -219,10 +217,9 @@ def token_keep_mask(shape: tuple[int, ...], n_oa: int, n_en: int, p: float,
 
 
 def attention_bias(keep: torch.Tensor, n_his: int) -> torch.Tensor:
-    """Additive attention bias of a keep mask over entity tokens, keep [R, K] bool -> [R, 1, 1, L]:
-    a dropped token is absent as a key (bias `MASKED` there, 0 elsewhere); history tokens are always
-    kept (§4.3 (2)). `MASKED`, the bfloat16 minimum, is finite in bf16, fp32 and fp64 alike and far
-    beyond any score, so a fully masked row stays uniform (not NaN) under bf16 autocast too."""
+    """Additive attention bias, keep [R, K] bool -> [R, 1, 1, L]: a dropped token is absent as a key
+    (`MASKED`, the bfloat16 minimum: finite in bf16, fp32 and fp64, far beyond any score, so a fully
+    masked row stays uniform, not NaN); history tokens are always kept (§4.3 (2))."""
     keep_all = with_history(keep, n_his)                                       # [R, L]
     zero = torch.zeros(keep.shape[0], 1, 1, keep_all.shape[1], device=keep.device)
     return zero.masked_fill(~keep_all[:, None, None, :], MASKED)
@@ -245,10 +242,9 @@ class AgentOut(NamedTuple):
 
 
 class SpatioTemporal(nn.Module):
-    """The trunk every STAIRS network shares: the Spatial-Former layers theta_1..theta_M with their
-    recursions (eq. 3) and dual FFN (eq. 5), and the temporal module g(.; psi) (eq. 4). Subclasses
-    give the token embeddings of eq. (2) (`embed`, created first) and the output head (`step`):
-    StairsAgent (discrete Q-values) and the continuous model's JointNet."""
+    """The trunk every STAIRS network shares: Spatial-Former layers theta_1..theta_M with recursions
+    (eq. 3) and dual FFN (eq. 5), and the temporal module g(.; psi) (eq. 4). Subclasses give the token
+    embeddings of eq. (2) (`embed`, created first) and the head (`step`): StairsAgent, JointNet."""
     layer_type = SpatialLayer
     paper_only = ("one_step_grad", "out_proj", "gru_before_spatial", "dropout_mode")
 
@@ -278,9 +274,8 @@ class SpatioTemporal(nn.Module):
         return self.layers[l](x, bias, want_attn)
 
     def spatial(self, e: torch.Tensor, h_L, h_H, bias=None, want_attn: bool = False):
-        """The Spatial-Former on z^0 = [e, h_L, h_H] (eq. 3): returns (z_sp [R, L, D], h_L = the
-        output at the first history position (eq. 4: z_sp[-2], or z_sp[-1] with one history token),
-        the attention weights of every layer application or None)."""
+        """The Spatial-Former on z^0 = [e, h_L, h_H] (eq. 3) -> (z_sp [R, L, D], h_L = z_sp at the first
+        history position (eq. 4: z_sp[-2], or [-1] with one history token), attention weights or None)."""
         K = e.shape[1]
         his = [h_L, h_H] if self.cfg.temporal else [h_L]
         z = torch.cat([e, torch.stack(his, 1)], 1)                             # z^0: [R, L, D]
@@ -296,9 +291,8 @@ class SpatioTemporal(nn.Module):
 
     def encode(self, e: torch.Tensor, h_L, h_H, t: int, bias: torch.Tensor | None = None,
                want_attn: bool = False):
-        """One time step for R rows. e [R, K, D] embedded tokens (eq. 2), h_L/h_H [R, D] the histories
-        of step t-1, bias the attention bias (token dropout or padding; None = all kept). Returns
-        (out [R, L, D] the outputs read by the heads, h_L, h_H of step t, attns)."""
+        """One step for R rows: e [R, K, D] (eq. 2), h_L/h_H [R, D] of step t-1, bias of token dropout or
+        padding (None = all kept) -> (out [R, L, D] read by the heads, h_L, h_H of step t, attns)."""
         out, h_L, attns = self.spatial(e, h_L, h_H, bias, want_attn)
         if self.gru is not None and t % self.cfg.T_H == 0:                     # eq. (4): every T_H steps
             h_H = self.gru(h_L, h_H)
@@ -366,10 +360,8 @@ def autocast(precision: str, device: torch.device):
 
 def unroll_plain(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.Tensor | None = None):
     """The reading path of `unroll`: every row of the batch steps through every t from zero histories.
-
-    own [B, T1, N, d_own], oa [B, T1, N, Ka, d_oa], en [B, T1, N, Ke, d_en], n_steps [B] long,
-    keep [B, T1, N, K] bool (token dropout and/or padding of tokens; None = all kept).
-    Returns Q [B, T1, N, A], zero where t >= n_steps[b] (a step never sees a later one: causal)."""
+    own [B, T1, N, d_own], oa [B, T1, N, Ka, d_oa], en [B, T1, N, Ke, d_en], n_steps [B] long, keep
+    [B, T1, N, K] bool (dropout and/or padding; None = all kept) -> Q [B, T1, N, A], 0 for t >= n_steps."""
     check_rank(own, 4, "[B, T1, N, d_own] in unroll")
     check_steps(n_steps, *own.shape[:2])
     B, T1, N = own.shape[:3]
@@ -397,19 +389,13 @@ def unroll_tokens(net: SpatioTemporal, tokens: tuple, n_head: int, n_out: int, n
                   keep: torch.Tensor | None = None, precision: str = "fp32", alt: tuple | None = None):
     """The outputs of `net.step` over whole episodes, for any STAIRS network (`unroll`, `joint_unroll`).
 
-    tokens: the raw token tensors `net.embed` takes, each [B, T1, N, ...]; n_head is passed to
-    `net.step` (the entity count of the discrete head, the own-joint count of JointNet) and n_out is
-    the size of its output. keep [B, T1, N, K] bool as in `unroll_plain`. `alt`: other token tensors of
-    the same shapes, stepped alongside with the same histories, whose outputs are returned but whose
-    histories are dropped: net(tau_t, x_alt) where tau_{t-1} was built from `tokens` (the critic's
-    value of another action after the dataset's history). Returns (out [B, T1, N, n_out], out of alt
-    or None) in the model's dtype, zero where t >= n_steps[b]. precision "bf16" runs the network under
-    bf16 autocast (`autocast`); outputs come back in the model's dtype, so the mixer, TD targets and
-    losses stay in full precision.
-
-    Episodes are sorted by length, so the episodes still running at step t are a prefix of the
-    sorted batch and each step processes only those rows (packed t-major).
-    """
+    tokens: the raw token tensors of `net.embed`, each [B, T1, N, ...]; n_head goes to `net.step` (the
+    entity count of the discrete head, the own-joint count of JointNet), n_out is its output size;
+    keep as in `unroll_plain`. `alt`: other tokens of the same shapes, stepped with the histories of
+    `tokens` (net(tau_t, x_alt): the critic's value of another action after the dataset's history).
+    Returns (out [B, T1, N, n_out], out of alt or None) in the model's dtype (also under "bf16"
+    autocast), zero where t >= n_steps[b]. Episodes are sorted by length, so the episodes still
+    running at step t are a prefix of the sorted batch: each step processes only those rows."""
     net.check_inputs(*tokens)
     own = tokens[0]
     B, T1, N = own.shape[:3]
@@ -552,10 +538,8 @@ def td_targets(reward, terminated, q_tot_next, gamma: float):
 
 def bc_loss(q, actions, action_mask, step_mask, norm_mask=None):
     """Cross-entropy of softmax(Q_i) over allowed actions against the dataset action, summed over the
-    (step, agent) rows of step_mask and divided by N times the number of steps in norm_mask
-    (None: step_mask itself, i.e. the mean over the masked rows, the paper's BC term).
-    q [B, T, N, A], actions [B, T, N], action_mask [B, T, N, A] bool or None, step_mask and norm_mask
-    [B, T] bool."""
+    (step, agent) rows of step_mask, divided by N x the steps of norm_mask (None: the paper's mean over
+    the rows of step_mask). q [B, T, N, A], actions [B, T, N], action_mask [B, T, N, A] or None."""
     logits = q if action_mask is None else q.masked_fill(~action_mask, torch.finfo(q.dtype).min)
     nll = -logits.log_softmax(-1).gather(-1, actions[..., None]).squeeze(-1)    # [B, T, N]
     m = step_mask.to(q.dtype)
@@ -602,9 +586,8 @@ def passes(online, no_grad, overlap: bool):
 
 
 def td_term(mixer, target_mixer, batch: Batch, q_t, a_t, q_next, gamma: float):
-    """TD loss: mean over the TD steps (`td_mask`) of (Q_tot(tau_t, s_t, a_t) - y_t)^2, y_t of eq. (6).
-    q_t [B, T, N, A] online Q, a_t [B, T, N] dataset actions, q_next [B, T, N] the target network's
-    Q_i(tau_{t+1}, a'_i). Returns (td, terms for the regulariser and the diagnostics)."""
+    """TD loss: mean over the TD steps (`td_mask`) of (Q_tot(tau_t, s_t, a_t) - y_t)^2, y_t of eq. (6), from
+    q_t [B, T, N, A], a_t [B, T, N] and the target's Q_i(tau_{t+1}, a'_i) [B, T, N] -> (td, terms)."""
     with torch.no_grad():
         q_tot_next = mix(target_mixer, q_next, batch.state_ally[:, 1:], batch.state_en[:, 1:])
         y = td_targets(batch.reward[:, :-1], batch.terminated[:, :-1], q_tot_next, gamma)
@@ -677,19 +660,13 @@ def need(cond: bool, msg: str):
 
 
 def check_config(c: StairsConfig):
+    """The fields of the discrete model (the continuous model's own: `stairs_td3bc.check_td3bc_config`)."""
     need(c.action_space in ACTION_SPACES, f"action_space must be one of {', '.join(ACTION_SPACES)}, got {c.action_space!r}")
     low = 0 if c.action_space == "continuous" else 1                             # no entities / base actions there
     for name in ("d_own", "d_oa", "d_en", "n_base_actions", "embed_dim", "n_heads", "ffn_mult"):
         least = low if name in ("d_en", "n_base_actions") else 1
         need(isinstance(getattr(c, name), int) and getattr(c, name) >= least,
              f"{name} must be an integer >= {least}, got {getattr(c, name)!r}")
-    need(isinstance(c.policy_delay, int) and c.policy_delay >= 1, f"policy_delay must be an integer >= 1, got {c.policy_delay!r}")
-    need(c.target_update in ("polyak", "hard"), f"target_update must be 'polyak' or 'hard', got {c.target_update!r}")
-    need(0.0 < c.polyak <= 1.0, f"polyak must be in (0, 1], got {c.polyak!r}")
-    need(c.policy_noise >= 0 and c.noise_clip >= 0,
-         f"policy_noise and noise_clip must be >= 0, got {c.policy_noise!r}, {c.noise_clip!r}")
-    need(c.action_space == "discrete" or c.regulariser == "bc",
-         "the continuous model's regulariser is TD3+BC's (regulariser='bc'); 'conservative' is discrete only")
     need(c.embed_dim % c.n_heads == 0, f"embed_dim ({c.embed_dim}) must be divisible by n_heads ({c.n_heads})")
     need(len(c.nu) >= 1 and all(isinstance(v, int) and v >= 1 for v in c.nu),
          f"nu must be a non-empty tuple of integers >= 1 (recursions per layer), got {c.nu!r}")
@@ -711,10 +688,6 @@ def check_paper(cfg: StairsConfig, keys, what: str):
          "stairs_public implements for the discrete model (stairs_public.make_agent, make_mixer, stairs_loss)")
 
 
-def check_rank(own: torch.Tensor, rank: int, want: str):
-    need(own.dim() == rank, f"own must have shape {want}, got {tuple(own.shape)}")
-
-
 def check_tokens(c: StairsConfig, own, oa, en):
     """Ranks and feature sizes of the raw tokens of `StairsAgent.embed`, and their shared leading dims."""
     for name, x, rank_extra, d in (("own", own, 0, c.d_own), ("oa", oa, 1, c.d_oa), ("en", en, 1, c.d_en)):
@@ -723,6 +696,10 @@ def check_tokens(c: StairsConfig, own, oa, en):
              f"{name} must have shape {want} with d_{name}={d}, got {tuple(x.shape)}")
     need(own.shape[:-1] == oa.shape[:-2] == en.shape[:-2],
          f"leading dims differ: own {tuple(own.shape)}, oa {tuple(oa.shape)}, en {tuple(en.shape)}")
+
+
+def check_rank(own: torch.Tensor, rank: int, want: str):
+    need(own.dim() == rank, f"own must have shape {want}, got {tuple(own.shape)}")
 
 
 def check_steps(n_steps: torch.Tensor, B: int, T1: int):
@@ -751,12 +728,10 @@ BATCH_LAYOUT = {
 
 
 def check_fields(batch: NamedTuple, layout: dict, sizes: dict, derive=None, note=None) -> dict:
-    """The shape and dtype checks of `check_batch` for any batch type and its layout (field -> (dims,
-    dtype kind)): every field a tensor of the layout's rank whose named dims agree with `sizes` and
-    with each other (the first field that has a dim fixes it) and of its dtype kind; else a ValueError
-    "<Type>.<field> must have ..." naming the expected and the given shape or dtype. derive(sizes)
-    runs before each field (sizes that follow from others); note(dims, sizes) adds to a shape error.
-    Returns the sizes found."""
+    """Every field a tensor of its layout's rank (field -> (dims, dtype kind)) whose named dims agree
+    with `sizes` and with each other (the first field with a dim fixes it), and of its dtype kind; else
+    "<Type>.<field> must have ..." with the expected and the given shape or dtype. derive(sizes) runs
+    before each field, note(dims, sizes) adds to a shape error. Returns the sizes found."""
     kind_name = type(batch).__name__
     for name, (dims, kind) in layout.items():
         x = getattr(batch, name)
@@ -777,11 +752,8 @@ def check_fields(batch: NamedTuple, layout: dict, sizes: dict, derive=None, note
 
 
 def check_batch(batch: Batch, cfg: StairsConfig):
-    """Raise a ValueError naming the field, its shape and the expected shape when a field of `batch`
-    has the wrong rank, leading dims (B, T1, N shared by all), entity counts (Ka, Ke), feature size
-    (d_own, d_oa, d_en, d_sa = cfg.d_state_ally, d_se = cfg.d_state_en, A = n_base_actions [+ Ke])
-    or dtype (floats floating, actions long, avail / terminated / filled bool), and when an action
-    is out of [0, A) on a real step. Shapes and dtypes only (it runs at every update)."""
+    """`check_fields` over BATCH_LAYOUT (B, T1, N shared; Ka, Ke; d_* from cfg; A = n_base_actions
+    [+ Ke]), and every action in [0, A) on real steps. Shapes and dtypes only (it runs at every update)."""
     sizes = {"d_own": cfg.d_own, "d_oa": cfg.d_oa, "d_en": cfg.d_en}
     sizes.update({k: d for k, d in (("d_sa", cfg.d_state_ally), ("d_se", cfg.d_state_en)) if d >= 1})
 

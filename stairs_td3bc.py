@@ -64,7 +64,9 @@ def make_td3bc_config(algo: str = "stairs", **kw) -> StairsConfig:
         raise ValueError(f"unknown continuous-control algo {algo!r}; valid: {', '.join(TD3BC_ALGOS)}")
     base = dict(action_space="continuous", d_own=JOINT_FEATURES, d_oa=JOINT_FEATURES, d_en=0,
                 n_base_actions=0, entity_actions=False)
-    return StairsConfig(**{**base, **(UPDET_BC if algo == "updet-bc" else stairs.ABLATIONS[algo]), **kw})
+    cfg = StairsConfig(**{**base, **(UPDET_BC if algo == "updet-bc" else stairs.ABLATIONS[algo]), **kw})
+    check_td3bc_config(cfg)
+    return cfg
 
 
 class JointNet(stairs.SpatioTemporal):
@@ -164,6 +166,7 @@ def smoothing_noise(shape, cfg: StairsConfig, generator=None, device=None, dtype
 def build_td3bc(cfg: StairsConfig) -> nn.ModuleDict:
     """The TD3+BC networks: actor, twin critics with one mixer each, and a target copy of each
     (`target_actor`, `target_critic`, `target_mixer`; no autograd). The public code's options are refused."""
+    check_td3bc_config(cfg)
     stairs.check_paper(cfg, tuple(stairs.PAPER_VALUES), "the continuous model (build_td3bc)")
     nets = nn.ModuleDict(dict(actor=JointNet(cfg), critic=nn.ModuleList(JointNet(cfg, critic=True) for _ in range(2)),
                               mixer=nn.ModuleList(stairs.make_mixer(cfg) for _ in range(2))))
@@ -301,6 +304,19 @@ def td3bc_update(nets: nn.ModuleDict, opts: dict, batch: JointBatch, update: int
 
 # ----------------------------------------------------------------------------------------------
 # Validation: every check of this module, each a ValueError naming the problem
+
+
+def check_td3bc_config(c: StairsConfig):
+    """The config fields of TD3+BC (the others: `stairs.check_config`, run when a config is made)."""
+    need = stairs.need
+    need(c.action_space == "continuous", f"the TD3+BC model needs action_space='continuous', got {c.action_space!r}")
+    need(isinstance(c.policy_delay, int) and c.policy_delay >= 1, f"policy_delay must be an integer >= 1, got {c.policy_delay!r}")
+    need(c.target_update in ("polyak", "hard"), f"target_update must be 'polyak' or 'hard', got {c.target_update!r}")
+    need(0.0 < c.polyak <= 1.0, f"polyak must be in (0, 1], got {c.polyak!r}")
+    need(c.policy_noise >= 0 and c.noise_clip >= 0,
+         f"policy_noise and noise_clip must be >= 0, got {c.policy_noise!r}, {c.noise_clip!r}")
+    need(c.regulariser == "bc", "the continuous model's regulariser is TD3+BC's (regulariser='bc'); "
+         "'conservative' is discrete only")
 
 
 def check_joint_tokens(net: JointNet, own, other):
