@@ -878,8 +878,8 @@ def test_bad_batch_field_raises_naming_the_field(case):
 
 
 def test_odis_shaped_reward_raises_instead_of_a_wrong_loss():
-    """The case of issue 7: reward [B, T1, 1] with B = 1, T1 = 4 broadcast inside the loss to [B, T, T]
-    and gave another number without error; now it is a ValueError with both shapes."""
+    """The ODIS / PyMARL layout reward [B, T1, 1] (B = 1, T1 = 4) would broadcast inside the loss to
+    [B, T, T] and give another number without error: it is a ValueError with both shapes."""
     nets = networks("stairs", 0)
     b = make_batch(nets[0].cfg, [(3, False, True)], 2, 1, 2, seed=0)
     assert b.filled.tolist() == [[True, True, True, False]]

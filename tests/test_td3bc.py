@@ -312,7 +312,7 @@ def test_update_schedule(mode):
 
 @pytest.mark.parametrize("algo", stairs_td3bc.TD3BC_ALGOS)
 def test_every_configuration_trains(algo):
-    """Every continuous configuration (STAIRS, the Table-4 ablations, UPDeT + TD3+BC) builds and makes
+    """Every continuous configuration (STAIRS, the ablations, UPDeT + TD3+BC) builds and makes
     two finite updates at the paper's embed dim 64; UPDeT-BC is the smallest actor."""
     torch.manual_seed(0)
     cfg = stairs_td3bc.make_td3bc_config(algo, **MIX)
