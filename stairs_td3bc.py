@@ -167,7 +167,6 @@ def build_td3bc(cfg: StairsConfig) -> nn.ModuleDict:
     """The TD3+BC networks: actor, twin critics with one mixer each, and a target copy of each
     (`target_actor`, `target_critic`, `target_mixer`; no autograd). The public code's options are refused."""
     check_td3bc_config(cfg)
-    stairs.check_paper(cfg, tuple(stairs.PAPER_VALUES), "the continuous model (build_td3bc)")
     nets = nn.ModuleDict(dict(actor=JointNet(cfg), critic=nn.ModuleList(JointNet(cfg, critic=True) for _ in range(2)),
                               mixer=nn.ModuleList(stairs.make_mixer(cfg) for _ in range(2))))
     for name in ("actor", "critic", "mixer"):
@@ -307,8 +306,10 @@ def td3bc_update(nets: nn.ModuleDict, opts: dict, batch: JointBatch, update: int
 
 
 def check_td3bc_config(c: StairsConfig):
-    """The config fields of TD3+BC (the others: `stairs.check_config`, run when a config is made)."""
+    """The config fields of TD3+BC (the others: `stairs.check_config`, run when a config is made); the
+    public code's options are refused."""
     need = stairs.need
+    stairs.check_paper(c, tuple(stairs.PAPER_VALUES), "the continuous model")
     need(c.action_space == "continuous", f"the TD3+BC model needs action_space='continuous', got {c.action_space!r}")
     need(isinstance(c.policy_delay, int) and c.policy_delay >= 1, f"policy_delay must be an integer >= 1, got {c.policy_delay!r}")
     need(c.target_update in ("polyak", "hard"), f"target_update must be 'polyak' or 'hard', got {c.target_update!r}")

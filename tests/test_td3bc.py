@@ -359,12 +359,17 @@ def _bad():
         "conservative": (lambda: stairs_td3bc.make_td3bc_config(**MIX, regulariser="conservative"), r"TD3\+BC's"),
         "policy_delay": (lambda: stairs_td3bc.make_td3bc_config(**MIX, policy_delay=0), r"policy_delay must be an integer >= 1"),
         "target_update": (lambda: stairs_td3bc.make_td3bc_config(**MIX, target_update="soft"), r"target_update must be 'polyak' or 'hard'"),
-        "public option (d)": (lambda: stairs_td3bc.JointNet(stairs_td3bc.make_td3bc_config(**MIX, dropout_mode="attn_mask")),
-                              r"JointNet is the paper's; dropout_mode='attn_mask' selects the authors' public code"),
-        "public option (f)": (lambda: stairs_td3bc.build_td3bc(stairs_td3bc.make_td3bc_config(**MIX, mixer="mt_qattn")),
-                              r"build_td3bc\) is the paper's; mixer='mt_qattn'"),
-        "public option (e)": (lambda: stairs_td3bc.build_td3bc(stairs_td3bc.make_td3bc_config(**MIX, bc_masked=False)),
+        "public option (d)": (lambda: stairs_td3bc.make_td3bc_config(**MIX, dropout_mode="attn_mask"),
+                              r"the continuous model is the paper's; dropout_mode='attn_mask' selects the authors'"),
+        "public option (f)": (lambda: stairs_td3bc.make_td3bc_config(**MIX, mixer="mt_qattn"), r"mixer='mt_qattn'"),
+        "public option (e)": (lambda: stairs_td3bc.make_td3bc_config(**MIX, bc_masked=False),
                               r"bc_masked=False selects the authors' public code"),
+        "JointNet with (a)": (lambda: stairs_td3bc.JointNet(stairs.StairsConfig(**{**make_nets(0)["actor"].cfg.__dict__,
+                                                                                   "one_step_grad": True})),
+                              r"JointNet is the paper's; one_step_grad=True"),
+        "build_td3bc with (c)": (lambda: stairs_td3bc.build_td3bc(stairs.StairsConfig(
+                                     **{**make_nets(0)["actor"].cfg.__dict__, "gru_before_spatial": True})),
+                                 r"the continuous model is the paper's; gru_before_spatial=True"),
         "discrete needs entities": (lambda: stairs.make_config(d_own=1, d_oa=1, d_en=0, n_base_actions=1), r"d_en must be an integer >= 1"),
     }
 
