@@ -27,6 +27,8 @@ import argparse
 import dataclasses
 import itertools
 import json
+import os
+import platform
 import resource
 import subprocess
 import sys
@@ -42,6 +44,7 @@ import stairs
 import train
 
 ODIS_3M = Path(__file__).resolve().parent.parent / "shared" / "data" / "odis" / "3m" / "medium" / "part_0.h5"
+AUTHORS_CODE = Path(__file__).resolve().parent.parent / "Stairs-Former"    # github.com/Jiwonjeon9603/Stairs-Former
 # SMAC marine sizes (SPEC-NOTES §3): own = 4 move feats + health, ally/enemy blocks of 5, 6 base actions,
 # state entities: ally (health, cooldown, x, y), enemy (health, x, y)
 MARINE = dict(d_own=5, d_oa=5, d_en=5, n_base_actions=6, d_state_ally=4, d_state_en=3)
@@ -100,26 +103,74 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window: int = 0, period: int = 1):
+def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window: int = 0, period: int = 1,
+                 quality: str = "medium", episodes: int = 2000, odis: Path = ODIS_3M, n_draws: int = 64):
     """(first task, a function i -> the i-th batch the way the trainer draws it: `batch_size` episodes,
-    with `window` > 0 a window of each starting at a multiple of `period` = T_H, as train.py --window)."""
+    with `window` > 0 a window of each starting at a multiple of `period` = T_H, as train.py --window).
+    `kind` is "3m" (the ODIS file `odis`) or a task set (its `quality` datasets, generated with
+    `episodes` trajectories per task if missing); `n_draws` fixed draws, batch i is draw i % n_draws."""
     rng = np.random.default_rng(0)
     if kind == "3m":
-        if not ODIS_3M.is_file():
-            raise SystemExit(f"{ODIS_3M} not found: the 3m rows need the real ODIS 3m file")
+        if not odis.is_file():
+            raise SystemExit(f"{odis} not found: the 3m rows need the real ODIS 3m file")
         task = envs.get_task("3m", env="smac")
-        stores = [train.EpisodeStore(task, envs.load_dataset(ODIS_3M, task), device)]
+        stores = [train.EpisodeStore(task, envs.load_dataset(odis, task), device)]
     else:
-        args = train.Args(task_set=kind, quality="medium", data_dir=data_dir)
+        args = train.Args(task_set=kind, quality=quality, data_dir=data_dir, episodes=episodes)
         loaded, _ = train.load_task_data(args, envs.TASK_SETS[kind].env, envs.TASK_SETS[kind], device)
         stores = list(loaded.values())                                      # the source tasks in turn
         task = stores[0].task
     draws = []
-    for i in range(64):
+    for i in range(n_draws):
         store = stores[i % len(stores)]
         ep = rng.choice(len(store), min(batch_size, len(store)), replace=False)
         draws.append((store, ep, store.windows(ep, window, period, rng) if window else None))
-    return task, lambda i: draws[i][0].batch(draws[i][1], draws[i][2], window)
+    return task, lambda i: draws[i % n_draws][0].batch(draws[i % n_draws][1], draws[i % n_draws][2], window)
+
+
+# ----------------------------------------------------------------------------------------------
+# the trainer's pieces this file drives (train.py's own functions, called here and nowhere else)
+
+
+def make_learner(cfg, device) -> tuple:
+    """(networks, optimiser(s), clipped parameters) as train.py builds them for `cfg`: the Q-network
+    with Adam over agent and mixer, or the TD3+BC actor-critic with its two optimisers."""
+    nets = train.build_nets(cfg, device)
+    if cfg.action_space == "continuous":                                    # TD3+BC: its own two optimisers
+        return nets, stairs.td3bc_optimisers(nets), None
+    params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
+    return nets, torch.optim.Adam(params, lr=cfg.lr), params
+
+
+@dataclasses.dataclass
+class Learner:
+    """One case of a benchmark: train.py's arguments, networks, optimiser(s) and dropout generator for
+    a configuration, and the batches it draws (`batch(i)`, load_batches)."""
+    args: train.Args
+    task: envs.Task
+    nets: dict
+    opt: object
+    params: list | None
+    gen: torch.Generator
+    batch: object
+
+    def update(self, i: int, args: train.Args | None = None) -> dict:
+        """train.py's update number i on batch i (with `args` instead of the case's, if given)."""
+        info, _ = train.train_update(self.nets, self.opt, self.params, self.batch(i), self.gen, i, args or self.args)
+        return info
+
+
+def learner(kind: str, args: train.Args, data_dir: str, device, seed: int = 0, n_draws: int = 64,
+            odis: Path = ODIS_3M) -> Learner:
+    """The trainer's state for `args` on `kind`'s batches (load_batches), weights from torch seed
+    `seed` (drawn on the CPU, so the same on every device), dropout generator seeded on `device`."""
+    T_H = stairs.StairsConfig.T_H                                            # the paper's (no --cfg here)
+    task, batch = load_batches(kind, data_dir, device, args.batch_size, args.window, T_H, args.quality,
+                               args.episodes, odis, n_draws)
+    cfg = train.model_config(args, task)
+    torch.manual_seed(seed)
+    nets, opt, params = make_learner(cfg, device)
+    return Learner(args, task, nets, opt, params, torch.Generator(device=device).manual_seed(seed), batch)
 
 
 def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_updates: int, data_dir: str,
@@ -128,31 +179,21 @@ def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_u
     device = torch.device(device_name)
     args = train.Args(task_set="marine_easy" if kind == "3m" else kind, precision=precision, overlap=overlap,
                       public_code=config == "public", batch_size=batch_size, window=window)
-    T_H = stairs.StairsConfig.T_H                                            # the paper's (no --cfg here)
-    task, batch = load_batches(kind, data_dir, device, batch_size, window, T_H)
-    cfg = train.model_config(args, task)
-    torch.manual_seed(0)
-    nets = train.build_nets(cfg, device)
-    if task.continuous:                                                      # TD3+BC: its own two optimisers
-        params, opt = None, stairs.td3bc_optimisers(nets)
-    else:
-        params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
-        opt = torch.optim.Adam(params, lr=cfg.lr)
-    gen = torch.Generator(device=device).manual_seed(0)
+    case = learner(kind, args, data_dir, device)
     warm = 3                                                                 # one batch of each task
     for i in range(warm):
-        train.train_update(nets, opt, params, batch(i), gen, i, args)
+        case.update(i)
     sync(device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     t0 = time.perf_counter()
     for i in range(warm, warm + n_updates):
-        train.train_update(nets, opt, params, batch(i), gen, i, args)
+        case.update(i)
     sync(device)
     dt = (time.perf_counter() - t0) / n_updates
     with FlopCounterMode(display=False) as fc:                              # counts this thread only: no overlap
         for i in range(warm, warm + n_updates):
-            train.train_update(nets, opt, params, batch(i), gen, i, dataclasses.replace(args, overlap=False))
+            case.update(i, dataclasses.replace(args, overlap=False))
     flops = fc.get_total_flops() / n_updates
     out = {"batches": kind, "config": config, "precision": precision, "threads": threads, "overlap": overlap,
            "device": device_name, "batch_size": batch_size, "window": window,
@@ -228,18 +269,240 @@ def scaling(a):
         b = synthetic(N, N, np.full(32, T))
         cfg = stairs.make_config("stairs", **MARINE)
         torch.manual_seed(0)
-        nets = train.build_nets(cfg, torch.device("cpu"))
-        params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
-        opt, gen, args = torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(0), train.Args()
-        train.train_update(nets, opt, params, b, gen, 0, args)
+        case = Learner(train.Args(), None, *make_learner(cfg, torch.device("cpu")), torch.Generator().manual_seed(0),
+                       lambda i: b)
+        case.update(0)
         t0 = time.perf_counter()
         for i in range(a.updates):
-            train.train_update(nets, opt, params, b, gen, i + 1, args)
+            case.update(i + 1)
         dt = (time.perf_counter() - t0) / a.updates
         with FlopCounterMode(display=False) as fc:
-            train.train_update(nets, opt, params, b, gen, 0, args)
+            case.update(0)
         L = 2 * N - 1 + 2
         print(f"{N:>5}{T:>5}{L:>9}{dt:>10.3f}{fc.get_total_flops() / 1e9:>11.1f}{1e3 * dt / (32 * T * N * L / 1e3):>23.2f}")
+
+
+
+# ----------------------------------------------------------------------------------------------
+# gpu: one prepared run on one device, one JSON file
+
+
+GOAL_MS, GOAL_GIB = 40.0, 2.0                         # the goals for a marine_easy update on one H100-class GPU
+CHECK_RTOL = 1e-4                                     # losses of the first updates, device against CPU
+
+
+def gpu_cases(task_set: str) -> list[tuple[str, str, str]]:
+    """(batches, configuration, precision) of every timed case: the task set's batches in the paper
+    configuration (fp32, bf16) and the public-code one (fp32), the real 3m file in both in fp32."""
+    return [(task_set, "paper", "fp32"), (task_set, "paper", "bf16"), (task_set, "public", "fp32"),
+            ("3m", "paper", "fp32"), ("3m", "public", "fp32")]
+
+
+def case_args(a, kind: str, config: str, precision: str, cfg: tuple = ()) -> train.Args:
+    return train.Args(task_set=a.task_set if kind == "3m" else kind, quality=a.quality, episodes=a.episodes,
+                      data_dir=a.data_dir, precision=precision, public_code=config == "public",
+                      batch_size=a.batch_size[0], cfg=list(cfg))
+
+
+def busy_fraction(case: Learner, first: int, n: int, device) -> float | None:
+    """The fraction of the wall time of updates first .. first + n - 1 during which a kernel or copy
+    runs on the GPU: the union of their device intervals in torch.profiler's trace (CUPTI), over the
+    wall time of the same updates run again without the profiler. None on the CPU."""
+    if device.type != "cuda":
+        return None
+    from torch.autograd import DeviceType
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        for i in range(first, first + n):
+            case.update(i)
+        sync(device)
+    sync(device)
+    t0 = time.perf_counter()
+    for i in range(first, first + n):
+        case.update(i)
+    sync(device)
+    wall_us = 1e6 * (time.perf_counter() - t0)
+    spans = sorted((e.time_range.start, e.time_range.end) for e in prof.events() if e.device_type == DeviceType.CUDA)
+    return union_length(spans) / wall_us if spans else None
+
+
+def union_length(spans: list[tuple[float, float]]) -> float:
+    """Total length covered by sorted (start, end) intervals, overlaps counted once."""
+    total, end = 0.0, float("-inf")
+    for s, e in spans:
+        if e > end:
+            total += e - max(s, end)
+            end = e
+    return total
+
+
+def time_cases(a, device) -> list[dict]:
+    """Every case of gpu_cases on `device`: `--warmup` updates, then `--reps` rounds in which each case
+    makes `--updates` timed updates in turn (cases interleaved, the same batches every round); peak GPU
+    memory of the case alone = what it keeps between updates (datasets, networks, optimiser state)
+    + the most its timed updates allocate on top."""
+    cases, out = [], []
+    for kind, config, precision in gpu_cases(a.task_set):
+        rec = {"batches": kind, "config": config, "precision": precision}
+        if kind == "3m" and not Path(a.odis_3m).is_file():
+            out.append({**rec, "skipped": f"{a.odis_3m} not found (the real ODIS 3m file; --odis-3m)"})
+            continue
+        before = torch.cuda.memory_allocated() if device.type == "cuda" else 0
+        case = learner(kind, case_args(a, kind, config, precision), a.data_dir, device, n_draws=60, odis=Path(a.odis_3m))
+        for i in range(a.warmup):
+            case.update(i)
+        sync(device)
+        resident = torch.cuda.memory_allocated() - before if device.type == "cuda" else None
+        cases.append((case, rec, resident, []))
+        out.append(rec)
+    first = a.warmup
+    for _ in range(a.reps):
+        for case, rec, resident, times in cases:
+            if device.type == "cuda":
+                torch.cuda.reset_peak_memory_stats()
+                base = torch.cuda.memory_allocated()
+            t0 = time.perf_counter()
+            for i in range(first, first + a.updates):
+                case.update(i)
+            sync(device)
+            times.append((time.perf_counter() - t0) / a.updates)
+            if device.type == "cuda":
+                rec["peak_gpu_gib"] = max(rec.get("peak_gpu_gib", 0.0),
+                                          (resident + torch.cuda.max_memory_allocated() - base) / 2**30)
+                rec["resident_gpu_gib"] = resident / 2**30
+    for case, rec, resident, times in cases:
+        med = float(np.median(times))
+        rec.update(s_per_update=med, updates_per_s=1 / med, s_per_update_reps=times, ms_per_update=1e3 * med,
+                   gpu_busy=busy_fraction(case, first, a.updates, device))
+        if device.type != "cuda":
+            rec.update(peak_gpu_gib=None, resident_gpu_gib=None)
+    return out
+
+
+def check_losses(a, device) -> dict:
+    """The first `--check-updates` losses of the paper configuration on `device` against the CPU, from
+    the same weights on the same batches. Token dropout is off (p_drop=0) for this check only: each
+    device draws its masks from its own generator (CPU: Mersenne Twister, CUDA: Philox), so the same
+    seed gives different masks. Tolerance: relative CHECK_RTOL per loss. fp32 kernels of the two
+    devices sum in different orders (about 1e-6 relative per reduction); Adam's normalised steps carry
+    that into the weights, so the gap grows over updates; 1e-4 still lies far below the change of the
+    loss from one update to the next."""
+    args = case_args(a, a.task_set, "paper", "fp32", ("p_drop=0.0",))
+    losses = {}
+    for dev in dict.fromkeys([torch.device("cpu"), device]):
+        case = learner(a.task_set, args, a.data_dir, dev, n_draws=60)
+        losses[dev.type] = [float(case.update(i)["loss"]) for i in range(a.check_updates)]
+    cpu, dev = losses["cpu"], losses[device.type]
+    rel = [abs(x - y) / max(abs(y), 1e-12) for x, y in zip(dev, cpu)]
+    return {"updates": a.check_updates, "cfg": args.cfg, "rtol": CHECK_RTOL, "cpu_losses": cpu,
+            "device_losses": dev, "max_rel_diff": max(rel), "match": max(rel) <= CHECK_RTOL}
+
+
+def short_training(a, device) -> dict:
+    """`python train.py` itself on the device: --train-updates updates (rounded up to whole steps),
+    one evaluation at the end; wall time of the whole command, its training speed and evaluation time."""
+    import tempfile
+    n_tasks = len(envs.TASK_SETS[a.task_set].train)
+    steps = -(-a.train_updates // n_tasks)
+    with tempfile.TemporaryDirectory() as out:
+        argv = ["--task-set", a.task_set, "--quality", a.quality, "--episodes", str(a.episodes), "--steps", str(steps),
+                "--eval-interval", "0", "--eval-episodes", str(a.eval_episodes), "--batch-size", str(a.batch_size[0]),
+                "--device", device.type, "--threads", str(a.threads[0]), "--data-dir", a.data_dir, "--out", out]
+        t0 = time.perf_counter()
+        train.main(argv)
+        wall = time.perf_counter() - t0
+        (metrics,) = Path(out).glob("*/seed0/metrics.jsonl")
+        recs = [json.loads(line) for line in metrics.read_text().splitlines()]
+        summary = json.loads((metrics.parent / "summary.json").read_text())
+    ev = [r for r in recs if "eval" in r]
+    eval_s = sum(len(r["eval"]) * a.eval_episodes / r["eval_episodes_per_s"] for r in ev)
+    return {"command": "python train.py " + " ".join(argv[:-2]), "updates": steps * n_tasks, "wall_s": wall,
+            "eval_s": eval_s, "evaluations": len(ev),
+            "updates_per_s": float(np.mean([r["updates_per_s"] for r in recs if "updates_per_s" in r])),
+            "logged_losses": [r["loss"] for r in recs if "loss" in r], "results": summary["results"]}
+
+
+def git_commit() -> str:
+    root = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (no git checkout)"
+    return head.stdout.strip() + (" (with uncommitted changes)" if dirty else "")
+
+
+def goals(task_set: str, cases: list[dict], device_name: str) -> list[dict]:
+    """The goals for the paper configuration's fp32 update on the task set's batches; `applies` says
+    whether this run is evidence for them (marine_easy on an H100-class GPU)."""
+    (ref,) = [c for c in cases if (c["batches"], c["config"], c["precision"]) == (task_set, "paper", "fp32")]
+    applies = task_set == "marine_easy" and any(k in device_name for k in ("H100", "H200", "H800", "GH200"))
+    out = [{"goal": f"marine_easy update <= {GOAL_MS:g} ms on one H100-class GPU", "value": ref["ms_per_update"],
+            "limit": GOAL_MS, "unit": "ms", "met": ref["ms_per_update"] <= GOAL_MS, "applies": applies}]
+    peak = ref["peak_gpu_gib"]
+    out.append({"goal": f"marine_easy update <= {GOAL_GIB:g} GiB on one H100-class GPU", "value": peak,
+                "limit": GOAL_GIB, "unit": "GiB", "met": None if peak is None else peak <= GOAL_GIB, "applies": applies})
+    return out
+
+
+def authors_side_by_side(a, device, cases: list[dict]) -> dict:
+    """The authors' update on the 3m file's batches beside ours, if their code is at --authors-code."""
+    root = Path(a.authors_code)
+    if not (root / "src" / "learners" / "multi_task" / "stairs_learner.py").is_file():
+        return {"absent": f"no checkout of the authors' code at {root} (--authors-code)"}
+    return {"absent": f"{root} is there, but this script has no driver for the authors' learner yet"}
+
+
+def gpu(a):
+    device = torch.device(a.device)
+    torch.set_num_threads(a.threads[0])
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({platform.processor() or platform.machine()})"
+    print(f"device {name}, torch {torch.__version__}, CUDA {torch.version.cuda}", flush=True)
+    t0 = time.perf_counter()
+    cases = time_cases(a, device)
+    res = {"device": name, "device_type": device.type, "torch": torch.__version__, "cuda": torch.version.cuda,
+           "git_commit": git_commit(), "threads": a.threads[0], "task_set": a.task_set, "quality": a.quality,
+           "batch_size": a.batch_size[0], "warmup": a.warmup, "updates": a.updates, "reps": a.reps,
+           "gpu_busy_method": "union of the device intervals of torch.profiler's CUDA trace over unprofiled wall time",
+           "peak_gpu_method": "torch.cuda.max_memory_allocated per timed block, reset per case, on top of the "
+                              "case's resident memory", "cases": cases}
+    res["authors_code"] = authors_side_by_side(a, device, cases)
+    res["loss_check"] = check_losses(a, device)
+    res["training"] = short_training(a, device)
+    res["goals"] = goals(a.task_set, [c for c in cases if "skipped" not in c], name)
+    res["wall_s"] = time.perf_counter() - t0
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(res, indent=1))
+    os.replace(tmp, out)                                                    # never a partial result file
+    print_gpu(res)
+    print(f"\nwritten to {out}")
+
+
+def print_gpu(res: dict):
+    gib = lambda x: "" if x is None else f"{x:.2f}"
+    print(f"\n{res['device']}, torch {res['torch']}, CUDA {res['cuda']}, commit {res['git_commit']}")
+    print(f"{'batches':<12}{'config':<8}{'prec':<6}{'ms/update':>10}{'upd/s':>8}{'peak GiB':>10}{'GPU busy':>10}")
+    for c in res["cases"] + res["authors_code"].get("cases", []):
+        if "skipped" in c:
+            print(f"{c['batches']:<12}{c['config']:<8}{c['precision']:<6}  skipped: {c['skipped']}")
+            continue
+        busy = "" if c["gpu_busy"] is None else f"{100 * c['gpu_busy']:.0f}%"
+        print(f"{c['batches']:<12}{c['config']:<8}{c['precision']:<6}{c['ms_per_update']:>10.1f}{c['updates_per_s']:>8.2f}"
+              f"{gib(c['peak_gpu_gib']):>10}{busy:>10}")
+    if "absent" in res["authors_code"]:
+        print(f"authors' code: absent ({res['authors_code']['absent']})")
+    chk, tr = res["loss_check"], res["training"]
+    print(f"losses of the first {chk['updates']} updates, {res['device_type']} vs cpu: max relative difference "
+          f"{chk['max_rel_diff']:.1e} (tolerance {chk['rtol']:g}): {'match' if chk['match'] else 'MISMATCH'}")
+    print(f"training: {tr['updates']} updates + {tr['evaluations']} evaluation in {tr['wall_s']:.0f} s "
+          f"({tr['updates_per_s']:.2f} updates/s, evaluation {tr['eval_s']:.0f} s)")
+    for g in res["goals"]:
+        met = {True: "met", False: "not met", None: "not measured"}[g["met"]]
+        value = "n/a" if g["value"] is None else f"{g['value']:.2f} {g['unit']}"
+        print(f"goal {g['goal']}: {value}, {met}{'' if g['applies'] else ' (this run is not evidence for it)'}")
 
 
 if __name__ == "__main__":
@@ -247,7 +510,7 @@ if __name__ == "__main__":
         print(json.dumps(row(**json.loads(sys.argv[2]))))
         raise SystemExit(0)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["params", "speed", "scaling", "markdown"])
+    p.add_argument("what", choices=["params", "speed", "scaling", "markdown", "gpu"])
     p.add_argument("files", nargs="*", help="markdown: JSON files written by speed --json")
     p.add_argument("--batches", nargs="+", default=["3m", "marine_easy"], choices=["3m", "marine_easy", "halfcheetah"])
     p.add_argument("--config", nargs="+", default=["paper", "public"], choices=["paper", "public"])
@@ -257,12 +520,34 @@ if __name__ == "__main__":
     p.add_argument("--overlap", action="store_true", help="also run every row with train.py's --overlap")
     p.add_argument("--batch-size", nargs="+", type=int, default=[32], help="episodes per update")
     p.add_argument("--window", nargs="+", type=int, default=[0], help="steps per episode window (0: whole episodes)")
-    p.add_argument("--updates", type=int, default=9, help="timed updates per row (a multiple of 3: 3m / 5m / 10m)")
-    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    p.add_argument("--data-dir", default="data", help="where the marine_easy medium datasets are (generated if missing)")
+    p.add_argument("--updates", type=int, default=None,
+                   help="timed updates per row (speed: 9, a multiple of 3: 3m / 5m / 10m) or per case and round (gpu: 30)")
+    p.add_argument("--device", default=None, choices=["cpu", "cuda"], help="speed: cpu by default, gpu: cuda")
+    p.add_argument("--data-dir", default="data", help="where the task set's datasets are (generated if missing)")
     p.add_argument("--json", default="", help="also write the rows to this JSON file")
+    g = p.add_argument_group("gpu")
+    g.add_argument("--task-set", default="marine_easy", choices=list(envs.TASK_SETS), help="the timed and trained task set")
+    g.add_argument("--quality", default="medium", choices=list(envs.QUALITIES), help="its datasets' quality")
+    g.add_argument("--episodes", type=int, default=2000, help="trajectories per task when a dataset is generated")
+    g.add_argument("--warmup", type=int, default=6, help="untimed updates per case first")
+    g.add_argument("--reps", type=int, default=3, help="rounds of timed updates, the cases in turn")
+    g.add_argument("--check-updates", type=int, default=5, help="updates whose losses are compared with the CPU")
+    g.add_argument("--train-updates", type=int, default=600, help="updates of the short training run")
+    g.add_argument("--eval-episodes", type=int, default=32, help="its evaluation's episodes per task")
+    g.add_argument("--odis-3m", default=str(ODIS_3M), help="the real ODIS 3m medium file")
+    g.add_argument("--authors-code", default=str(AUTHORS_CODE), help="a checkout of the authors' public code")
+    g.add_argument("--out", default="results/bench/gpu.json", help="the JSON result file")
     a = p.parse_args()
+    a.device = a.device or ("cuda" if a.what == "gpu" else "cpu")
+    a.updates = a.updates or (30 if a.what == "gpu" else 9)
+    if a.what == "gpu":
+        for flag in ("updates", "episodes", "reps", "check_updates", "train_updates", "eval_episodes"):
+            if getattr(a, flag) < 1:
+                p.error(f"--{flag.replace('_', '-')} {getattr(a, flag)}: must be at least 1")
+        if a.warmup < 0 or a.batch_size[0] < 1 or a.threads[0] < 1:
+            p.error(f"gpu: --warmup must be >= 0 (got {a.warmup}), --batch-size and --threads >= 1 "
+                    f"(got {a.batch_size[0]}, {a.threads[0]})")
     if a.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device is available here")
     {"params": lambda: params(), "speed": lambda: speed(a), "scaling": lambda: scaling(a),
-     "markdown": lambda: markdown(a.files)}[a.what]()
+     "markdown": lambda: markdown(a.files), "gpu": lambda: gpu(a)}[a.what]()
