@@ -1,0 +1,71 @@
+"""bench.py gpu, the prepared device run, in its small mode on the CPU: the whole command end to end
+on the grid world's tiny datasets (and the real 3m file where ../shared has it), asserting on the
+values of the JSON file it writes."""
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+from hypothesis import given, strategies as st
+
+import bench
+import envs
+from conftest import ODIS, ROOT
+
+ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"
+SMALL = ["--device", "cpu", "--threads", "1", "--task-set", "cn", "--quality", "expert", "--episodes", "6",
+         "--batch-size", "2", "--warmup", "1", "--updates", "1", "--reps", "2", "--check-updates", "3",
+         "--train-updates", "3", "--eval-episodes", "1"]
+
+
+def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
+    out = tmp_path / "res" / "gpu.json"
+    run = subprocess.run([sys.executable, str(ROOT / "bench.py"), "gpu", *SMALL, "--data-dir", str(tmp_path / "data"),
+                          "--odis-3m", str(ODIS_3M), "--authors-code", str(tmp_path / "no-such-checkout"),
+                          "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert [p.name for p in out.parent.iterdir()] == ["gpu.json"]               # no temporary file left
+    res = json.loads(out.read_text())
+    assert res["device_type"] == "cpu" and res["cuda"] is None and res["torch"] and res["git_commit"]
+    assert (res["task_set"], res["batch_size"], res["reps"], res["updates"]) == ("cn", 2, 2, 1)
+
+    cases = res["cases"]
+    assert [(c["batches"], c["config"], c["precision"]) for c in cases] == bench.gpu_cases("cn")
+    for c in cases:
+        if c["batches"] == "3m" and not ODIS_3M.is_file():
+            assert str(ODIS_3M) in c["skipped"]
+            continue
+        reps = c["s_per_update_reps"]
+        assert len(reps) == 2 and all(math.isfinite(t) and t > 0 for t in reps)
+        assert c["s_per_update"] == np.median(reps)
+        assert math.isclose(c["updates_per_s"], 1 / c["s_per_update"]) and math.isclose(c["ms_per_update"], 1e3 * c["s_per_update"])
+        assert c["peak_gpu_gib"] is None and c["resident_gpu_gib"] is None and c["gpu_busy"] is None   # CPU: none
+    assert "no-such-checkout" in res["authors_code"]["absent"]
+
+    chk = res["loss_check"]                                       # CPU against CPU: the same numbers exactly
+    assert chk["updates"] == 3 and len(chk["cpu_losses"]) == len(chk["device_losses"]) == 3
+    assert all(math.isfinite(x) and x > 0 for x in chk["cpu_losses"])
+    assert chk["device_losses"] == chk["cpu_losses"] and chk["max_rel_diff"] == 0.0 and chk["match"] is True
+    assert chk["cfg"] == ["p_drop=0.0"] and chk["rtol"] == bench.CHECK_RTOL
+
+    tr = res["training"]
+    assert tr["updates"] == 4 and tr["evaluations"] == 1          # 3 updates rounded up to 2 steps x 2 tasks
+    assert 0 < tr["eval_s"] < tr["wall_s"] <= res["wall_s"] and tr["updates_per_s"] > 0
+    assert set(tr["results"]) == set(envs.TASK_SETS["cn"].eval)
+    assert all(0.0 <= r["win_rate"] <= 1.0 for r in tr["results"].values())
+
+    ms, gib = res["goals"]
+    paper = cases[0]
+    assert ms["value"] == paper["ms_per_update"] and ms["met"] == (paper["ms_per_update"] <= 40.0) and ms["limit"] == 40.0
+    assert gib["value"] is None and gib["met"] is None and gib["limit"] == 2.0    # no GPU memory on the CPU
+    assert ms["applies"] is False and gib["applies"] is False    # cn on a CPU is no evidence for the goals
+    assert "ms/update" in run.stdout and "match" in run.stdout
+
+
+@given(st.lists(st.tuples(st.integers(0, 40), st.integers(1, 10)), max_size=12))
+def test_union_length_counts_overlaps_once(pairs):
+    """Oracle: the unit cells covered by integer intervals, counted one by one."""
+    spans = sorted((float(s), float(s + n)) for s, n in pairs)
+    cells = {x for s, n in pairs for x in range(s, s + n)}
+    assert bench.union_length(spans) == len(cells)
