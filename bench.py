@@ -34,6 +34,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -125,7 +126,11 @@ def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window:
         store = stores[i % len(stores)]
         ep = rng.choice(len(store), min(batch_size, len(store)), replace=False)
         draws.append((store, ep, store.windows(ep, window, period, rng) if window else None))
-    return task, lambda i: draws[i % n_draws][0].batch(draws[i % n_draws][1], draws[i % n_draws][2], window)
+    def batch(i):
+        store, ep, offset = draws[i % n_draws]
+        return store.batch(ep, offset, window)
+    batch.episodes = lambda i: draws[i % n_draws][1]                       # draw i's episode indices [B]
+    return task, batch
 
 
 # ----------------------------------------------------------------------------------------------
@@ -337,24 +342,38 @@ def union_length(spans: list[tuple[float, float]]) -> float:
 
 
 def time_cases(a, device) -> list[dict]:
-    """Every case of gpu_cases on `device`: `--warmup` updates, then `--reps` rounds in which each case
-    makes `--updates` timed updates in turn (cases interleaved, the same batches every round); peak GPU
-    memory of the case alone = what it keeps between updates (datasets, networks, optimiser state)
-    + the most its timed updates allocate on top."""
-    cases, out = [], []
-    for kind, config, precision in gpu_cases(a.task_set):
+    """Every case of gpu_cases on `device`, then the authors' update on the 3m file's batches
+    (authors_case): `--warmup` updates, then `--reps` rounds in which each case makes `--updates` timed
+    updates in turn (cases interleaved, the same batches every round). Peak GPU memory of a case alone
+    = what it keeps between updates (datasets, networks, optimiser state) + the most its timed
+    updates allocate on top."""
+    odis, cases, out = Path(a.odis_3m), [], []
+    specs = [(kind, config, precision, lambda kind=kind, config=config, precision=precision: learner(
+        kind, case_args(a, kind, config, precision), a.data_dir, device, n_draws=60, odis=odis))
+        for kind, config, precision in gpu_cases(a.task_set)]
+    specs.append(("3m", "authors", "fp32", lambda: authors_case(Path(a.authors_code), device, odis,
+                                                                 cases_3m[0].batch.episodes)))
+    cases_3m = []
+    for kind, config, precision, make in specs:
         rec = {"batches": kind, "config": config, "precision": precision}
-        if kind == "3m" and not Path(a.odis_3m).is_file():
-            out.append({**rec, "skipped": f"{a.odis_3m} not found (the real ODIS 3m file; --odis-3m)"})
+        out.append(rec)
+        if kind == "3m" and not odis.is_file():
+            rec["skipped"] = f"{odis} not found (the real ODIS 3m file; --odis-3m)"
             continue
         before = torch.cuda.memory_allocated() if device.type == "cuda" else 0
-        case = learner(kind, case_args(a, kind, config, precision), a.data_dir, device, n_draws=60, odis=Path(a.odis_3m))
-        for i in range(a.warmup):
-            case.update(i)
-        sync(device)
+        try:
+            case = make()
+            for i in range(a.warmup):
+                case.update(i)
+            sync(device)
+        except Exception as e:                  # the authors' code may fail in its own way: the run goes on
+            if config != "authors":
+                raise
+            rec["skipped"] = f"the authors' code: {e if isinstance(e, AuthorsCodeAbsent) else repr(e)}"
+            continue
+        cases_3m += [case] if kind == "3m" else []
         resident = torch.cuda.memory_allocated() - before if device.type == "cuda" else None
         cases.append((case, rec, resident, []))
-        out.append(rec)
     first = a.warmup
     for _ in range(a.reps):
         for case, rec, resident, times in cases:
@@ -377,6 +396,75 @@ def time_cases(a, device) -> list[dict]:
         if device.type != "cuda":
             rec.update(peak_gpu_gib=None, resident_gpu_gib=None)
     return out
+
+
+# the authors' public code (github.com/Jiwonjeon9603/Stairs-Former, PyMARL): their learner as their
+# src/baseline_run.py builds it, their configuration files, their sample type
+
+
+class AuthorsCodeAbsent(Exception):
+    """No usable checkout of the authors' code (missing, or its dependencies are not installed)."""
+
+
+class AuthorsCase:
+    """The authors' StairsLearner on the 3m file: update i samples draw i's episodes (`episodes(i)`,
+    ours) from the file held in memory and makes their `learner.train` on it, as their training loop
+    does per task (sample, move to the device, train)."""
+
+    def __init__(self, learner, sample_type, data: dict, episodes, device):
+        self.learner, self.sample_type, self.data, self.episodes, self.device = learner, sample_type, data, episodes, device
+
+    def update(self, i: int):
+        ep = np.sort(self.episodes(i))
+        batch = {k: torch.tensor(v[ep]) for k, v in self.data.items()}
+        T = int(batch["filled"].sum(1).max())                                # their sampler's max_seq_length
+        self.learner.train(self.sample_type(batch, len(ep), T, device=self.device), i, 0, "3m")
+
+
+def authors_case(root: Path, device, odis: Path, episodes) -> AuthorsCase:
+    """The authors' learner for their marine-easy-medium run (configs default, algs/stairs,
+    envs/sc2_offline, tasks/marine-easy-medium, merged in their main.py's order) on `device`, fed the
+    episodes `episodes(i)` of the 3m file `odis`. Raises AuthorsCodeAbsent with the reason."""
+    if not (root / "src" / "baseline_run.py").is_file():
+        raise AuthorsCodeAbsent(f"no checkout at {root} (--authors-code)")
+    import h5py
+    import yaml
+
+    def merge(d: dict, u: dict) -> dict:
+        for k, v in u.items():
+            d[k] = merge(d.get(k, {}), v) if isinstance(v, dict) else v
+        return d
+    config = {}
+    for part in ("default", "algs/stairs", "envs/sc2_offline", "tasks/marine-easy-medium"):
+        merge(config, yaml.safe_load((root / "src" / "config" / f"{part}.yaml").read_text()))
+    config.update(use_cuda=device.type == "cuda", device=device.type, use_tensorboard=False,
+                  n_tasks=len(config["train_tasks"]))
+    ours_envs = sys.modules.pop("envs")                                      # their package `envs` shadows ours
+    sys.path.insert(0, str(root / "src"))
+    try:
+        import baseline_run
+        from components.offline_buffer import OfflineSample
+        from controllers.multi_task import REGISTRY as macs
+        from learners.multi_task import REGISTRY as learners
+        from utils.logging import Logger, get_logger
+    except ImportError as e:
+        raise AuthorsCodeAbsent(f"{root} does not import ({e}); install its requirements.txt") from e
+    finally:
+        sys.path.remove(str(root / "src"))
+        sys.modules["envs"] = ours_envs
+    args = SimpleNamespace(**config)
+    tasks = sorted(set(args.train_tasks + args.test_tasks))
+    logger = Logger(get_logger())
+    torch.manual_seed(0)
+    task2args, _, buffers, *_ = baseline_run.init_tasks(tasks, args, logger)
+    mac = macs[args.mac](train_tasks=tasks, task2scheme={t: buffers[t].scheme for t in tasks}, task2args=task2args,
+                         main_args=args)
+    their = learners[args.learner](mac, logger, args)
+    if device.type == "cuda":
+        their.cuda()
+    with h5py.File(odis, "r") as f:
+        data = {k: f[k][:] for k in f}
+    return AuthorsCase(their, OfflineSample, data, episodes, device)
 
 
 def check_losses(a, device) -> dict:
@@ -446,14 +534,6 @@ def goals(task_set: str, cases: list[dict], device_name: str) -> list[dict]:
     return out
 
 
-def authors_side_by_side(a, device, cases: list[dict]) -> dict:
-    """The authors' update on the 3m file's batches beside ours, if their code is at --authors-code."""
-    root = Path(a.authors_code)
-    if not (root / "src" / "learners" / "multi_task" / "stairs_learner.py").is_file():
-        return {"absent": f"no checkout of the authors' code at {root} (--authors-code)"}
-    return {"absent": f"{root} is there, but this script has no driver for the authors' learner yet"}
-
-
 def gpu(a):
     device = torch.device(a.device)
     torch.set_num_threads(a.threads[0])
@@ -467,7 +547,8 @@ def gpu(a):
            "gpu_busy_method": "union of the device intervals of torch.profiler's CUDA trace over unprofiled wall time",
            "peak_gpu_method": "torch.cuda.max_memory_allocated per timed block, reset per case, on top of the "
                               "case's resident memory", "cases": cases}
-    res["authors_code"] = authors_side_by_side(a, device, cases)
+    res["authors_code"] = {"checkout": a.authors_code, "timed": any(c["config"] == "authors" and "skipped" not in c
+                                                                   for c in cases)}
     res["loss_check"] = check_losses(a, device)
     res["training"] = short_training(a, device)
     res["goals"] = goals(a.task_set, [c for c in cases if "skipped" not in c], name)
@@ -485,15 +566,13 @@ def print_gpu(res: dict):
     gib = lambda x: "" if x is None else f"{x:.2f}"
     print(f"\n{res['device']}, torch {res['torch']}, CUDA {res['cuda']}, commit {res['git_commit']}")
     print(f"{'batches':<12}{'config':<8}{'prec':<6}{'ms/update':>10}{'upd/s':>8}{'peak GiB':>10}{'GPU busy':>10}")
-    for c in res["cases"] + res["authors_code"].get("cases", []):
+    for c in res["cases"]:
         if "skipped" in c:
             print(f"{c['batches']:<12}{c['config']:<8}{c['precision']:<6}  skipped: {c['skipped']}")
             continue
         busy = "" if c["gpu_busy"] is None else f"{100 * c['gpu_busy']:.0f}%"
         print(f"{c['batches']:<12}{c['config']:<8}{c['precision']:<6}{c['ms_per_update']:>10.1f}{c['updates_per_s']:>8.2f}"
               f"{gib(c['peak_gpu_gib']):>10}{busy:>10}")
-    if "absent" in res["authors_code"]:
-        print(f"authors' code: absent ({res['authors_code']['absent']})")
     chk, tr = res["loss_check"], res["training"]
     print(f"losses of the first {chk['updates']} updates, {res['device_type']} vs cpu: max relative difference "
           f"{chk['max_rel_diff']:.1e} (tolerance {chk['rtol']:g}): {'match' if chk['match'] else 'MISMATCH'}")

@@ -31,17 +31,20 @@ def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
     assert (res["task_set"], res["batch_size"], res["reps"], res["updates"]) == ("cn", 2, 2, 1)
 
     cases = res["cases"]
-    assert [(c["batches"], c["config"], c["precision"]) for c in cases] == bench.gpu_cases("cn")
+    assert [(c["batches"], c["config"], c["precision"]) for c in cases] == [*bench.gpu_cases("cn"), ("3m", "authors", "fp32")]
     for c in cases:
         if c["batches"] == "3m" and not ODIS_3M.is_file():
             assert str(ODIS_3M) in c["skipped"]
+            continue
+        if c["config"] == "authors":                             # no checkout there: said so, not timed
+            assert "no-such-checkout" in c["skipped"] and "s_per_update" not in c
             continue
         reps = c["s_per_update_reps"]
         assert len(reps) == 2 and all(math.isfinite(t) and t > 0 for t in reps)
         assert c["s_per_update"] == np.median(reps)
         assert math.isclose(c["updates_per_s"], 1 / c["s_per_update"]) and math.isclose(c["ms_per_update"], 1e3 * c["s_per_update"])
         assert c["peak_gpu_gib"] is None and c["resident_gpu_gib"] is None and c["gpu_busy"] is None   # CPU: none
-    assert "no-such-checkout" in res["authors_code"]["absent"]
+    assert res["authors_code"] == {"checkout": str(tmp_path / "no-such-checkout"), "timed": False}
 
     chk = res["loss_check"]                                       # CPU against CPU: the same numbers exactly
     assert chk["updates"] == 3 and len(chk["cpu_losses"]) == len(chk["device_losses"]) == 3
