@@ -7,6 +7,7 @@
     python bench.py speed --device cuda          # s/update and peak GPU memory
     python bench.py speed --batches halfcheetah --config paper --window 0 50 --batch-size 1 8 32
     python bench.py markdown results/bench/*.json  # the README's table from saved rows (speed --json)
+    python bench.py gpu --threads 4              # the prepared GPU run (about 8 minutes): results/bench/gpu.json
 
 `speed` times the trainer's own update, `train.train_update(.., store.batch(ep), ..)`, on
   * `3m`: the real ODIS file ../shared/data/odis/3m/medium/part_0.h5 (SMAC layout), batch 32;
@@ -20,6 +21,36 @@ Every row runs in a fresh process (peak RSS is per row: datasets + model + one u
 "busy" rows run one other CPU-bound process for the whole row. GFLOP/update is counted by torch's
 FlopCounterMode on the timed batches; the matmul peak is measured in the row's process at the
 model's typical shape ([tokens, 64] x [64, 256]) in the row's precision.
+
+`gpu` is one prepared run on one device (`--device cuda` by default), in one process, written to one
+JSON file (`--out`, default results/bench/gpu.json, replaced atomically) and printed as a table:
+  1. timed cases: the task set's batches (`--task-set`, default marine_easy medium) in the paper
+     configuration (fp32, bf16) and the public-code one (fp32), the real 3m file in both in fp32, and
+     the authors' own learner on the same 3m batches (3. below). Each case makes `--warmup` untimed
+     updates, then `--reps` rounds of `--updates` timed updates, the cases in turn (interleaved, so a
+     drift of the machine reaches every case alike); s/update is the median round. Peak GPU memory
+     is torch.cuda.max_memory_allocated over a case's rounds (reset per round) on top of what the
+     case keeps between updates (its datasets on the device, networks, optimiser state). "GPU busy"
+     is the fraction of the wall time in which a kernel or copy runs: the union of the device
+     intervals of torch.profiler's CUDA trace of `--updates` updates, over their unprofiled wall time.
+  2. the first `--check-updates` losses on the device against the CPU from the same weights and
+     batches, with token dropout off for this check (the CPU and CUDA generators draw different
+     masks for one seed), relative tolerance CHECK_RTOL;
+  3. the authors' code, when a checkout of github.com/Jiwonjeon9603/Stairs-Former is at
+     `--authors-code` (default ../Stairs-Former, beside this repository, as ../shared) with its
+     requirements.txt installed (SMAC, pysc2, wandb, tensorboardX, ...; StarCraft II itself is not
+     started): their StairsLearner as their baseline_run.py builds it for marine-easy-medium, fed
+     the same 3m draws; otherwise the case says why it was skipped;
+  4. `python train.py` itself on the device, `--train-updates` updates with one evaluation at the end
+     (`--eval-episodes` per task; needs the task set's simulator, e.g. jaxmarl for SMAX): wall time;
+  5. the goals for the paper configuration's fp32 marine_easy update on one H100-class GPU: <= 40 ms
+     and <= 2 GiB, met or not.
+The marine_easy medium datasets must be in --data-dir (generating them takes far longer than the run:
+`python envs.py --task-set marine_easy --quality medium` once, then copy or carry data/), the 3m file
+at --odis-3m.
+Small mode, CPU, about 20 s of CPU time (tests/test_bench.py):
+    python bench.py gpu --device cpu --threads 1 --task-set cn --quality expert --episodes 6 --batch-size 2 \
+        --warmup 0 --updates 1 --reps 2 --check-updates 2 --train-updates 2 --eval-episodes 1 --out /tmp/gpu.json
 """
 from __future__ import annotations
 
@@ -535,6 +566,7 @@ def goals(task_set: str, cases: list[dict], device_name: str) -> list[dict]:
 
 
 def gpu(a):
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")         # a JAX simulator beside torch on one GPU
     device = torch.device(a.device)
     torch.set_num_threads(a.threads[0])
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({platform.processor() or platform.machine()})"
@@ -550,7 +582,10 @@ def gpu(a):
     res["authors_code"] = {"checkout": a.authors_code, "timed": any(c["config"] == "authors" and "skipped" not in c
                                                                    for c in cases)}
     res["loss_check"] = check_losses(a, device)
-    res["training"] = short_training(a, device)
+    try:                                   # its evaluation needs the task set's simulator installed on this machine
+        res["training"] = short_training(a, device)
+    except (Exception, SystemExit) as e:   # train.py's own clear errors exit; the timings above still get written
+        res["training"] = {"failed": repr(e)}
     res["goals"] = goals(a.task_set, [c for c in cases if "skipped" not in c], name)
     res["wall_s"] = time.perf_counter() - t0
     out = Path(a.out)
@@ -576,8 +611,11 @@ def print_gpu(res: dict):
     chk, tr = res["loss_check"], res["training"]
     print(f"losses of the first {chk['updates']} updates, {res['device_type']} vs cpu: max relative difference "
           f"{chk['max_rel_diff']:.1e} (tolerance {chk['rtol']:g}): {'match' if chk['match'] else 'MISMATCH'}")
-    print(f"training: {tr['updates']} updates + {tr['evaluations']} evaluation in {tr['wall_s']:.0f} s "
-          f"({tr['updates_per_s']:.2f} updates/s, evaluation {tr['eval_s']:.0f} s)")
+    if "failed" in tr:
+        print(f"training: FAILED ({tr['failed']})")
+    else:
+        print(f"training: {tr['updates']} updates + {tr['evaluations']} evaluation in {tr['wall_s']:.0f} s "
+              f"({tr['updates_per_s']:.2f} updates/s, evaluation {tr['eval_s']:.0f} s)")
     for g in res["goals"]:
         met = {True: "met", False: "not met", None: "not measured"}[g["met"]]
         value = "n/a" if g["value"] is None else f"{g['value']:.2f} {g['unit']}"

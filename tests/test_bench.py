@@ -15,8 +15,8 @@ from conftest import ODIS, ROOT
 
 ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"
 SMALL = ["--device", "cpu", "--threads", "1", "--task-set", "cn", "--quality", "expert", "--episodes", "6",
-         "--batch-size", "2", "--warmup", "1", "--updates", "1", "--reps", "2", "--check-updates", "3",
-         "--train-updates", "3", "--eval-episodes", "1"]
+         "--batch-size", "2", "--warmup", "0", "--updates", "1", "--reps", "2", "--check-updates", "2",
+         "--train-updates", "2", "--eval-episodes", "1"]
 
 
 def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
@@ -47,13 +47,13 @@ def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
     assert res["authors_code"] == {"checkout": str(tmp_path / "no-such-checkout"), "timed": False}
 
     chk = res["loss_check"]                                       # CPU against CPU: the same numbers exactly
-    assert chk["updates"] == 3 and len(chk["cpu_losses"]) == len(chk["device_losses"]) == 3
+    assert chk["updates"] == 2 and len(chk["cpu_losses"]) == len(chk["device_losses"]) == 2
     assert all(math.isfinite(x) and x > 0 for x in chk["cpu_losses"])
     assert chk["device_losses"] == chk["cpu_losses"] and chk["max_rel_diff"] == 0.0 and chk["match"] is True
     assert chk["cfg"] == ["p_drop=0.0"] and chk["rtol"] == bench.CHECK_RTOL
 
     tr = res["training"]
-    assert tr["updates"] == 4 and tr["evaluations"] == 1          # 3 updates rounded up to 2 steps x 2 tasks
+    assert tr["updates"] == 2 and tr["evaluations"] == 1          # 1 step x 2 training tasks
     assert 0 < tr["eval_s"] < tr["wall_s"] <= res["wall_s"] and tr["updates_per_s"] > 0
     assert set(tr["results"]) == set(envs.TASK_SETS["cn"].eval)
     assert all(0.0 <= r["win_rate"] <= 1.0 for r in tr["results"].values())
