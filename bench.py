@@ -23,7 +23,8 @@ FlopCounterMode on the timed batches; the matmul peak is measured in the row's p
 model's typical shape ([tokens, 64] x [64, 256]) in the row's precision.
 
 `gpu` is one prepared run on one device (`--device cuda` by default), in one process, written to one
-JSON file (`--out`, default results/bench/gpu.json, replaced atomically) and printed as a table:
+JSON file (`--out`, default results/bench/gpu.json, rewritten atomically after each part, "complete"
+true after the last) and printed as a table:
   1. timed cases: the task set's batches (`--task-set`, default marine_easy medium) in the paper
      configuration (fp32, bf16) and the public-code one (fp32), the real 3m file in both in fp32, and
      the authors' own learner on the same 3m batches (3. below). Each case makes `--warmup` untimed
@@ -422,8 +423,11 @@ def time_cases(a, device) -> list[dict]:
                 rec["resident_gpu_gib"] = resident / 2**30
     for case, rec, resident, times in cases:
         med = float(np.median(times))
-        rec.update(s_per_update=med, updates_per_s=1 / med, s_per_update_reps=times, ms_per_update=1e3 * med,
-                   gpu_busy=busy_fraction(case, first, a.updates, device))
+        rec.update(s_per_update=med, updates_per_s=1 / med, s_per_update_reps=times, ms_per_update=1e3 * med)
+        try:
+            rec["gpu_busy"] = busy_fraction(case, first, a.updates, device)
+        except Exception as e:                  # e.g. no CUPTI for the profiler on this machine
+            rec.update(gpu_busy=None, gpu_busy_error=repr(e))
         if device.type != "cuda":
             rec.update(peak_gpu_gib=None, resident_gpu_gib=None)
     return out
@@ -566,35 +570,45 @@ def goals(task_set: str, cases: list[dict], device_name: str) -> list[dict]:
 
 
 def gpu(a):
+    """The prepared device run (module docstring). The JSON file is written after each part, with
+    "complete": false until the last: a run stopped by a time limit keeps what it measured."""
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")         # a JAX simulator beside torch on one GPU
     device = torch.device(a.device)
     torch.set_num_threads(a.threads[0])
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({platform.processor() or platform.machine()})"
-    print(f"device {name}, torch {torch.__version__}, CUDA {torch.version.cuda}", flush=True)
-    t0 = time.perf_counter()
+    print(f"device {name}, torch {torch.__version__}, CUDA {torch.version.cuda}; timing the cases", flush=True)
+    t0, out = time.perf_counter(), Path(a.out)
     cases = time_cases(a, device)
     res = {"device": name, "device_type": device.type, "torch": torch.__version__, "cuda": torch.version.cuda,
            "git_commit": git_commit(), "threads": a.threads[0], "task_set": a.task_set, "quality": a.quality,
            "batch_size": a.batch_size[0], "warmup": a.warmup, "updates": a.updates, "reps": a.reps,
            "gpu_busy_method": "union of the device intervals of torch.profiler's CUDA trace over unprofiled wall time",
-           "peak_gpu_method": "torch.cuda.max_memory_allocated per timed block, reset per case, on top of the "
-                              "case's resident memory", "cases": cases}
-    res["authors_code"] = {"checkout": a.authors_code, "timed": any(c["config"] == "authors" and "skipped" not in c
-                                                                   for c in cases)}
+           "peak_gpu_method": "torch.cuda.max_memory_allocated per timed round, reset per round, on top of the "
+                              "case's resident memory", "cases": cases, "complete": False,
+           "authors_code": {"checkout": a.authors_code,
+                            "timed": any(c["config"] == "authors" and "skipped" not in c for c in cases)},
+           "goals": goals(a.task_set, [c for c in cases if "skipped" not in c], name)}
+    save_json(out, res)
+    print("losses against the CPU", flush=True)
     res["loss_check"] = check_losses(a, device)
+    save_json(out, res)
+    print("short training", flush=True)
     try:                                   # its evaluation needs the task set's simulator installed on this machine
         res["training"] = short_training(a, device)
     except (Exception, SystemExit) as e:   # train.py's own clear errors exit; the timings above still get written
         res["training"] = {"failed": repr(e)}
-    res["goals"] = goals(a.task_set, [c for c in cases if "skipped" not in c], name)
-    res["wall_s"] = time.perf_counter() - t0
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(res, indent=1))
-    os.replace(tmp, out)                                                    # never a partial result file
+    res.update(wall_s=time.perf_counter() - t0, complete=True)
+    save_json(out, res)
     print_gpu(res)
     print(f"\nwritten to {out}")
+
+
+def save_json(path: Path, obj):
+    """Write `obj` as JSON to `path` atomically (a temporary file beside it, then os.replace)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
 
 
 def print_gpu(res: dict):

@@ -27,7 +27,7 @@ def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     assert [p.name for p in out.parent.iterdir()] == ["gpu.json"]               # no temporary file left
     res = json.loads(out.read_text())
-    assert res["device_type"] == "cpu" and res["cuda"] is None and res["torch"] and res["git_commit"]
+    assert res["complete"] is True and res["device_type"] == "cpu" and res["cuda"] is None and res["torch"] and res["git_commit"]
     assert (res["task_set"], res["batch_size"], res["reps"], res["updates"]) == ("cn", 2, 2, 1)
 
     cases = res["cases"]
