@@ -39,8 +39,9 @@ true after the last) and printed as a table:
      masks for one seed), relative tolerance CHECK_RTOL;
   3. the authors' code, when a checkout of github.com/Jiwonjeon9603/Stairs-Former is at
      `--authors-code` (default ../Stairs-Former, beside this repository, as ../shared) with its
-     requirements.txt installed (SMAC, pysc2, wandb, tensorboardX, ...; StarCraft II itself is not
-     started): their StairsLearner as their baseline_run.py builds it for marine-easy-medium, fed
+     requirements installed (their requirements.txt with SMAC from git, which brings pysc2 and
+     s2clientprotocol; wandb, tensorboardX and munkres, which their modules import; StarCraft II
+     itself is not started): their StairsLearner as their baseline_run.py builds it for marine-easy-medium, fed
      the same 3m draws; otherwise the case says why it was skipped;
   4. `python train.py` itself on the device, `--train-updates` updates with one evaluation at the end
      (`--eval-episodes` per task; needs the task set's simulator, e.g. jaxmarl for SMAX): wall time;
@@ -508,8 +509,9 @@ def check_losses(a, device) -> dict:
     device draws its masks from its own generator (CPU: Mersenne Twister, CUDA: Philox), so the same
     seed gives different masks. Tolerance: relative CHECK_RTOL per loss. fp32 kernels of the two
     devices sum in different orders (about 1e-6 relative per reduction); Adam's normalised steps carry
-    that into the weights, so the gap grows over updates; 1e-4 still lies far below the change of the
-    loss from one update to the next."""
+    that into the weights, so the gap grows over the updates; 1e-4 leaves room for that over a few
+    updates, while a real difference (another mask, a missing term, a lower precision) moves a loss
+    by more."""
     args = case_args(a, a.task_set, "paper", "fp32", ("p_drop=0.0",))
     losses = {}
     for dev in dict.fromkeys([torch.device("cpu"), device]):
