@@ -38,11 +38,11 @@ true after the last) and printed as a table:
      batches, with token dropout off for this check (the CPU and CUDA generators draw different
      masks for one seed), relative tolerance CHECK_RTOL;
   3. the authors' code, when a checkout of github.com/Jiwonjeon9603/Stairs-Former is at
-     `--authors-code` (default ../Stairs-Former, beside this repository, as ../shared) with its
-     requirements installed (their requirements.txt with SMAC from git, which brings pysc2 and
-     s2clientprotocol; wandb, tensorboardX and munkres, which their modules import; StarCraft II
-     itself is not started): their StairsLearner as their baseline_run.py builds it for marine-easy-medium, fed
-     the same 3m draws; otherwise the case says why it was skipped;
+     `--authors-code` (default ../Stairs-Former, beside this repository, as ../shared) with what
+     their README installs (requirements.txt; SMAC from git with their smac_patch maps, which brings
+     pysc2 and s2clientprotocol) and wandb, tensorboardX and munkres, which their modules import
+     (StarCraft II itself is not started): their StairsLearner as their baseline_run.py builds it for
+     marine-easy-medium, fed the same 3m draws; otherwise the case says why it was skipped;
   4. `python train.py` itself on the device, `--train-updates` updates with one evaluation at the end
      (`--eval-episodes` per task; needs the task set's simulator, e.g. jaxmarl for SMAX): wall time;
   5. the goals for the paper configuration's fp32 marine_easy update on one H100-class GPU: <= 40 ms
