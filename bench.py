@@ -167,10 +167,11 @@ def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window:
 
 
 # ----------------------------------------------------------------------------------------------
-# the trainer's pieces this file drives (train.py's own functions, called here and nowhere else)
+# the trainer's own pieces this file drives: train.build_nets, train.model_config and train.train_update
+# here; train.EpisodeStore and train.load_task_data in load_batches; train.main in short_training
 
 
-def make_learner(cfg, device) -> tuple:
+def make_nets(cfg, device) -> tuple:
     """(networks, optimiser(s), clipped parameters) as train.py builds them for `cfg`: the Q-network
     with Adam over agent and mixer, or the TD3+BC actor-critic with its two optimisers."""
     nets = train.build_nets(cfg, device)
@@ -181,7 +182,7 @@ def make_learner(cfg, device) -> tuple:
 
 
 @dataclasses.dataclass
-class Learner:
+class Case:
     """One case of a benchmark: train.py's arguments, networks, optimiser(s) and dropout generator for
     a configuration, and the batches it draws (`batch(i)`, load_batches)."""
     args: train.Args
@@ -198,8 +199,8 @@ class Learner:
         return info
 
 
-def learner(kind: str, args: train.Args, data_dir: str, device, seed: int = 0, n_draws: int = 64,
-            odis: Path = ODIS_3M) -> Learner:
+def make_case(kind: str, args: train.Args, data_dir: str, device, seed: int = 0, n_draws: int = 64,
+              odis: Path = ODIS_3M) -> Case:
     """The trainer's state for `args` on `kind`'s batches (load_batches), weights from torch seed
     `seed` (drawn on the CPU, so the same on every device), dropout generator seeded on `device`."""
     T_H = stairs.StairsConfig.T_H                                            # the paper's (no --cfg here)
@@ -207,8 +208,8 @@ def learner(kind: str, args: train.Args, data_dir: str, device, seed: int = 0, n
                                args.episodes, odis, n_draws)
     cfg = train.model_config(args, task)
     torch.manual_seed(seed)
-    nets, opt, params = make_learner(cfg, device)
-    return Learner(args, task, nets, opt, params, torch.Generator(device=device).manual_seed(seed), batch)
+    nets, opt, params = make_nets(cfg, device)
+    return Case(args, task, nets, opt, params, torch.Generator(device=device).manual_seed(seed), batch)
 
 
 def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_updates: int, data_dir: str,
@@ -217,7 +218,7 @@ def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_u
     device = torch.device(device_name)
     args = train.Args(task_set="marine_easy" if kind == "3m" else kind, precision=precision, overlap=overlap,
                       public_code=config == "public", batch_size=batch_size, window=window)
-    case = learner(kind, args, data_dir, device)
+    case = make_case(kind, args, data_dir, device)
     warm = 3                                                                 # one batch of each task
     for i in range(warm):
         case.update(i)
@@ -307,7 +308,7 @@ def scaling(a):
         b = synthetic(N, N, np.full(32, T))
         cfg = stairs.make_config("stairs", **MARINE)
         torch.manual_seed(0)
-        case = Learner(train.Args(), None, *make_learner(cfg, torch.device("cpu")), torch.Generator().manual_seed(0),
+        case = Case(train.Args(), None, *make_nets(cfg, torch.device("cpu")), torch.Generator().manual_seed(0),
                        lambda i: b)
         case.update(0)
         t0 = time.perf_counter()
@@ -342,7 +343,7 @@ def case_args(a, kind: str, config: str, precision: str, cfg: tuple = ()) -> tra
                       batch_size=a.batch_size[0], cfg=list(cfg))
 
 
-def busy_fraction(case: Learner, first: int, n: int, device) -> float | None:
+def busy_fraction(case: Case, first: int, n: int, device) -> float | None:
     """The fraction of the wall time of updates first .. first + n - 1 during which a kernel or copy
     runs on the GPU: the union of their device intervals in torch.profiler's trace (CUPTI), over the
     wall time of the same updates run again without the profiler. None on the CPU."""
@@ -381,7 +382,7 @@ def time_cases(a, device) -> list[dict]:
     = what it keeps between updates (datasets, networks, optimiser state) + the most its timed
     updates allocate on top."""
     odis, cases, out = Path(a.odis_3m), [], []
-    specs = [(kind, config, precision, lambda kind=kind, config=config, precision=precision: learner(
+    specs = [(kind, config, precision, lambda kind=kind, config=config, precision=precision: make_case(
         kind, case_args(a, kind, config, precision), a.data_dir, device, n_draws=60, odis=odis))
         for kind, config, precision in gpu_cases(a.task_set)]
     specs.append(("3m", "authors", "fp32", lambda: authors_case(Path(a.authors_code), device, odis,
@@ -515,7 +516,7 @@ def check_losses(a, device) -> dict:
     args = case_args(a, a.task_set, "paper", "fp32", ("p_drop=0.0",))
     losses = {}
     for dev in dict.fromkeys([torch.device("cpu"), device]):
-        case = learner(a.task_set, args, a.data_dir, dev, n_draws=60)
+        case = make_case(a.task_set, args, a.data_dir, dev, n_draws=60)
         losses[dev.type] = [float(case.update(i)["loss"]) for i in range(a.check_updates)]
     cpu, dev = losses["cpu"], losses[device.type]
     rel = [abs(x - y) / max(abs(y), 1e-12) for x, y in zip(dev, cpu)]
