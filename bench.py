@@ -7,6 +7,7 @@
     python bench.py speed --device cuda          # s/update and peak GPU memory
     python bench.py speed --batches halfcheetah --config paper --window 0 50 --batch-size 1 8 32
     python bench.py markdown results/bench/*.json  # the README's table from saved rows (speed --json)
+    python bench.py gpu --threads 4              # the prepared GPU run (about 8 minutes): results/bench/gpu.json
 
 `speed` times the trainer's own update, `train.train_update(.., store.batch(ep), ..)`, on
   * `3m`: the real ODIS file ../shared/data/odis/3m/medium/part_0.h5 (SMAC layout), batch 32;
@@ -20,6 +21,38 @@ Every row runs in a fresh process (peak RSS is per row: datasets + model + one u
 "busy" rows run one other CPU-bound process for the whole row. GFLOP/update is counted by torch's
 FlopCounterMode on the timed batches; the matmul peak is measured in the row's process at the
 model's typical shape ([tokens, 64] x [64, 256]) in the row's precision.
+
+`gpu` is one prepared run on one device (`--device cuda` by default), in one process, written to one
+JSON file (`--out`, default results/bench/gpu.json, rewritten atomically after each part, "complete"
+true after the last) and printed as a table:
+  1. timed cases: the task set's batches (`--task-set`, default marine_easy medium) in the paper
+     configuration (fp32, bf16) and the public-code one (fp32), the real 3m file in both in fp32, and
+     the authors' own learner on the same 3m batches (3. below). Each case makes `--warmup` untimed
+     updates, then `--reps` rounds of `--updates` timed updates, the cases in turn (interleaved, so a
+     drift of the machine reaches every case alike); s/update is the median round. Peak GPU memory
+     is torch.cuda.max_memory_allocated over a case's rounds (reset per round) on top of what the
+     case keeps between updates (its datasets on the device, networks, optimiser state). "GPU busy"
+     is the fraction of the wall time in which a kernel or copy runs: the union of the device
+     intervals of torch.profiler's CUDA trace of `--updates` updates, over their unprofiled wall time.
+  2. the first `--check-updates` losses on the device against the CPU from the same weights and
+     batches, with token dropout off for this check (the CPU and CUDA generators draw different
+     masks for one seed), relative tolerance CHECK_RTOL;
+  3. the authors' code, when a checkout of github.com/Jiwonjeon9603/Stairs-Former is at
+     `--authors-code` (default ../Stairs-Former, beside this repository, as ../shared) with what
+     their README installs (requirements.txt; SMAC from git with their smac_patch maps, which brings
+     pysc2 and s2clientprotocol) and wandb, tensorboardX and munkres, which their modules import
+     (StarCraft II itself is not started): their StairsLearner as their baseline_run.py builds it for
+     marine-easy-medium, fed the same 3m draws; otherwise the case says why it was skipped;
+  4. `python train.py` itself on the device, `--train-updates` updates with one evaluation at the end
+     (`--eval-episodes` per task; needs the task set's simulator, e.g. jaxmarl for SMAX): wall time;
+  5. the goals for the paper configuration's fp32 marine_easy update on one H100-class GPU: <= 40 ms
+     and <= 2 GiB, met or not.
+The marine_easy medium datasets must be in --data-dir (generating them takes far longer than the run:
+`python envs.py --task-set marine_easy --quality medium` once, then copy or carry data/), the 3m file
+at --odis-3m.
+Small mode, CPU, about 20 s of CPU time (tests/test_bench.py):
+    python bench.py gpu --device cpu --threads 1 --task-set cn --quality expert --episodes 6 --batch-size 2 \
+        --warmup 0 --updates 1 --reps 2 --check-updates 2 --train-updates 2 --eval-episodes 1 --out /tmp/gpu.json
 """
 from __future__ import annotations
 
@@ -27,11 +60,14 @@ import argparse
 import dataclasses
 import itertools
 import json
+import os
+import platform
 import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -44,6 +80,7 @@ import stairs_td3bc
 import train
 
 ODIS_3M = Path(__file__).resolve().parent.parent / "shared" / "data" / "odis" / "3m" / "medium" / "part_0.h5"
+AUTHORS_CODE = Path(__file__).resolve().parent.parent / "Stairs-Former"    # github.com/Jiwonjeon9603/Stairs-Former
 # SMAC marine sizes (SPEC-NOTES §3): own = 4 move feats + health, ally/enemy blocks of 5, 6 base actions,
 # state entities: ally (health, cooldown, x, y), enemy (health, x, y)
 MARINE = dict(d_own=5, d_oa=5, d_en=5, n_base_actions=6, d_state_ally=4, d_state_en=3)
@@ -102,26 +139,79 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window: int = 0, period: int = 1):
+def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window: int = 0, period: int = 1,
+                 quality: str = "medium", episodes: int = 2000, odis: Path = ODIS_3M, n_draws: int = 64):
     """(first task, a function i -> the i-th batch the way the trainer draws it: `batch_size` episodes,
-    with `window` > 0 a window of each starting at a multiple of `period` = T_H, as train.py --window)."""
+    with `window` > 0 a window of each starting at a multiple of `period` = T_H, as train.py --window).
+    `kind` is "3m" (the ODIS file `odis`) or a task set (its `quality` datasets, generated with
+    `episodes` trajectories per task if missing); `n_draws` fixed draws, batch i is draw i % n_draws."""
     rng = np.random.default_rng(0)
     if kind == "3m":
-        if not ODIS_3M.is_file():
-            raise SystemExit(f"{ODIS_3M} not found: the 3m rows need the real ODIS 3m file")
+        if not odis.is_file():
+            raise SystemExit(f"{odis} not found: the 3m rows need the real ODIS 3m file")
         task = envs.get_task("3m", env="smac")
-        stores = [train.EpisodeStore(task, envs.load_dataset(ODIS_3M, task), device)]
+        stores = [train.EpisodeStore(task, envs.load_dataset(odis, task), device)]
     else:
-        args = train.Args(task_set=kind, quality="medium", data_dir=data_dir)
+        args = train.Args(task_set=kind, quality=quality, data_dir=data_dir, episodes=episodes)
         loaded, _ = train.load_task_data(args, envs.TASK_SETS[kind].env, envs.TASK_SETS[kind], device)
         stores = list(loaded.values())                                      # the source tasks in turn
         task = stores[0].task
     draws = []
-    for i in range(64):
+    for i in range(n_draws):
         store = stores[i % len(stores)]
         ep = rng.choice(len(store), min(batch_size, len(store)), replace=False)
         draws.append((store, ep, store.windows(ep, window, period, rng) if window else None))
-    return task, lambda i: draws[i][0].batch(draws[i][1], draws[i][2], window)
+    def batch(i):
+        store, ep, offset = draws[i % n_draws]
+        return store.batch(ep, offset, window)
+    batch.episodes = lambda i: draws[i % n_draws][1]                       # draw i's episode indices [B]
+    return task, batch
+
+
+# ----------------------------------------------------------------------------------------------
+# the trainer's own pieces this file drives: train.build_nets, train.model_config and train.train_update
+# here; train.EpisodeStore and train.load_task_data in load_batches; train.main in short_training
+
+
+def make_nets(cfg, device) -> tuple:
+    """(networks, optimiser(s), clipped parameters) as train.py builds them for `cfg`: the Q-network
+    with Adam over agent and mixer, or the TD3+BC actor-critic with its two optimisers."""
+    nets = train.build_nets(cfg, device)
+    if cfg.action_space == "continuous":                                    # TD3+BC: its own two optimisers
+        return nets, stairs_td3bc.td3bc_optimisers(nets), None
+    params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
+    return nets, torch.optim.Adam(params, lr=cfg.lr), params
+
+
+@dataclasses.dataclass
+class Case:
+    """One case of a benchmark: train.py's arguments, networks, optimiser(s) and dropout generator for
+    a configuration, and the batches it draws (`batch(i)`, load_batches)."""
+    args: train.Args
+    task: envs.Task
+    nets: dict
+    opt: object
+    params: list | None
+    gen: torch.Generator
+    batch: object
+
+    def update(self, i: int, args: train.Args | None = None) -> dict:
+        """train.py's update number i on batch i (with `args` instead of the case's, if given)."""
+        info, _ = train.train_update(self.nets, self.opt, self.params, self.batch(i), self.gen, i, args or self.args)
+        return info
+
+
+def make_case(kind: str, args: train.Args, data_dir: str, device, seed: int = 0, n_draws: int = 64,
+              odis: Path = ODIS_3M) -> Case:
+    """The trainer's state for `args` on `kind`'s batches (load_batches), weights from torch seed
+    `seed` (drawn on the CPU, so the same on every device), dropout generator seeded on `device`."""
+    T_H = stairs.StairsConfig.T_H                                            # the paper's (no --cfg here)
+    task, batch = load_batches(kind, data_dir, device, args.batch_size, args.window, T_H, args.quality,
+                               args.episodes, odis, n_draws)
+    cfg = train.model_config(args, task)
+    torch.manual_seed(seed)
+    nets, opt, params = make_nets(cfg, device)
+    return Case(args, task, nets, opt, params, torch.Generator(device=device).manual_seed(seed), batch)
 
 
 def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_updates: int, data_dir: str,
@@ -130,31 +220,21 @@ def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_u
     device = torch.device(device_name)
     args = train.Args(task_set="marine_easy" if kind == "3m" else kind, precision=precision, overlap=overlap,
                       public_code=config == "public", batch_size=batch_size, window=window)
-    T_H = stairs.StairsConfig.T_H                                            # the paper's (no --cfg here)
-    task, batch = load_batches(kind, data_dir, device, batch_size, window, T_H)
-    cfg = train.model_config(args, task)
-    torch.manual_seed(0)
-    nets = train.build_nets(cfg, device)
-    if task.continuous:                                                      # TD3+BC: its own two optimisers
-        params, opt = None, stairs_td3bc.td3bc_optimisers(nets)
-    else:
-        params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
-        opt = torch.optim.Adam(params, lr=cfg.lr)
-    gen = torch.Generator(device=device).manual_seed(0)
+    case = make_case(kind, args, data_dir, device)
     warm = 3                                                                 # one batch of each task
     for i in range(warm):
-        train.train_update(nets, opt, params, batch(i), gen, i, args)
+        case.update(i)
     sync(device)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     t0 = time.perf_counter()
     for i in range(warm, warm + n_updates):
-        train.train_update(nets, opt, params, batch(i), gen, i, args)
+        case.update(i)
     sync(device)
     dt = (time.perf_counter() - t0) / n_updates
     with FlopCounterMode(display=False) as fc:                              # counts this thread only: no overlap
         for i in range(warm, warm + n_updates):
-            train.train_update(nets, opt, params, batch(i), gen, i, dataclasses.replace(args, overlap=False))
+            case.update(i, dataclasses.replace(args, overlap=False))
     flops = fc.get_total_flops() / n_updates
     out = {"batches": kind, "config": config, "precision": precision, "threads": threads, "overlap": overlap,
            "device": device_name, "batch_size": batch_size, "window": window,
@@ -230,18 +310,335 @@ def scaling(a):
         b = synthetic(N, N, np.full(32, T))
         cfg = stairs.make_config("stairs", **MARINE)
         torch.manual_seed(0)
-        nets = train.build_nets(cfg, torch.device("cpu"))
-        params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
-        opt, gen, args = torch.optim.Adam(params, lr=cfg.lr), torch.Generator().manual_seed(0), train.Args()
-        train.train_update(nets, opt, params, b, gen, 0, args)
+        case = Case(train.Args(), None, *make_nets(cfg, torch.device("cpu")), torch.Generator().manual_seed(0),
+                       lambda i: b)
+        case.update(0)
         t0 = time.perf_counter()
         for i in range(a.updates):
-            train.train_update(nets, opt, params, b, gen, i + 1, args)
+            case.update(i + 1)
         dt = (time.perf_counter() - t0) / a.updates
         with FlopCounterMode(display=False) as fc:
-            train.train_update(nets, opt, params, b, gen, 0, args)
+            case.update(0)
         L = 2 * N - 1 + 2
         print(f"{N:>5}{T:>5}{L:>9}{dt:>10.3f}{fc.get_total_flops() / 1e9:>11.1f}{1e3 * dt / (32 * T * N * L / 1e3):>23.2f}")
+
+
+
+# ----------------------------------------------------------------------------------------------
+# gpu: one prepared run on one device, one JSON file
+
+
+GOAL_MS, GOAL_GIB = 40.0, 2.0                         # the goals for a marine_easy update on one H100-class GPU
+CHECK_RTOL = 1e-4                                     # losses of the first updates, device against CPU
+
+
+def gpu_cases(task_set: str) -> list[tuple[str, str, str]]:
+    """(batches, configuration, precision) of every timed case: the task set's batches in the paper
+    configuration (fp32, bf16) and the public-code one (fp32), the real 3m file in both in fp32."""
+    return [(task_set, "paper", "fp32"), (task_set, "paper", "bf16"), (task_set, "public", "fp32"),
+            ("3m", "paper", "fp32"), ("3m", "public", "fp32")]
+
+
+def case_args(a, kind: str, config: str, precision: str, cfg: tuple = ()) -> train.Args:
+    return train.Args(task_set=a.task_set if kind == "3m" else kind, quality=a.quality, episodes=a.episodes,
+                      data_dir=a.data_dir, precision=precision, public_code=config == "public",
+                      batch_size=a.batch_size[0], cfg=list(cfg))
+
+
+def busy_fraction(case: Case, first: int, n: int, device) -> float | None:
+    """The fraction of the wall time of updates first .. first + n - 1 during which a kernel or copy
+    runs on the GPU: the union of their device intervals in torch.profiler's trace (CUPTI), over the
+    wall time of the same updates run again without the profiler. None on the CPU."""
+    if device.type != "cuda":
+        return None
+    from torch.autograd import DeviceType
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        for i in range(first, first + n):
+            case.update(i)
+        sync(device)
+    sync(device)
+    t0 = time.perf_counter()
+    for i in range(first, first + n):
+        case.update(i)
+    sync(device)
+    wall_us = 1e6 * (time.perf_counter() - t0)
+    spans = sorted((e.time_range.start, e.time_range.end) for e in prof.events() if e.device_type == DeviceType.CUDA)
+    return union_length(spans) / wall_us if spans else None
+
+
+def union_length(spans: list[tuple[float, float]]) -> float:
+    """Total length covered by sorted (start, end) intervals, overlaps counted once."""
+    total, end = 0.0, float("-inf")
+    for s, e in spans:
+        if e > end:
+            total += e - max(s, end)
+            end = e
+    return total
+
+
+def time_cases(a, device) -> list[dict]:
+    """Every case of gpu_cases on `device`, then the authors' update on the 3m file's batches
+    (authors_case): `--warmup` updates, then `--reps` rounds in which each case makes `--updates` timed
+    updates in turn (cases interleaved, the same batches every round). Peak GPU memory of a case alone
+    = what it keeps between updates (datasets, networks, optimiser state) + the most its timed
+    updates allocate on top."""
+    odis, cases, out = Path(a.odis_3m), [], []
+    specs = [(kind, config, precision, lambda kind=kind, config=config, precision=precision: make_case(
+        kind, case_args(a, kind, config, precision), a.data_dir, device, n_draws=60, odis=odis))
+        for kind, config, precision in gpu_cases(a.task_set)]
+    specs.append(("3m", "authors", "fp32", lambda: authors_case(Path(a.authors_code), device, odis,
+                                                                 cases_3m[0].batch.episodes)))
+    cases_3m = []
+    for kind, config, precision, make in specs:
+        rec = {"batches": kind, "config": config, "precision": precision}
+        out.append(rec)
+        if kind == "3m" and not odis.is_file():
+            rec["skipped"] = f"{odis} not found (the real ODIS 3m file; --odis-3m)"
+            continue
+        before = torch.cuda.memory_allocated() if device.type == "cuda" else 0
+        try:
+            case = make()
+            for i in range(a.warmup):
+                case.update(i)
+            sync(device)
+        except Exception as e:                  # the authors' code may fail in its own way: the run goes on
+            if config != "authors":
+                raise
+            rec["skipped"] = f"the authors' code: {e if isinstance(e, AuthorsCodeAbsent) else repr(e)}"
+            continue
+        cases_3m += [case] if kind == "3m" else []
+        resident = torch.cuda.memory_allocated() - before if device.type == "cuda" else None
+        cases.append((case, rec, resident, []))
+    first = a.warmup
+    for _ in range(a.reps):
+        for case, rec, resident, times in cases:
+            if device.type == "cuda":
+                torch.cuda.reset_peak_memory_stats()
+                base = torch.cuda.memory_allocated()
+            t0 = time.perf_counter()
+            for i in range(first, first + a.updates):
+                case.update(i)
+            sync(device)
+            times.append((time.perf_counter() - t0) / a.updates)
+            if device.type == "cuda":
+                rec["peak_gpu_gib"] = max(rec.get("peak_gpu_gib", 0.0),
+                                          (resident + torch.cuda.max_memory_allocated() - base) / 2**30)
+                rec["resident_gpu_gib"] = resident / 2**30
+    for case, rec, resident, times in cases:
+        med = float(np.median(times))
+        rec.update(s_per_update=med, updates_per_s=1 / med, s_per_update_reps=times, ms_per_update=1e3 * med)
+        try:
+            rec["gpu_busy"] = busy_fraction(case, first, a.updates, device)
+        except Exception as e:                  # e.g. no CUPTI for the profiler on this machine
+            rec.update(gpu_busy=None, gpu_busy_error=repr(e))
+        if device.type != "cuda":
+            rec.update(peak_gpu_gib=None, resident_gpu_gib=None)
+    return out
+
+
+# the authors' public code (github.com/Jiwonjeon9603/Stairs-Former, PyMARL): their learner as their
+# src/baseline_run.py builds it, their configuration files, their sample type
+
+
+class AuthorsCodeAbsent(Exception):
+    """No usable checkout of the authors' code (missing, or its dependencies are not installed)."""
+
+
+class AuthorsCase:
+    """The authors' StairsLearner on the 3m file: update i samples draw i's episodes (`episodes(i)`,
+    ours) from the file held in memory and makes their `learner.train` on it, as their training loop
+    does per task (sample, move to the device, train)."""
+
+    def __init__(self, learner, sample_type, data: dict, episodes, device):
+        self.learner, self.sample_type, self.data, self.episodes, self.device = learner, sample_type, data, episodes, device
+
+    def update(self, i: int):
+        ep = np.sort(self.episodes(i))
+        batch = {k: torch.tensor(v[ep]) for k, v in self.data.items()}
+        T = int(batch["filled"].sum(1).max())                                # their sampler's max_seq_length
+        self.learner.train(self.sample_type(batch, len(ep), T, device=self.device), i, 0, "3m")
+
+
+def authors_case(root: Path, device, odis: Path, episodes) -> AuthorsCase:
+    """The authors' learner for their marine-easy-medium run (configs default, algs/stairs,
+    envs/sc2_offline, tasks/marine-easy-medium, merged in their main.py's order) on `device`, fed the
+    episodes `episodes(i)` of the 3m file `odis`. Raises AuthorsCodeAbsent with the reason."""
+    if not (root / "src" / "baseline_run.py").is_file():
+        raise AuthorsCodeAbsent(f"no checkout at {root} (--authors-code)")
+    import h5py
+    import yaml
+
+    def merge(d: dict, u: dict) -> dict:
+        for k, v in u.items():
+            d[k] = merge(d.get(k, {}), v) if isinstance(v, dict) else v
+        return d
+    config = {}
+    for part in ("default", "algs/stairs", "envs/sc2_offline", "tasks/marine-easy-medium"):
+        merge(config, yaml.safe_load((root / "src" / "config" / f"{part}.yaml").read_text()))
+    config.update(use_cuda=device.type == "cuda", device=device.type, use_tensorboard=False,
+                  n_tasks=len(config["train_tasks"]))
+    ours_envs = sys.modules.pop("envs")                                      # their package `envs` shadows ours
+    sys.path.insert(0, str(root / "src"))
+    try:
+        import baseline_run
+        from components.offline_buffer import OfflineSample
+        from controllers.multi_task import REGISTRY as macs
+        from learners.multi_task import REGISTRY as learners
+        from utils.logging import Logger, get_logger
+    except ImportError as e:
+        raise AuthorsCodeAbsent(f"{root} does not import ({e}); install its requirements.txt") from e
+    finally:
+        sys.path.remove(str(root / "src"))
+        sys.modules["envs"] = ours_envs
+    args = SimpleNamespace(**config)
+    tasks = sorted(set(args.train_tasks + args.test_tasks))
+    logger = Logger(get_logger())
+    torch.manual_seed(0)
+    task2args, _, buffers, *_ = baseline_run.init_tasks(tasks, args, logger)
+    mac = macs[args.mac](train_tasks=tasks, task2scheme={t: buffers[t].scheme for t in tasks}, task2args=task2args,
+                         main_args=args)
+    their = learners[args.learner](mac, logger, args)
+    if device.type == "cuda":
+        their.cuda()
+    with h5py.File(odis, "r") as f:
+        data = {k: f[k][:] for k in f}
+    return AuthorsCase(their, OfflineSample, data, episodes, device)
+
+
+def check_losses(a, device) -> dict:
+    """The first `--check-updates` losses of the paper configuration on `device` against the CPU, from
+    the same weights on the same batches. Token dropout is off (p_drop=0) for this check only: each
+    device draws its masks from its own generator (CPU: Mersenne Twister, CUDA: Philox), so the same
+    seed gives different masks. Tolerance: relative CHECK_RTOL per loss. fp32 kernels of the two
+    devices sum in different orders (about 1e-6 relative per reduction); Adam's normalised steps carry
+    that into the weights, so the gap grows over the updates; 1e-4 leaves room for that over a few
+    updates, while a real difference (another mask, a missing term, a lower precision) moves a loss
+    by more."""
+    args = case_args(a, a.task_set, "paper", "fp32", ("p_drop=0.0",))
+    losses = {}
+    for dev in dict.fromkeys([torch.device("cpu"), device]):
+        case = make_case(a.task_set, args, a.data_dir, dev, n_draws=60)
+        losses[dev.type] = [float(case.update(i)["loss"]) for i in range(a.check_updates)]
+    cpu, dev = losses["cpu"], losses[device.type]
+    rel = [abs(x - y) / max(abs(y), 1e-12) for x, y in zip(dev, cpu)]
+    return {"updates": a.check_updates, "cfg": args.cfg, "rtol": CHECK_RTOL, "cpu_losses": cpu,
+            "device_losses": dev, "max_rel_diff": max(rel), "match": max(rel) <= CHECK_RTOL}
+
+
+def short_training(a, device) -> dict:
+    """`python train.py` itself on the device: --train-updates updates (rounded up to whole steps),
+    one evaluation at the end; wall time of the whole command, its training speed and evaluation time."""
+    import tempfile
+    n_tasks = len(envs.TASK_SETS[a.task_set].train)
+    steps = -(-a.train_updates // n_tasks)
+    with tempfile.TemporaryDirectory() as out:
+        argv = ["--task-set", a.task_set, "--quality", a.quality, "--episodes", str(a.episodes), "--steps", str(steps),
+                "--eval-interval", "0", "--eval-episodes", str(a.eval_episodes), "--batch-size", str(a.batch_size[0]),
+                "--device", device.type, "--threads", str(a.threads[0]), "--data-dir", a.data_dir, "--out", out]
+        t0 = time.perf_counter()
+        train.main(argv)
+        wall = time.perf_counter() - t0
+        (metrics,) = Path(out).glob("*/seed0/metrics.jsonl")
+        recs = [json.loads(line) for line in metrics.read_text().splitlines()]
+        summary = json.loads((metrics.parent / "summary.json").read_text())
+    ev = [r for r in recs if "eval" in r]
+    eval_s = sum(len(r["eval"]) * a.eval_episodes / r["eval_episodes_per_s"] for r in ev)
+    return {"command": "python train.py " + " ".join(argv[:-2]), "updates": steps * n_tasks, "wall_s": wall,
+            "eval_s": eval_s, "evaluations": len(ev),
+            "updates_per_s": float(np.mean([r["updates_per_s"] for r in recs if "updates_per_s" in r])),
+            "logged_losses": [r["loss"] for r in recs if "loss" in r], "results": summary["results"]}
+
+
+def git_commit() -> str:
+    root = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (no git checkout)"
+    return head.stdout.strip() + (" (with uncommitted changes)" if dirty else "")
+
+
+def goals(task_set: str, cases: list[dict], device_name: str) -> list[dict]:
+    """The goals for the paper configuration's fp32 update on the task set's batches; `applies` says
+    whether this run is evidence for them (marine_easy on an H100-class GPU)."""
+    (ref,) = [c for c in cases if (c["batches"], c["config"], c["precision"]) == (task_set, "paper", "fp32")]
+    applies = task_set == "marine_easy" and any(k in device_name for k in ("H100", "H200", "H800", "GH200"))
+    out = [{"goal": f"marine_easy update <= {GOAL_MS:g} ms on one H100-class GPU", "value": ref["ms_per_update"],
+            "limit": GOAL_MS, "unit": "ms", "met": ref["ms_per_update"] <= GOAL_MS, "applies": applies}]
+    peak = ref["peak_gpu_gib"]
+    out.append({"goal": f"marine_easy update <= {GOAL_GIB:g} GiB on one H100-class GPU", "value": peak,
+                "limit": GOAL_GIB, "unit": "GiB", "met": None if peak is None else peak <= GOAL_GIB, "applies": applies})
+    return out
+
+
+def gpu(a):
+    """The prepared device run (module docstring). The JSON file is written after each part, with
+    "complete": false until the last: a run stopped by a time limit keeps what it measured."""
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")         # a JAX simulator beside torch on one GPU
+    device = torch.device(a.device)
+    torch.set_num_threads(a.threads[0])
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({platform.processor() or platform.machine()})"
+    print(f"device {name}, torch {torch.__version__}, CUDA {torch.version.cuda}; timing the cases", flush=True)
+    t0, out = time.perf_counter(), Path(a.out)
+    cases = time_cases(a, device)
+    res = {"device": name, "device_type": device.type, "torch": torch.__version__, "cuda": torch.version.cuda,
+           "git_commit": git_commit(), "threads": a.threads[0], "task_set": a.task_set, "quality": a.quality,
+           "batch_size": a.batch_size[0], "warmup": a.warmup, "updates": a.updates, "reps": a.reps,
+           "gpu_busy_method": "union of the device intervals of torch.profiler's CUDA trace over unprofiled wall time",
+           "peak_gpu_method": "torch.cuda.max_memory_allocated per timed round, reset per round, on top of the "
+                              "case's resident memory", "cases": cases, "complete": False,
+           "authors_code": {"checkout": a.authors_code,
+                            "timed": any(c["config"] == "authors" and "skipped" not in c for c in cases)},
+           "goals": goals(a.task_set, [c for c in cases if "skipped" not in c], name)}
+    save_json(out, res)
+    print("losses against the CPU", flush=True)
+    res["loss_check"] = check_losses(a, device)
+    save_json(out, res)
+    print("short training", flush=True)
+    try:                                   # its evaluation needs the task set's simulator installed on this machine
+        res["training"] = short_training(a, device)
+    except (Exception, SystemExit) as e:   # train.py's own clear errors exit; the timings above still get written
+        res["training"] = {"failed": repr(e)}
+    res.update(wall_s=time.perf_counter() - t0, complete=True)
+    save_json(out, res)
+    print_gpu(res)
+    print(f"\nwritten to {out}")
+
+
+def save_json(path: Path, obj):
+    """Write `obj` as JSON to `path` atomically (a temporary file beside it, then os.replace)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def print_gpu(res: dict):
+    gib = lambda x: "" if x is None else f"{x:.2f}"
+    print(f"\n{res['device']}, torch {res['torch']}, CUDA {res['cuda']}, commit {res['git_commit']}")
+    print(f"{'batches':<12}{'config':<8}{'prec':<6}{'ms/update':>10}{'upd/s':>8}{'peak GiB':>10}{'GPU busy':>10}")
+    for c in res["cases"]:
+        if "skipped" in c:
+            print(f"{c['batches']:<12}{c['config']:<8}{c['precision']:<6}  skipped: {c['skipped']}")
+            continue
+        busy = "" if c["gpu_busy"] is None else f"{100 * c['gpu_busy']:.0f}%"
+        print(f"{c['batches']:<12}{c['config']:<8}{c['precision']:<6}{c['ms_per_update']:>10.1f}{c['updates_per_s']:>8.2f}"
+              f"{gib(c['peak_gpu_gib']):>10}{busy:>10}")
+    chk, tr = res["loss_check"], res["training"]
+    print(f"losses of the first {chk['updates']} updates, {res['device_type']} vs cpu: max relative difference "
+          f"{chk['max_rel_diff']:.1e} (tolerance {chk['rtol']:g}): {'match' if chk['match'] else 'MISMATCH'}")
+    if "failed" in tr:
+        print(f"training: FAILED ({tr['failed']})")
+    else:
+        print(f"training: {tr['updates']} updates + {tr['evaluations']} evaluation in {tr['wall_s']:.0f} s "
+              f"({tr['updates_per_s']:.2f} updates/s, evaluation {tr['eval_s']:.0f} s)")
+    for g in res["goals"]:
+        met = {True: "met", False: "not met", None: "not measured"}[g["met"]]
+        value = "n/a" if g["value"] is None else f"{g['value']:.2f} {g['unit']}"
+        print(f"goal {g['goal']}: {value}, {met}{'' if g['applies'] else ' (this run is not evidence for it)'}")
 
 
 if __name__ == "__main__":
@@ -249,7 +646,7 @@ if __name__ == "__main__":
         print(json.dumps(row(**json.loads(sys.argv[2]))))
         raise SystemExit(0)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["params", "speed", "scaling", "markdown"])
+    p.add_argument("what", choices=["params", "speed", "scaling", "markdown", "gpu"])
     p.add_argument("files", nargs="*", help="markdown: JSON files written by speed --json")
     p.add_argument("--batches", nargs="+", default=["3m", "marine_easy"], choices=["3m", "marine_easy", "halfcheetah"])
     p.add_argument("--config", nargs="+", default=["paper", "public"], choices=["paper", "public"])
@@ -259,12 +656,34 @@ if __name__ == "__main__":
     p.add_argument("--overlap", action="store_true", help="also run every row with train.py's --overlap")
     p.add_argument("--batch-size", nargs="+", type=int, default=[32], help="episodes per update")
     p.add_argument("--window", nargs="+", type=int, default=[0], help="steps per episode window (0: whole episodes)")
-    p.add_argument("--updates", type=int, default=9, help="timed updates per row (a multiple of 3: 3m / 5m / 10m)")
-    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    p.add_argument("--data-dir", default="data", help="where the marine_easy medium datasets are (generated if missing)")
+    p.add_argument("--updates", type=int, default=None,
+                   help="timed updates per row (speed: 9, a multiple of 3: 3m / 5m / 10m) or per case and round (gpu: 30)")
+    p.add_argument("--device", default=None, choices=["cpu", "cuda"], help="speed: cpu by default, gpu: cuda")
+    p.add_argument("--data-dir", default="data", help="where the task set's datasets are (generated if missing)")
     p.add_argument("--json", default="", help="also write the rows to this JSON file")
+    g = p.add_argument_group("gpu")
+    g.add_argument("--task-set", default="marine_easy", choices=list(envs.TASK_SETS), help="the timed and trained task set")
+    g.add_argument("--quality", default="medium", choices=list(envs.QUALITIES), help="its datasets' quality")
+    g.add_argument("--episodes", type=int, default=2000, help="trajectories per task when a dataset is generated")
+    g.add_argument("--warmup", type=int, default=6, help="untimed updates per case first")
+    g.add_argument("--reps", type=int, default=3, help="rounds of timed updates, the cases in turn")
+    g.add_argument("--check-updates", type=int, default=5, help="updates whose losses are compared with the CPU")
+    g.add_argument("--train-updates", type=int, default=600, help="updates of the short training run")
+    g.add_argument("--eval-episodes", type=int, default=32, help="its evaluation's episodes per task")
+    g.add_argument("--odis-3m", default=str(ODIS_3M), help="the real ODIS 3m medium file")
+    g.add_argument("--authors-code", default=str(AUTHORS_CODE), help="a checkout of the authors' public code")
+    g.add_argument("--out", default="results/bench/gpu.json", help="the JSON result file")
     a = p.parse_args()
+    a.device = a.device or ("cuda" if a.what == "gpu" else "cpu")
+    a.updates = a.updates or (30 if a.what == "gpu" else 9)
+    if a.what == "gpu":
+        for flag in ("updates", "episodes", "reps", "check_updates", "train_updates", "eval_episodes"):
+            if getattr(a, flag) < 1:
+                p.error(f"--{flag.replace('_', '-')} {getattr(a, flag)}: must be at least 1")
+        if a.warmup < 0 or a.batch_size[0] < 1 or a.threads[0] < 1:
+            p.error(f"gpu: --warmup must be >= 0 (got {a.warmup}), --batch-size and --threads >= 1 "
+                    f"(got {a.batch_size[0]}, {a.threads[0]})")
     if a.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device is available here")
     {"params": lambda: params(), "speed": lambda: speed(a), "scaling": lambda: scaling(a),
-     "markdown": lambda: markdown(a.files)}[a.what]()
+     "markdown": lambda: markdown(a.files), "gpu": lambda: gpu(a)}[a.what]()
