@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+import datasets
 import envs
 import stairs
 import train
@@ -108,7 +109,7 @@ def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window:
         if not ODIS_3M.is_file():
             raise SystemExit(f"{ODIS_3M} not found: the 3m rows need the real ODIS 3m file")
         task = envs.get_task("3m", env="smac")
-        stores = [train.EpisodeStore(task, envs.load_dataset(ODIS_3M, task), device)]
+        stores = [datasets.EpisodeStore(task, datasets.load_dataset(ODIS_3M, task), device)]
     else:
         args = train.Args(task_set=kind, quality="medium", data_dir=data_dir)
         loaded, _ = train.load_task_data(args, envs.TASK_SETS[kind].env, envs.TASK_SETS[kind], device)

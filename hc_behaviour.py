@@ -5,7 +5,7 @@ that policy recorded through every partition's local observations.
 The paper (appendix "MaMuJoCo", table "Properties of offline datasets on 'HalfCheetah'") collects 100
 medium trajectories per source task with HAPPO, one policy per partition (returns 5043 / 5074 / 4077).
 Here one single-agent policy drives the robot and its trajectories are cut into each partition's
-observations (`envs.MamujocoTask.record`), so every partition sees the same robot behaviour; the
+observations (`env_mamujoco.MamujocoTask.record`), so every partition sees the same robot behaviour; the
 policy is the same multi-agent policy for any partition (each agent applies its joints' entries).
 "Medium" (the issue's reading): the checkpoint whose evaluation return is closest to half of the
 best evaluation return of the run; its actions get Gaussian exploration noise (std `--noise`, 0.1)
@@ -33,6 +33,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
+import datasets
+import env_mamujoco
 import envs
 import stairs
 
@@ -194,10 +196,10 @@ def record(policy_dir: Path, data_dir: Path, n_episodes: int = 100, seed: int = 
     paths = []
     for name in tasks or envs.TASK_SETS["halfcheetah"].train:
         task = envs.get_task(name, "mamujoco")
-        path = envs.dataset_path(data_dir, name, "medium", "mamujoco")
-        envs.save_dataset(path, task.record(S, A, R, lens), {
+        path = datasets.dataset_path(data_dir, name, "medium", "mamujoco")
+        datasets.save_dataset(path, task.record(S, A, R, lens), {
             "task": name, "env": "mamujoco", "quality": "medium", "seed": seed, "behaviour": tag,
-            "partition": envs.partition_tag(task)}, keys=task.data_keys)
+            "partition": env_mamujoco.partition_tag(task)}, keys=task.data_keys)
         paths.append(path)
     return paths
 
@@ -234,8 +236,8 @@ def main(argv=None) -> None:
         except (FileNotFoundError, ValueError) as e:
             p.error(str(e))
         for path in paths:
-            data = envs.load_dataset(path, envs.get_task(path.parts[-3], "mamujoco"))
-            props = envs.dataset_properties(data)
+            data = datasets.load_dataset(path, envs.get_task(path.parts[-3], "mamujoco"))
+            props = datasets.dataset_properties(data)
             print(f"{path}: {props['trajectories']} trajectories, mean return {props['return']:.1f}, "
                   f"length {props['length']:.0f}")
 

@@ -181,7 +181,7 @@ def run_trial(args: train.Args, seed: int, run_dir: str) -> dict:
 @contextlib.contextmanager
 def output_to(path: Path):
     """Append this process's stdout and stderr to path at the file-descriptor level: jaxmarl resets
-    sys.stdout when imported (see envs._quiet_stdout), and C libraries write to the descriptors."""
+    sys.stdout when imported (see env_smax._quiet_stdout), and C libraries write to the descriptors."""
     sys.stdout.flush(), sys.stderr.flush()
     saved = os.dup(1), os.dup(2)
     with open(path, "a") as f:

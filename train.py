@@ -43,6 +43,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+import datasets
 import envs
 import stairs
 
@@ -190,101 +191,6 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-# ----------------------------------------------------------------------------------------------
-# data: episodes stored packed (no padding), batches padded to the longest sampled episode
-
-
-class EpisodeStore:
-    """All episodes of one task's dataset, packed row-wise: episode e owns rows
-    start[e] .. start[e] + len[e] (its len[e] real steps and the bootstrap step). A continuous task's
-    (MaMuJoCo) store has float actions, no available actions, and gives stairs.JointBatch batches."""
-
-    def __init__(self, task: envs.Task, data: dict, device, norm: dict | None = None):
-        self.task, self.device, self.norm = task, device, norm
-        self.len = envs.episode_lengths(data)                                     # [E] transitions
-        keep = data["filled"][..., 0].astype(bool)                                 # [E, T1] slots 0..len
-        self.start = np.concatenate([[0], np.cumsum(self.len + 1)[:-1]])
-        t = lambda x, dt: torch.as_tensor(np.ascontiguousarray(x[keep]), dtype=dt, device=device)
-        self.obs = t(data["obs"], torch.float32)                                  # [S, N, obs_dim]
-        self.state = t(data["state"], torch.float32)                              # [S, state_dim]
-        if task.continuous:
-            self.actions, self.avail = t(data["actions"], torch.float32), None     # [S, N, Ko]
-        else:
-            self.actions = t(data["actions"][..., 0], torch.long)                 # [S, N]
-            self.avail = t(data["avail_actions"], torch.bool)                     # [S, N, A]
-        self.reward = t(data["reward"][..., 0], torch.float32)                    # [S]
-        self.terminated = t(data["terminated"][..., 0], torch.bool)               # [S]
-        if norm is not None:
-            self.obs, self.state = normalise_obs(self.obs, norm), normalise_state(self.state, norm)
-
-    def __len__(self):
-        return len(self.len)
-
-    def windows(self, ep: np.ndarray, window: int, period: int, rng: np.random.Generator) -> np.ndarray:
-        """One window start per episode for `batch(ep, offset, window)`: uniform over the multiples of
-        `period` (T_H) before the episode's end, so the T_H-periodic history updates (eq. 4) fall on
-        the same steps of the episode as in a whole-episode batch. [B] long."""
-        if window <= 0 or period <= 0:
-            raise ValueError(f"window and period must be positive, got window={window}, period={period}")
-        n_starts = -(-self.len[ep] // period)                                      # ceil(len / T_H) >= 1
-        return period * (rng.random(len(ep)) * n_starts).astype(np.int64)
-
-    def batch(self, ep: np.ndarray, offset: np.ndarray | None = None, window: int = 0) -> stairs.Batch | stairs.JointBatch:
-        """Episodes `ep` padded to the longest; with `offset` [B] and `window`, only steps offset[b] ..
-        offset[b] + window - 1 of each (and the slot after them for the TD bootstrap), as a batch whose
-        step 0 is the window's first step."""
-        lens, start = self.len[ep], self.start[ep]
-        if offset is not None:
-            if window <= 0 or offset.shape != lens.shape or (offset < 0).any() or (offset >= np.maximum(lens, 1)).any():
-                raise ValueError(f"offset must be [B={len(ep)}] steps inside the episodes and window positive, "
-                                 f"got offset {offset.tolist()}, window {window}, lengths {lens.tolist()}")
-            lens, start = np.minimum(window, lens - offset), start + offset   # the window's transitions
-        T1 = int(lens.max()) + 1
-        t = np.arange(T1)[None, :]
-        flat = torch.as_tensor(start[:, None] + np.minimum(t, lens[:, None]), device=self.device)  # [B, T1]
-        stored = torch.as_tensor(t <= lens[:, None], device=self.device)         # [B, T1] slot holds data
-        filled = torch.as_tensor(t < lens[:, None], device=self.device)          # [B, T1] real step
-        if self.task.continuous:
-            own, other = self.task.split_obs(self.obs[flat])                      # [B, T1, N, Ko | Kx, 2]
-            ally, joints = self.task.split_state(self.state[flat])                # [B, T1, N, d_sa], [B, T1, Ke, d_se]
-            mask = lambda m: torch.as_tensor(m, device=self.device).expand(len(ep), *m.shape)  # [N, K] -> [B, N, K]
-            return stairs.JointBatch(own, other, mask(self.task.own_mask), mask(self.task.other_mask), ally, joints,
-                                     self.actions[flat] * filled[..., None, None], self.reward[flat] * filled,
-                                     self.terminated[flat] & filled, filled, stored)
-        own, oa, en = self.task.split_obs(self.obs[flat])                         # [B, T1, N, ...]
-        ally, enemy = self.task.split_state(self.state[flat])                     # [B, T1, N, d_sa], [B, T1, Ke, d_se]
-        return stairs.Batch(own, oa, en, ally, enemy, self.actions[flat] * filled[..., None],
-                            self.avail[flat] & stored[..., None, None], self.reward[flat] * filled,
-                            self.terminated[flat] & filled, filled)
-
-
-def obs_stats(task: envs.Task, datas: list[dict]) -> dict:
-    """TD3+BC's normalisation statistics of a continuous task set over its source datasets' real
-    steps: "token" [2, 2] = mean and std of a joint's (qpos, qvel), pooled over the six joints (one
-    pair for every joint, so a normalised token is still the same function of its joint whatever the
-    partition: the model's equivariance over joints holds); "state" [2, state_dim] = mean and std of
-    each state feature (the mixer's input). Stds get + 1e-3, as in TD3+BC."""
-    steps = [d["filled"][..., 0].astype(bool) for d in datas]
-    state = np.concatenate([d["state"][keep] for d, keep in zip(datas, steps)])  # [S, state_dim]
-    _, ent = task.split_state(state)                                           # [S, 9, 2]: 6 joints, then the root
-    joints = ent[:, :len(envs.HC_JOINTS)].reshape(-1, 2)                       # [S * 6, 2]
-    pair = lambda x: torch.tensor(np.stack([x.mean(0), x.std(0) + 1e-3]), dtype=torch.float32)
-    return {"token": pair(joints), "state": pair(state)}
-
-
-def normalise_obs(obs: torch.Tensor, norm: dict) -> torch.Tensor:
-    """obs [..., obs_dim] of a MaMuJoCo agent, (qpos, qvel) pairs token after token (envs' layout),
-    each pair scaled by norm["token"]. Padded slots become non-zero; split_obs zeroes them again."""
-    mean, std = norm["token"].to(obs.device)                                    # [2], [2]
-    pairs = obs.unflatten(-1, (-1, 2))                                         # [..., obs_dim] -> [..., obs_dim / 2, 2]
-    return ((pairs - mean) / std).flatten(-2)                                  # -> [..., obs_dim]
-
-
-def normalise_state(state: torch.Tensor, norm: dict) -> torch.Tensor:
-    mean, std = norm["state"].to(state.device)                                  # [state_dim] each
-    return (state - mean) / std
-
-
 def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tuple[dict, dict]:
     """Generate (first use) and load the training datasets; returns stores and dataset properties
     (with --obs-norm every store holds normalised observations and the statistics, `store.norm`)."""
@@ -296,18 +202,10 @@ def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tupl
         probe.unlink()
     except OSError as e:
         fail(f"--data-dir {data_dir}: cannot write there ({e.strerror}); choose a writable folder")
-    datas, props = {}, {}
-    for name in task_set.train:
-        task = envs.get_task(name, env)
-        try:
-            path = envs.ensure_dataset(data_dir, task, args.quality, n_episodes=args.episodes, seed=0)
-        except ValueError as e:                                 # MaMuJoCo: no dataset and no scripted policy
-            fail(str(e))
-        datas[name] = envs.load_dataset(path, task)
-        props[name] = envs.dataset_properties(datas[name], envs.dataset_wins(path, task, datas[name]))
-    norm = obs_stats(envs.get_task(task_set.train[0], env), list(datas.values())) if args.obs_norm else None
-    stores = {name: EpisodeStore(envs.get_task(name, env), data, device, norm) for name, data in datas.items()}
-    return stores, props
+    try:
+        return datasets.load_stores(task_set, env, args.quality, data_dir, args.episodes, args.obs_norm, device)
+    except ValueError as e:                                     # MaMuJoCo: no dataset and no scripted policy
+        fail(str(e))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -355,7 +253,7 @@ class ActorPolicy:
     def act(self, obs, state, avail, t, active):
         E, N = obs.shape[:2]
         x = torch.as_tensor(obs, device=self.device)                              # [E, N, obs_dim]
-        own, other = self.task.split_obs(x if self.norm is None else normalise_obs(x, self.norm))  # [E, N, Ko | Kx, 2]
+        own, other = self.task.split_obs(x if self.norm is None else datasets.normalise_obs(x, self.norm))  # [E, N, Ko | Kx, 2]
         out = self.actor(own.flatten(0, 1), other.flatten(0, 1), self.h_L, self.h_H, t,   # [E*N, K, 2]
                          self.keep.repeat(E, 1))
         self.h_L, self.h_H = out.h_L, out.h_H
@@ -508,7 +406,7 @@ def load_checkpoint(path: str, device):
     return ckpt
 
 
-def dormant_ratio(agent, store: EpisodeStore, ep, tau: float = 0.05) -> float:
+def dormant_ratio(agent, store: datasets.EpisodeStore, ep, tau: float = 0.05) -> float:
     """Fraction of dormant FFN neurons (Sokar et al. 2023): s_i = E|h_i| / mean_j E|h_j| <= tau."""
     acts = []
     hooks = [m.register_forward_hook(lambda mod, i, o: acts.append((mod, o.detach().abs().flatten(0, -2).mean(0))))
