@@ -123,7 +123,8 @@ def read_attrs(path) -> dict:
 
 def dataset_path(data_dir, task_name: str, quality: str, env: str) -> Path:
     """``<data_dir>/<env>/<task>/<quality>/part_0.h5`` (the ODIS layout under an env folder)."""
-    return Path(data_dir) / envs.one_of(env, envs.ENVS, "env") / task_name / envs.one_of(quality, envs.QUALITIES, "quality") / "part_0.h5"
+    env, quality = envs.one_of(env, envs.ENVS, "env"), envs.one_of(quality, envs.QUALITIES, "quality")
+    return Path(data_dir) / env / task_name / quality / "part_0.h5"
 
 
 def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, seed: int = 0,

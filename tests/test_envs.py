@@ -10,6 +10,10 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import datasets  # noqa: E402
+import env_grid  # noqa: E402
+import env_mpe  # noqa: E402
+import env_smax  # noqa: E402
 import envs  # noqa: E402
 
 ODIS = Path(__file__).resolve().parents[2] / "shared" / "data" / "odis"
@@ -19,7 +23,7 @@ STARCRAFT = sorted({t for s in ("marine_easy", "marine_hard", "stalker_zealot")
                     for t in envs.TASK_SETS[s].train + envs.TASK_SETS[s].eval})
 STARCRAFT_TRAIN = sorted({t for s in ("marine_easy", "marine_hard", "stalker_zealot") for t in envs.TASK_SETS[s].train})
 ALL_TASKS = ([(t, e) for t in STARCRAFT for e in ("smax", "smac")] + [(t, "mpe") for t in envs.TASK_SETS["cn"].eval]
-             + [(t, "grid") for t in envs.GRID_TASKS])
+             + [(t, "grid") for t in env_grid.GRID_TASKS])
 
 
 # ---- registry and decomposition ----------------------------------------------------------------
@@ -38,7 +42,7 @@ def test_task_sets_match_the_paper_tables():
 @pytest.mark.parametrize("env", envs.ENVS)
 def test_token_sizes_identical_within_a_task_set(env):
     for ts in envs.TASK_SETS.values():
-        if envs.env_family(ts.env) != envs.env_family(env) or (ts.name in envs.SMACV2_RACES and env != "smax"):
+        if envs.env_family(ts.env) != envs.env_family(env) or (ts.name in env_smax.SMACV2_RACES and env != "smax"):
             continue
         tasks = [envs.get_task(n, env) for n in ts.eval]
         sizes = {(t.d_own, t.d_oa, t.d_en, t.d_state_ally, t.d_state_en, t.n_base_actions) for t in tasks}
@@ -112,14 +116,14 @@ def smax3m():
 
 
 def test_smax_constants_match_jaxmarl():
-    envs._jax()
+    env_smax._jax()
     from jaxmarl.environments.smax.smax_env import SMAX
     env = SMAX()
     for key, attr in [("attack", "unit_type_attacks"), ("range", "unit_type_attack_ranges"),
                       ("sight", "unit_type_sight_ranges"), ("health", "unit_type_health"),
                       ("cooldown", "unit_type_weapon_cooldowns"), ("speed", "unit_type_velocities")]:
-        np.testing.assert_allclose(envs.SMAX_UNITS[key], np.asarray(getattr(env, attr)), rtol=1e-6)
-    assert list(env.unit_type_names) == list(envs.SMAX_TYPES)
+        np.testing.assert_allclose(env_smax.SMAX_UNITS[key], np.asarray(getattr(env, attr)), rtol=1e-6)
+    assert list(env.unit_type_names) == list(env_smax.SMAX_TYPES)
 
 
 def test_smax_tokens_agree_with_the_state(smax3m):
@@ -135,7 +139,7 @@ def test_smax_tokens_agree_with_the_state(smax3m):
     seen = (np.abs(en).sum(-1) > 0) & real[..., None, None]
     assert seen.any()
     np.testing.assert_allclose(en[..., 0][seen], np.broadcast_to(enemy[:, :, None, :, 0], seen.shape)[seen], atol=1e-5)
-    rel = (enemy[:, :, None, :, 1:3] - ally[:, :, :, None, 1:3]) * envs.SMAX_MAP_SIZE / envs.SMAX_UNITS["sight"][0]
+    rel = (enemy[:, :, None, :, 1:3] - ally[:, :, :, None, 1:3]) * env_smax.SMAX_MAP_SIZE / env_smax.SMAX_UNITS["sight"][0]
     np.testing.assert_allclose(en[..., 1:3][seen], rel[seen], atol=1e-4)
     # other-agent tokens are the other allies in index order, skipping self
     others = np.array([[k for k in range(N) if k != i] for i in range(N)])
@@ -171,7 +175,7 @@ def test_rollout_layout(smax3m):
     assert (chosen[real] == 1).all()                                              # every action available
     assert np.array_equal(ep["actions_onehot"].argmax(-1)[real], ep["actions"][..., 0][real])
     won = stats["wins"].astype(bool)
-    assert won.any() and (ep["reward"][np.arange(E), lengths - 1, 0][won] > envs.SMAX_REWARD_SCALE).all()
+    assert won.any() and (ep["reward"][np.arange(E), lengths - 1, 0][won] > env_smax.SMAX_REWARD_SCALE).all()
     assert {k: v.dtype.str for k, v in ep.items()} == {
         "obs": "<f4", "state": "<f4", "actions": "<i8", "actions_onehot": "<f4", "avail_actions": "<i4",
         "reward": "<f4", "terminated": "|u1", "filled": "<i8"}
@@ -201,7 +205,7 @@ def test_smax_medium_wins_near_the_paper(smax3m):
     task = smax3m[0]
     assert envs.behaviour_knobs(task, "medium").get("eps", 0.0) == 0.0
     stats = task.rollout(envs.behaviour_policy(task, "medium", 3), 128, seed=3, progress=False)[1]
-    assert abs(stats["win_rate"] - envs.PAPER_DATASETS["3m"]["medium"][2]) < 0.15, stats["win_rate"]
+    assert abs(stats["win_rate"] - datasets.paper_datasets()["3m"]["medium"][2]) < 0.15, stats["win_rate"]
 
 
 def test_smax_medium_is_a_coherent_tactic_not_the_expert(smax3m):
@@ -250,10 +254,10 @@ def test_smax_policy_table_is_complete_and_valid():
         for q in ("expert", "medium"):
             knobs = envs.behaviour_knobs(task, q)
             knobs.pop("eps", None)
-            envs.SmaxTactics(task, **knobs)
+            env_smax.SmaxTactics(task, **knobs)
         assert "eps" not in envs.behaviour_knobs(task, "expert")
     with pytest.raises(ValueError, match="valid: focus, weakest, nearest"):
-        envs.SmaxTactics(envs.get_task("3m"), target="best")
+        env_smax.SmaxTactics(envs.get_task("3m"), target="best")
 
 
 # ---- MPE ---------------------------------------------------------------------------------------
@@ -274,7 +278,7 @@ def test_mpe_tokens_agree_with_the_world():
     others = np.array([[k for k in range(3) if k != i] for i in range(3)])
     np.testing.assert_allclose(oa[..., :2] + own[..., None, 2:4], own[:, :, others, 2:4], atol=1e-5)
     assert (oa[..., 2:] == 0).all()                                               # silent communication
-    assert (envs.cn_success(task, ep["obs"][:, 25]) == stats["wins"]).all()
+    assert (env_mpe.cn_success(task, ep["obs"][:, 25]) == stats["wins"]).all()
 
 
 def test_mpe_quality_order():
@@ -406,12 +410,12 @@ def test_odis_cn2_loads():
 def test_paper_dataset_table_is_transcribed_consistently():
     """The paper's medium-expert rows are the union of its expert and medium rows (mean of the two, up
     to its rounding; its 10m return is 0.025 off: 18.26 for 19.94 and 16.63)."""
-    for task, rows in envs.PAPER_DATASETS.items():
+    for task, rows in datasets.paper_datasets().items():
         if "medium-expert" not in rows:
             continue
         (ne, re, we), (nm, rm, wm), (nu, ru, wu) = (rows[q] for q in ("expert", "medium", "medium-expert"))
         assert nu == ne + nm and abs(ru - (re + rm) / 2) <= 0.03 and abs(wu - (we + wm) / 2) <= 0.011, task
-    assert set(envs.PAPER_DATASETS) >= set(STARCRAFT_TRAIN)
+    assert set(datasets.paper_datasets()) >= set(STARCRAFT_TRAIN)
 
 
 def test_cli_prints_the_dataset_table_beside_the_papers(tmp_path):

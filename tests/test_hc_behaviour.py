@@ -12,6 +12,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+import env_mamujoco  # noqa: E402
 import envs  # noqa: E402
 import hc_behaviour  # noqa: E402
 
@@ -49,9 +50,9 @@ def test_train_then_record_every_source_partition(tmp_path):
         robot = np.zeros((2, 51, 6), np.float32)                              # the joints' actions back in robot order
         for i, g in enumerate(task.groups):
             for k, j in enumerate(g):
-                robot[..., envs.HC_CHAIN.index(j)] = d["actions"][:, :, i, k]
+                robot[..., env_mamujoco.HC_CHAIN.index(j)] = d["actions"][:, :, i, k]
         np.testing.assert_array_equal(task.local_actions(robot), d["actions"])
-        assert envs.read_attrs(files[n])["partition"] == envs.partition_tag(task)
+        assert envs.read_attrs(files[n])["partition"] == env_mamujoco.partition_tag(task)
         assert f"mean return {envs.dataset_properties(d)['return']:.1f}" in r.stdout
     assert "td3 ckpt_" in envs.read_attrs(files["hc-3-3"])["behaviour"]
     table = subprocess.run([sys.executable, "envs.py", "--task-set", "halfcheetah", "--data-dir", tmp_path / "data"],

@@ -12,6 +12,8 @@ import pytest
 from gymnasium_robotics import mamujoco_v1
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import datasets  # noqa: E402
+import env_mamujoco  # noqa: E402
 import envs  # noqa: E402
 
 HC = envs.TASK_SETS["halfcheetah"]
@@ -48,12 +50,12 @@ def test_task_set_and_graph_match_the_paper_and_gymnasium_robotics():
     hard-coded graph, joint order and actuator order are gymnasium_robotics' HalfCheetah."""
     assert HC.train == ("hc-3-3", "hc-2-2-2", "hc-1-1-1-1-1-1") and set(HC.eval) == set(PAPER_OBS) and HC.env == "mamujoco"
     parts, edges, globals_ = mamujoco_v1.get_parts_and_edges("HalfCheetah", None)
-    assert tuple(n.label for n in parts[0]) == envs.HC_CHAIN and [n.act_ids for n in parts[0]] == list(range(6))
-    assert {frozenset(n.label for n in e.nodes) for e in edges} == {frozenset(e) for e in envs.HC_EDGES}
-    assert envs.HC_JOINTS == tuple(sorted(envs.HC_CHAIN))               # the paper's order is MaMuJoCo's label order
-    assert [g.label for g in globals_] == [r for r, _, _ in envs.HC_ROOT]
+    assert tuple(n.label for n in parts[0]) == env_mamujoco.HC_CHAIN and [n.act_ids for n in parts[0]] == list(range(6))
+    assert {frozenset(n.label for n in e.nodes) for e in edges} == {frozenset(e) for e in env_mamujoco.HC_EDGES}
+    assert env_mamujoco.HC_JOINTS == tuple(sorted(env_mamujoco.HC_CHAIN))               # the paper's order is MaMuJoCo's label order
+    assert [g.label for g in globals_] == [r for r, _, _ in env_mamujoco.HC_ROOT]
     assert envs.env_qualities("mamujoco") == ("medium",)
-    chain = lambda sizes: envs.MamujocoTask("chain", [envs.HC_CHAIN[e - n:e] for n, e in zip(sizes, np.cumsum(sizes))])
+    chain = lambda sizes: env_mamujoco.MamujocoTask("chain", [env_mamujoco.HC_CHAIN[e - n:e] for n, e in zip(sizes, np.cumsum(sizes))])
     assert chain([2, 4]).obs_sizes == (8, 12) and chain([1, 2, 3]).obs_sizes == (6, 6, 8)   # not the paper's table
 
 
@@ -91,7 +93,7 @@ def test_tokens_are_the_named_joints_of_the_raw_observation(name):
                 for k, j in enumerate(joints):
                     np.testing.assert_allclose(tokens[k], joint_values(env, j), rtol=1e-6, atol=1e-6)
                 assert not tokens[len(joints):].any()
-            edge = {a for e in envs.HC_EDGES if set(e) & set(g) for a in e} - set(g)
+            edge = {a for e in env_mamujoco.HC_EDGES if set(e) & set(g) for a in e} - set(g)
             assert set(nb) == edge
     env.close()
 
@@ -126,7 +128,7 @@ def test_state_entities_and_ally_features():
     state = env.state()
     ally, ent = t.split_state(state)
     inner = env.single_agent_env.unwrapped
-    for k, j in enumerate(envs.HC_JOINTS):
+    for k, j in enumerate(env_mamujoco.HC_JOINTS):
         np.testing.assert_allclose(ent[k], joint_values(env, j), rtol=1e-6)
     np.testing.assert_allclose(ent[6:], [[0.0, inner.data.qvel[0]], [inner.data.qpos[1], inner.data.qvel[1]],
                                          [inner.data.qpos[2], inner.data.qvel[2]]], rtol=1e-6)
@@ -174,7 +176,7 @@ def test_recorded_partitions_see_the_same_robot(tmp_path):
         env.close()
         assert ep["filled"][0, :, 0].tolist() == [1] * 9 and not ep["terminated"].any()
         path = tmp_path / f"{name}.h5"
-        envs.save_dataset(path, ep, {"task": name, "env": "mamujoco", "partition": envs.partition_tag(t)}, keys=t.data_keys)
+        envs.save_dataset(path, ep, {"task": name, "env": "mamujoco", "partition": env_mamujoco.partition_tag(t)}, keys=t.data_keys)
         back = envs.load_dataset(path, t)
         assert set(back) == set(envs.CONTINUOUS_KEYS) and back["actions"].dtype == np.float32
         for k in envs.CONTINUOUS_KEYS:
@@ -190,14 +192,14 @@ def _episodes(name):
 @pytest.mark.parametrize("case", ["unknown joint", "joint twice", "joint missing", "empty agent", "bad name", "unknown task"])
 def test_bad_partitions_name_the_problem(case):
     fn, match = {
-        "unknown joint": (lambda: envs.hc_partition([("bfoot", "bknee"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
+        "unknown joint": (lambda: env_mamujoco.hc_partition([("bfoot", "bknee"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
                           r"unknown HalfCheetah joint 'bknee'; valid: bfoot, bshin, bthigh, ffoot, fshin, fthigh"),
-        "joint twice": (lambda: envs.hc_partition([("bfoot", "bshin"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
+        "joint twice": (lambda: env_mamujoco.hc_partition([("bfoot", "bshin"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
                         r"joint 'bshin' is in the partition twice \(agents 0 and 1\)"),
-        "joint missing": (lambda: envs.hc_partition([("bfoot", "bshin"), ("bthigh", "ffoot")]),
+        "joint missing": (lambda: env_mamujoco.hc_partition([("bfoot", "bshin"), ("bthigh", "ffoot")]),
                           r"joints fshin, fthigh belong to no agent"),
-        "empty agent": (lambda: envs.hc_partition([(), envs.HC_JOINTS]), r"agent 0 of the partition has no joint"),
-        "bad name": (lambda: envs.hc_groups("hc-3-4"), r"'hc-3-4' is not a HalfCheetah partition name"),
+        "empty agent": (lambda: env_mamujoco.hc_partition([(), env_mamujoco.HC_JOINTS]), r"agent 0 of the partition has no joint"),
+        "bad name": (lambda: env_mamujoco.hc_groups("hc-3-4"), r"'hc-3-4' is not a HalfCheetah partition name"),
         "unknown task": (lambda: envs.get_task("hc-4-2", "mamujoco"), r"unknown mamujoco task 'hc-4-2'; valid: .*hc-1-1-1-3"),
     }[case]
     with pytest.raises(ValueError, match=match):
@@ -207,7 +209,7 @@ def test_bad_partitions_name_the_problem(case):
 def test_custom_partition_sorts_each_agents_joints():
     """A partition given by names, in any order within an agent: the joints come back in the order
     MaMuJoCo's observation lists them, so own token k still carries action k."""
-    t = envs.MamujocoTask("custom", [("fthigh", "bfoot"), ("ffoot", "bshin", "bthigh", "fshin")])
+    t = env_mamujoco.MamujocoTask("custom", [("fthigh", "bfoot"), ("ffoot", "bshin", "bthigh", "fshin")])
     assert t.groups == (("bfoot", "fthigh"), ("bshin", "bthigh", "ffoot", "fshin"))
     env = t.make_env()
     obs, _ = env.reset(seed=0)
@@ -223,7 +225,7 @@ def test_bad_datasets_name_the_problem(tmp_path, case):
     """A file whose action dims do not match the partition is refused with the reason."""
     t = task("hc-3-3")
     ep = _episodes("hc-3-3")
-    path, attrs = tmp_path / "x.h5", {"task": "hc-3-3", "env": "mamujoco", "partition": envs.partition_tag(t)}
+    path, attrs = tmp_path / "x.h5", {"task": "hc-3-3", "env": "mamujoco", "partition": env_mamujoco.partition_tag(t)}
     loader_task, match = t, None
     if case == "other partition's shapes":
         ep, attrs = _episodes("hc-2-4"), {}
@@ -261,7 +263,7 @@ def test_train_cli_end_to_end(tmp_path):
     for name in HC.train:
         t = task(name)
         envs.save_dataset(envs.dataset_path(tmp_path / "data", name, "medium", "mamujoco"), t.record(S, A, R, lens),
-                          {"task": name, "env": "mamujoco", "quality": "medium", "partition": envs.partition_tag(t)},
+                          {"task": name, "env": "mamujoco", "quality": "medium", "partition": env_mamujoco.partition_tag(t)},
                           keys=t.data_keys)
     small = [w for kv in ("embed_dim=16", "ffn_mult=2", "mixer_dim=8", "mixer_heads=2") for w in ("--cfg", kv)]
     r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--steps", "2", "--batch-size", "2",
@@ -323,7 +325,7 @@ def test_multi_agent_rollout_equals_the_recorded_single_agent_episodes(name):
     """Task.rollout in the MaMuJoCo env (lock-step envs, float actions one per own joint) playing the
     actions of single-agent episodes gives exactly those episodes recorded through the partition
     (`record`): the two paths to a dataset agree."""
-    t = envs.MamujocoTask(name)
+    t = env_mamujoco.MamujocoTask(name)
     t.episode_limit = 8                                      # short episodes: the rollout stops there
     seed = 4
     S, A, R, lens = single_agent_episodes(2, 8, seed=1, reset_seeds=[(seed * 1_000_003 + i) % 2**31 for i in range(2)])
@@ -336,7 +338,7 @@ def test_multi_agent_rollout_equals_the_recorded_single_agent_episodes(name):
 
 
 def test_rollout_refuses_an_action_on_a_padded_slot():
-    t = envs.MamujocoTask("hc-1-2-3")
+    t = env_mamujoco.MamujocoTask("hc-1-2-3")
     t.episode_limit = 3
     bad = np.zeros((1, 4, 6))
 
@@ -352,22 +354,22 @@ def test_rollout_refuses_an_action_on_a_padded_slot():
 @pytest.mark.parametrize("name,obs_norm", [("hc-1-2-3", False), ("hc-2-2-2", False), ("hc-1-2-3", True)])
 def test_actor_policy_online_equals_the_offline_unroll(name, obs_norm):
     """train.ActorPolicy acting in the MaMuJoCo env (tokens from raw observations, histories carried)
-    and stairs.joint_unroll over the recorded episodes through train.EpisodeStore (the training
+    and stairs.joint_unroll over the recorded episodes through datasets.EpisodeStore (the training
     batches) give the same actions at every step: the online and offline paths agree, also with
     --obs-norm's statistics (the policy normalises raw observations, the store its dataset); the batch
     is a valid JointBatch that the TD3+BC losses take."""
     import stairs
     import torch
     import train
-    t = envs.MamujocoTask(name)
+    t = env_mamujoco.MamujocoTask(name)
     t.episode_limit = 6
     torch.manual_seed(0)
     cfg = stairs.make_td3bc_config(d_state_ally=t.d_state_ally, d_state_en=t.d_state_en, embed_dim=16, ffn_mult=2,
                                    mixer_dim=8, mixer_heads=2, T_H=2)
     nets = stairs.build_td3bc(cfg)
-    norm = train.obs_stats(t, [_episodes("hc-6")]) if obs_norm else None
+    norm = datasets.obs_stats(t, [_episodes("hc-6")]) if obs_norm else None
     episodes, _ = t.rollout(train.ActorPolicy(nets["actor"], t, torch.device("cpu"), norm), 3, seed=2, progress=False, n_envs=2)
-    store = train.EpisodeStore(t, episodes, torch.device("cpu"), norm)
+    store = datasets.EpisodeStore(t, episodes, torch.device("cpu"), norm)
     b = store.batch(np.arange(3))
     stairs.check_joint_batch(b, cfg)
     pi, _ = stairs.joint_unroll(nets["actor"], b, b.filled.sum(1))
@@ -385,24 +387,24 @@ def test_obs_norm_scales_every_joint_token_and_the_state_by_the_pooled_statistic
     import torch
     import train
     S, A, R, lens = single_agent_episodes(2, 6, seed=3)
-    qpos = [S[e, :7, envs.HC_QPOS[j]] for e in range(2) for j in envs.HC_JOINTS]      # state: qpos[1:] (8), qvel (9)
-    qvel = [S[e, :7, envs.HC_QPOS[j] + 9] for e in range(2) for j in envs.HC_JOINTS]
+    qpos = [S[e, :7, env_mamujoco.HC_QPOS[j]] for e in range(2) for j in env_mamujoco.HC_JOINTS]      # state: qpos[1:] (8), qvel (9)
+    qvel = [S[e, :7, env_mamujoco.HC_QPOS[j] + 9] for e in range(2) for j in env_mamujoco.HC_JOINTS]
     want = np.array([[np.mean(qpos), np.mean(qvel)], [np.std(qpos) + 1e-3, np.std(qvel) + 1e-3]])
     stats = {}
     for name in ("hc-1-2-3", "hc-6", "hc-1-1-1-1-1-1"):
         t = task(name)
         data = t.record(S, A, R, lens)
-        stats[name] = norm = train.obs_stats(t, [data])
+        stats[name] = norm = datasets.obs_stats(t, [data])
         np.testing.assert_allclose(norm["token"].numpy(), want, rtol=1e-5)
         np.testing.assert_allclose(norm["state"].numpy(), [S[:, :7].reshape(-1, 17).mean(0), S[:, :7].reshape(-1, 17).std(0) + 1e-3], rtol=1e-4, atol=1e-6)
-        raw = train.EpisodeStore(t, data, torch.device("cpu")).batch(np.arange(2))
-        scaled = train.EpisodeStore(t, data, torch.device("cpu"), norm).batch(np.arange(2))
+        raw = datasets.EpisodeStore(t, data, torch.device("cpu")).batch(np.arange(2))
+        scaled = datasets.EpisodeStore(t, data, torch.device("cpu"), norm).batch(np.arange(2))
         mean, std = norm["token"]
         for a, b, mask in ((raw.own, scaled.own, raw.own_mask), (raw.other, scaled.other, raw.other_mask)):
             real = mask[:, None, :, :, None].expand_as(a) & raw.observed[:, :, None, None, None].expand_as(a)
             torch.testing.assert_close(b[real], ((a - mean) / std)[real])
             assert (b[~mask[:, None, :, :, None].expand_as(a)] == 0).all()
-        _, ent = t.split_state(train.normalise_state(torch.as_tensor(S[:, :7].reshape(-1, 17), dtype=torch.float32), norm))
+        _, ent = t.split_state(datasets.normalise_state(torch.as_tensor(S[:, :7].reshape(-1, 17), dtype=torch.float32), norm))
         assert ent[:, :6].reshape(-1, 2).mean(0).abs().max() < 1e-4                   # normalised joints: zero mean
     assert all(torch.equal(stats["hc-6"]["token"], s_["token"]) for s_ in stats.values())
 
@@ -427,7 +429,7 @@ def test_obs_norm_checkpoint_carries_the_statistics_that_eval_only_uses(tmp_path
         t = task(name)
         datas.append(t.record(S, A, R, lens))
         envs.save_dataset(envs.dataset_path(tmp_path / "data", name, "medium", "mamujoco"), datas[-1],
-                          {"task": name, "env": "mamujoco", "quality": "medium", "partition": envs.partition_tag(t)},
+                          {"task": name, "env": "mamujoco", "quality": "medium", "partition": env_mamujoco.partition_tag(t)},
                           keys=t.data_keys)
     small = [w for kv in ("embed_dim=16", "ffn_mult=2", "mixer_dim=8", "mixer_heads=2") for w in ("--cfg", kv)]
     r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--obs-norm", "--steps", "1", "--batch-size", "2",
@@ -436,7 +438,7 @@ def test_obs_norm_checkpoint_carries_the_statistics_that_eval_only_uses(tmp_path
     assert r.returncode == 0, r.stderr[-3000:]
     (run,) = (tmp_path / "runs").iterdir()
     ckpt = torch.load(run / "seed0" / "ckpt.pt", weights_only=False)
-    want = train.obs_stats(task(HC.train[0]), datas)
+    want = datasets.obs_stats(task(HC.train[0]), datas)
     assert all(torch.equal(ckpt["obs_norm"][k], want[k]) for k in ("token", "state"))
     ev = subprocess.run([sys.executable, "train.py", "--eval-only", str(run / "seed0" / "ckpt.pt"), "--eval-episodes", "1"],
                         cwd=root, capture_output=True, text=True, timeout=600)

@@ -9,6 +9,8 @@ import sys
 import numpy as np
 import pytest
 
+import datasets
+import env_smax
 import envs
 from conftest import ROOT
 
@@ -17,7 +19,7 @@ ALL_MAPS = [name for race in RACES for name in envs.TASK_SETS[race].eval]
 
 
 def _ids(race: str) -> list[int]:
-    return [envs.SMAX_TYPES.index(u) for u in envs.SMACV2_RACES[race]]
+    return [env_smax.SMAX_TYPES.index(u) for u in env_smax.SMACV2_RACES[race]]
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def test_task_sets_follow_the_paper():
         assert ts.train == tuple(f"{race}_{n}_vs_{n}" for n in (3, 5, 10)) and ts.env == "smax"
         unseen = [int(n.split("_")[1]) for n in ts.eval if n not in ts.train]
         assert unseen == [4, 6, 7, 8, 9, 11, 12] and set(ts.train) <= set(ts.eval)
-        assert set(envs.PAPER_DATASETS[n]["medium"][2] for n in ts.train) <= {0.40, 0.41, 0.42, 0.43, 0.44}
+        assert set(datasets.paper_datasets()[n]["medium"][2] for n in ts.train) <= {0.40, 0.41, 0.42, 0.43, 0.44}
     t = envs.get_task("terran_5_vs_5")
     assert (t.n_agents, t.n_entities, t.n_actions, t.obs_dim, t.state_dim) == (5, 5, 10, 13 * 4 + 13 * 5 + 10, 12 * 10)
     assert t.race == "terran" and t.unit_types is None and envs.task_qualities(t) == ("medium", "medium-replay")
@@ -57,21 +59,21 @@ def test_every_map_builds_with_the_marine_layout_and_valid_knobs():
             assert np.array_equal(getattr(task, attr), getattr(marines, attr)), (name, attr)
         knobs = envs.behaviour_knobs(task, "medium")
         assert 0.0 < knobs.pop("eps") < 0.2 and not knobs.get("pull", False)
-        envs.SmaxTactics(task, **knobs)
+        env_smax.SmaxTactics(task, **knobs)
         assert isinstance(envs.behaviour_policy(task, "medium-replay", 0), envs.EpsilonPolicy)
 
 
 def test_bad_names_and_qualities_say_what_is_valid(tmp_path):
     with pytest.raises(ValueError, match="valid: .*terran_10_vs_10"):
         envs.get_task("terran_13_vs_13")
-    for call in (lambda: envs.get_task("terran_5_vs_6"), lambda: envs.SmaxTask("zerg_3_vs_4"),
-                 lambda: envs.race_unit_types("protoss", 5, 6)):
+    for call in (lambda: envs.get_task("terran_5_vs_6"), lambda: env_smax.SmaxTask("zerg_3_vs_4"),
+                 lambda: env_smax.race_unit_types("protoss", 5, 6)):
         with pytest.raises(ValueError, match="n_vs_n.*extra enemy a marine"):
             call()
     with pytest.raises(ValueError, match="unknown smac task 'terran_3_vs_3'"):
         envs.get_task("terran_3_vs_3", "smac")                                  # SMAC-v2 runs on SMAX only
     with pytest.raises(ValueError, match="valid: terran, protoss, zerg"):
-        envs.race_unit_types("elves", 3, 3)
+        env_smax.race_unit_types("elves", 3, 3)
     task = envs.get_task("zerg_5_vs_5")
     with pytest.raises(ValueError, match="valid: medium, medium-replay, random$"):
         envs.behaviour_policy(task, "expert", 0)
@@ -84,10 +86,10 @@ def test_bad_names_and_qualities_say_what_is_valid(tmp_path):
 
 # ---- unit types --------------------------------------------------------------------------------
 def test_race_distribution_draws_the_weights_and_copies_them_to_the_enemies():
-    jax = envs._jax()[0]
+    jax = env_smax._jax()[0]
     keys = jax.random.split(jax.random.PRNGKey(0), 200)
-    for race, weights in envs.SMACV2_RACES.items():
-        types = np.asarray(jax.vmap(envs.race_unit_types(race, 10, 10).generate)(keys))   # [200 episodes, 20]
+    for race, weights in env_smax.SMACV2_RACES.items():
+        types = np.asarray(jax.vmap(env_smax.race_unit_types(race, 10, 10).generate)(keys))   # [200 episodes, 20]
         assert types.shape == (200, 20) and (types[:, :10] == types[:, 10:]).all()
         for idx, w in zip(_ids(race), weights.values()):
             assert abs((types[:, :10] == idx).mean() - w) < 0.05                # 2,000 draws: sd 0.011
@@ -137,8 +139,8 @@ def test_tokens_and_state_agree_with_the_raw_data_for_mixed_types(rollouts, race
     # enemy j in ally i's token: health, (enemy j - ally i) / sight of ally i's own type, enemy j's type bits
     seen = (np.abs(en).sum(-1) > 0) & filled[..., None, None]                    # [E, T+1, N, K]
     assert seen.any()
-    sight = envs.SMAX_UNITS["sight"][kinds[..., :N]][..., None, None]            # [E, T+1, N, 1, 1]
-    rel = (enemy[..., None, :, 1:3] - ally[..., :, None, 1:3]) * envs.SMAX_MAP_SIZE / sight
+    sight = env_smax.SMAX_UNITS["sight"][kinds[..., :N]][..., None, None]            # [E, T+1, N, 1, 1]
+    rel = (enemy[..., None, :, 1:3] - ally[..., :, None, 1:3]) * env_smax.SMAX_MAP_SIZE / sight
     np.testing.assert_allclose(en[..., 1:3][seen], rel[seen], atol=1e-4)
     np.testing.assert_allclose(en[..., 0][seen], np.broadcast_to(enemy[..., None, :, 0], seen.shape)[seen], atol=1e-6)
     np.testing.assert_array_equal(en[..., 7:13][seen], np.broadcast_to(onehot[..., None, N:, :], en[..., 7:13].shape)[seen])
@@ -150,8 +152,8 @@ def test_tokens_and_state_agree_with_the_raw_data_for_mixed_types(rollouts, race
     np.testing.assert_array_equal(oa[..., 7:13][seen_a], onehot[:, :, others][seen_a])
     # attack j available only on a live enemy j within ally i's own range
     attack = (ep["avail_actions"][..., 5:] > 0) & filled[..., None, None]        # [E, T+1, N, K]
-    dist = np.linalg.norm(enemy[..., None, :, 1:3] - ally[..., :, None, 1:3], axis=-1) * envs.SMAX_MAP_SIZE
-    reach = np.broadcast_to(envs.SMAX_UNITS["range"][kinds[..., :N]][..., None], dist.shape)
+    dist = np.linalg.norm(enemy[..., None, :, 1:3] - ally[..., :, None, 1:3], axis=-1) * env_smax.SMAX_MAP_SIZE
+    reach = np.broadcast_to(env_smax.SMAX_UNITS["range"][kinds[..., :N]][..., None], dist.shape)
     assert attack.any() and (dist[attack] < reach[attack] + 1e-3).all() and (units[..., N:, 0][..., None, :].repeat(N, -2)[attack] > 0).all()
     assert len(np.unique(reach[attack])) == 2                                    # both ranges of the race in use
 
@@ -162,7 +164,7 @@ def test_medium_wins_near_the_paper(rollouts):
     0.044; SMAX_POLICY was tuned on 256 episodes)."""
     for race, (task, _, _) in rollouts.items():
         stats = task.rollout(envs.behaviour_policy(task, "medium", 3), 128, seed=3, progress=False)[1]
-        assert abs(stats["win_rate"] - envs.PAPER_DATASETS[task.name]["medium"][2]) < 0.15, (race, stats["win_rate"])
+        assert abs(stats["win_rate"] - datasets.paper_datasets()[task.name]["medium"][2]) < 0.15, (race, stats["win_rate"])
 
 
 def test_kiting_moves_only_stalkers_away_from_zealots(rollouts):
@@ -175,7 +177,7 @@ def test_kiting_moves_only_stalkers_away_from_zealots(rollouts):
         knobs.pop("eps")
         acts = []
         for kite in (True, False):
-            policy = envs.SmaxTactics(task, **{**knobs, "kite": kite})
+            policy = env_smax.SmaxTactics(task, **{**knobs, "kite": kite})
             policy.reset(len(e))
             acts.append(policy.act(ep["obs"][e, t], ep["state"][e, t], ep["avail_actions"][e, t], 0, np.ones(len(e), bool)))
         differ = acts[0] != acts[1]
@@ -185,14 +187,14 @@ def test_kiting_moves_only_stalkers_away_from_zealots(rollouts):
         assert knobs["kite"] and differ.mean() > 0.01
         N = task.n_agents
         kinds = task.unit_kinds(ep["state"][e, t])
-        assert (kinds[:, :N][differ] == envs.SMAX_TYPES.index("stalker")).all() and (acts[0][differ] < 4).all()
+        assert (kinds[:, :N][differ] == env_smax.SMAX_TYPES.index("stalker")).all() and (acts[0][differ] < 4).all()
         pos = ep["state"][e, t][:, : 10 * 2 * N].reshape(len(e), 2 * N, 10)[..., 1:3]
         alive = ep["state"][e, t][:, : 10 * 2 * N].reshape(len(e), 2 * N, 10)[..., 0] > 0
-        zealot = (kinds[:, N:] == envs.SMAX_TYPES.index("zealot")) & alive[:, N:]
+        zealot = (kinds[:, N:] == env_smax.SMAX_TYPES.index("zealot")) & alive[:, N:]
         d = np.where(zealot[:, None], np.linalg.norm(pos[:, N:, None].swapaxes(1, 2) - pos[:, :N, None], axis=-1), np.inf)
         rows, cols = np.nonzero(differ)
         nearest = pos[rows, N + d[rows, cols].argmin(-1)] - pos[rows, cols]      # to the nearest zealot
-        assert ((envs.MOVES[acts[0][rows, cols]] * nearest).sum(-1) < 0).mean() > 0.9
+        assert ((env_smax.MOVES[acts[0][rows, cols]] * nearest).sum(-1) < 0).mean() > 0.9
 
 
 def test_medium_replay_rises_from_random_to_medium(monkeypatch):
