@@ -8,9 +8,9 @@ three StarCraft task sets, plus cooperative navigation (CN), SMAC-v2 and MaMuJoC
 * ``TASK_SETS`` / :func:`get_task`: the task sets and one :class:`Task` per map and simulator.  A
   task cuts an agent's observation into tokens -- own, other agents, entities (enemies or landmarks)
   -- and the global state into ally / entity vectors for the mixer, and runs batched episodes
-  (:meth:`Task.rollout`).  Discrete tasks share one token interface, so the Q-learning trainer does
-  not branch on the simulator; it branches once on the action space, for MaMuJoCo's continuous
-  joints (``Task.continuous``; their tokens have their own shapes, for ``JointBatch``).
+  (:meth:`Task.rollout`).  The trainer does not branch on the simulator, only on the action space:
+  MaMuJoCo's tasks are continuous (``Task.continuous``), with joint tokens of their own shapes (for
+  ``JointBatch``) and their own model; every other task is discrete with the same token interface.
 * one module per simulator, imported when its first task is made (:func:`simulator`), each with its
   behaviour policies and its optional dependency imported on first use: ``env_smax`` (SMAX, the
   embedded StarCraft stand-in, default for the StarCraft sets, and SMAC-v2 on SMAX; jaxmarl),
@@ -302,7 +302,9 @@ def concat_episodes(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]
 # Registry
 # ----------------------------------------------------------------------------------------------
 def simulator(env: str):
-    """The module of simulator ``env`` (``env_smax``, ``env_smac``, ...), imported on first use."""
+    """The module of simulator ``env`` (``env_smax``, ``env_smac``, ...), imported on first use.  Each
+    gives ``TASK_CLASS`` (its :class:`Task`, built from a map name), ``behaviour_knobs(task, quality)``
+    and ``behaviour_policy(task, quality, seed)`` (quality expert or medium for the knobs)."""
     return importlib.import_module(f"env_{one_of(env, ENVS, 'env')}")
 
 
