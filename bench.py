@@ -73,6 +73,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+import datasets
 import envs
 import stairs
 import stairs_public
@@ -150,7 +151,7 @@ def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window:
         if not odis.is_file():
             raise SystemExit(f"{odis} not found: the 3m rows need the real ODIS 3m file")
         task = envs.get_task("3m", env="smac")
-        stores = [train.EpisodeStore(task, envs.load_dataset(odis, task), device)]
+        stores = [datasets.EpisodeStore(task, datasets.load_dataset(odis, task), device)]
     else:
         args = train.Args(task_set=kind, quality=quality, data_dir=data_dir, episodes=episodes)
         loaded, _ = train.load_task_data(args, envs.TASK_SETS[kind].env, envs.TASK_SETS[kind], device)
@@ -170,7 +171,7 @@ def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window:
 
 # ----------------------------------------------------------------------------------------------
 # the trainer's own pieces this file drives: train.build_nets, train.model_config and train.train_update
-# here; train.EpisodeStore and train.load_task_data in load_batches; train.main in short_training
+# here; datasets.EpisodeStore and train.load_task_data in load_batches; train.main in short_training
 
 
 def make_nets(cfg, device) -> tuple:

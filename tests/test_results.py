@@ -164,7 +164,7 @@ def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):
 
 
 def test_report_columns_follow_the_algorithms_then_the_public_options_order():
-    """Columns: stairs.ALL_ALGOS's order, each algorithm's public-code options after it in
+    """Columns: stairs_td3bc.ALL_ALGOS's order, each algorithm's public-code options after it in
     stairs_public.PUBLIC_CODE's order (not alphabetical, which would put double_q between d and e)."""
     labels = ["updet-m", "stairs+public_double_q", "wo_std", "stairs+public_e", "stairs", "stairs+public_d"]
     assert sorted(labels, key=sweep.column_order) == [
