@@ -1,14 +1,58 @@
-"""Shared test set-up: hypothesis profiles (derandomized in CI) and the project root on sys.path."""
+"""Shared test set-up: hypothesis profiles (derandomized in CI), the project root on sys.path, the
+kind markers of pytest.ini given to every test from its file, and the skip mark of the tests that
+read the real data beside the repository (../shared)."""
+import fnmatch
 import os
 import sys
+import warnings
 from pathlib import Path
 
+import pytest
 from hypothesis import settings
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-ODIS = ROOT.parent / "shared" / "data" / "odis"
+SHARED = ROOT.parent / "shared"                 # not part of the repository: the paper and the real ODIS data
+ODIS = SHARED / "data" / "odis"
 
 settings.register_profile("ci", deadline=None, derandomize=True, max_examples=25, print_blob=True)
 settings.register_profile("dev", deadline=None, max_examples=25)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "dev"))
+
+# The kind of each test file (file-name patterns; the kinds are pytest.ini's markers), so that
+# `python -m pytest -m spec` runs the model's specification and `-m "not ray"` skips the Ray sweeps.
+FILE_KINDS = {
+    "test_stairs*.py": ("spec",), "test_td3bc*.py": ("spec",),
+    "test_env*.py": ("sim",), "test_datasets*.py": ("sim",), "test_grid*.py": ("sim",), "test_smac*.py": ("sim",),
+    "test_mpe*.py": ("sim",), "test_mamujoco*.py": ("sim",), "test_hc_behaviour*.py": ("sim", "train"),
+    "test_train*.py": ("train",), "test_checkpoint*.py": ("train",), "test_sweep*.py": ("train",),
+    "test_results*.py": ("results",), "test_report*.py": ("results",),
+}
+# Tests of a simulator file that run the trainer's command line (test-name prefixes) ...
+TRAIN_TESTS = ("test_train_cli_", "test_obs_norm_checkpoint_", "test_obs_norm_is_for_", "test_trainer_runs_on_")
+# ... and the fixtures that start a Ray cluster: a test using one is a Ray test.
+RAY_FIXTURES = ("swept", "cluster")
+
+
+def pytest_collection_modifyitems(config, items):
+    unknown = set()
+    for item in items:
+        name = item.path.name
+        kinds = {k for pattern, ks in FILE_KINDS.items() if fnmatch.fnmatch(name, pattern) for k in ks}
+        if getattr(item, "originalname", item.name).startswith(TRAIN_TESTS):
+            kinds.add("train")
+        if set(RAY_FIXTURES) & set(item.fixturenames):
+            kinds.add("ray")
+        if not kinds:
+            unknown.add(name)
+        for kind in sorted(kinds):
+            item.add_marker(kind)
+    if unknown:
+        warnings.warn(f"tests/conftest.py FILE_KINDS gives no kind (spec, sim, train, ray, results) to "
+                      f"{', '.join(sorted(unknown))}")
+
+
+def needs_shared(path: Path, what: str):
+    """Skip mark of a test that reads `path`, a file under ../shared beside the repository (`what` it is)."""
+    return pytest.mark.skipif(not path.exists(), reason=f"needs {what}: ../shared/{path.relative_to(SHARED)} "
+                                                        f"beside the repository (not part of it; absent here)")

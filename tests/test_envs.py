@@ -11,8 +11,8 @@ from hypothesis import given, settings, strategies as st
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402
+from conftest import ODIS, needs_shared  # noqa: E402
 
-ODIS = Path(__file__).resolve().parents[2] / "shared" / "data" / "odis"
 ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"
 ODIS_CN2 = ODIS / "cn-2" / "expert" / "part_0.h5"
 STARCRAFT = sorted({t for s in ("marine_easy", "marine_hard", "stalker_zealot")
@@ -359,7 +359,7 @@ def test_ensure_dataset_caches_and_unions(tmp_path):
 
 
 # ---- the real ODIS files -----------------------------------------------------------------------------
-@pytest.mark.skipif(not ODIS_3M.exists(), reason="ODIS reference data not present")
+@needs_shared(ODIS_3M, "the real ODIS SMAC 3m medium dataset")
 def test_odis_3m_decodes_consistently():
     task = envs.get_task("3m", "smac")
     d = envs.load_dataset(ODIS_3M, task)
@@ -391,7 +391,7 @@ def test_odis_3m_decodes_consistently():
     assert d["obs"].shape == (2000, 61, 3, 30) and d["terminated"].sum() == 2000
 
 
-@pytest.mark.skipif(not ODIS_CN2.exists(), reason="ODIS reference data not present")
+@needs_shared(ODIS_CN2, "the real ODIS cooperative-navigation cn-2 expert dataset")
 def test_odis_cn2_loads():
     d = envs.load_dataset(ODIS_CN2, envs.get_task("cn-2", "grid"))       # the grid world's sizes (replay: test_grid)
     assert d["obs"].shape == (2000, 51, 2, 8) and d["avail_actions"].shape == (2000, 51, 2, 5)

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, strategies as st
 
 import envs
-from conftest import ODIS
+from conftest import ODIS, needs_shared
 
 ODIS_CN2 = ODIS / "cn-2" / "expert" / "part_0.h5"
 STEP = {0: (0, 0), 1: (-1, 0), 2: (1, 0), 3: (0, -1), 4: (0, 1)}
@@ -184,7 +184,7 @@ def test_rollout_records_success_and_timeouts():
 
 
 # ---- the real file -------------------------------------------------------------------------------
-@pytest.mark.skipif(not ODIS_CN2.exists(), reason="ODIS reference data not present")
+@needs_shared(ODIS_CN2, "the real ODIS cooperative-navigation cn-2 expert dataset")
 def test_replay_of_the_odis_cn2_expert_file_is_exact():
     """Start the world in each stored episode's first state, replay the stored actions, and get the
     file's observations, states, available actions, rewards and terminations at every step."""
@@ -298,7 +298,7 @@ def test_wrong_world_or_size_is_named(tmp_path):
         envs.load_dataset(tmp_path / "long.h5", grid2)
 
 
-@pytest.mark.skipif(not ODIS_CN2.exists(), reason="ODIS reference data not present")
+@needs_shared(ODIS_CN2, "the real ODIS cooperative-navigation cn-2 expert dataset")
 def test_trainer_runs_on_the_real_file(tmp_path, capfd):
     """The ODIS cn-2 expert folder linked in as <data-dir>/grid/cn-2/expert: train.py trains on it,
     generates the missing cn-4 file (saying so) and evaluates in the grid world."""

@@ -250,51 +250,73 @@ def test_bad_datasets_name_the_problem(tmp_path, case):
     assert [p.name for p in tmp_path.iterdir()] == ["x.h5"]                # no partial file left behind
 
 
-def test_train_cli_end_to_end(tmp_path):
-    """python train.py --task-set halfcheetah: a couple of TD3+BC updates per source task on small
-    recorded datasets, evaluation of the actor on all nine partitions in the real MaMuJoCo env (1000
-    steps), the returns table with the datasets' returns beside, a checkpoint that --eval-only reads."""
-    import subprocess
-    import torch
-    root = Path(__file__).resolve().parents[1]
-    S, A, R, lens = single_agent_episodes(3, 20, seed=0)
-    for name in HC.train:
+# The command line end to end on the smallest HalfCheetah world that still has what the full set has:
+# sources with different agent counts (2 and 6), an unseen partition with more joints per agent than
+# any source (1 agent, 6 joints), and episodes shortened from the simulator's 1000 steps.
+SMALL = envs.TaskSet("halfcheetah", ("hc-3-3", "hc-1-1-1-1-1-1"), ("hc-3-3", "hc-1-1-1-1-1-1", "hc-6"), "mamujoco")
+EPISODE = 20                                         # steps of the recorded and of the evaluation episodes
+SMALL_NETS = [w for kv in ("embed_dim=16", "ffn_mult=2", "mixer_dim=8", "mixer_heads=2") for w in ("--cfg", kv)]
+
+
+@pytest.fixture(scope="module")
+def small_data(tmp_path_factory):
+    """--data-dir with SMALL's source datasets: 3 random-action episodes of EPISODE steps recorded through
+    each partition; returns (data dir, the single-agent rewards [3, EPISODE + 1], the datasets)."""
+    data_dir = tmp_path_factory.mktemp("data")
+    S, A, R, lens = single_agent_episodes(3, EPISODE, seed=0)
+    datas = []
+    for name in SMALL.train:
         t = task(name)
-        envs.save_dataset(envs.dataset_path(tmp_path / "data", name, "medium", "mamujoco"), t.record(S, A, R, lens),
+        datas.append(t.record(S, A, R, lens))
+        envs.save_dataset(envs.dataset_path(data_dir, name, "medium", "mamujoco"), datas[-1],
                           {"task": name, "env": "mamujoco", "quality": "medium", "partition": envs.partition_tag(t)},
                           keys=t.data_keys)
-    small = [w for kv in ("embed_dim=16", "ffn_mult=2", "mixer_dim=8", "mixer_heads=2") for w in ("--cfg", kv)]
-    r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--steps", "2", "--batch-size", "2",
-                        "--eval-episodes", "1", "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "runs"), *small],
-                       cwd=root, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
+    return data_dir, R, datas
+
+
+@pytest.fixture
+def small_halfcheetah(monkeypatch):
+    """train.main in this process sees SMALL as --task-set halfcheetah and episodes of EPISODE steps."""
+    monkeypatch.setitem(envs.TASK_SETS, "halfcheetah", SMALL)
+    monkeypatch.setattr(envs.MamujocoTask, "episode_limit", EPISODE)
+
+
+def test_train_cli_end_to_end(tmp_path, small_data, small_halfcheetah, capsys):
+    """train.main (the command line) on SMALL: two TD3+BC updates per source task on the recorded
+    datasets, evaluation of the actor on every partition of the set in the real MaMuJoCo env, the
+    returns table with the datasets' returns beside, a checkpoint that --eval-only reads and
+    evaluates to the run's own final numbers, and an exact --resume."""
+    import torch
+    import train
+    data_dir, R, _ = small_data
+    common = ["--task-set", "halfcheetah", "--batch-size", "2", "--eval-episodes", "1", "--data-dir", str(data_dir),
+              *SMALL_NETS]
+    train.main([*common, "--steps", "2", "--out", str(tmp_path / "runs")])
     (run,) = (tmp_path / "runs").iterdir()
     rows = {row["task"]: row for row in json.loads((run / "results.json").read_text())["rows"]}
-    assert set(HC.eval) <= set(rows) and all(np.isfinite(rows[n]["return_mean"]) for n in HC.eval)
-    ret = float(R.sum(1).mean())
-    assert all(abs(rows[n]["behaviour_return"] - ret) < 1e-3 for n in HC.train)    # the datasets' return beside
-    md = (run / "results.md").read_text()
-    assert "| task | return | behaviour policy |" in md and "| hc-1-1-1-3 |" in md
-    ckpt = torch.load(run / "seed0" / "ckpt.pt", weights_only=False)
-    assert ckpt["update"] == 2 * len(HC.train) and set(ckpt["nets"]) and ckpt["config"]["action_space"] == "continuous"
-    assert (run / "seed0" / "learning_curve.png").is_file() and not (run / "seed0" / "attention.png").exists()
-    ev = subprocess.run([sys.executable, "train.py", "--eval-only", str(run / "seed0" / "ckpt.pt"), "--eval-episodes", "1"],
-                        cwd=root, capture_output=True, text=True, timeout=600)
-    assert ev.returncode == 0 and "| hc-6 |" in ev.stdout, ev.stderr[-3000:]
+    assert set(SMALL.eval) <= set(rows) and all(np.isfinite(rows[n]["return_mean"]) for n in SMALL.eval)
     final = json.loads((run / "seed0" / "summary.json").read_text())["results"]
-    assert f"| hc-6 | {final['hc-6']['return']:.1f} |" in ev.stdout                  # the same deterministic evaluation
+    assert all(final[n]["length"] == EPISODE for n in SMALL.eval)                  # no termination: whole episodes
+    ret = float(R.sum(1).mean())
+    assert all(abs(rows[n]["behaviour_return"] - ret) < 1e-3 for n in SMALL.train)  # the datasets' return beside
+    md = (run / "results.md").read_text()
+    assert "| task | return | behaviour policy |" in md and "| hc-6 |" in md
+    ckpt = torch.load(run / "seed0" / "ckpt.pt", weights_only=False)
+    assert ckpt["update"] == 2 * len(SMALL.train) and set(ckpt["nets"]) and ckpt["config"]["action_space"] == "continuous"
+    assert (run / "seed0" / "learning_curve.png").is_file() and not (run / "seed0" / "attention.png").exists()
+    capsys.readouterr()
+    train.main(["--eval-only", str(run / "seed0" / "ckpt.pt"), "--eval-episodes", "1"])
+    out = capsys.readouterr().out
+    assert all(f"| {n} | {final[n]['return']:.1f} |" in out for n in SMALL.eval)  # the same deterministic evaluation
     # --resume is exact: 1 step, then resumed to 2, gives the uninterrupted run's networks and optimisers
-    common = ["--task-set", "halfcheetah", "--batch-size", "2", "--eval-episodes", "1", "--data-dir", str(tmp_path / "data"), *small]
-    r1 = subprocess.run([sys.executable, "train.py", *common, "--steps", "1", "--out", str(tmp_path / "half")],
-                        cwd=root, capture_output=True, text=True, timeout=600)
-    assert r1.returncode == 0, r1.stderr[-3000:]
+    train.main([*common, "--steps", "1", "--out", str(tmp_path / "half")])
     (half,) = (tmp_path / "half").iterdir()
-    r2 = subprocess.run([sys.executable, "train.py", *common, "--steps", "2", "--resume", str(half / "seed0" / "ckpt.pt")],
-                        cwd=root, capture_output=True, text=True, timeout=600)
-    assert r2.returncode == 0, r2.stderr[-3000:]
+    mid = torch.load(half / "seed0" / "ckpt.pt", weights_only=False)
+    train.main([*common, "--steps", "2", "--resume", str(half / "seed0" / "ckpt.pt")])
     resumed = torch.load(half / "seed0" / "ckpt.pt", weights_only=False)
     assert resumed["update"] == ckpt["update"] and set(resumed["nets"]) == set(ckpt["nets"])
     assert all(torch.equal(resumed["nets"][k], ckpt["nets"][k]) for k in ckpt["nets"])
+    assert not all(torch.equal(mid["nets"][k], ckpt["nets"][k]) for k in ckpt["nets"])   # the second step trained
     assert all(torch.equal(a, b) for k in ("actor", "critic")
                for a, b in zip(resumed["optimizer"][k]["state"][0].values(), ckpt["optimizer"][k]["state"][0].values()))
 
@@ -414,31 +436,21 @@ def test_obs_norm_is_for_continuous_task_sets_only():
     assert r.returncode == 2 and "--obs-norm" in r.stderr and "halfcheetah" in r.stderr, r.stderr[-2000:]
 
 
-def test_obs_norm_checkpoint_carries_the_statistics_that_eval_only_uses(tmp_path):
-    """train.py --obs-norm: the checkpoint holds obs_stats of the source datasets, and --eval-only
-    (which reads no dataset) reproduces the run's own final evaluation with them."""
-    import subprocess
+def test_obs_norm_checkpoint_carries_the_statistics_that_eval_only_uses(tmp_path, small_data, small_halfcheetah, capsys):
+    """train.main --obs-norm on SMALL: the checkpoint holds obs_stats of the source datasets, and
+    --eval-only (which reads no dataset) reproduces the run's own final evaluation with them."""
     import torch
     import train
-    root = Path(__file__).resolve().parents[1]
-    S, A, R, lens = single_agent_episodes(3, 20, seed=0)
-    datas = []
-    for name in HC.train:
-        t = task(name)
-        datas.append(t.record(S, A, R, lens))
-        envs.save_dataset(envs.dataset_path(tmp_path / "data", name, "medium", "mamujoco"), datas[-1],
-                          {"task": name, "env": "mamujoco", "quality": "medium", "partition": envs.partition_tag(t)},
-                          keys=t.data_keys)
-    small = [w for kv in ("embed_dim=16", "ffn_mult=2", "mixer_dim=8", "mixer_heads=2") for w in ("--cfg", kv)]
-    r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--obs-norm", "--steps", "1", "--batch-size", "2",
-                        "--eval-episodes", "1", "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "runs"), *small],
-                       cwd=root, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
+    data_dir, _, datas = small_data
+    train.main(["--task-set", "halfcheetah", "--obs-norm", "--steps", "1", "--batch-size", "2", "--eval-episodes", "1",
+                "--data-dir", str(data_dir), "--out", str(tmp_path / "runs"), *SMALL_NETS])
     (run,) = (tmp_path / "runs").iterdir()
     ckpt = torch.load(run / "seed0" / "ckpt.pt", weights_only=False)
-    want = train.obs_stats(task(HC.train[0]), datas)
+    want = train.obs_stats(task(SMALL.train[0]), datas)
     assert all(torch.equal(ckpt["obs_norm"][k], want[k]) for k in ("token", "state"))
-    ev = subprocess.run([sys.executable, "train.py", "--eval-only", str(run / "seed0" / "ckpt.pt"), "--eval-episodes", "1"],
-                        cwd=root, capture_output=True, text=True, timeout=600)
+    assert not torch.equal(want["token"][1], torch.ones_like(want["token"][1]))     # statistics that change the tokens
+    capsys.readouterr()
+    train.main(["--eval-only", str(run / "seed0" / "ckpt.pt"), "--eval-episodes", "1"])
+    out = capsys.readouterr().out
     final = json.loads((run / "seed0" / "summary.json").read_text())["results"]
-    assert ev.returncode == 0 and f"| hc-6 | {final['hc-6']['return']:.1f} |" in ev.stdout, ev.stderr[-3000:]
+    assert all(f"| {n} | {final[n]['return']:.1f} |" in out for n in SMALL.eval)

@@ -15,9 +15,9 @@ import envs
 import stairs
 import sweep
 import train
-from conftest import ROOT
+from conftest import ROOT, SHARED, needs_shared
 
-TEX = ROOT.parent / "shared" / "paper" / "stairs-former.tex"
+TEX = SHARED / "paper" / "stairs-former.tex"
 PAPER = json.loads(sweep.PAPER.read_text())
 
 
@@ -73,7 +73,7 @@ def parse_tex_table(tex: str, label: str) -> dict:
     return out
 
 
-@pytest.mark.skipif(not TEX.exists(), reason="the paper's .tex (../shared/paper) is not here")
+@needs_shared(TEX, "the paper's LaTeX source (its tables are checked against results/paper.json)")
 def test_paper_numbers_are_the_papers_tables():
     tex = TEX.read_text()
     for ts, label in [("marine_easy", "tab:add_marine_easy"), ("marine_hard", "tab:main_results_marin_hard"),

@@ -82,16 +82,16 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path, data
     common = [*TINY, "--data-dir", str(data_dir), "--save-interval", "1", "--precision", precision]
     train.main([*common, "--steps", "4", "--out", str(tmp_path / "a")])
     train.main([*common, "--steps", "2", "--out", str(tmp_path / "b")])
-    _, path_b = final_params(tmp_path / "b")
+    mid, path_b = final_params(tmp_path / "b")
     train.main([*common, "--steps", "4", "--resume", str(path_b)])
     a, _ = final_params(tmp_path / "a")
     b, _ = final_params(tmp_path / "b")
-    assert a["update"] == b["update"] == 8
+    assert mid["update"] == 4 and a["update"] == b["update"] == 8
     for key in ("model", "mixer", "target_model", "target_mixer"):
         for name, value in a[key].items():
             assert torch.equal(value, b[key][name]), (key, name)
-    different = {k: v + 1 if k.endswith("weight") else v for k, v in a["model"].items()}
-    assert not all(torch.equal(v, different[k]) for k, v in a["model"].items())   # the comparison can fail
+    # the resumed steps trained: the networks at 8 updates are not those of the checkpoint resumed from
+    assert not all(torch.equal(v, mid["model"][k]) for k, v in a["model"].items())
 
 
 def test_sigterm_checkpoints_and_the_printed_command_resumes_exactly(tmp_path, data_dir):
