@@ -136,15 +136,16 @@ def test_report_rebuilds_the_tables_from_the_trial_files(swept, tmp_path):
     assert by_hand(out, "stairs", [0, 1])["cn-3"] == (0.5, 0.0)
 
 
-def test_a_second_invocation_runs_nothing(swept, data_dir):
+def test_a_second_invocation_runs_nothing(swept, data_dir, capsys):
+    """In this process (nothing to run, so no Ray): the same command skips every finished trial."""
     out, _ = swept
     trial_files = sorted(out.glob("cn-expert-*/seed*/*"))
     before = {p: p.stat().st_mtime_ns for p in trial_files}
-    res = run_sweep("--algo", *ALGOS, "--seed", "0", "1", "--steps", "2", "--data-dir", str(data_dir), "--out", str(out))
-    assert res.returncode == 0, res.stderr[-3000:]
+    sweep.main([*TINY, "--algo", *ALGOS, "--seed", "0", "1", "--steps", "2", "--data-dir", str(data_dir), "--out", str(out)])
+    stdout = capsys.readouterr().out
     status = json.loads((out / "sweep.json").read_text())
     assert status["ran"] == [] and len(status["skipped"]) == 4
-    assert "4 finished (skipped)" in res.stdout and "0 ran, 4 skipped" in res.stdout
+    assert "4 finished (skipped)" in stdout and "0 ran, 4 skipped" in stdout
     assert {p: p.stat().st_mtime_ns for p in sorted(out.glob("cn-expert-*/seed*/*"))} == before
 
 
