@@ -448,7 +448,7 @@ def test_obs_norm_checkpoint_carries_the_statistics_that_eval_only_uses(tmp_path
                 "--data-dir", str(data_dir), "--out", str(tmp_path / "runs"), *SMALL_NETS])
     (run,) = (tmp_path / "runs").iterdir()
     ckpt = torch.load(run / "seed0" / "ckpt.pt", weights_only=False)
-    want = train.obs_stats(task(SMALL.train[0]), datas)
+    want = datasets.obs_stats(task(SMALL.train[0]), datas)
     assert all(torch.equal(ckpt["obs_norm"][k], want[k]) for k in ("token", "state"))
     assert not torch.equal(want["token"][1], torch.ones_like(want["token"][1]))     # statistics that change the tokens
     capsys.readouterr()
