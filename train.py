@@ -28,16 +28,13 @@ import argparse
 import copy
 import csv
 import json
-import os
 import random
 import resource
 import shlex
-import signal
-import sys
-import threading
 import time
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Callable, NoReturn
 
 import numpy as np
 import torch
@@ -45,6 +42,7 @@ from tqdm import tqdm
 
 import envs
 import stairs
+from checkpoint import RunError, StopRequest, Stopped, atomic_write_text, command_line, load_checkpoint, save_checkpoint
 
 
 @dataclass
@@ -91,6 +89,37 @@ class Args:
                                                     "the source datasets (obs_stats)"})
 
 
+def at_least(low: int) -> tuple[Callable, str]:
+    return (lambda v: v >= low), f"an integer >= {low}"
+
+
+# the valid values of every numeric Args field: (test, what the error message says)
+LIMITS = {
+    "seed": ((lambda v: 0 <= v < 2**32), "an integer in [0, 2**32 - 1]"),
+    "steps": at_least(1), "episodes": at_least(1), "batch_size": at_least(1), "target_interval": at_least(1),
+    "eval_episodes": at_least(1), "save_interval": at_least(1),
+    "window": ((lambda v: v >= 0), "0 (whole episodes) or a positive number of steps"),
+    "eval_interval": ((lambda v: v >= 0), "an integer >= 0 (0: evaluate at the end only)"),
+    "threads": ((lambda v: v >= 0), "an integer >= 0 (0: all cores)"),
+    "grad_clip": ((lambda v: v > 0), "a number > 0"),
+}
+
+
+def check_value(flag: str, value, limit: tuple[Callable, str]):
+    """RunError "--flag value: must be <valid range>" unless `value` passes the limit's test."""
+    test, valid = limit
+    if not test(value):
+        fail(f"{flag} {value}: must be {valid}")
+
+
+def check_numbers(args: Args):
+    """Every numeric field of `args` against LIMITS (a list field, --seed, value by value)."""
+    for name, limit in LIMITS.items():
+        value = getattr(args, name)
+        for v in value if isinstance(value, list) else [value]:
+            check_value("--" + name.replace("_", "-"), v, limit)
+
+
 def add_args(p: argparse.ArgumentParser, several=(), skip=()) -> None:
     """One flag per Args field (`task_set` -> `--task-set`); the fields named in `several` take one
     or more values (sweep.py's grid), those in `skip` get no flag."""
@@ -121,9 +150,10 @@ def parse_args(argv=None) -> Args:
     return Args(**vars(p.parse_args(argv)))
 
 
-def fail(msg: str):
-    print(f"error: {msg}", file=sys.stderr)
-    raise SystemExit(2)
+def fail(msg: str) -> NoReturn:
+    """Bad input or a run that cannot go on: raise the RunError that the command line prints as one
+    `error: msg` line."""
+    raise RunError(msg)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -159,27 +189,13 @@ def task_sizes(task: envs.Task) -> dict:
                 entity_actions=task.entity_actions, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en)
 
 
-def model_config(args: Args, task: envs.Task) -> stairs.StairsConfig:
-    """The model of --algo for the task set: the discrete Q-network, or for a continuous task
-    (MaMuJoCo) the TD3+BC actor-critic of stairs.make_td3bc_config."""
-    try:
-        if task.continuous:
-            if args.public_code:
-                fail("--public-code: the authors' public code has no MaMuJoCo model (stairs.py docstring)")
-            return stairs.make_td3bc_config(args.algo, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en,
-                                            **parse_overrides(args.cfg))
-        return stairs.make_config(args.algo, args.public_code, **task_sizes(task), **parse_overrides(args.cfg))
-    except ValueError as e:
-        fail(str(e))
-
-
 WIN_RATE, RETURN = ("win_rate", "win rate %", 100.0), ("return", "return", 1.0)   # (results key, label, display scale)
 
 
 def metric(task: envs.Task) -> tuple[str, str, float]:
     """What evaluation reports for a task set: (key of evaluate's results, label, display scale):
     the win rate in % (StarCraft, CN), the episode return (MaMuJoCo, as the paper's table)."""
-    return RETURN if task.continuous else WIN_RATE
+    return learner_type(task).metric
 
 
 def pick_device(name: str) -> torch.device:
@@ -301,7 +317,7 @@ def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tupl
         task = envs.get_task(name, env)
         try:
             path = envs.ensure_dataset(data_dir, task, args.quality, n_episodes=args.episodes, seed=0)
-        except ValueError as e:                                 # MaMuJoCo: no dataset and no scripted policy
+        except (ValueError, RuntimeError) as e:      # no dataset and no way to make one (MaMuJoCo, SMAC without SC2)
             fail(str(e))
         datas[name] = envs.load_dataset(path, task)
         props[name] = envs.dataset_properties(datas[name], envs.dataset_wins(path, task, datas[name]))
@@ -373,7 +389,7 @@ def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device, no
         for k, name in enumerate(task_names):
             task = envs.get_task(name, env)
             torch.manual_seed(seed + k)
-            policy = ActorPolicy(agent, task, device, norm) if task.continuous else GreedyPolicy(agent, task, device)
+            policy = learner_type(task).acting(agent, task, device, norm)
             _, stats = task.rollout(policy, n_episodes, seed=seed * 1000 + k, progress=False)
             out[name] = {"win_rate": float(stats["win_rate"]), "return": float(stats["return"]),
                          "length": float(stats["length"])}
@@ -384,12 +400,156 @@ def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device, no
 
 
 # ----------------------------------------------------------------------------------------------
-# training state, checkpoints
+# the learners: one interface for the discrete and the continuous model
+#
+# A learner builds its networks and optimisers from a StairsConfig (`Learner(cfg, args, device)`) and
+# has: `policy`, the network that acts in evaluation; `update(batch, gen, update)` -> (diagnostics,
+# gradient norm), update number `update` (0-based) on one batch; `acting(net, task, device, norm)`,
+# its policy as an envs.Policy; `unroll(batch)`, the acting network's forward pass over a batch;
+# `state_dict()` / `load_state_dict(ckpt)`, its entries of a checkpoint ("model" is always the
+# acting network's weights: what --eval-only reads). `learner_type` picks it from the task.
 
 
-def rng_state(np_rng, gen):
-    return {"numpy": np_rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate(),
-            "dropout": gen.get_state()}
+class QLearner:
+    """The discrete model (StarCraft, CN): the Q-network StairsAgent and the mixer trained on the
+    loss of §4.4 (TD + regulariser), one Adam step clipped to `grad_clip` per update, a hard copy of
+    both into their target networks every `target_interval` updates; acts greedily (GreedyPolicy)."""
+    metric = WIN_RATE
+    draws_attention = True                   # attention.png shows this model's token layout
+    weights = {"model": "agent", "mixer": "mixer", "target_model": "target_agent", "target_mixer": "target_mixer"}
+
+    @staticmethod
+    def config(args: Args, task: envs.Task) -> stairs.StairsConfig:
+        if args.obs_norm:
+            fail(f"--obs-norm: TD3+BC's normalisation is for the continuous task sets "
+                 f"({', '.join(n for n, ts in envs.TASK_SETS.items() if ts.env == 'mamujoco')}), not {args.task_set}")
+        return stairs.make_config(args.algo, args.public_code, **task_sizes(task), **parse_overrides(args.cfg))
+
+    def __init__(self, cfg: stairs.StairsConfig, args: Args, device):
+        self.cfg, self.args = cfg, args
+        agent, mixer = stairs.StairsAgent(cfg).to(device), stairs.make_mixer(cfg).to(device)
+        target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
+        for p in [*target_agent.parameters(), *target_mixer.parameters()]:
+            p.requires_grad_(False)
+        self.nets = {"agent": agent, "mixer": mixer, "target_agent": target_agent, "target_mixer": target_mixer}
+        self.policy, self.params = agent, [*agent.parameters(), *mixer.parameters()]
+        self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
+
+    def update(self, batch: stairs.Batch, gen: torch.Generator, update: int) -> tuple[dict, torch.Tensor]:
+        """The loss (§4.4), one clipped Adam step, and the hard target copy every `target_interval`
+        updates: with `EpisodeStore.batch` the whole per-update work of the training loop (what
+        bench.py times)."""
+        nets = self.nets
+        loss, info = stairs.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
+                                        batch, gen, precision=self.args.precision, overlap=self.args.overlap)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(self.params, self.args.grad_clip)
+        self.opt.step()
+        if (update + 1) % self.args.target_interval == 0:
+            nets["target_agent"].load_state_dict(nets["agent"].state_dict())
+            nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
+        return info, gnorm
+
+    @staticmethod
+    def acting(net: stairs.StairsAgent, task: envs.Task, device, norm: dict | None = None) -> "GreedyPolicy":
+        return GreedyPolicy(net, task, device)
+
+    def unroll(self, batch: stairs.Batch):
+        return stairs.unroll(self.policy, batch.own, batch.oa, batch.en, batch.filled.sum(1))
+
+    def state_dict(self) -> dict:
+        return {key: self.nets[name].state_dict() for key, name in self.weights.items()} | {"optimizer": self.opt.state_dict()}
+
+    def load_state_dict(self, ckpt: dict):
+        for key, name in self.weights.items():
+            self.nets[name].load_state_dict(ckpt[key])
+        self.opt.load_state_dict(ckpt["optimizer"])
+
+
+class TD3BCLearner:
+    """The continuous model (MaMuJoCo): the TD3+BC actor-critic of stairs.make_td3bc_config (actor,
+    twin critics with a mixer each, their targets; stairs.build_td3bc), one stairs.td3bc_update per
+    update (critics every update, actor and targets on its own schedule, no gradient clipping: the
+    gradient norm is reported as NaN); acts with the deterministic actor (ActorPolicy). Its
+    checkpoint keeps every network under "nets", the actor also as "model", the mixers as "mixer"."""
+    metric = RETURN
+    draws_attention = False
+
+    @staticmethod
+    def config(args: Args, task: envs.Task) -> stairs.StairsConfig:
+        if args.public_code:
+            fail("--public-code: the authors' public code has no MaMuJoCo model (stairs.py docstring)")
+        return stairs.make_td3bc_config(args.algo, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en,
+                                        **parse_overrides(args.cfg))
+
+    def __init__(self, cfg: stairs.StairsConfig, args: Args, device):
+        self.cfg, self.args = cfg, args
+        self.nets = stairs.build_td3bc(cfg).to(device)
+        self.policy, self.opt = self.nets["actor"], stairs.td3bc_optimisers(self.nets)
+
+    def update(self, batch: stairs.JointBatch, gen: torch.Generator, update: int) -> tuple[dict, float]:
+        return stairs.td3bc_update(self.nets, self.opt, batch, update, gen, precision=self.args.precision), float("nan")
+
+    @staticmethod
+    def acting(net: stairs.JointNet, task: envs.Task, device, norm: dict | None = None) -> "ActorPolicy":
+        return ActorPolicy(net, task, device, norm)
+
+    def unroll(self, batch: stairs.JointBatch):
+        return stairs.joint_unroll(self.policy, batch, batch.filled.sum(1))
+
+    def state_dict(self) -> dict:
+        return {"model": self.policy.state_dict(), "mixer": self.nets["mixer"].state_dict(),
+                "nets": self.nets.state_dict(), "optimizer": {k: o.state_dict() for k, o in self.opt.items()}}
+
+    def load_state_dict(self, ckpt: dict):
+        self.nets.load_state_dict(ckpt["nets"])
+        for k, o in self.opt.items():
+            o.load_state_dict(ckpt["optimizer"][k])
+
+
+def learner_type(task: envs.Task) -> type[QLearner] | type[TD3BCLearner]:
+    """The learner of a task's action space: the one place that asks whether it is continuous."""
+    return TD3BCLearner if task.continuous else QLearner
+
+
+def model_config(args: Args, task: envs.Task) -> stairs.StairsConfig:
+    """The model of --algo for the task set (its learner's: the discrete Q-network, or the TD3+BC
+    actor-critic of a continuous task); a bad --cfg value raises RunError with stairs' message."""
+    try:
+        return learner_type(task).config(args, task)
+    except RunError:
+        raise
+    except ValueError as e:
+        fail(str(e))
+
+
+def dormant_ratio(learner: QLearner | TD3BCLearner, store: EpisodeStore, ep, tau: float = 0.05) -> float:
+    """Fraction of dormant FFN neurons of the acting network (Sokar et al. 2023): s_i = E|h_i| / mean_j E|h_j| <= tau."""
+    acts = []
+    hooks = [m.register_forward_hook(lambda mod, i, o: acts.append((mod, o.detach().abs().flatten(0, -2).mean(0))))
+             for m in learner.policy.modules() if isinstance(m, torch.nn.ReLU)]
+    with torch.no_grad():
+        learner.unroll(store.batch(ep))
+    for h in hooks:
+        h.remove()
+    per_mod = {}
+    for mod, a in acts:
+        per_mod.setdefault(mod, []).append(a)
+    dormant = total = 0
+    for a_list in per_mod.values():
+        s = torch.stack(a_list).mean(0)
+        s = s / s.mean().clamp(min=1e-12)
+        dormant += int((s <= tau).sum())
+        total += s.numel()
+    return dormant / max(total, 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# one seed: set up (or restore from a checkpoint), train, finish
+
+
+CHECKPOINT_KEYS = ("model", "mixer", "config", "args")      # what every checkpoint of train.py holds
 
 
 def field_defaults(cls) -> dict:
@@ -404,25 +564,66 @@ def comparable(cfg: dict) -> dict:
                                                                       "save_interval", "threads", "device", "seed")}
 
 
-def save_checkpoint(path: Path, nets, opt, args: dict, cfg, update, order, np_rng, gen, history, norm=None):
-    """The run's state; a continuous model's (TD3+BC) keeps all its networks under "nets", its actor
-    also as "model" (what --eval-only reads), its two optimisers under "optimizer" and, with
-    --obs-norm, the statistics its actor needs (obs_stats) under "obs_norm"."""
-    tmp = path.with_suffix(".tmp")
-    if cfg.action_space == "continuous":
-        weights = {"model": nets["actor"].state_dict(), "mixer": nets["mixer"].state_dict(), "nets": nets.state_dict(),
-                   "optimizer": {k: o.state_dict() for k, o in opt.items()}, "obs_norm": norm}
-    else:
-        weights = {"model": nets["agent"].state_dict(), "mixer": nets["mixer"].state_dict(),
-                   "target_model": nets["target_agent"].state_dict(),
-                   "target_mixer": nets["target_mixer"].state_dict(), "optimizer": opt.state_dict()}
-    try:
-        torch.save({**weights, "args": args, "config": asdict(cfg), "update": update, "order": order,
-                    "rng": rng_state(np_rng, gen), "history": history}, tmp)
-    except BaseException:                                                          # also a second Ctrl-C / SIGTERM
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)                                                          # never a half-written checkpoint
+@dataclass
+class Run:
+    """One seed's training state (what its checkpoint holds) and where it runs. The checkpoint: the
+    learner's entries, "args" (this seed's arguments), "config" (the StairsConfig), "update" (updates
+    done), "order" (this iteration's task order), "rng" (python, numpy, torch and dropout-generator
+    states), "history" (the evaluations) and "obs_norm" (obs_stats with --obs-norm, else None): all
+    tensors and plain values, for the safe loader."""
+    args: Args
+    seed: int
+    dir: Path
+    env: str
+    task_set: envs.TaskSet
+    stores: dict
+    props: dict
+    device: torch.device
+    learner: QLearner | TD3BCLearner
+    np_rng: np.random.Generator
+    gen: torch.Generator
+    update: int = 0
+    order: list = field(default_factory=list)
+    history: list = field(default_factory=list)
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.task_set.train)
+
+    @property
+    def total(self) -> int:
+        return self.args.steps * len(self.names)
+
+    @property
+    def ckpt(self) -> Path:
+        return self.dir / "ckpt.pt"
+
+    @property
+    def norm(self) -> dict | None:
+        return next(iter(self.stores.values())).norm                          # --obs-norm: obs_stats, else None
+
+    def seed_args(self) -> dict:
+        return asdict(self.args) | {"seed": self.seed}
+
+    def save(self):
+        rng = {"numpy": self.np_rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate(),
+               "dropout": self.gen.get_state()}
+        save_checkpoint(self.ckpt, {**self.learner.state_dict(), "args": self.seed_args(),
+                                    "config": asdict(self.learner.cfg), "update": self.update, "order": self.order,
+                                    "rng": rng, "history": self.history, "obs_norm": self.norm})
+
+    def restore(self, ckpt: dict):
+        """Continue from a checkpoint of the same configuration (RunError naming what differs)."""
+        saved, cfg = {**field_defaults(stairs.StairsConfig), **ckpt["config"]}, asdict(self.learner.cfg)
+        if comparable(ckpt["args"]) != comparable(self.seed_args()) or saved != cfg:
+            diff = sorted(k for k in set(saved) | set(cfg) if saved.get(k) != cfg.get(k))
+            diff += sorted(k for k, v in comparable(ckpt["args"]).items() if comparable(asdict(self.args)).get(k) != v)
+            fail(f"--resume {self.args.resume}: checkpoint was made with another configuration (differs in: {', '.join(diff)})")
+        self.learner.load_state_dict(ckpt)
+        self.update, self.order, self.history = ckpt["update"], ckpt["order"], ckpt["history"]
+        self.np_rng.bit_generator.state = ckpt["rng"]["numpy"]
+        torch.set_rng_state(ckpt["rng"]["torch"]), random.setstate(ckpt["rng"]["python"])
+        self.gen.set_state(ckpt["rng"]["dropout"])
 
 
 def resume_command(args: Args, ckpt: Path) -> str:
@@ -441,212 +642,127 @@ def resume_command(args: Args, ckpt: Path) -> str:
     return shlex.join([*words, "--resume", str(ckpt)])
 
 
-class StopRequest:
-    """Ctrl-C (SIGINT) and SIGTERM (kill, a SLURM time limit, Ray) during training: the first asks the
-    loop to stop before the next update, where model, optimiser, RNG streams and task order agree, so
-    its checkpoint resumes exactly; a second one stops at once (KeyboardInterrupt). `restore()` puts
-    the previous handlers back (train.main also runs in-process, e.g. in the tests)."""
-
-    def __init__(self):
-        self.signum, self.previous = None, {}
-        if threading.current_thread() is threading.main_thread():         # only it receives signals
-            self.previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def _handle(self, signum, frame):
-        if self.signum is not None:
-            raise KeyboardInterrupt
-        self.signum = signum
-        os.write(2, f"\n{self.name}: stopping after this update (send it again to stop at once)\n".encode())
-
-    @property
-    def name(self) -> str:
-        return signal.Signals(self.signum or signal.SIGINT).name
-
-    def restore(self):
-        for s, handler in self.previous.items():
-            signal.signal(s, signal.SIG_DFL if handler is None else handler)
-
-
-def train_update(nets: dict, opt, params: list, batch: stairs.Batch, gen, update: int, args: Args):
-    """Update number `update` (0-based) on one batch: the loss (§3.4), one clipped Adam step, and the
-    hard target copy every `target_interval` updates. With `EpisodeStore.batch` this is the whole
-    per-update work of the training loop; bench.py times exactly `train_update(.., store.batch(ep), ..)`.
-    A continuous model (TD3+BC) makes `stairs.td3bc_update` instead (its own target schedule, no
-    gradient clipping, as TD3+BC); its gradient norm is reported as NaN."""
-    if isinstance(batch, stairs.JointBatch):
-        info = stairs.td3bc_update(nets, opt, batch, update, gen, precision=args.precision)
-        return info, float("nan")
-    loss, info = stairs.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
-                                    batch, gen, precision=args.precision, overlap=args.overlap)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    gnorm = torch.nn.utils.clip_grad_norm_(params, args.grad_clip)
-    opt.step()
-    if (update + 1) % args.target_interval == 0:
-        nets["target_agent"].load_state_dict(nets["agent"].state_dict())
-        nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
-    return info, gnorm
-
-
-def build_nets(cfg, device):
-    if cfg.action_space == "continuous":                    # actor, twin critics + mixers, their targets
-        return stairs.build_td3bc(cfg).to(device)
-    agent, mixer = stairs.StairsAgent(cfg).to(device), stairs.make_mixer(cfg).to(device)
-    target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
-    for p in [*target_agent.parameters(), *target_mixer.parameters()]:
-        p.requires_grad_(False)
-    return {"agent": agent, "mixer": mixer, "target_agent": target_agent, "target_mixer": target_mixer}
-
-
-def load_checkpoint(path: str, device):
-    if not Path(path).is_file():
-        fail(f"checkpoint {path!r} does not exist")
-    ckpt = torch.load(path, map_location=device, weights_only=False)
-    missing = {"model", "mixer", "config", "args"} - set(ckpt)
-    if missing:
-        fail(f"{path}: not a stairs checkpoint (missing {', '.join(sorted(missing))})")
-    return ckpt
-
-
-def dormant_ratio(agent, store: EpisodeStore, ep, tau: float = 0.05) -> float:
-    """Fraction of dormant FFN neurons (Sokar et al. 2023): s_i = E|h_i| / mean_j E|h_j| <= tau."""
-    acts = []
-    hooks = [m.register_forward_hook(lambda mod, i, o: acts.append((mod, o.detach().abs().flatten(0, -2).mean(0))))
-             for m in agent.modules() if isinstance(m, torch.nn.ReLU)]
-    b = store.batch(ep)
-    with torch.no_grad():
-        if isinstance(b, stairs.JointBatch):
-            stairs.joint_unroll(agent, b, b.filled.sum(1))
-        else:
-            stairs.unroll(agent, b.own, b.oa, b.en, b.filled.sum(1))
-    for h in hooks:
-        h.remove()
-    per_mod = {}
-    for mod, a in acts:
-        per_mod.setdefault(mod, []).append(a)
-    dormant = total = 0
-    for a_list in per_mod.values():
-        s = torch.stack(a_list).mean(0)
-        s = s / s.mean().clamp(min=1e-12)
-        dormant += int((s <= tau).sum())
-        total += s.numel()
-    return dormant / max(total, 1)
-
-
-# ----------------------------------------------------------------------------------------------
-# one seed
-
-
 def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: dict, props: dict,
              resume: dict | None, device) -> dict:
-    """Train one seed on the loaded datasets (from `resume`, a checkpoint dict, if given), evaluate, plot."""
+    """Train one seed on the loaded datasets (from `resume`, a checkpoint dict, if given), evaluate, plot;
+    returns its summary (final results, dormant ratio, peak memory)."""
+    run = start_run(args, seed, run_dir, env, task_set, stores, props, resume, device)
+    train_loop(run)
+    return finish_run(run)
+
+
+def start_run(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: dict, props: dict,
+              resume: dict | None, device) -> Run:
+    """Seed every RNG, build the learner, restore `resume` if given, write config.json."""
     run_dir.mkdir(parents=True, exist_ok=True)
     random.seed(seed), np.random.seed(seed), torch.manual_seed(seed)
     first = next(iter(stores.values())).task
     cfg = model_config(args, first)
-    nets = build_nets(cfg, device)
-    continuous = cfg.action_space == "continuous"
-    policy = nets["actor"] if continuous else nets["agent"]                   # what acts in evaluation
-    params = [*policy.parameters(), *nets["mixer"].parameters()]
-    opt = stairs.td3bc_optimisers(nets) if continuous else torch.optim.Adam(params, lr=cfg.lr)
-    what = metric(first)
-    key, _, scale = what
-    np_rng, gen = np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed)
-    update, order, history = 0, [], []
-    names = list(task_set.train)
+    learner = learner_type(first)(cfg, args, device)
+    run = Run(args, seed, run_dir, env, task_set, stores, props, device, learner,
+              np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed))
     if resume is not None:
-        saved = {**field_defaults(stairs.StairsConfig), **resume["config"]}
-        if comparable(resume["args"]) != comparable(asdict(args) | {"seed": seed}) or saved != asdict(cfg):
-            diff = sorted(k for k in set(saved) | set(asdict(cfg)) if saved.get(k) != asdict(cfg).get(k))
-            diff += sorted(k for k, v in comparable(resume["args"]).items() if comparable(asdict(args)).get(k) != v)
-            fail(f"--resume {args.resume}: checkpoint was made with another configuration (differs in: {', '.join(diff)})")
-        if continuous:
-            nets.load_state_dict(resume["nets"])
-            for k, o in opt.items():
-                o.load_state_dict(resume["optimizer"][k])
-        else:
-            for k, ck in (("agent", "model"), ("mixer", "mixer"), ("target_agent", "target_model"), ("target_mixer", "target_mixer")):
-                nets[k].load_state_dict(resume[ck])
-            opt.load_state_dict(resume["optimizer"])
-        update, order, history = resume["update"], resume["order"], resume["history"]
-        np_rng.bit_generator.state = resume["rng"]["numpy"]
-        torch.set_rng_state(resume["rng"]["torch"]), random.setstate(resume["rng"]["python"])
-        gen.set_state(resume["rng"]["dropout"])
-    (run_dir / "config.json").write_text(json.dumps({"args": asdict(args) | {"seed": seed}, "model": asdict(cfg),
-                                                     "parameters": {"agent": stairs.count_parameters(policy),
-                                                                    "mixer": stairs.count_parameters(nets["mixer"])},
-                                                     "datasets": props}, indent=2, default=str))
-    ckpt_path, total = run_dir / "ckpt.pt", args.steps * len(names)
-    eval_every = args.eval_interval * len(names)
-    log = open(run_dir / "metrics.jsonl", "a")
-    bar = tqdm(total=total, initial=update, desc=f"train seed {seed}", unit="upd", dynamic_ncols=True)
-    t_last, u_last = time.perf_counter(), update
-    norm = next(iter(stores.values())).norm                                    # --obs-norm: obs_stats, else None
-    save = lambda: save_checkpoint(ckpt_path, nets, opt, asdict(args) | {"seed": seed}, cfg, update, order,
-                                   np_rng, gen, history, norm)
+        run.restore(resume)
+    atomic_write_text(run_dir / "config.json", json.dumps(
+        {"args": run.seed_args(), "model": asdict(cfg),
+         "parameters": {"agent": stairs.count_parameters(learner.policy),
+                        "mixer": stairs.count_parameters(learner.nets["mixer"])},
+         "datasets": props}, indent=2, default=str))
+    return run
+
+
+def train_step(run: Run) -> tuple[str, dict, torch.Tensor | float]:
+    """One update: the public code's loop shuffles the training tasks each iteration and updates on
+    `batch_size` episodes (or --window windows of them) of each task in turn."""
+    args, names = run.args, run.names
+    if run.update % len(names) == 0:
+        run.order = [names[i] for i in run.np_rng.permutation(len(names))]     # shuffle tasks each iteration
+    name = run.order[run.update % len(names)]
+    store = run.stores[name]
+    ep = run.np_rng.choice(len(store), size=min(args.batch_size, len(store)), replace=False)
+    batch = store.batch(ep, store.windows(ep, args.window, run.learner.cfg.T_H, run.np_rng), args.window) \
+        if args.window else store.batch(ep)
+    info, gnorm = run.learner.update(batch, run.gen, run.update)
+    run.update += 1
+    return name, info, gnorm
+
+
+def train_loop(run: Run):
+    """Update until --steps, logging every 20 updates, evaluating every --eval-interval steps and at
+    the end, checkpointing every --save-interval steps and at the end. The first Ctrl-C / SIGTERM
+    stops after the current update with a checkpoint (Stopped); a second one at once."""
+    log = open(run.dir / "metrics.jsonl", "a")
+    bar = tqdm(total=run.total, initial=run.update, desc=f"train seed {run.seed}", unit="upd", dynamic_ncols=True)
+    t_last, u_last = time.perf_counter(), run.update
+    eval_every, save_every = run.args.eval_interval * len(run.names), run.args.save_interval * len(run.names)
     stop = StopRequest()
     try:
-        while update < total:
+        while run.update < run.total:
             if stop.signum is not None:                                        # between two updates
-                save()
-                print(f"\n{stop.name} at update {update}/{total}: checkpoint saved to {ckpt_path}; resume with\n"
-                      f"  {resume_command(args, ckpt_path)}")
-                raise SystemExit(128 + stop.signum)
-            if update % len(names) == 0:
-                order = [names[i] for i in np_rng.permutation(len(names))]        # shuffle tasks each iteration
-            name = order[update % len(names)]
-            store = stores[name]
-            ep = np_rng.choice(len(store), size=min(args.batch_size, len(store)), replace=False)
-            batch = store.batch(ep, store.windows(ep, args.window, cfg.T_H, np_rng), args.window) if args.window \
-                else store.batch(ep)
-            info, gnorm = train_update(nets, opt, params, batch, gen, update, args)
-            update += 1
+                run.save()
+                print(f"\n{stop.name} at update {run.update}/{run.total}: checkpoint saved to {run.ckpt}; resume with\n"
+                      f"  {resume_command(run.args, run.ckpt)}")
+                raise Stopped(stop.code)
+            name, info, gnorm = train_step(run)
             bar.update(1)
-            if update % 20 == 0 or update == total:
+            if run.update % 20 == 0 or run.update == run.total:
                 now = time.perf_counter()
-                ups = (update - u_last) / (now - t_last)
-                t_last, u_last = now, update
-                rec = {"update": update, "task": name, **{k: float(v) for k, v in info.items()},
+                ups = (run.update - u_last) / (now - t_last)
+                t_last, u_last = now, run.update
+                rec = {"update": run.update, "task": name, **{k: float(v) for k, v in info.items()},
                        "grad_norm": float(gnorm), "updates_per_s": ups}
                 log.write(json.dumps(rec) + "\n")
                 bar.set_postfix(loss=f"{rec['loss']:.3f}", td=f"{rec['td']:.3f}", ups=f"{ups:.2f}")
-            if (eval_every and update % eval_every == 0) or update == total:
-                t_eval = time.perf_counter()
-                res = evaluate(policy, env, task_set.eval, args.eval_episodes, seed, device, norm)
-                t_eval = time.perf_counter() - t_eval
-                t_last += t_eval                                                   # updates/s excludes evaluation
-                eps = args.eval_episodes * len(task_set.eval) / t_eval
-                history.append({"update": update, "results": res})
-                log.write(json.dumps({"update": update, "eval": res, "eval_episodes_per_s": eps}) + "\n")
-                log.flush()
-                src = np.mean([res[n][key] for n in task_set.train])
-                uns = [res[n][key] for n in task_set.eval if n not in task_set.train]
-                word, pct = ("win", "%") if key == "win_rate" else (key, "")
-                bar.write(f"[eval {update}/{total}] source {word} {scale * src:.1f}{pct}  unseen {word} "
-                          f"{scale * np.mean(uns) if uns else float('nan'):.1f}{pct}  "
-                          + " ".join(f"{n}:{scale * res[n][key]:.0f}" for n in task_set.eval)
-                          + f"  ({eps:.1f} episodes/s)")
-            if update % (args.save_interval * len(names)) == 0:
-                save()
-        save()
+            if (eval_every and run.update % eval_every == 0) or run.update == run.total:
+                t_last += evaluate_now(run, bar, log)                          # updates/s excludes evaluation
+            if run.update % save_every == 0:
+                run.save()
+        run.save()
     except KeyboardInterrupt:                                                  # a second signal, inside an update
-        last = (f"resume from the last checkpoint with\n  {resume_command(args, ckpt_path)}"
-                if ckpt_path.is_file() else "no checkpoint was saved yet")
-        print(f"\nsecond signal during update {update + 1}: that update is not saved; {last}")
-        raise SystemExit(128 + (stop.signum or signal.SIGINT))
+        last = (f"resume from the last checkpoint with\n  {resume_command(run.args, run.ckpt)}"
+                if run.ckpt.is_file() else "no checkpoint was saved yet")
+        print(f"\nsecond signal during update {run.update + 1}: that update is not saved; {last}")
+        raise Stopped(stop.code) from None
     finally:
         stop.restore()
         bar.close()
         log.close()
-    final = history[-1]["results"]
-    any_store = next(iter(stores.values()))
-    extras = {"dormant_ratio": dormant_ratio(policy, any_store, np.arange(min(64, len(any_store)))),
+
+
+def evaluate_now(run: Run, bar, log) -> float:
+    """Evaluate on every task of the set, log and print it; returns the seconds it took."""
+    args, ts = run.args, run.task_set
+    key, _, scale = run.learner.metric
+    t_eval = time.perf_counter()
+    res = evaluate(run.learner.policy, run.env, ts.eval, args.eval_episodes, run.seed, run.device, run.norm)
+    t_eval = time.perf_counter() - t_eval
+    eps = args.eval_episodes * len(ts.eval) / t_eval
+    run.history.append({"update": run.update, "results": res})
+    log.write(json.dumps({"update": run.update, "eval": res, "eval_episodes_per_s": eps}) + "\n")
+    log.flush()
+    src = np.mean([res[n][key] for n in ts.train])
+    uns = [res[n][key] for n in ts.eval if n not in ts.train]
+    word, pct = ("win", "%") if key == "win_rate" else (key, "")
+    bar.write(f"[eval {run.update}/{run.total}] source {word} {scale * src:.1f}{pct}  unseen {word} "
+              f"{scale * np.mean(uns) if uns else float('nan'):.1f}{pct}  "
+              + " ".join(f"{n}:{scale * res[n][key]:.0f}" for n in ts.eval) + f"  ({eps:.1f} episodes/s)")
+    return t_eval
+
+
+def finish_run(run: Run) -> dict:
+    """The seed's summary (final evaluation, dormant ratio, peak memory) and pictures."""
+    final = run.history[-1]["results"]
+    any_store = next(iter(run.stores.values()))
+    extras = {"dormant_ratio": dormant_ratio(run.learner, any_store, np.arange(min(64, len(any_store)))),
               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    plot_learning_curve(history, task_set, run_dir / "learning_curve.png", run_dir / "metrics.jsonl", what)
-    if not continuous:                                  # attention pictures: the discrete model's token layout only
-        plot_attention(policy, env, attention_tasks(args, task_set), device, run_dir / "attention.png")
-    (run_dir / "summary.json").write_text(json.dumps({"results": final, **extras}, indent=2))
-    print(f"seed {seed}: dormant-neuron ratio (tau=0.05) {extras['dormant_ratio']:.3f}, peak RSS {extras['peak_rss_mb']:.0f} MB")
+    plot_learning_curve(run.history, run.task_set, run.dir / "learning_curve.png", run.dir / "metrics.jsonl",
+                        run.learner.metric)
+    if run.learner.draws_attention:
+        plot_attention(run.learner.policy, run.env, attention_tasks(run.args, run.task_set), run.device,
+                       run.dir / "attention.png")
+    atomic_write_text(run.dir / "summary.json", json.dumps({"results": final, **extras}, indent=2))
+    print(f"seed {run.seed}: dormant-neuron ratio (tau=0.05) {extras['dormant_ratio']:.3f}, "
+          f"peak RSS {extras['peak_rss_mb']:.0f} MB")
     return {"results": final, **extras}
 
 
@@ -783,19 +899,16 @@ def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
 
 
 def check_args(args: Args) -> tuple[envs.TaskSet, str]:
-    """Fail fast, before any data or training, on a quality the set's simulator lacks, an --env that
-    cannot run the set, a bad --cfg or --attention-task; returns (task set, simulator)."""
+    """Fail fast (RunError), before any data or training, on a numeric flag out of its range, a quality
+    the set's simulator lacks, an --env that cannot run the set, a bad --cfg or --attention-task;
+    returns (task set, simulator)."""
+    check_numbers(args)
     task_set = envs.TASK_SETS[args.task_set]
     env = args.env or task_set.env
-    if args.window < 0:
-        fail(f"--window {args.window}: must be 0 (whole episodes) or a positive number of steps")
     try:
         first = envs.get_task(task_set.train[0], env)
     except ValueError as e:
         fail(f"--env {env} does not run {task_set.name}: {e}")
-    if args.obs_norm and not first.continuous:
-        fail(f"--obs-norm: TD3+BC's normalisation is for the continuous task sets "
-             f"({', '.join(n for n, ts in envs.TASK_SETS.items() if ts.env == 'mamujoco')}), not {task_set.name}")
     qualities = envs.task_qualities(first)
     if args.quality not in qualities:
         fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
@@ -804,27 +917,25 @@ def check_args(args: Args) -> tuple[envs.TaskSet, str]:
     return task_set, env
 
 
-def main(argv=None):
-    args = parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = pick_device(args.device)
-    if args.eval_only:
-        ckpt = load_checkpoint(args.eval_only, device)
-        saved = Args(**ckpt["args"])
-        task_set = envs.TASK_SETS[saved.task_set]
-        env = args.env or saved.env or task_set.env
-        cfg = stairs.StairsConfig(**{**ckpt["config"], "nu": tuple(ckpt["config"]["nu"])})
-        agent = (stairs.JointNet(cfg) if cfg.action_space == "continuous" else stairs.StairsAgent(cfg)).to(device)
-        agent.load_state_dict(ckpt["model"])
-        res = evaluate(agent, env, task_set.eval, args.eval_episodes, args.seed[0], device, ckpt.get("obs_norm"))
-        md, rows = results_table([{"results": res}], task_set, {},
-                                 f"{saved.algo} on {task_set.name} ({saved.quality}), {args.eval_only}",
-                                 metric(envs.get_task(task_set.train[0], env)))
-        print(md)
-        return
+def evaluate_checkpoint(args: Args, device):
+    """--eval-only: the checkpoint's acting network on every task of its set; prints the table."""
+    ckpt = load_checkpoint(args.eval_only, CHECKPOINT_KEYS)
+    saved = Args(**ckpt["args"])
+    task_set = envs.TASK_SETS[saved.task_set]
+    env = args.env or saved.env or task_set.env
+    kind = learner_type(envs.get_task(task_set.train[0], env))
+    learner = kind(stairs.StairsConfig(**{**ckpt["config"], "nu": tuple(ckpt["config"]["nu"])}), saved, device)
+    learner.policy.load_state_dict(ckpt["model"])
+    res = evaluate(learner.policy, env, task_set.eval, args.eval_episodes, args.seed[0], device, ckpt.get("obs_norm"))
+    md, _ = results_table([{"results": res}], task_set, {},
+                          f"{saved.algo} on {task_set.name} ({saved.quality}), {args.eval_only}", kind.metric)
+    print(md)
+
+
+def train_seeds(args: Args, device):
+    """Train every --seed (or continue --resume's), then the results table over them."""
     task_set, env = check_args(args)
-    resume = load_checkpoint(args.resume, device) if args.resume else None
+    resume = load_checkpoint(args.resume, CHECKPOINT_KEYS) if args.resume else None
     if resume is not None:
         args.seed = [resume["args"]["seed"]]                                      # a checkpoint is one seed
         run_root = Path(args.resume).resolve().parent.parent
@@ -838,6 +949,19 @@ def main(argv=None):
     md, rows = results_table(per_seed, task_set, reference, title, metric(envs.get_task(task_set.train[0], env)))
     write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
     print("\n" + md + f"\n\nrun directory: {run_root}")
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    with command_line():
+        check_numbers(args)
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        device = pick_device(args.device)
+        if args.eval_only:
+            evaluate_checkpoint(args, device)
+        else:
+            train_seeds(args, device)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,126 @@
+"""What a run writes and how it stops, shared by train.py, sweep.py and hc_behaviour.py: files
+written atomically (never half a file), checkpoints saved and read back with torch's safe loader
+(`weights_only=True`: tensors and plain Python values only, so opening someone else's checkpoint
+runs no code), the Ctrl-C / SIGTERM handler that lets a run stop between two updates, and the one
+error type of bad input, which the command lines print as a single `error: ...` line."""
+from __future__ import annotations
+
+import contextlib
+import os
+import pickle
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+
+class RunError(ValueError):
+    """Bad input or a run that cannot go on; the message names the problem and the valid choices.
+    Library code raises it; `command_line` turns it into one `error: ...` line and exit status 2."""
+
+
+class Stopped(Exception):
+    """A run stopped on a signal (after saving what can be resumed); `code` is the exit status the
+    command line ends with, 128 + the signal number (130 for SIGINT, 143 for SIGTERM)."""
+
+    def __init__(self, code: int):
+        super().__init__(f"stopped, exit status {code}")
+        self.code = code
+
+
+@contextlib.contextmanager
+def command_line():
+    """Around a command line's work: a RunError ends the process with its message on one line and
+    exit status 2 (no traceback), a Stopped run with its own exit status."""
+    try:
+        yield
+    except RunError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except Stopped as e:
+        raise SystemExit(e.code) from None
+
+
+def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    """`write(tmp)` into a temporary file beside `path`, then rename it to `path` (os.replace, atomic
+    on one file system): readers see the old file or the whole new one, and a failure (also a second
+    Ctrl-C) leaves no partial file behind."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save of `state` (tensors, state_dicts and plain values: what `load_checkpoint` reads), atomically."""
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
+
+
+def load_checkpoint(path, required: tuple[str, ...] = ()) -> dict:
+    """A checkpoint's dict, read with torch's safe loader onto the CPU; RunError if the file is missing,
+    is no checkpoint, holds a pickled object other than tensors and plain values (it could run code
+    when opened, so it is refused), or lacks one of the `required` keys."""
+    path = Path(path)
+    if not path.is_file():
+        raise RunError(f"checkpoint {str(path)!r} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:                                             # torch's message, then its advice
+        lines = [line.strip() for line in str(e).splitlines()[1:] if line.strip()]
+        detail = next((line for line in lines if not line.startswith(("Please file", "Check the documentation"))), str(e))
+        if "GLOBAL" in detail:
+            raise RunError(f"{path}: refused: it holds a pickled object other than tensors and plain Python "
+                           f"values, which could run code when opened ({detail}); only checkpoints of tensors, "
+                           f"dicts, lists, numbers and strings are read") from None
+        raise RunError(f"{path}: not a checkpoint torch can read ({detail})") from None
+    except RuntimeError as e:                                                        # not a torch file at all
+        raise RunError(f"{path}: not a checkpoint torch can read ({str(e).splitlines()[0]})") from None
+    if not isinstance(ckpt, dict):
+        raise RunError(f"{path}: not a checkpoint (a {type(ckpt).__name__}, expected a dict)")
+    missing = set(required) - set(ckpt)
+    if missing:
+        raise RunError(f"{path}: not a stairs checkpoint (missing {', '.join(sorted(missing))})")
+    return ckpt
+
+
+class StopRequest:
+    """Ctrl-C (SIGINT) and SIGTERM (kill, a SLURM time limit, Ray) during training: the first asks the
+    loop to stop before the next update (`signum` set), where model, optimiser, RNG streams and task
+    order agree, so its checkpoint resumes exactly; a second one stops at once (KeyboardInterrupt).
+    `restore()` puts the previous handlers back (train.main also runs in-process, e.g. in the tests)."""
+
+    def __init__(self):
+        self.signum, self.previous = None, {}
+        if threading.current_thread() is threading.main_thread():         # only it receives signals
+            self.previous = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        os.write(2, f"\n{self.name}: stopping after this update (send it again to stop at once)\n".encode())
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum or signal.SIGINT).name
+
+    @property
+    def code(self) -> int:
+        """The exit status of a run stopped by this request: 128 + the signal number."""
+        return 128 + (self.signum or signal.SIGINT)
+
+    def restore(self):
+        for s, handler in self.previous.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
