@@ -44,7 +44,7 @@ def command_line():
         raise SystemExit(e.code) from None
 
 
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+def atomic_write_with(path: Path, write: Callable[[Path], None]) -> None:
     """`write(tmp)` into a temporary file beside `path`, then rename it to `path` (os.replace, atomic
     on one file system): readers see the old file or the whole new one, and a failure (also a second
     Ctrl-C) leaves no partial file behind."""
@@ -59,13 +59,14 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
         raise
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write(path, lambda tmp: tmp.write_text(text))
+def atomic_write(path: Path, text: str) -> None:
+    """`text` into `path`, atomically (atomic_write_with)."""
+    atomic_write_with(path, lambda tmp: tmp.write_text(text))
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
     """torch.save of `state` (tensors, state_dicts and plain values: what `load_checkpoint` reads), atomically."""
-    atomic_write(path, lambda tmp: torch.save(state, tmp))
+    atomic_write_with(path, lambda tmp: torch.save(state, tmp))
 
 
 def load_checkpoint(path, required: tuple[str, ...] = ()) -> dict:

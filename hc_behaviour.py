@@ -16,14 +16,12 @@ while recording, so the 100 episodes differ (seed per episode).
 
 TD3's published settings: MLPs 256-256, Adam 3e-4, batch 256, gamma 0.99, Polyak 0.005, target
 smoothing 0.2 clipped at 0.5 (`stairs.smoothing_noise`), actor every 2 updates, exploration noise
-0.1, the first 25,000 steps random. Checkpoints and datasets are written atomically.
+0.1, the first 25,000 steps random. Checkpoints and datasets are written atomically (checkpoint.py).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 import types
 from pathlib import Path
 
@@ -35,6 +33,7 @@ from tqdm import tqdm
 
 import envs
 import stairs
+from checkpoint import RunError, atomic_write, command_line, load_checkpoint, save_checkpoint
 
 OBS, ACT = 17, 6                       # HalfCheetah-v5 observation and action sizes
 TD3 = types.SimpleNamespace(policy_noise=0.2, noise_clip=0.5)   # what stairs.smoothing_noise reads
@@ -105,19 +104,6 @@ def evaluate(actor: Actor, episodes: int, seed: int, episode_steps: int) -> floa
     return total / episodes
 
 
-def save_atomic(obj, path: Path, saver) -> None:
-    """Write via a temp file in the same folder and os.replace: no partial file is left behind."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        saver(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def train(out: Path, steps: int, seed: int = 0, start_steps: int = 25_000, eval_every: int = 5_000,
           eval_episodes: int = 5, batch_size: int = 256, episode_steps: int = 1000, progress: bool = True) -> list:
     """Train TD3 for `steps` environment steps; every `eval_every` steps save `ckpt_<step>.pt` (actor)
@@ -145,18 +131,21 @@ def train(out: Path, steps: int, seed: int = 0, start_steps: int = 25_000, eval_
         if (t + 1) % eval_every == 0:
             ret = evaluate(nets["actor"], eval_episodes, 10_000 + seed, episode_steps)
             name = f"ckpt_{t + 1}.pt"
-            save_atomic(nets["actor"].state_dict(), out / name, torch.save)
+            save_checkpoint(out / name, nets["actor"].state_dict())
             evals.append((t + 1, ret, name))
-            save_atomic(evals, out / "evals.json", lambda o, p: Path(p).write_text(json.dumps(o)))
+            atomic_write(out / "evals.json", json.dumps(evals))
     env.close()
     return evals
 
 
 def medium_checkpoint(policy_dir: Path) -> tuple[Path, float, float]:
     """The checkpoint whose evaluation return is closest to half of the run's best: (file, its return, best)."""
-    evals = json.loads((policy_dir / "evals.json").read_text())
+    path = policy_dir / "evals.json"
+    if not path.is_file():
+        raise RunError(f"{path} does not exist: --policy takes the folder that `hc_behaviour.py train --out` wrote")
+    evals = json.loads(path.read_text())
     if not evals:
-        raise ValueError(f"{policy_dir}/evals.json lists no checkpoint")
+        raise RunError(f"{path} lists no checkpoint")
     best = max(ret for _, ret, _ in evals)
     _, ret, name = min(evals, key=lambda e: abs(e[1] - best / 2))
     return policy_dir / name, ret, best
@@ -188,7 +177,7 @@ def record(policy_dir: Path, data_dir: Path, n_episodes: int = 100, seed: int = 
     task's partition (default: the halfcheetah source tasks) as `<data_dir>/mamujoco/<task>/medium/part_0.h5`."""
     ckpt, ret, best = medium_checkpoint(policy_dir)
     actor = Actor()
-    actor.load_state_dict(torch.load(ckpt, weights_only=True))
+    actor.load_state_dict(load_checkpoint(ckpt))
     S, A, R, lens = rollouts(actor, n_episodes, seed, noise, episode_steps, progress)
     tag = f"td3 {ckpt.name} (eval return {ret:.1f}, best {best:.1f}), noise {noise}"
     paths = []
@@ -221,18 +210,21 @@ def main(argv=None) -> None:
         q.add_argument("--episode-steps", type=int, default=1000, help="HalfCheetah's 1000; less only for tests")
         q.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
+    with command_line():
+        run(args)
+
+
+def run(args: argparse.Namespace) -> None:
+    """The command line's work: `train` or `record`."""
     torch.set_num_threads(args.threads)
     if args.cmd == "train":
         if not 0 < args.eval_every <= args.steps:
-            p.error(f"--eval-every must be in [1, --steps={args.steps}], got {args.eval_every}")
+            raise RunError(f"--eval-every {args.eval_every}: must be an integer in [1, --steps={args.steps}]")
         for step, ret, name in train(args.out, args.steps, args.seed, args.start_steps, args.eval_every,
                                      args.eval_episodes, episode_steps=args.episode_steps):
             print(f"step {step:>8}  eval return {ret:9.1f}  {name}")
     else:
-        try:
-            paths = record(args.policy, args.data_dir, args.episodes, args.seed, args.noise, args.episode_steps)
-        except (FileNotFoundError, ValueError) as e:
-            p.error(str(e))
+        paths = record(args.policy, args.data_dir, args.episodes, args.seed, args.noise, args.episode_steps)
         for path in paths:
             data = envs.load_dataset(path, envs.get_task(path.parts[-3], "mamujoco"))
             props = envs.dataset_properties(data)

@@ -64,6 +64,7 @@ from tqdm import tqdm
 import envs
 import stairs
 import train
+from checkpoint import RunError, Stopped, atomic_write, command_line, load_checkpoint
 
 ROOT = Path(__file__).resolve().parent
 PAPER = ROOT / "results" / "paper.json"      # the paper's result tables, transcribed (checked against the .tex)
@@ -101,12 +102,19 @@ def parse_args(argv=None):
     p.add_argument("--readme", metavar="FILE", default="", help="only rebuild the '<!-- report: DIR -->' blocks "
                                                                 "of FILE (README.md) from the DIRs' trials")
     p.set_defaults(threads=0)                                  # 0: a trial's torch threads = its CPU share
-    ns = p.parse_args(argv)
-    if ns.cpus_per_trial < 1 or (not ns.address and ns.cpus_per_trial > ns.num_cpus):
+    return p.parse_args(argv)
+
+
+def check_sweep_args(ns):
+    """The sweep's own numeric flags (RunError naming the flag and its range); train.check_args checks
+    the trainer's, trial by trial, in make_trials."""
+    train.check_value("--num-cpus", ns.num_cpus, train.at_least(1))
+    train.check_value("--cpus-per-trial", ns.cpus_per_trial, train.at_least(1))
+    if not ns.address and ns.cpus_per_trial > ns.num_cpus:                      # a cluster's CPUs are its own
         train.fail(f"--cpus-per-trial {ns.cpus_per_trial}: must be between 1 and --num-cpus ({ns.num_cpus})")
+    train.check_value("--gpus-per-trial", ns.gpus_per_trial, ((lambda v: v > 0), "a number > 0 (0.5: two trials per GPU)"))
     if ns.threads > ns.cpus_per_trial:
         train.fail(f"--threads {ns.threads} exceeds --cpus-per-trial {ns.cpus_per_trial}: trials would oversubscribe cores")
-    return ns
 
 
 def make_trials(ns) -> list[Trial]:
@@ -148,33 +156,29 @@ def trial_state(t: Trial) -> str:
 
 def run_trial(args: train.Args, seed: int, run_dir: str) -> dict:
     """Train and evaluate one seed into run_dir with train.py's functions, resuming from the run
-    directory's ckpt.pt if an earlier attempt left one; output goes to run_dir/trial.log."""
+    directory's ckpt.pt if an earlier attempt left one; output goes to run_dir/trial.log. A failure
+    is the exception itself (Ray re-raises it in the driver: `describe`)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     for stale in ("summary.json", "error.txt"):
         (run_dir / stale).unlink(missing_ok=True)
-    ckpt, log = run_dir / "ckpt.pt", run_dir / "trial.log"
-    try:
-        with output_to(log):
-            print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} attempt in pid {os.getpid()}", flush=True)
-            torch.set_num_threads(args.threads)
-            device = train.pick_device(args.device)
-            task_set = envs.TASK_SETS[args.task_set]
-            env = args.env or task_set.env
-            try:
-                resume = train.load_checkpoint(str(ckpt), device) if ckpt.exists() else None
-            except Exception as e:                                                 # SystemExit (not a checkpoint) passes
-                raise RuntimeError(f"cannot resume from {ckpt} ({type(e).__name__}: {e}); delete it to restart "
-                                   f"the trial") from None
-            start = resume["update"] if resume else 0
-            trim_metrics(run_dir / "metrics.jsonl", start)
-            print(f"resuming from {ckpt} at update {start}" if resume else "starting", flush=True)
-            args = replace(args, resume=str(ckpt) if resume else "")
-            stores, props = train.load_task_data(args, env, task_set, device)
-            summary = train.run_seed(args, seed, run_dir, env, task_set, stores, props, resume, device)
-    except SystemExit as e:                      # train.fail() printed its message to the log: keep the worker
-        lines = [ln for ln in log.read_text().splitlines() if ln.startswith("error:")]
-        raise RuntimeError(lines[-1] if lines else f"train.py exited with code {e.code}") from None
+    ckpt = run_dir / "ckpt.pt"
+    with output_to(run_dir / "trial.log"):
+        print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} attempt in pid {os.getpid()}", flush=True)
+        torch.set_num_threads(args.threads)
+        device = train.pick_device(args.device)
+        task_set = envs.TASK_SETS[args.task_set]
+        env = args.env or task_set.env
+        try:
+            resume = load_checkpoint(ckpt, train.CHECKPOINT_KEYS) if ckpt.exists() else None
+        except RunError as e:
+            raise RuntimeError(f"cannot resume from {ckpt} ({e}); delete it to restart the trial") from None
+        start = resume["update"] if resume else 0
+        trim_metrics(run_dir / "metrics.jsonl", start)
+        print(f"resuming from {ckpt} at update {start}" if resume else "starting", flush=True)
+        args = replace(args, resume=str(ckpt) if resume else "")
+        stores, props = train.load_task_data(args, env, task_set, device)
+        summary = train.run_seed(args, seed, run_dir, env, task_set, stores, props, resume, device)
     return {"summary": summary, "resumed_from": start if resume else None}
 
 
@@ -207,9 +211,7 @@ def trim_metrics(path: Path, upto: int):
                 keep.append(line)
         except ValueError:
             pass
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(keep))
-    os.replace(tmp, path)
+    atomic_write(path, "".join(keep))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -228,13 +230,6 @@ def prepare(trials: list[Trial]):
         if not path.exists():
             ref = train.behaviour_reference(args, env, task_set, props)
             atomic_write(path, json.dumps({"reference": ref, "datasets": props}, indent=2))
-
-
-def atomic_write(path: Path, text: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def start_ray(ns, out: Path):
@@ -301,7 +296,7 @@ def execute(pending: list[Trial], ns, out: Path) -> tuple[dict, dict]:
         for ref in refs:
             ray.cancel(ref)
         ray.wait(list(refs), num_returns=len(refs), timeout=60)
-        raise SystemExit(130)
+        raise Stopped(130) from None
     finally:
         bar.close()
     ray.shutdown()
@@ -567,6 +562,12 @@ def readme(path: Path) -> int:
 
 def main(argv=None):
     ns = parse_args(argv)
+    with command_line():
+        run(ns)
+
+
+def run(ns):
+    """The command line's work: --report, --readme, or run the grid's pending trials."""
     if ns.report:
         print(report(Path(ns.report)))
         return
@@ -574,6 +575,7 @@ def main(argv=None):
         print(f"{ns.readme}: {readme(Path(ns.readme))} result blocks rebuilt")
         return
     t0 = time.perf_counter()
+    check_sweep_args(ns)
     trials = make_trials(ns)
     out = Path(trials[0].args.out)
     states = {t.name: trial_state(t) for t in trials}

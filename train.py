@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 import envs
 import stairs
-from checkpoint import RunError, StopRequest, Stopped, atomic_write_text, command_line, load_checkpoint, save_checkpoint
+from checkpoint import RunError, StopRequest, Stopped, atomic_write, command_line, load_checkpoint, save_checkpoint
 
 
 @dataclass
@@ -663,7 +663,7 @@ def start_run(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: 
               np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed))
     if resume is not None:
         run.restore(resume)
-    atomic_write_text(run_dir / "config.json", json.dumps(
+    atomic_write(run_dir / "config.json", json.dumps(
         {"args": run.seed_args(), "model": asdict(cfg),
          "parameters": {"agent": stairs.count_parameters(learner.policy),
                         "mixer": stairs.count_parameters(learner.nets["mixer"])},
@@ -760,7 +760,7 @@ def finish_run(run: Run) -> dict:
     if run.learner.draws_attention:
         plot_attention(run.learner.policy, run.env, attention_tasks(run.args, run.task_set), run.device,
                        run.dir / "attention.png")
-    atomic_write_text(run.dir / "summary.json", json.dumps({"results": final, **extras}, indent=2))
+    atomic_write(run.dir / "summary.json", json.dumps({"results": final, **extras}, indent=2))
     print(f"seed {run.seed}: dormant-neuron ratio (tau=0.05) {extras['dormant_ratio']:.3f}, "
           f"peak RSS {extras['peak_rss_mb']:.0f} MB")
     return {"results": final, **extras}
