@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import os
 import pickle
+import re
 import signal
 import sys
 import threading
@@ -79,13 +80,14 @@ def load_checkpoint(path, required: tuple[str, ...] = ()) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:                                             # torch's message, then its advice
-        lines = [line.strip() for line in str(e).splitlines()[1:] if line.strip()]
-        detail = next((line for line in lines if not line.startswith(("Please file", "Check the documentation"))), str(e))
-        if "GLOBAL" in detail:
+        text = str(e)
+        bad = re.search(r"GLOBAL (\S+?)\.?\s", text)                                # what the pickle would call
+        if bad:
             raise RunError(f"{path}: refused: it holds a pickled object other than tensors and plain Python "
-                           f"values, which could run code when opened ({detail}); only checkpoints of tensors, "
-                           f"dicts, lists, numbers and strings are read") from None
-        raise RunError(f"{path}: not a checkpoint torch can read ({detail})") from None
+                           f"values (it would call {bad[1]}), which could run code when opened; only checkpoints "
+                           f"of tensors, dicts, lists, numbers and strings are read") from None
+        detail = re.search(r"WeightsUnpickler error:\s*([^\n]+)", text)
+        raise RunError(f"{path}: not a checkpoint torch can read ({detail[1] if detail else text.splitlines()[0]})") from None
     except RuntimeError as e:                                                        # not a torch file at all
         raise RunError(f"{path}: not a checkpoint torch can read ({str(e).splitlines()[0]})") from None
     if not isinstance(ckpt, dict):

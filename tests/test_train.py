@@ -3,6 +3,7 @@ evaluation, the mixer a configuration builds, and the promised messages for bad 
 cooperative navigation (the grid world, numpy: no JIT compilation; one run in the MPE world) with
 tiny datasets so the whole file stays around a minute."""
 import dataclasses
+import importlib.util
 import json
 import re
 import shlex
@@ -52,7 +53,7 @@ def test_cli_smoke_run_prints_the_paper_table(tmp_path, data_dir):
         assert (seed_dir / f).stat().st_size > 0, f
     for f in ("results.md", "results.csv"):
         assert (run / f).stat().st_size > 0
-    ckpt = torch.load(seed_dir / "ckpt.pt", weights_only=False)
+    ckpt = torch.load(seed_dir / "ckpt.pt", weights_only=True)
     assert {"model", "mixer", "target_model", "target_mixer", "optimizer", "config", "args", "update", "rng"} <= set(ckpt)
     assert ckpt["update"] == 2 * 2                                                  # 2 steps x 2 training tasks
     summary = json.loads((seed_dir / "summary.json").read_text())
@@ -71,27 +72,37 @@ def test_cli_keeps_the_mpe_world(tmp_path, data_dir):
 
 def final_params(run_root):
     (seed_dir,) = run_root.glob("*/seed0")
-    ckpt = torch.load(seed_dir / "ckpt.pt", weights_only=False)
+    ckpt = torch.load(seed_dir / "ckpt.pt", weights_only=True)
     return ckpt, seed_dir / "ckpt.pt"
+
+
+# the entries a discrete checkpoint needs to resume: the learner's, then the run's
+RESUMED = {"model", "mixer", "target_model", "target_mixer", "optimizer", "args", "config", "update", "order", "rng",
+           "history"}
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path, data_dir, precision):
     """Training 4 steps equals training 2 steps, stopping, and resuming to 4 (same seed), in both
-    precisions."""
+    precisions; the resumed checkpoint (read with the safe loader) is cut down to the entries resuming
+    reads and its arguments to those of a run saved before --window existed, so a checkpoint of that
+    older layout resumes exactly too. The 2-step parameters differ from the 4-step ones, so the
+    comparison can fail."""
     common = [*TINY, "--data-dir", str(data_dir), "--save-interval", "1", "--precision", precision]
     train.main([*common, "--steps", "4", "--out", str(tmp_path / "a")])
     train.main([*common, "--steps", "2", "--out", str(tmp_path / "b")])
-    _, path_b = final_params(tmp_path / "b")
+    half, path_b = final_params(tmp_path / "b")
+    old = {k: v for k, v in torch.load(path_b, weights_only=True).items() if k in RESUMED}
+    old["args"] = {k: v for k, v in old["args"].items() if k != "window"}
+    torch.save(old, path_b)
     train.main([*common, "--steps", "4", "--resume", str(path_b)])
     a, _ = final_params(tmp_path / "a")
     b, _ = final_params(tmp_path / "b")
-    assert a["update"] == b["update"] == 8
+    assert half["update"] == 4 and a["update"] == b["update"] == 8
     for key in ("model", "mixer", "target_model", "target_mixer"):
         for name, value in a[key].items():
             assert torch.equal(value, b[key][name]), (key, name)
-    different = {k: v + 1 if k.endswith("weight") else v for k, v in a["model"].items()}
-    assert not all(torch.equal(v, different[k]) for k, v in a["model"].items())   # the comparison can fail
+    assert not all(torch.equal(v, half["model"][k]) for k, v in a["model"].items())   # 2 more steps trained them
 
 
 def test_sigterm_checkpoints_and_the_printed_command_resumes_exactly(tmp_path, data_dir):
@@ -123,7 +134,7 @@ def test_sigterm_checkpoints_and_the_printed_command_resumes_exactly(tmp_path, d
     m = re.search(r"SIGTERM at update (\d+)/200000: checkpoint saved to (\S+); resume with\n  (.+)\n", stdout)
     assert m, stdout[-3000:]
     assert m.group(2) == str(ckpt_path) and "stopping after this update" in err_path.read_text()
-    update = torch.load(ckpt_path, weights_only=False)["update"]
+    update = torch.load(ckpt_path, weights_only=True)["update"]
     assert update == int(m.group(1)) >= 2
     argv = shlex.split(m.group(3))
     assert argv[:2] == ["python", "train.py"] and argv[-2:] == ["--resume", str(ckpt_path)]
@@ -156,7 +167,7 @@ def test_public_code_builds_mt_qattn_and_cfg_switches_back():
     task = envs.get_task("cn-2", "mpe")
     for extra, cls in (([], stairs.MTQattnMixer), (["--cfg", "mixer=qatten"], stairs.QattenMixer)):
         args = train.parse_args(["--task-set", "cn", "--public-code", *extra])
-        nets = train.build_nets(train.model_config(args, task), torch.device("cpu"))
+        nets = train.QLearner(train.model_config(args, task), args, torch.device("cpu")).nets
         assert type(nets["mixer"]) is cls and type(nets["target_mixer"]) is cls
 
 
@@ -254,8 +265,8 @@ def test_window_trains_on_windows_and_old_runs_still_resume(tmp_path, data_dir, 
     """--window 3: every update's batch is at most 3 steps (+ the bootstrap slot) long; without it the
     whole episodes. A checkpoint's arguments saved before the option existed compare as window 0."""
     seen = []
-    real = train.train_update
-    monkeypatch.setattr(train, "train_update", lambda nets, opt, p, batch, *a: (seen.append(batch.filled.shape[1]), real(nets, opt, p, batch, *a))[1])
+    real = train.QLearner.update
+    monkeypatch.setattr(train.QLearner, "update", lambda self, batch, *a: (seen.append(batch.filled.shape[1]), real(self, batch, *a))[1])
     train.main([*TINY, "--steps", "2", "--window", "3", "--data-dir", str(data_dir), "--out", str(tmp_path / "w")])
     assert len(seen) == 4 and max(seen) <= 4
     seen.clear()
@@ -264,3 +275,69 @@ def test_window_trains_on_windows_and_old_runs_still_resume(tmp_path, data_dir, 
     args = dataclasses.asdict(train.Args())
     old = {k: v for k, v in args.items() if k != "window"}
     assert train.comparable(old) == train.comparable(args) != train.comparable({**args, "window": 3})
+
+
+# a bad value of every numeric flag (train.LIMITS) and the message naming the flag and its valid range
+BAD_NUMBERS = [
+    ("--seed", "-3", "--seed -3: must be an integer in [0, 2**32 - 1]"),
+    ("--seed", str(2**32), f"--seed {2**32}: must be an integer in [0, 2**32 - 1]"),
+    ("--steps", "-5", "--steps -5: must be an integer >= 1"),
+    ("--steps", "0", "--steps 0: must be an integer >= 1"),
+    ("--episodes", "0", "--episodes 0: must be an integer >= 1"),
+    ("--batch-size", "0", "--batch-size 0: must be an integer >= 1"),
+    ("--target-interval", "0", "--target-interval 0: must be an integer >= 1"),
+    ("--eval-episodes", "0", "--eval-episodes 0: must be an integer >= 1"),
+    ("--save-interval", "0", "--save-interval 0: must be an integer >= 1"),
+    ("--window", "-1", "--window -1: must be 0 (whole episodes) or a positive number of steps"),
+    ("--eval-interval", "-1", "--eval-interval -1: must be an integer >= 0 (0: evaluate at the end only)"),
+    ("--threads", "-1", "--threads -1: must be an integer >= 0 (0: all cores)"),
+    ("--grad-clip", "0", "--grad-clip 0.0: must be a number > 0"),
+    ("--grad-clip", "nan", "--grad-clip nan: must be a number > 0"),
+]
+
+
+def test_every_numeric_argument_has_a_limit_and_a_bad_value_here():
+    numeric = {f.name for f in dataclasses.fields(train.Args) if f.type in ("int", "float")} | {"seed"}
+    assert set(train.LIMITS) == numeric
+    assert {flag[2:].replace("-", "_") for flag, _, _ in BAD_NUMBERS} == numeric
+
+
+@pytest.mark.parametrize("flag, value, message", BAD_NUMBERS)
+def test_a_numeric_argument_out_of_range_is_refused_before_any_work(flag, value, message, capfd, tmp_path):
+    """The one-line error names the flag and its valid range, and nothing was written: no dataset,
+    no run directory (the checks come before any work), also for --eval-only."""
+    for extra in ([], ["--eval-only", str(tmp_path / "ckpt.pt")]):
+        with pytest.raises(SystemExit) as e:
+            train.main([*TINY, flag, value, "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "runs"), *extra])
+        assert e.value.code == 2
+        assert capfd.readouterr().err == f"error: {message}\n"
+        assert not list(tmp_path.iterdir())
+
+
+def test_a_checkpoint_carrying_a_pickled_object_is_refused_unopened(tmp_path, capfd):
+    """A checkpoint is read with torch's safe loader: one whose pickle would call a function when
+    opened (here: write a file) is refused with a message saying why, and the function never runs."""
+    marker = tmp_path / "ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (marker.write_text, ("opened",))
+
+    ckpt = tmp_path / "ckpt.pt"
+    torch.save({"model": {}, "mixer": {}, "config": {}, "args": {}, "payload": Payload()}, ckpt)
+    with pytest.raises(SystemExit) as e:
+        train.main(["--eval-only", str(ckpt)])
+    err = capfd.readouterr().err
+    assert e.value.code == 2 and err.startswith(f"error: {ckpt}: refused: it holds a pickled object") and "could run code" in err
+    assert not marker.exists()
+    assert torch.load(ckpt, weights_only=False) and marker.read_text() == "opened"   # the unsafe loader would run it
+
+
+@pytest.mark.skipif(importlib.util.find_spec("smac") is not None, reason="needs a machine without SMAC installed")
+def test_a_missing_simulator_is_one_line_without_a_traceback(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "train.py"), "--task-set", "marine_easy", "--env", "smac",
+                        "--data-dir", str(tmp_path), "--out", str(tmp_path)], capture_output=True, text=True,
+                       timeout=300, cwd=ROOT)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
+    (line,) = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
+    assert "the SMAC adapter needs the real StarCraft II" in line and "env='smax'" in line
