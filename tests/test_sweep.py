@@ -20,6 +20,7 @@ import torch
 import envs
 import sweep
 from conftest import ROOT
+from test_train import BAD_NUMBERS
 
 TINY = ["--task-set", "cn", "--quality", "expert", "--episodes", "12", "--eval-episodes", "3",
         "--batch-size", "4", "--eval-interval", "0", "--threads", "1"]
@@ -156,25 +157,34 @@ def test_another_configuration_in_the_same_folder_is_refused(swept, data_dir):
 
 
 def test_a_failing_trial_is_reported_and_the_others_finish(swept, cluster, data_dir, tmp_path):
+    """Two trials fail, each retried once, each reported with its own exception: one with a corrupt
+    checkpoint to resume, one with a checkpoint of another configuration (train.py's RunError, raised
+    in the worker); seed 3 of both algorithms finishes."""
     out = tmp_path / "sweep"
     shutil.copytree(swept[0], out)
-    bad = out / "cn-expert-updet-m" / "seed2"
+    bad, foreign = out / "cn-expert-updet-m" / "seed2", out / "cn-expert-stairs" / "seed2"
     bad.mkdir()
     (bad / "ckpt.pt").write_bytes(b"not a checkpoint")                               # a corrupt checkpoint to resume
-    res = run_sweep("--algo", *ALGOS, "--seed", "0", "1", "2", "--steps", "2", "--address", cluster,
+    foreign.mkdir()
+    shutil.copy(out / "cn-expert-updet-m" / "seed0" / "ckpt.pt", foreign / "ckpt.pt")  # updet-m's, in a stairs trial
+    res = run_sweep("--algo", *ALGOS, "--seed", "0", "1", "2", "3", "--steps", "2", "--address", cluster,
                     "--data-dir", str(data_dir), "--out", str(out))
     assert res.returncode == 1
     status = json.loads((out / "sweep.json").read_text())
-    assert sorted(status["ran"]) == ["cn-expert-stairs/seed2", "cn-expert-updet-m/seed2"]
-    assert list(status["failed"]) == ["cn-expert-updet-m/seed2"]
+    assert sorted(status["ran"]) == ["cn-expert-stairs/seed2", "cn-expert-stairs/seed3", "cn-expert-updet-m/seed2",
+                                     "cn-expert-updet-m/seed3"]
+    assert sorted(status["failed"]) == ["cn-expert-stairs/seed2", "cn-expert-updet-m/seed2"]
     assert "failed: cn-expert-updet-m/seed2" in res.stderr
     assert status["failed"]["cn-expert-updet-m/seed2"].startswith(f"RuntimeError: cannot resume from {bad / 'ckpt.pt'}")
-    assert (bad / "error.txt").read_text().strip() == status["failed"]["cn-expert-updet-m/seed2"]
-    assert (bad / "trial.log").read_text().count("attempt in pid") == 2              # retried once
-    assert (out / "cn-expert-stairs" / "seed2" / "summary.json").exists()
+    assert status["failed"]["cn-expert-stairs/seed2"].startswith("RunError: --resume ") and \
+        "checkpoint was made with another configuration (differs in: " in status["failed"]["cn-expert-stairs/seed2"]
+    for d in (bad, foreign):
+        assert (d / "error.txt").read_text().strip() == status["failed"][f"{d.parent.name}/{d.name}"]
+        assert (d / "trial.log").read_text().count("attempt in pid") == 2           # retried once
+    assert (out / "cn-expert-stairs" / "seed3" / "summary.json").exists()
     rows = table(out)
-    assert rows[("stairs", "cn-2")]["seeds"] == 3 and rows[("updet-m", "cn-2")]["seeds"] == 2
-    assert "Trials without results: cn-expert-updet-m/seed2 (" in (out / "cn" / "results.md").read_text()
+    assert rows[("stairs", "cn-2")]["seeds"] == 3 and rows[("updet-m", "cn-2")]["seeds"] == 3
+    assert "Trials without results: cn-expert-stairs/seed2 (" in (out / "cn" / "results.md").read_text()
 
 
 def test_a_killed_sweep_resumes_from_the_last_checkpoint(cluster, data_dir, tmp_path):
@@ -204,3 +214,22 @@ def test_a_killed_sweep_resumes_from_the_last_checkpoint(cluster, data_dir, tmp_
     updates = [json.loads(line)["update"] for line in open(trial / "metrics.jsonl") if "\"loss\"" in line]
     assert updates == sorted(set(updates))                                           # no record twice
     assert json.loads((trial / "summary.json").read_text())["results"].keys() == set(CN.eval)
+
+
+@pytest.mark.parametrize("argv, message", [
+    *[([flag, value], message) for flag, value, message in BAD_NUMBERS],
+    (["--num-cpus", "0"], "--num-cpus 0: must be an integer >= 1"),
+    (["--cpus-per-trial", "0"], "--cpus-per-trial 0: must be an integer >= 1"),
+    (["--num-cpus", "2", "--cpus-per-trial", "3"], "--cpus-per-trial 3: must be between 1 and --num-cpus (2)"),
+    (["--gpus-per-trial", "0"], "--gpus-per-trial 0.0: must be a number > 0 (0.5: two trials per GPU)"),
+    (["--num-cpus", "2", "--cpus-per-trial", "1", "--threads", "2"],
+     "--threads 2 exceeds --cpus-per-trial 1: trials would oversubscribe cores"),
+])
+def test_a_numeric_flag_out_of_range_is_refused_before_any_work(argv, message, capfd, tmp_path):
+    """sweep.py checks its own numeric flags and every trainer flag before it writes anything or
+    starts Ray; the one-line error names the flag and its valid range."""
+    with pytest.raises(SystemExit) as e:
+        sweep.main([*TINY, *argv, "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "out")])
+    assert e.value.code == 2
+    assert capfd.readouterr().err == f"error: {message}\n"
+    assert not list(tmp_path.iterdir())
