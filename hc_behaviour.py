@@ -1,4 +1,4 @@
-"""Behaviour data of the MaMuJoCo HalfCheetah task set (issue 13, item 3): a single-agent TD3
+"""Behaviour data of the MaMuJoCo HalfCheetah task set: a single-agent TD3
 (Fujimoto et al. 2018) on Gymnasium's HalfCheetah-v5, its "medium" checkpoint, and trajectories of
 that policy recorded through every partition's local observations.
 
@@ -7,7 +7,7 @@ medium trajectories per source task with HAPPO, one policy per partition (return
 Here one single-agent policy drives the robot and its trajectories are cut into each partition's
 observations (`envs.MamujocoTask.record`), so every partition sees the same robot behaviour; the
 policy is the same multi-agent policy for any partition (each agent applies its joints' entries).
-"Medium" (the issue's reading): the checkpoint whose evaluation return is closest to half of the
+"Medium": the checkpoint whose evaluation return is closest to half of the
 best evaluation return of the run; its actions get Gaussian exploration noise (std `--noise`, 0.1)
 while recording, so the 100 episodes differ (seed per episode).
 

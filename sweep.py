@@ -95,7 +95,7 @@ def parse_args(argv=None):
     p.add_argument("--cpus-per-trial", type=int, default=1, help="CPUs Ray reserves per trial (= its torch threads)")
     p.add_argument("--gpus-per-trial", type=float, default=1.0, help="GPUs per trial when it runs on cuda (0.5: two per GPU)")
     p.add_argument("--public-option", nargs="+", default=["none"], choices=["none", *stairs.PUBLIC_CODE],
-                   help="an axis of the grid: the public code's options (stairs.PUBLIC_CODE, SPEC-NOTES §2 (a)-(f) "
+                   help="an axis of the grid: the public code's options (stairs.PUBLIC_CODE, (a)-(f) "
                         "and double_q) switched on one at a time, 'none' = the paper (default); a trial with "
                         "option x runs in <task_set>-<quality>-<algo>+public_x")
     p.add_argument("--report", metavar="DIR", default="", help="only rebuild DIR's tables from its finished trials")

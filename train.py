@@ -4,14 +4,20 @@
     python train.py --task-set marine_easy --quality expert --steps 100 --eval-interval 50   # quick run, ~15 min
     python train.py --eval-only runs/<run>/seed0/ckpt.pt   # evaluate a checkpoint
 
-The loop is the public code's (SPEC-NOTES §2): every iteration shuffles the training tasks and
-makes one Adam update per task on 32 whole episodes of that task (gradient-norm clip 10, hard
-target copy every `target_interval` updates). Missing datasets are generated through `envs.py`.
+The loop is the authors' public code's: every iteration shuffles the training tasks and makes one
+update per task on 32 whole episodes of that task. What an update is belongs to the learner of the
+task set's action space (`learner_type`): `QLearner` for the discrete Q-network (one Adam step on
+the loss of §4.4, gradient-norm clip 10, hard target copy every `target_interval` updates),
+`TD3BCLearner` for the continuous actor-critic; the loop, evaluation and checkpoints never ask which.
+Missing datasets are generated through `envs.py`.
 Evaluation is greedy with unavailable actions masked, on every seen and unseen task of the set.
 One torch thread by default (`--threads`; see bench.py for why), fp32 by default (`--precision bf16`
 runs the agents under bf16 autocast; mixers and losses stay fp32).
+Every numeric flag is checked against its range (`LIMITS`) before any work; bad input ends with one
+`error: ...` line and exit status 2 (library functions raise checkpoint.RunError; `main` prints it).
 Ctrl-C or SIGTERM (kill, a SLURM time limit) stops after the current update with a checkpoint and
-prints the command that resumes it exactly (exit status 128 + signal number: 130, 143).
+prints the command that resumes it exactly (exit status 128 + signal number: 130, 143). Checkpoints
+hold tensors and plain values only and are read with torch's safe loader (checkpoint.py).
 A run directory holds config.json, metrics.jsonl, ckpt.pt, results.{md,csv,json},
 learning_curve.png and attention.png.
 

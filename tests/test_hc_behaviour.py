@@ -1,4 +1,4 @@
-"""Smoke test of the HalfCheetah behaviour pipeline (hc_behaviour.py, issue 13 item 3) through its real
+"""Smoke test of the HalfCheetah behaviour pipeline (hc_behaviour.py) through its real
 CLI in subprocesses: a few hundred TD3 steps, the medium checkpoint, trajectories recorded through
 every source partition into dataset files. The real training (1M steps) is not run in tests."""
 import json
