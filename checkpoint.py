@@ -28,8 +28,11 @@ class Stopped(Exception):
     command line ends with, 128 + the signal number (130 for SIGINT, 143 for SIGTERM)."""
 
     def __init__(self, code: int):
-        super().__init__(f"stopped, exit status {code}")
+        super().__init__(code)                                # args = (code,): survives pickling (Ray)
         self.code = code
+
+    def __str__(self) -> str:
+        return f"stopped on a signal, exit status {self.code}"
 
 
 @contextlib.contextmanager

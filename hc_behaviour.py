@@ -1,15 +1,15 @@
-"""Behaviour data of the MaMuJoCo HalfCheetah task set: a single-agent TD3
-(Fujimoto et al. 2018) on Gymnasium's HalfCheetah-v5, its "medium" checkpoint, and trajectories of
-that policy recorded through every partition's local observations.
+"""Behaviour data of the MaMuJoCo HalfCheetah task set: a single-agent TD3 (Fujimoto et al. 2018)
+on Gymnasium's HalfCheetah-v5, its "medium" checkpoint, and trajectories of that policy recorded
+through every partition's local observations.
 
 The paper (appendix "MaMuJoCo", table "Properties of offline datasets on 'HalfCheetah'") collects 100
 medium trajectories per source task with HAPPO, one policy per partition (returns 5043 / 5074 / 4077).
 Here one single-agent policy drives the robot and its trajectories are cut into each partition's
 observations (`envs.MamujocoTask.record`), so every partition sees the same robot behaviour; the
 policy is the same multi-agent policy for any partition (each agent applies its joints' entries).
-"Medium": the checkpoint whose evaluation return is closest to half of the
-best evaluation return of the run; its actions get Gaussian exploration noise (std `--noise`, 0.1)
-while recording, so the 100 episodes differ (seed per episode).
+"Medium": the checkpoint whose evaluation return is closest to half of the best evaluation return
+of the run; its actions get Gaussian exploration noise (std `--noise`, 0.1) while recording, so the
+100 episodes differ (seed per episode).
 
     python hc_behaviour.py train --steps 1000000 --out runs/hc-td3        # hours on a CPU: not run here
     python hc_behaviour.py record --policy runs/hc-td3 --data-dir data      # 100 trajectories per source task
