@@ -9,7 +9,7 @@
     python bench.py markdown results/bench/*.json  # the README's table from saved rows (speed --json)
     python bench.py gpu --threads 4              # the prepared GPU run (about 8 minutes): results/bench/gpu.json
 
-`speed` times the trainer's own update, `train.train_update(.., store.batch(ep), ..)`, on
+`speed` times the trainer's own update, `train.QLearner.update(store.batch(ep), ..)`, on
   * `3m`: the real ODIS file ../shared/data/odis/3m/medium/part_0.h5 (SMAC layout), batch 32;
   * `marine_easy`: the trainer's marine_easy medium datasets (SMAX; generated into --data-dir on
     first use), 3m / 5m / 10m batches in turn as the trainer draws them;
@@ -170,35 +170,32 @@ def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window:
 
 
 # ----------------------------------------------------------------------------------------------
-# the trainer's own pieces this file drives: train.build_nets, train.model_config and train.train_update
-# here; datasets.EpisodeStore and train.load_task_data in load_batches; train.main in short_training
+# the trainer's own pieces this file drives: train.model_config and train.py's learners (QLearner,
+# TD3BCLearner) here; datasets.EpisodeStore and train.load_task_data in load_batches; train.main in
+# short_training
 
 
-def make_nets(cfg, device) -> tuple:
-    """(networks, optimiser(s), clipped parameters) as train.py builds them for `cfg`: the Q-network
-    with Adam over agent and mixer, or the TD3+BC actor-critic with its two optimisers."""
-    nets = train.build_nets(cfg, device)
-    if cfg.action_space == "continuous":                                    # TD3+BC: its own two optimisers
-        return nets, stairs_td3bc.td3bc_optimisers(nets), None
-    params = [*nets["agent"].parameters(), *nets["mixer"].parameters()]
-    return nets, torch.optim.Adam(params, lr=cfg.lr), params
+def make_learner(cfg, args: train.Args, device):
+    """train.py's learner for `cfg` (the Q-network and mixer with Adam, or the TD3+BC actor-critic
+    with its two optimisers), its weights drawn from the current torch seed."""
+    kind = train.TD3BCLearner if cfg.action_space == "continuous" else train.QLearner
+    return kind(cfg, args, device)
 
 
 @dataclasses.dataclass
 class Case:
-    """One case of a benchmark: train.py's arguments, networks, optimiser(s) and dropout generator for
-    a configuration, and the batches it draws (`batch(i)`, load_batches)."""
+    """One case of a benchmark: train.py's arguments and learner for a configuration, its dropout
+    generator, and the batches it draws (`batch(i)`, load_batches)."""
     args: train.Args
     task: envs.Task
-    nets: dict
-    opt: object
-    params: list | None
+    learner: object
     gen: torch.Generator
     batch: object
 
     def update(self, i: int, args: train.Args | None = None) -> dict:
         """train.py's update number i on batch i (with `args` instead of the case's, if given)."""
-        info, _ = train.train_update(self.nets, self.opt, self.params, self.batch(i), self.gen, i, args or self.args)
+        self.learner.args = args or self.args
+        info, _ = self.learner.update(self.batch(i), self.gen, i)
         return info
 
 
@@ -211,8 +208,7 @@ def make_case(kind: str, args: train.Args, data_dir: str, device, seed: int = 0,
                                args.episodes, odis, n_draws)
     cfg = train.model_config(args, task)
     torch.manual_seed(seed)
-    nets, opt, params = make_nets(cfg, device)
-    return Case(args, task, nets, opt, params, torch.Generator(device=device).manual_seed(seed), batch)
+    return Case(args, task, make_learner(cfg, args, device), torch.Generator(device=device).manual_seed(seed), batch)
 
 
 def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_updates: int, data_dir: str,
@@ -311,8 +307,8 @@ def scaling(a):
         b = synthetic(N, N, np.full(32, T))
         cfg = stairs.make_config("stairs", **MARINE)
         torch.manual_seed(0)
-        case = Case(train.Args(), None, *make_nets(cfg, torch.device("cpu")), torch.Generator().manual_seed(0),
-                       lambda i: b)
+        case = Case(train.Args(), None, make_learner(cfg, train.Args(), torch.device("cpu")),
+                    torch.Generator().manual_seed(0), lambda i: b)
         case.update(0)
         t0 = time.perf_counter()
         for i in range(a.updates):
