@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import json
 import os
 import random
@@ -44,6 +43,7 @@ import torch
 from tqdm import tqdm
 
 import envs
+import report
 import stairs
 
 
@@ -171,15 +171,6 @@ def model_config(args: Args, task: envs.Task) -> stairs.StairsConfig:
         return stairs.make_config(args.algo, args.public_code, **task_sizes(task), **parse_overrides(args.cfg))
     except ValueError as e:
         fail(str(e))
-
-
-WIN_RATE, RETURN = ("win_rate", "win rate %", 100.0), ("return", "return", 1.0)   # (results key, label, display scale)
-
-
-def metric(task: envs.Task) -> tuple[str, str, float]:
-    """What evaluation reports for a task set: (key of evaluate's results, label, display scale):
-    the win rate in % (StarCraft, CN), the episode return (MaMuJoCo, as the paper's table)."""
-    return RETURN if task.continuous else WIN_RATE
 
 
 def pick_device(name: str) -> torch.device:
@@ -549,7 +540,7 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
     policy = nets["actor"] if continuous else nets["agent"]                   # what acts in evaluation
     params = [*policy.parameters(), *nets["mixer"].parameters()]
     opt = stairs.td3bc_optimisers(nets) if continuous else torch.optim.Adam(params, lr=cfg.lr)
-    what = metric(first)
+    what = report.task_metric(first)
     key, _, scale = what
     np_rng, gen = np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed)
     update, order, history = 0, [], []
@@ -642,9 +633,10 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
     any_store = next(iter(stores.values()))
     extras = {"dormant_ratio": dormant_ratio(policy, any_store, np.arange(min(64, len(any_store)))),
               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    plot_learning_curve(history, task_set, run_dir / "learning_curve.png", run_dir / "metrics.jsonl", what)
+    report.plot_learning_curve(history, task_set, run_dir / "learning_curve.png", run_dir / "metrics.jsonl", what)
     if not continuous:                                  # attention pictures: the discrete model's token layout only
-        plot_attention(policy, env, attention_tasks(args, task_set), device, run_dir / "attention.png")
+        report.plot_attention(attention_maps(policy, env, attention_tasks(args, task_set), device),
+                              run_dir / "attention.png")
     (run_dir / "summary.json").write_text(json.dumps({"results": final, **extras}, indent=2))
     print(f"seed {seed}: dormant-neuron ratio (tau=0.05) {extras['dormant_ratio']:.3f}, peak RSS {extras['peak_rss_mb']:.0f} MB")
     return {"results": final, **extras}
@@ -660,40 +652,15 @@ def attention_tasks(args: Args, task_set) -> list[str]:
 
 
 # ----------------------------------------------------------------------------------------------
-# pictures
+# attention pictures' data
 
 
-def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=WIN_RATE):
-    """Evaluation (`what` = train.metric) and loss terms over updates."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
-    upd = [h["update"] for h in history]
-    unseen = [n for n in task_set.eval if n not in task_set.train]
-    for label, names in (("source avg", task_set.train), ("unseen avg", unseen)):
-        if names:
-            ax1.plot(upd, [what[2] * np.mean([h["results"][n][what[0]] for n in names]) for h in history], "o-", label=label)
-    ax1.set(xlabel="update", ylabel=what[1], title="greedy evaluation", **({"ylim": (-2, 102)} if what[0] == "win_rate" else {}))
-    ax1.legend()
-    recs = [json.loads(line) for line in open(metrics) if '"loss"' in line]
-    ax2.plot([r["update"] for r in recs], [r["td"] for r in recs], label="TD")
-    ax2.plot([r["update"] for r in recs], [r["reg"] for r in recs], label="regulariser")
-    ax2.set(xlabel="update", title="loss terms", yscale="log")
-    ax2.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_attention(agent, env: str, task_names, device, path: Path, n_times: int = 4):
-    """Attention maps like the paper's figures: queries x keys of the last Spatial-Former layer for
-    agent 0 of one greedy episode, at a few time steps, tokens ordered own / enemy / ally / h_L / h_H."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(len(task_names), n_times, figsize=(3.2 * n_times, 3.2 * len(task_names)), squeeze=False)
-    for row, name in zip(axes, task_names):
+def attention_maps(agent, env: str, task_names, device) -> dict[str, tuple[list[np.ndarray], list[str]]]:
+    """Per task, the last Spatial-Former layer's attention (queries x keys) of agent 0 at every step
+    of one greedy episode, tokens reordered own / enemy / ally / h_L / h_H, and those token labels
+    (for report.plot_attention)."""
+    maps = {}
+    for name in task_names:
         task = envs.get_task(name, env)
         pol = GreedyPolicy(agent, task, device, record_attn=True)
         agent.eval()
@@ -703,20 +670,8 @@ def plot_attention(agent, env: str, task_names, device, path: Path, n_times: int
         his = ["h_L", "h_H"][:agent.cfg.n_his]
         order = [0, *range(1 + Ka, 1 + Ka + Ke), *range(1, 1 + Ka), *range(1 + Ka + Ke, 1 + Ka + Ke + len(his))]
         labels = ["own", *[f"en{j}" for j in range(Ke)], *[f"al{j}" for j in range(Ka)], *his]
-        times = np.unique(np.linspace(0, len(pol.attn) - 1, n_times).round().astype(int))
-        for ax, t in zip(row, times):
-            a = pol.attn[t][order][:, order].numpy()
-            ax.imshow(a, cmap="viridis", vmin=0, vmax=max(a.max(), 1e-6))
-            ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=6)
-            ax.set_yticks(range(len(labels)), labels, fontsize=6)
-            ax.set_title(f"{name}, t={t}", fontsize=9)
-        for ax in row[len(times):]:
-            ax.axis("off")
-    fig.supxlabel("keys")
-    fig.supylabel("queries")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+        maps[name] = [a[order][:, order].numpy() for a in pol.attn], labels
+    return maps
 
 
 # ----------------------------------------------------------------------------------------------
@@ -737,46 +692,6 @@ def behaviour_reference(args: Args, env: str, task_set, props: dict) -> dict:
                                     seed=10_000 + k, progress=False)
             ref[name] = float(stats["win_rate"])
     return ref
-
-
-def results_table(per_seed: list[dict], task_set, reference: dict, title: str,
-                  what=WIN_RATE) -> tuple[str, list[dict]]:
-    """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- std over seeds.
-    `what` (train.metric): the win rate in %, or the return of a MaMuJoCo task set."""
-    key, label_, scale = what
-    rows = []
-    def fmt(vals):
-        vals = scale * np.asarray(vals)
-        return f"{vals.mean():.1f} ± {vals.std():.1f}" if len(vals) > 1 else f"{vals.mean():.1f}"
-    pct = " %" if key == "win_rate" else ""
-    lines = [f"### {title}", "", f"| task | {label_} | behaviour policy{pct} |", "|---|---|---|"]
-    groups = [("Source", list(task_set.train)), ("Unseen", [n for n in task_set.eval if n not in task_set.train])]
-    for label, names in groups:
-        if not names:
-            continue
-        lines.append(f"| **{label} tasks** | | |")
-        for n in names:
-            vals = [r["results"][n][key] for r in per_seed]
-            ref = reference.get(n)
-            lines.append(f"| {n} | {fmt(vals)} | {'n/a' if ref is None else f'{scale * ref:.1f}'} |")
-            rows.append({"task": n, "group": label.lower(), f"{key}_mean": float(np.mean(vals)),
-                         f"{key}_std": float(np.std(vals)), "seeds": len(vals), f"behaviour_{key}": ref})
-    for label, names in groups + [("Overall", list(task_set.eval))]:
-        if names:
-            per = [np.mean([r["results"][n][key] for n in names]) for r in per_seed]
-            lines.append(f"| *{label} avg* | {fmt(per)} | |")
-            rows.append({"task": f"{label.lower()}_avg", "group": "avg", f"{key}_mean": float(np.mean(per)),
-                         f"{key}_std": float(np.std(per)), "seeds": len(per), f"behaviour_{key}": None})
-    return "\n".join(lines), rows
-
-
-def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
-    (run_dir / "results.md").write_text(md + "\n")
-    with open(run_dir / "results.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    (run_dir / "results.json").write_text(json.dumps({"rows": rows, **extra}, indent=2))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -818,9 +733,9 @@ def main(argv=None):
         agent = (stairs.JointNet(cfg) if cfg.action_space == "continuous" else stairs.StairsAgent(cfg)).to(device)
         agent.load_state_dict(ckpt["model"])
         res = evaluate(agent, env, task_set.eval, args.eval_episodes, args.seed[0], device, ckpt.get("obs_norm"))
-        md, rows = results_table([{"results": res}], task_set, {},
+        md, rows = report.results_table([{"results": res}], task_set, {},
                                  f"{saved.algo} on {task_set.name} ({saved.quality}), {args.eval_only}",
-                                 metric(envs.get_task(task_set.train[0], env)))
+                                 report.task_metric(envs.get_task(task_set.train[0], env)))
         print(md)
         return
     task_set, env = check_args(args)
@@ -835,8 +750,8 @@ def main(argv=None):
                 for s in args.seed]
     reference = behaviour_reference(args, env, task_set, props)
     title = f"{args.algo} on {task_set.name}, {args.quality} data, {args.steps} steps, seeds {args.seed} ({env})"
-    md, rows = results_table(per_seed, task_set, reference, title, metric(envs.get_task(task_set.train[0], env)))
-    write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
+    md, rows = report.results_table(per_seed, task_set, reference, title, report.task_metric(envs.get_task(task_set.train[0], env)))
+    report.write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
     print("\n" + md + f"\n\nrun directory: {run_root}")
 
 

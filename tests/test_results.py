@@ -1,5 +1,5 @@
 """The committed results and the paper's numbers beside them: README's result tables are exactly
-what `python sweep.py --readme README.md` builds from the files under results/, and
+what `python sweep.py --readme README.md` (report.readme) builds from the files under results/, and
 results/paper.json is what the paper's .tex says (re-read here by an independent parser)."""
 import json
 import re
@@ -13,19 +13,20 @@ from hypothesis import strategies as st
 
 import envs
 import stairs
+import report
 import sweep
 import train
 from conftest import ROOT
 
 TEX = ROOT.parent / "shared" / "paper" / "stairs-former.tex"
-PAPER = json.loads(sweep.PAPER.read_text())
+PAPER = json.loads(report.PAPER.read_text())
 
 
 def test_readme_tables_are_the_reports_of_the_committed_results(tmp_path):
     shutil.copytree(ROOT / "results", tmp_path / "results")
     readme = tmp_path / "README.md"
     shutil.copy(ROOT / "README.md", readme)
-    assert sweep.readme(readme) >= 2
+    assert report.readme(readme) >= 2
     assert readme.read_text() == (ROOT / "README.md").read_text(), \
         "README's result tables differ from the committed results: run `python sweep.py --readme README.md`"
 
@@ -35,16 +36,16 @@ def test_an_empty_readme_block_is_filled_and_the_text_after_it_kept(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text("intro\n<!-- report: results/cn-sweep -->\n<!-- /report -->\nbetween\n"
                       "<!-- report: results/cn-sweep -->\nold table\n<!-- /report -->\nend\n")
-    assert sweep.readme(readme) == 2
-    table = sweep.report(tmp_path / "results" / "cn-sweep")
+    assert report.readme(readme) == 2
+    table = report.report(tmp_path / "results" / "cn-sweep")
     block = f"<!-- report: results/cn-sweep -->\n{table}\n<!-- /report -->"
     assert readme.read_text() == f"intro\n{block}\nbetween\n{block}\nend\n"
 
 
 def test_readme_without_blocks_is_an_error(tmp_path):
     (tmp_path / "notes.md").write_text("# no result blocks here\n")
-    with pytest.raises(SystemExit):
-        sweep.readme(tmp_path / "notes.md")
+    with pytest.raises(ValueError, match="no '<!-- report"):
+        report.readme(tmp_path / "notes.md")
     assert (tmp_path / "notes.md").read_text() == "# no result blocks here\n"
 
 
@@ -125,7 +126,7 @@ def test_paper_column_averages_its_tasks():
             for n in envs.TASK_SETS["marine_easy"].eval]
     rows += [{"task": f"{g}_avg", "group": "avg"} for g in ("source", "unseen", "overall")]
     per_task = PAPER["per_task"]["marine_easy"]["medium"]["stairs"]
-    cells = sweep.paper_column(per_task, rows)
+    cells = report.paper_column(per_task, rows)
     assert cells[:10] == [f"{per_task[r['task']][0]:.1f}" for r in rows[:10]]
     assert cells[10] == f"*{np.mean([per_task[n][0] for n in ('3m', '5m', '10m')]):.1f}*" == "*88.3*"
     assert cells[12] == "*84.1*"                                       # the paper's own Avg row
@@ -153,7 +154,7 @@ def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):
     shutil.copytree(src, out, ignore=lambda d, names: [n for n in names if Path(d) == src and n not in keep])
     for label in ("wo_std", "stairs+public_b"):
         shutil.copytree(out / "marine_easy-medium-stairs", out / f"marine_easy-medium-{label}")
-    md = sweep.report(out)
+    md = report.report(out)
     stairs_row = next(x for x in md.splitlines() if x.startswith("| stairs | "))
     same = "| " + " | ".join(stairs_row.split(" | ")[1:5])
     assert f"| wo_std {same} | 87.9 | 79.7 |" in md
@@ -166,16 +167,16 @@ def test_report_columns_follow_the_algorithms_then_the_public_options_order():
     """Columns: stairs.ALL_ALGOS's order, each algorithm's public-code options after it in
     stairs.PUBLIC_CODE's order (not alphabetical, which would put double_q between d and e)."""
     labels = ["updet-m", "stairs+public_double_q", "wo_std", "stairs+public_e", "stairs", "stairs+public_d"]
-    assert sorted(labels, key=sweep.column_order) == [
+    assert sorted(labels, key=report.column_order) == [
         "stairs", "stairs+public_d", "stairs+public_e", "stairs+public_double_q", "wo_std", "updet-m"]
 
 
 def test_behaviour_column_averages_only_complete_groups():
     rows = [{"task": "a", "group": "source"}, {"task": "b", "group": "source"}, {"task": "c", "group": "unseen"},
             *[{"task": f"{g}_avg", "group": "avg"} for g in ("source", "unseen", "overall")]]
-    assert sweep.behaviour_column({"a": 0.5, "b": 0.25, "c": 1.0}, rows) == \
+    assert report.behaviour_column({"a": 0.5, "b": 0.25, "c": 1.0}, rows) == \
         ["50.0", "25.0", "100.0", "*37.5*", "*100.0*", "*58.3*"]
-    assert sweep.behaviour_column({"a": 0.5, "b": 0.25}, rows) == ["50.0", "25.0", "n/a", "*37.5*", "", ""]
+    assert report.behaviour_column({"a": 0.5, "b": 0.25}, rows) == ["50.0", "25.0", "n/a", "*37.5*", "", ""]
 
 
 def test_halfcheetah_report_shows_returns_beside_the_papers(tmp_path):
@@ -198,7 +199,7 @@ def test_halfcheetah_report_shows_returns_beside_the_papers(tmp_path):
             (d / "metrics.jsonl").write_text(json.dumps({"update": 12, "updates_per_s": 0.5}) + "\n"
                                              + json.dumps({"update": 12, "eval": r}) + "\n")
             (d / "summary.json").write_text(json.dumps({"results": r}))
-    md = sweep.report(out)
+    md = report.report(out)
     assert "### halfcheetah: return, mean ± std over seeds" in md
     header = next(x for x in md.splitlines() if x.startswith("| task |"))
     assert header == ("| task | medium: stairs | medium: updet-bc | medium: behaviour | medium: stairs (paper) "
@@ -231,7 +232,7 @@ def test_late_average_is_the_mean_of_the_last_common_evaluations(values, k, miss
         for u in want_updates:
             total += (vals[u // 10] + (1 - vals[u // 10] / 2)) / 2
         want.append(total / len(want_updates))
-    per, updates = sweep.late_average(runs, names, "win_rate", k)
+    per, updates = report.late_average(runs, names, "win_rate", k)
     assert updates == want_updates
     np.testing.assert_allclose(per, want, rtol=1e-12)
 
@@ -239,11 +240,11 @@ def test_late_average_is_the_mean_of_the_last_common_evaluations(values, k, miss
 def test_report_has_the_late_averages_of_the_committed_marine_hard_trials():
     """The late table's overall row equals late_average over the committed trials' metrics."""
     out = ROOT / "results" / "medium-comparisons"
-    groups = sweep.finished(out)
+    groups = report.finished(out)
     ts = envs.TASK_SETS["marine_hard"]
-    md = sweep.late_table(ts, {("medium", "stairs"): groups[("marine_hard", "medium", "stairs")]})
-    per, updates = sweep.late_average(groups[("marine_hard", "medium", "stairs")], ts.eval, "win_rate")
-    assert len(updates) == sweep.LATE and len(per) == 3
+    md = report.late_table(ts, {("medium", "stairs"): groups[("marine_hard", "medium", "stairs")]})
+    per, updates = report.late_average(groups[("marine_hard", "medium", "stairs")], ts.eval, "win_rate")
+    assert len(updates) == report.LATE and len(per) == 3
     row = next(x for x in md.splitlines() if x.startswith("| stairs (medium) |")).split(" | ")
     assert row[1:3] == ["3", ", ".join(map(str, updates))]
     assert row[-1] == f"{100 * per.mean():.1f} ± {100 * per.std():.1f} |"

@@ -1,0 +1,411 @@
+"""Result tables, learning curves and the generated Markdown of the project: a run's table
+(train.py), a sweep's report in the paper's layout (sweep.py --report), and the generated blocks of
+README.md, docs/ and the results pages (sweep.py --readme).
+
+    python report.py --report results/cn-sweep        # rebuild one sweep folder's tables and curves
+    python report.py --readme README.md               # rebuild the '<!-- report: ... -->' blocks of a file
+    python report.py --pages                          # rebuild results/README.md and every results/<exp>/README.md
+
+A block `<!-- report: DIR -->` ... `<!-- /report -->` is DIR's sweep report; the other block kinds
+(`<!-- report: claims -->`, ...) are listed in BLOCKS.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+import envs
+import stairs
+
+ROOT = Path(__file__).resolve().parent
+PAPER = ROOT / "results" / "paper.json"      # the paper's result tables, transcribed (checked against the .tex)
+PAPER_ALGOS = ("stairs", "updet-m", "updet-bc")  # its methods that this project also runs
+README_BLOCK = re.compile(r"(<!-- report: (\S+) -->\n)(.*?)(<!-- /report -->)", re.S)   # a block may be empty
+
+WIN_RATE, RETURN = ("win_rate", "win rate %", 100.0), ("return", "return", 1.0)   # (results key, label, display scale)
+
+
+def task_metric(task: envs.Task) -> tuple[str, str, float]:
+    """What evaluation reports for a task set: (key of evaluate's results, label, display scale):
+    the win rate in % (StarCraft, CN), the episode return (MaMuJoCo, as the paper's table)."""
+    return RETURN if task.continuous else WIN_RATE
+
+
+def atomic_write(path: Path, text: str):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------------
+# one run
+
+
+def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=WIN_RATE):
+    """Evaluation (`what` = task_metric) and loss terms over updates."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
+    upd = [h["update"] for h in history]
+    unseen = [n for n in task_set.eval if n not in task_set.train]
+    for label, names in (("source avg", task_set.train), ("unseen avg", unseen)):
+        if names:
+            ax1.plot(upd, [what[2] * np.mean([h["results"][n][what[0]] for n in names]) for h in history], "o-", label=label)
+    ax1.set(xlabel="update", ylabel=what[1], title="greedy evaluation", **({"ylim": (-2, 102)} if what[0] == "win_rate" else {}))
+    ax1.legend()
+    recs = [json.loads(line) for line in open(metrics) if '"loss"' in line]
+    ax2.plot([r["update"] for r in recs], [r["td"] for r in recs], label="TD")
+    ax2.plot([r["update"] for r in recs], [r["reg"] for r in recs], label="regulariser")
+    ax2.set(xlabel="update", title="loss terms", yscale="log")
+    ax2.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+
+def results_table(per_seed: list[dict], task_set, reference: dict, title: str,
+                  what=WIN_RATE) -> tuple[str, list[dict]]:
+    """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- std over seeds.
+    `what` (task_metric): the win rate in %, or the return of a MaMuJoCo task set."""
+    key, label_, scale = what
+    rows = []
+    def fmt(vals):
+        vals = scale * np.asarray(vals)
+        return f"{vals.mean():.1f} ± {vals.std():.1f}" if len(vals) > 1 else f"{vals.mean():.1f}"
+    pct = " %" if key == "win_rate" else ""
+    lines = [f"### {title}", "", f"| task | {label_} | behaviour policy{pct} |", "|---|---|---|"]
+    groups = [("Source", list(task_set.train)), ("Unseen", [n for n in task_set.eval if n not in task_set.train])]
+    for label, names in groups:
+        if not names:
+            continue
+        lines.append(f"| **{label} tasks** | | |")
+        for n in names:
+            vals = [r["results"][n][key] for r in per_seed]
+            ref = reference.get(n)
+            lines.append(f"| {n} | {fmt(vals)} | {'n/a' if ref is None else f'{scale * ref:.1f}'} |")
+            rows.append({"task": n, "group": label.lower(), f"{key}_mean": float(np.mean(vals)),
+                         f"{key}_std": float(np.std(vals)), "seeds": len(vals), f"behaviour_{key}": ref})
+    for label, names in groups + [("Overall", list(task_set.eval))]:
+        if names:
+            per = [np.mean([r["results"][n][key] for n in names]) for r in per_seed]
+            lines.append(f"| *{label} avg* | {fmt(per)} | |")
+            rows.append({"task": f"{label.lower()}_avg", "group": "avg", f"{key}_mean": float(np.mean(per)),
+                         f"{key}_std": float(np.std(per)), "seeds": len(per), f"behaviour_{key}": None})
+    return "\n".join(lines), rows
+
+
+def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
+    (run_dir / "results.md").write_text(md + "\n")
+    with open(run_dir / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (run_dir / "results.json").write_text(json.dumps({"rows": rows, **extra}, indent=2))
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def plot_attention(maps: dict[str, tuple[list[np.ndarray], list[str]]], path: Path, n_times: int = 4):
+    """Attention maps like the paper's figures: one row per task of `maps` (train.attention_maps:
+    queries x keys per step and the token labels), at `n_times` steps spread over the episode."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(len(maps), n_times, figsize=(3.2 * n_times, 3.2 * len(maps)), squeeze=False)
+    for row, (name, (attn, labels)) in zip(axes, maps.items()):
+        times = np.unique(np.linspace(0, len(attn) - 1, n_times).round().astype(int))
+        for ax, t in zip(row, times):
+            a = attn[t]
+            ax.imshow(a, cmap="viridis", vmin=0, vmax=max(a.max(), 1e-6))
+            ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=6)
+            ax.set_yticks(range(len(labels)), labels, fontsize=6)
+            ax.set_title(f"{name}, t={t}", fontsize=9)
+        for ax in row[len(times):]:
+            ax.axis("off")
+    fig.supxlabel("keys")
+    fig.supylabel("queries")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------
+# a sweep folder
+
+
+def finished(out: Path) -> dict:
+    """{(task set, quality, label): [{seed, steps, summary, evals, updates_per_s}]} of every finished
+    trial under out, label being the algorithm or algorithm+public_x (the folder's name after
+    `<task set>-<quality>-`): evals are the metrics.jsonl evaluation records, updates_per_s its training-speed
+    readings (one per logged window)."""
+    groups = {}
+    for summary in sorted(out.glob("*/seed*/summary.json")):
+        d = summary.parent
+        args = json.loads((d / "config.json").read_text())["args"]
+        records = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
+        label = d.parent.name.removeprefix(f"{args['task_set']}-{args['quality']}-")
+        groups.setdefault((args["task_set"], args["quality"], label), []).append(
+            {"seed": args["seed"], "steps": args["steps"], "summary": json.loads(summary.read_text()),
+             "evals": [r for r in records if "eval" in r],
+             "updates_per_s": [r["updates_per_s"] for r in records if "updates_per_s" in r]})
+    for runs in groups.values():
+        runs.sort(key=lambda r: r["seed"])
+    return groups
+
+
+def metric(ts: envs.TaskSet) -> tuple[str, str, float]:
+    """What a task set's tables show (task_metric): win rate % (StarCraft, CN) or return (MaMuJoCo)."""
+    return task_metric(envs.get_task(ts.train[0], ts.env))
+
+
+def cell(row: dict, what=WIN_RATE) -> str:
+    key, _, scale = what
+    m, s = scale * row[f"{key}_mean"], scale * row[f"{key}_std"]
+    return f"{m:.1f} ± {s:.1f}" if row["seeds"] > 1 else f"{m:.1f}"
+
+
+def average_tasks(rows: list[dict]) -> dict[str, list[str]]:
+    """The tasks each average row of `rows` (results_table's) is taken over."""
+    names = {f"{g}_avg": [r["task"] for r in rows if r["group"] == g] for g in ("source", "unseen")}
+    return {**names, "overall_avg": names["source_avg"] + names["unseen_avg"]}
+
+
+def behaviour_column(ref: dict, rows: list[dict], scale: float = 100.0) -> list[str]:
+    """The behaviour policy's win rate (x `scale`: %) or return per task (n/a where it was not
+    measured) and its averages over the same tasks as our average rows (blank unless every task has one)."""
+    names = average_tasks(rows)
+    def avg(task):
+        vals = [ref.get(n) for n in names[task]]
+        return "" if not vals or None in vals else f"*{scale * np.mean(vals):.1f}*"
+    return [avg(r["task"]) if r["group"] == "avg" else "n/a" if ref.get(r["task"]) is None
+            else f"{scale * ref[r['task']]:.1f}" for r in rows]
+
+
+def paper_column(per_task: dict, rows: list[dict]) -> list[str]:
+    """The paper's numbers for one (task set, quality, method), aligned with our `rows`: per-task
+    means, source / unseen averages of those, and the paper's own Avg row as the overall average."""
+    avg = {k: np.mean([per_task[n][0] for n in names]) for k, names in average_tasks(rows).items()}
+    avg["overall_avg"] = per_task["avg"][0]
+    return [f"{per_task[r['task']][0]:.1f}" if r["group"] != "avg" else f"*{avg[r['task']]:.1f}*" for r in rows]
+
+
+def averages_table(title: str, q: str, table: dict, labels: list[str], table4: dict | None = None,
+                   what=WIN_RATE) -> str:
+    """Table 4's layout for one quality: each configuration's number of seeds and averages; with
+    `table4` (the paper's ablation numbers of this task set) those beside."""
+    head = ["configuration", "seeds", "source avg", "unseen avg", "overall avg"]
+    head += ["paper Table 4: seen", "paper Table 4: unseen"] if table4 is not None else []
+    lines = [f"### {title}, average {what[1]} (mean ± std over seeds)", "",
+             "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    for label in labels:
+        avg = {r["task"]: r for r in table[(q, label)] if r["group"] == "avg"}
+        cells = [label, str(avg["overall_avg"]["seeds"]),
+                 *(cell(avg[k], what) for k in ("source_avg", "unseen_avg", "overall_avg"))]
+        if table4 is not None:
+            cells += [str(table4.get(label, {}).get(k, "")) for k in ("source_avg", "unseen_avg")]
+        lines.append("| " + " | ".join(cells) + " |")
+    if table4 is not None:
+        lines += ["", "Table 4's numbers are means over the paper's four dataset qualities (expert, medium, "
+                      "medium-expert, medium-replay) at 30,000 steps; this table has one quality."]
+    return "\n".join(lines)
+
+
+LATE = 3   # evaluations in the late average: the final one alone is one noisy point of a curve
+
+
+def curve(runs: list[dict], names: list[str], key: str) -> tuple[list[int], np.ndarray]:
+    """The updates that every seed evaluated and, at each, every seed's average over the tasks
+    `names` of metric `key`: ([evals], [seeds, evals])."""
+    updates = sorted(set.intersection(*[{e["update"] for e in r["evals"]} for r in runs]))
+    per = [[np.mean([e["eval"][n][key] for n in names]) for e in r["evals"] if e["update"] in updates] for r in runs]
+    return updates, np.array(per)
+
+
+def late_average(runs: list[dict], names: list[str], key: str, k: int = LATE) -> tuple[np.ndarray, list[int]]:
+    """Per seed, the mean over the last `k` evaluations of its `curve`; returns that [seeds] array
+    and the updates it covers."""
+    updates, per = curve(runs, names, key)
+    return per[:, -k:].mean(1), updates[-k:]
+
+
+def late_table(ts, configs: dict, what=WIN_RATE) -> str:
+    """The number of seeds and the source / unseen / overall averages of each configuration over the
+    last LATE evaluations (late_average), mean ± std over seeds: a level less sensitive to where a
+    noisy curve ends."""
+    key, label, _ = what
+    groups = {"source avg": list(ts.train), "unseen avg": [n for n in ts.eval if n not in ts.train],
+              "overall avg": list(ts.eval)}
+    lines = []
+    for (q, algo), runs in configs.items():
+        cells = []
+        for names in groups.values():
+            per, updates = late_average(runs, names, key)
+            cells.append(cell({f"{key}_mean": per.mean(), f"{key}_std": per.std(), "seeds": len(per)}, what))
+        lines.append(f"| {algo} ({q}) | {len(runs)} | {', '.join(map(str, updates))} | " + " | ".join(cells) + " |")
+    return "\n".join([f"### {ts.name}: average {label} over the last {LATE} evaluations (mean ± std over seeds)", "",
+                      "| configuration | seeds | updates | " + " | ".join(groups) + " |", "|---" * (len(groups) + 3) + "|",
+                      *lines])
+
+
+def report(out: Path) -> str:
+    """Write every table and learning curve of `out` from its finished trials; returns the Markdown.
+
+    Beside our columns: the behaviour policy's win rate (computed by the sweep's driver) and, where
+    the paper reports the same task set, quality and method, the paper's number (results/paper.json);
+    with two or more of STAIRS and its ablations on one quality, a Table-4 layout, and with public-code
+    options, their averages beside STAIRS's; then every configuration's averages over its last
+    evaluations (late_table) and its training speed."""
+    groups = finished(out)
+    if not groups:
+        raise ValueError(f"{out}: no finished trials there (looked for */seed*/summary.json)")
+    paper = json.loads(PAPER.read_text())
+    mds = []
+    for ts_name in sorted({k[0] for k in groups}, key=list(envs.TASK_SETS).index):
+        ts, ts_dir = envs.TASK_SETS[ts_name], out / ts_name
+        what = metric(ts)
+        columns = sorted(((k[1], k[2]) for k in groups if k[0] == ts_name),
+                         key=lambda c: (envs.QUALITIES.index(c[0]), *column_order(c[1])))
+        qualities = list(dict.fromkeys(q for q, _ in columns))
+        algos = {q: [a for qq, a in columns if qq == q] for q in qualities}
+        refs = {}
+        for q in qualities:
+            path = ts_dir / f"behaviour-{q}.json"
+            refs[q] = json.loads(path.read_text())["reference"] if path.exists() else {}
+        table, long_rows = {}, []
+        for q, algo in columns:
+            runs = groups[(ts_name, q, algo)]
+            steps = sorted({r["steps"] for r in runs})
+            title = f"{algo} on {ts_name}, {q} data, {'/'.join(map(str, steps))} steps, seeds {[r['seed'] for r in runs]}"
+            md, rows = results_table([r["summary"] for r in runs], ts, refs[q], title, what)
+            write_results(out / f"{ts_name}-{q}-{algo}", md, rows, {"seeds": [r["seed"] for r in runs]})
+            table[(q, algo)] = rows
+            long_rows += [{"quality": q, "algo": algo, **row} for row in rows]
+        first = table[columns[0]]
+        header, cols = [], []                                # cols: one list of cells (aligned with `first`) each
+        for q in qualities:
+            n_seeds = max(r["seeds"] for a in algos[q] for r in table[(q, a)])
+            for algo in algos[q]:
+                header.append(f"{q}: {algo}")
+                cols.append([cell(r, what) + ("" if r["seeds"] == n_seeds else f" (n={r['seeds']})") for r in table[(q, algo)]])
+            header.append(f"{q}: behaviour")
+            cols.append(behaviour_column(refs[q], first, what[2]))
+            for algo in PAPER_ALGOS:
+                per_task = paper["per_task"].get(ts_name, {}).get(q, {}).get(algo)
+                if algo in algos[q] and per_task:
+                    header.append(f"{q}: {algo} (paper)")
+                    cols.append(paper_column(per_task, first))
+        lines = [f"### {ts_name}: {what[1]}, mean ± std over seeds", "",
+                 "| task | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
+        for i, row in enumerate(first):
+            if i == 0 or (row["group"] != first[i - 1]["group"] and row["group"] != "avg"):
+                lines.append(f"| **{row['group'].capitalize()} tasks** |" + " |" * len(header))
+            label = row["task"] if row["group"] != "avg" else f"*{row['task'].replace('_avg', '').capitalize()} avg*"
+            lines.append(f"| {label} | " + " | ".join(c[i] for c in cols) + " |")
+        for q in qualities:
+            ablations = [a for a in algos[q] if a in stairs.ALGOS[:7]]
+            if len(ablations) > 1:
+                lines += ["", averages_table(f"{ts_name}: ablations on {q} data", q, table, ablations,
+                                             paper["ablation"].get(ts_name, {}), what)]
+            options = [a for a in algos[q] if a.startswith("stairs+public_")]
+            if options and "stairs" in algos[q]:
+                lines += ["", averages_table(f"{ts_name}: the public code's options one at a time, {q} data", q,
+                                             table, ["stairs", *options], what=what)]
+        configs = {c: groups[(ts_name, *c)] for c in columns}
+        lines += ["", late_table(ts, configs, what)]
+        lines += ["", "Training speed per trial (mean over its logged windows, updates/s): " + "; ".join(
+            f"{a} ({q}) {np.mean([np.mean(r['updates_per_s']) for r in groups[(ts_name, q, a)]]):.2f}"
+            for q, a in columns) + "."]
+        unfinished = sorted(str(d.relative_to(out)) for d in out.glob(f"{ts_name}-*/seed*")
+                            if not (d / "summary.json").exists())
+        if unfinished:
+            lines += ["", "Trials without results: " + ", ".join(
+                d + (f" ({(out / d / 'error.txt').read_text().strip()})" if (out / d / "error.txt").exists() else "")
+                for d in unfinished)]
+        md = "\n".join(lines)
+        write_results(ts_dir, md, long_rows, {"task_set": ts_name, "columns": [list(c) for c in columns],
+                                                    "unfinished": unfinished})
+        plot_curves(configs, ts, refs, ts_dir / "learning_curve.png", what)
+        mds.append(md)
+    return "\n\n".join(mds)
+
+
+def column_order(label: str) -> tuple[int, int]:
+    """Sort key of a report column: the algorithm's place in stairs.ALL_ALGOS, then its public-code
+    option ("stairs" before "stairs+public_a" ... "stairs+public_double_q", in stairs.PUBLIC_CODE's order)."""
+    algo, _, option = label.partition("+public_")
+    return stairs.ALL_ALGOS.index(algo), (list(stairs.PUBLIC_CODE).index(option) + 1 if option else 0)
+
+
+def plot_curves(configs: dict, ts, refs: dict, path: Path, what=WIN_RATE):
+    """Source and unseen average win rate (or return: `what`, task_metric) vs update, mean (line) and
+    std (band) over seeds; the behaviour policy's average of each quality as a dashed line."""
+    key, label, scale = what
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    unseen = [n for n in ts.eval if n not in ts.train]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for (q, algo), runs in configs.items():
+        for ax, names in zip(axes, (ts.train, unseen)):
+            updates, per = curve(runs, names, key)
+            per = per * scale                                                          # [seeds, evals]
+            ax.plot(updates, per.mean(0), "o-", ms=3, label=f"{algo} ({q})")
+            ax.fill_between(updates, per.mean(0) - per.std(0), per.mean(0) + per.std(0), alpha=0.2)
+    for q, ref in refs.items():
+        for ax, names in zip(axes, (ts.train, unseen)):
+            if ref and all(n in ref for n in names):
+                ax.axhline(scale * np.mean([ref[n] for n in names]), ls="--", lw=1, color="gray")
+                ax.annotate(f"behaviour ({q})", (0, scale * np.mean([ref[n] for n in names])), xycoords=("axes fraction", "data"),
+                            fontsize=7, color="gray", va="bottom")
+    axes[0].set(title=f"{ts.name}: source tasks (avg)", xlabel="update", ylabel=label,
+                **({"ylim": (-2, 102)} if key == "win_rate" else {}))
+    axes[1].set(title=f"{ts.name}: unseen tasks (avg)", xlabel="update")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def readme(path: Path) -> int:
+    """Rebuild every `<!-- report: DIR -->` ... `<!-- /report -->` block of `path` from DIR's
+    finished trials (DIR relative to the file); returns the number of blocks."""
+    text = path.read_text()
+    blocks = README_BLOCK.findall(text)
+    if not blocks:
+        raise ValueError(f"{path}: no '<!-- report: DIR -->' ... '<!-- /report -->' blocks in it")
+    new = README_BLOCK.sub(lambda m: m[1] + report(path.parent / m[2]) + "\n" + m[4], text)
+    atomic_write(path, new)
+    return len(blocks)
+
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--report", metavar="DIR", help="rebuild DIR's tables and curves from its finished trials")
+    what.add_argument("--readme", metavar="FILE", help="rebuild the '<!-- report: ... -->' blocks of FILE")
+    ns = p.parse_args(argv)
+    try:
+        if ns.report:
+            print(report(Path(ns.report)))
+        else:
+            print(f"{ns.readme}: {readme(Path(ns.readme))} result blocks rebuilt")
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+
+
+if __name__ == "__main__":
+    main()
