@@ -22,13 +22,87 @@ TEX = ROOT.parent / "shared" / "paper" / "stairs-former.tex"
 PAPER = json.loads(report.PAPER.read_text())
 
 
-def test_readme_tables_are_the_reports_of_the_committed_results(tmp_path):
-    shutil.copytree(ROOT / "results", tmp_path / "results")
-    readme = tmp_path / "README.md"
-    shutil.copy(ROOT / "README.md", readme)
-    assert report.readme(readme) >= 2
-    assert readme.read_text() == (ROOT / "README.md").read_text(), \
-        "README's result tables differ from the committed results: run `python sweep.py --readme README.md`"
+GENERATED = ["README.md", *sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "docs").glob("*.md"))]
+
+
+def test_generated_blocks_and_results_pages_are_what_the_committed_results_give(tmp_path):
+    """README.md's and docs/'s generated blocks and every results page are exactly what report.py
+    writes from the files under results/ (one report per sweep folder, shared by all of them)."""
+    shutil.copytree(ROOT / "results", tmp_path / "results", ignore=shutil.ignore_patterns("README.md"))
+    for name in GENERATED:
+        (tmp_path / name).parent.mkdir(exist_ok=True)
+        shutil.copy(ROOT / name, tmp_path / name)
+    reports = {}
+    pages = report.pages(tmp_path / "results", reports)
+    committed = {p.relative_to(ROOT).as_posix() for p in (ROOT / "results").glob("**/README.md")}
+    assert {p.relative_to(tmp_path).as_posix() for p in pages} == committed, "a results page is missing or extra"
+    for path, text in pages.items():
+        assert text == (ROOT / path.relative_to(tmp_path)).read_text(), \
+            f"{path.relative_to(tmp_path)} differs from its generator: run `python report.py --pages`"
+    blocks = sum(report.readme(tmp_path / name, reports) for name in GENERATED if report.README_BLOCK.search(
+        (tmp_path / name).read_text()))
+    assert blocks >= 8
+    for name in GENERATED:
+        assert (tmp_path / name).read_text() == (ROOT / name).read_text(), \
+            f"{name}'s generated blocks differ from the committed results: run `python report.py --readme {name}`"
+
+
+def test_readme_is_short_and_tells_no_work_history():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.encode()) <= 25_000
+    for word in ("issue", "session", "SPEC-NOTES", "measured by", "this session"):
+        assert word.lower() not in text.lower(), word
+    for name in GENERATED[1:]:
+        assert "SPEC-NOTES" not in (ROOT / name).read_text() and "issue " not in (ROOT / name).read_text(), name
+
+
+def test_readme_commands_parse_against_the_command_lines():
+    """Every `python train.py ...` and `python sweep.py ...` line of README and docs/ is accepted by
+    its argument parser (paths and placeholders aside)."""
+    text = "\n".join((ROOT / name).read_text().replace("\\\n", " ") for name in GENERATED)
+    commands = re.findall(r"`(python (?:train|sweep)\.py[^`]*)`", text)
+    commands += [re.sub(r"\s+#.*$", "", ln.strip()) for ln in text.splitlines() if re.match(r" {4}python (train|sweep)\.py", ln)]
+    usable = [c.split() for c in commands if not re.search(r"<|\.\.\.|\[", c)]              # placeholders aside
+    train_cmds = [w[2:] for w in usable if w[1] == "train.py"]
+    sweep_cmds = [w[2:] for w in usable if w[1] == "sweep.py"]
+    assert len(train_cmds) >= 2 and len(sweep_cmds) >= 8
+    for argv in train_cmds:
+        train.parse_args(argv)
+    for argv in sweep_cmds:
+        sweep.parse_args(argv)
+
+
+@given(st.lists(st.floats(0, 1), min_size=2, max_size=6), st.lists(st.floats(0, 1), min_size=2, max_size=6))
+@settings(deadline=None)
+def test_verdict_follows_its_stated_rule(a, b):
+    """Oracle: scipy's Welch test; shifting A far above B holds, far below reverses, and the verdict
+    of (a, b) mirrors that of (b, a)."""
+    from scipy import stats
+    a, b = np.array(a), np.array(b)
+    word, p = report.verdict(a, b)
+    t, want = stats.ttest_ind(a, b, equal_var=False)
+    if np.isfinite(want):
+        assert p == pytest.approx(want)
+        assert word == ("level" if want >= report.P_LEVEL else "held" if t > 0 else "reversed")
+    assert report.verdict(a + 10, b + np.linspace(0, 1e-3, len(b)))[0] == "held"
+    assert report.verdict(a - 10, b + np.linspace(0, 1e-3, len(b)))[0] == "reversed"
+    assert {word, report.verdict(b, a)[0]} in ({"level"}, {"held", "reversed"})
+
+
+def test_claims_read_the_committed_trials():
+    """The dormant-neuron claim's figures are the committed ablation trials' summary.json values, a
+    claim without an experiment is "not shown", and the rule is stated above the table."""
+    results = ROOT / "results"
+    rows = report.claim_rows(results, [c for c in report.CLAIMS if c[6] == "dormant" or not c[1]])
+    dormant = [r for r in rows if r["tasks"] == "dormant"]
+    assert len(dormant) == 3 and all(r["paper"].startswith("Marine-Hard") for r in dormant)
+    ratio = lambda algo: 100 * np.array([json.loads(f.read_text())["dormant_ratio"] for f in sorted(
+        (results / "marine-easy-medium-curves" / f"marine_easy-medium-{algo}").glob("seed*/summary.json"))])
+    wo_t, base = ratio("wo_temporal"), ratio("stairs")
+    assert len(wo_t) == 3 and dormant[0]["measured"] == f"{wo_t.mean():.1f} ± {wo_t.std():.1f} vs {base.mean():.1f} ± {base.std():.1f}"
+    assert [r["verdict"] for r in rows if not r["experiment"]] == ["not shown"]
+    table = report.claims_table(results, report.CLAIMS[:1])
+    assert table.index("Rule:") < table.index("| claim |")
 
 
 def test_an_empty_readme_block_is_filled_and_the_text_after_it_kept(tmp_path):
