@@ -441,12 +441,16 @@ EXPERIMENTS = {
     "public-options": "the public code's options (a)-(f) and double Q, one at a time, beside STAIRS on marine_easy",
     "hc-comparisons": "STAIRS (TD3+BC) and UPDeT-BC on MaMuJoCo HalfCheetah, medium data",
     "hc-obs-norm": "the HalfCheetah comparison with TD3+BC's state normalisation (--obs-norm)",
-    "option-d-before-fix": "one public-code option (d) trial kept from an earlier form of that option (not a sweep report)",
+    "option-d-before-fix": ("option (d) trained by code whose fused attention computed wrong gradients on fully "
+                            "masked query rows (large `grad_norm` in its metrics.jsonl, a high `dormant_ratio`); "
+                            "the option's trials in public-options use the corrected layer, which "
+                            "tests/test_stairs.py checks against an explicit masked_fill layer"),
     "hc-behaviour": "the HalfCheetah behaviour policy (TD3) and its medium datasets (hc_behaviour.py)",
     "bench": "training-speed and parameter-count measurements (bench.py) and the side-by-side driver",
     "quick-run": "the README's quick run, from a fresh clone",
 }
-RULE = ("Rule: per seed, the average over the last {late} evaluations of the tasks named; a claim "
+RULE = ("Rule: per seed, the average over its last {late} evaluations of the tasks named (win rate %; "
+        "HalfCheetah: return), or the dormant-neuron ratio (%) of its final network; a claim "
         "\"A beats B\" is **held** when A's seeds are above B's by a Welch t-test at p < {p} (a one-sample "
         "t-test where B is one number, the behaviour policy), **reversed** when below at p < {p}, "
         "**level** otherwise, and **not shown** where no result file holds the comparison.")
@@ -466,11 +470,11 @@ CLAIMS = [
                       ("stalker-zealot-medium", "stalker_zealot")]],
     *[("each component matters: STAIRS beats it without", "marine-easy-medium-curves", "marine_easy", "medium",
        "stairs", a, "unseen") for a in ("wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std")],
-    ("the temporal module lowers the dormant-neuron ratio", "marine-easy-medium-curves", "marine_easy", "medium",
+    ("the temporal module lowers the dormant-neuron ratio (the ratio without it is above)", "marine-easy-medium-curves", "marine_easy", "medium",
      "wo_temporal", "stairs", "dormant"),
-    ("the spatial module lowers the dormant-neuron ratio", "marine-easy-medium-curves", "marine_easy", "medium",
+    ("the spatial module lowers the dormant-neuron ratio (the ratio without it is above)", "marine-easy-medium-curves", "marine_easy", "medium",
      "wo_spatial", "stairs", "dormant"),
-    ("the temporal module lowers it more than the spatial one", "marine-easy-medium-curves", "marine_easy", "medium",
+    ("the temporal module lowers it more than the spatial one (w/o temporal above w/o spatial)", "marine-easy-medium-curves", "marine_easy", "medium",
      "wo_temporal", "wo_spatial", "dormant"),
 ]
 PAPER_TASK_SETS = {"marine_easy": "Marine-Easy", "marine_hard": "Marine-Hard", "stalker_zealot": "Stalker-Zealot",
@@ -505,18 +509,18 @@ def paper_figure(claim: tuple, paper: dict) -> str:
     _, _, ts, q, a, b, which = claim
     name = PAPER_TASK_SETS[ts]
     if which == "dormant":
-        return "Marine-Hard, all 12 tasks (figure, no numbers)"
+        return "Marine-Hard, all 12 tasks (figure \"Average dormant neuron ratios of STAIRS vs. ablations\", no numbers)"
     if ts == "cn":
-        return f"{name} table"
+        return f"{name} table (not transcribed)"
     if b.startswith("wo_"):
         abl = paper["ablation"][ts]
-        return f"{abl[a]['unseen_avg']:.1f} vs {abl[b]['unseen_avg']:.1f} ({name}, mean of four qualities)"
+        return f"{a} {abl[a]['unseen_avg']:.1f} vs {b} {abl[b]['unseen_avg']:.1f} ({name}, mean of four qualities)"
     per = paper["per_task"][ts][q]
     names = task_names(envs.TASK_SETS[ts], which)
     if b == "behaviour":
-        return f"{np.mean([per[a][n][0] for n in names]):.1f} ({name}; its datasets: docs/datasets.md)"
+        return f"{a} {np.mean([per[a][n][0] for n in names]):.1f} ({name}; its datasets' win rates: appendix)"
     avg = lambda m: per[m]["avg"][0] if which == "all" else np.mean([per[m][n][0] for n in names])
-    return f"{avg(a):.1f} vs {avg(b):.1f} ({name})"
+    return f"{a} {avg(a):.1f} vs {b} {avg(b):.1f} ({name})"
 
 
 def claim_rows(results: Path, claims=CLAIMS) -> list[dict]:
@@ -561,13 +565,14 @@ def status_line(results: Path) -> str:
 def claims_table(results: Path, claims=CLAIMS, link: str = "results/") -> str:
     """The claims at a glance: RULE, then one row per claim (claim_rows)."""
     lines = [RULE.format(late=LATE, p=P_LEVEL), "",
-             "| claim | ours: task set, data | paper | measured (A vs B) | seeds | p | verdict |", "|---" * 7 + "|"]
+             "| claim | ours: task set, data | paper | measured here | seeds | p | verdict |", "|---" * 7 + "|"]
     for r in claim_rows(results, claims):
-        unit = "dormant ratio %" if r["tasks"] == "dormant" else f"{r['tasks']} tasks"
+        va, _, vb = r["measured"].partition(" vs ")
+        measured = f"{r['a']} {va} vs {r['b']} {vb}" if r["measured"] else ""
         where = f"[{r['task_set']}, {r['quality']}]({link}{r['experiment']}/README.md)" if r["experiment"] \
             else f"{r['task_set']}, {r['quality']}"
-        p = f"{r['p']:.3f}" if "p" in r else ""
-        lines.append(f"| {r['claim']} ({r['a']} vs {r['b']}, {unit}) | {where} | {r['paper']} | {r['measured']} | "
+        p = "" if "p" not in r else "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
+        lines.append(f"| {r['claim']} | {where} | {r['paper']} | {measured} | "
                      f"{r.get('seeds', '')} | {p} | {r['verdict']} |")
     return "\n".join(lines)
 
