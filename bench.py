@@ -77,7 +77,6 @@ import datasets
 import envs
 import stairs
 import stairs_public
-import stairs_td3bc
 import train
 
 ODIS_3M = Path(__file__).resolve().parent.parent / "shared" / "data" / "odis" / "3m" / "medium" / "part_0.h5"

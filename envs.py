@@ -233,7 +233,7 @@ def _run_batch(task: Task, sim: Simulator, policy: "Policy", seed: int, ids: np.
     """One lock-step batch of episodes; steps only until the longest one ends (no fixed padding).
     A continuous task's policy returns float actions [E, N, Ko] (avail: the agents' real action
     slots) and the batch has the keys of :data:`CONTINUOUS_KEYS`."""
-    E, N, A = sim.n_envs, task.n_agents, task.n_actions
+    E, A = sim.n_envs, task.n_actions
     obs, state, avail = sim.reset(seed, ids)
     rec = {k: [] for k in ("obs", "state", "avail_actions", "actions", "reward", "terminated")}
     active = np.ones(E, bool)

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import json
 import random
 import resource
@@ -48,6 +47,7 @@ from tqdm import tqdm
 
 import datasets
 import envs
+import report
 import stairs
 import stairs_public
 import stairs_td3bc
@@ -198,9 +198,6 @@ def task_sizes(task: envs.Task) -> dict:
                 entity_actions=task.entity_actions, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en)
 
 
-WIN_RATE, RETURN = ("win_rate", "win rate %", 100.0), ("return", "return", 1.0)   # (results key, label, display scale)
-
-
 def metric(task: envs.Task) -> tuple[str, str, float]:
     """What evaluation reports for a task set: (key of evaluate's results, label, display scale):
     the win rate in % (StarCraft, CN), the episode return (MaMuJoCo, as the paper's table)."""
@@ -320,7 +317,7 @@ class QLearner:
     """The discrete model (StarCraft, CN): the Q-network StairsAgent and the mixer trained on the
     loss of §4.4 (TD + regulariser), one Adam step clipped to `grad_clip` per update, a hard copy of
     both into their target networks every `target_interval` updates; acts greedily (GreedyPolicy)."""
-    metric = WIN_RATE
+    metric = report.WIN_RATE
     draws_attention = True                   # attention.png shows this model's token layout
     weights = {"model": "agent", "mixer": "mixer", "target_model": "target_agent", "target_mixer": "target_mixer"}
 
@@ -379,7 +376,7 @@ class TD3BCLearner:
     update (critics every update, actor and targets on its own schedule, no gradient clipping: the
     gradient norm is reported as NaN); acts with the deterministic actor (ActorPolicy). Its
     checkpoint keeps every network under "nets", the actor also as "model", the mixers as "mixer"."""
-    metric = RETURN
+    metric = report.RETURN
     draws_attention = False
 
     @staticmethod
@@ -661,11 +658,11 @@ def finish_run(run: Run) -> dict:
     any_store = next(iter(run.stores.values()))
     extras = {"dormant_ratio": dormant_ratio(run.learner, any_store, np.arange(min(64, len(any_store)))),
               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    plot_learning_curve(run.history, run.task_set, run.dir / "learning_curve.png", run.dir / "metrics.jsonl",
+    report.plot_learning_curve(run.history, run.task_set, run.dir / "learning_curve.png", run.dir / "metrics.jsonl",
                         run.learner.metric)
     if run.learner.draws_attention:
-        plot_attention(run.learner.policy, run.env, attention_tasks(run.args, run.task_set), run.device,
-                       run.dir / "attention.png")
+        report.plot_attention(attention_maps(run.learner.policy, run.env, attention_tasks(run.args, run.task_set),
+                                             run.device), run.dir / "attention.png")
     atomic_write(run.dir / "summary.json", json.dumps({"results": final, **extras}, indent=2))
     print(f"seed {run.seed}: dormant-neuron ratio (tau=0.05) {extras['dormant_ratio']:.3f}, "
           f"peak RSS {extras['peak_rss_mb']:.0f} MB")
@@ -682,40 +679,15 @@ def attention_tasks(args: Args, task_set) -> list[str]:
 
 
 # ----------------------------------------------------------------------------------------------
-# pictures
+# attention pictures' data
 
 
-def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=WIN_RATE):
-    """Evaluation (`what` = train.metric) and loss terms over updates."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
-    upd = [h["update"] for h in history]
-    unseen = [n for n in task_set.eval if n not in task_set.train]
-    for label, names in (("source avg", task_set.train), ("unseen avg", unseen)):
-        if names:
-            ax1.plot(upd, [what[2] * np.mean([h["results"][n][what[0]] for n in names]) for h in history], "o-", label=label)
-    ax1.set(xlabel="update", ylabel=what[1], title="greedy evaluation", **({"ylim": (-2, 102)} if what[0] == "win_rate" else {}))
-    ax1.legend()
-    recs = [json.loads(line) for line in open(metrics) if '"loss"' in line]
-    ax2.plot([r["update"] for r in recs], [r["td"] for r in recs], label="TD")
-    ax2.plot([r["update"] for r in recs], [r["reg"] for r in recs], label="regulariser")
-    ax2.set(xlabel="update", title="loss terms", yscale="log")
-    ax2.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_attention(agent, env: str, task_names, device, path: Path, n_times: int = 4):
-    """Attention maps like the paper's figures: queries x keys of the last Spatial-Former layer for
-    agent 0 of one greedy episode, at a few time steps, tokens ordered own / enemy / ally / h_L / h_H."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(len(task_names), n_times, figsize=(3.2 * n_times, 3.2 * len(task_names)), squeeze=False)
-    for row, name in zip(axes, task_names):
+def attention_maps(agent, env: str, task_names, device) -> dict[str, tuple[list[np.ndarray], list[str]]]:
+    """Per task, the last Spatial-Former layer's attention (queries x keys) of agent 0 at every step
+    of one greedy episode, tokens reordered own / enemy / ally / h_L / h_H, and those token labels
+    (for report.plot_attention)."""
+    maps = {}
+    for name in task_names:
         task = envs.get_task(name, env)
         pol = GreedyPolicy(agent, task, device, record_attn=True)
         agent.eval()
@@ -725,20 +697,8 @@ def plot_attention(agent, env: str, task_names, device, path: Path, n_times: int
         his = ["h_L", "h_H"][:agent.cfg.n_his]
         order = [0, *range(1 + Ka, 1 + Ka + Ke), *range(1, 1 + Ka), *range(1 + Ka + Ke, 1 + Ka + Ke + len(his))]
         labels = ["own", *[f"en{j}" for j in range(Ke)], *[f"al{j}" for j in range(Ka)], *his]
-        times = np.unique(np.linspace(0, len(pol.attn) - 1, n_times).round().astype(int))
-        for ax, t in zip(row, times):
-            a = pol.attn[t][order][:, order].numpy()
-            ax.imshow(a, cmap="viridis", vmin=0, vmax=max(a.max(), 1e-6))
-            ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=6)
-            ax.set_yticks(range(len(labels)), labels, fontsize=6)
-            ax.set_title(f"{name}, t={t}", fontsize=9)
-        for ax in row[len(times):]:
-            ax.axis("off")
-    fig.supxlabel("keys")
-    fig.supylabel("queries")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+        maps[name] = [a[order][:, order].numpy() for a in pol.attn], labels
+    return maps
 
 
 # ----------------------------------------------------------------------------------------------
@@ -759,46 +719,6 @@ def behaviour_reference(args: Args, env: str, task_set, props: dict) -> dict:
                                     seed=10_000 + k, progress=False)
             ref[name] = float(stats["win_rate"])
     return ref
-
-
-def results_table(per_seed: list[dict], task_set, reference: dict, title: str,
-                  what=WIN_RATE) -> tuple[str, list[dict]]:
-    """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- std over seeds.
-    `what` (train.metric): the win rate in %, or the return of a MaMuJoCo task set."""
-    key, label_, scale = what
-    rows = []
-    def fmt(vals):
-        vals = scale * np.asarray(vals)
-        return f"{vals.mean():.1f} ± {vals.std():.1f}" if len(vals) > 1 else f"{vals.mean():.1f}"
-    pct = " %" if key == "win_rate" else ""
-    lines = [f"### {title}", "", f"| task | {label_} | behaviour policy{pct} |", "|---|---|---|"]
-    groups = [("Source", list(task_set.train)), ("Unseen", [n for n in task_set.eval if n not in task_set.train])]
-    for label, names in groups:
-        if not names:
-            continue
-        lines.append(f"| **{label} tasks** | | |")
-        for n in names:
-            vals = [r["results"][n][key] for r in per_seed]
-            ref = reference.get(n)
-            lines.append(f"| {n} | {fmt(vals)} | {'n/a' if ref is None else f'{scale * ref:.1f}'} |")
-            rows.append({"task": n, "group": label.lower(), f"{key}_mean": float(np.mean(vals)),
-                         f"{key}_std": float(np.std(vals)), "seeds": len(vals), f"behaviour_{key}": ref})
-    for label, names in groups + [("Overall", list(task_set.eval))]:
-        if names:
-            per = [np.mean([r["results"][n][key] for n in names]) for r in per_seed]
-            lines.append(f"| *{label} avg* | {fmt(per)} | |")
-            rows.append({"task": f"{label.lower()}_avg", "group": "avg", f"{key}_mean": float(np.mean(per)),
-                         f"{key}_std": float(np.std(per)), "seeds": len(per), f"behaviour_{key}": None})
-    return "\n".join(lines), rows
-
-
-def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
-    (run_dir / "results.md").write_text(md + "\n")
-    with open(run_dir / "results.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    (run_dir / "results.json").write_text(json.dumps({"rows": rows, **extra}, indent=2))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -833,8 +753,8 @@ def evaluate_checkpoint(args: Args, device):
     learner = kind(stairs.StairsConfig(**{**ckpt["config"], "nu": tuple(ckpt["config"]["nu"])}), saved, device)
     learner.policy.load_state_dict(ckpt["model"])
     res = evaluate(learner.policy, env, task_set.eval, args.eval_episodes, args.seed[0], device, ckpt.get("obs_norm"))
-    md, _ = results_table([{"results": res}], task_set, {},
-                          f"{saved.algo} on {task_set.name} ({saved.quality}), {args.eval_only}", kind.metric)
+    md, _ = report.results_table([{"results": res}], task_set, {},
+                                 f"{saved.algo} on {task_set.name} ({saved.quality}), {args.eval_only}", kind.metric)
     print(md)
 
 
@@ -852,8 +772,8 @@ def train_seeds(args: Args, device):
                 for s in args.seed]
     reference = behaviour_reference(args, env, task_set, props)
     title = f"{args.algo} on {task_set.name}, {args.quality} data, {args.steps} steps, seeds {args.seed} ({env})"
-    md, rows = results_table(per_seed, task_set, reference, title, metric(envs.get_task(task_set.train[0], env)))
-    write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
+    md, rows = report.results_table(per_seed, task_set, reference, title, metric(envs.get_task(task_set.train[0], env)))
+    report.write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
     print("\n" + md + f"\n\nrun directory: {run_root}")
 
 

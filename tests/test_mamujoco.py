@@ -407,7 +407,6 @@ def test_obs_norm_scales_every_joint_token_and_the_state_by_the_pooled_statistic
     (the same numbers from every partition of the same robot episodes); EpisodeStore's tokens are the
     raw tokens scaled by them on real slots and zero on padded ones, its state scaled per feature."""
     import torch
-    import train
     S, A, R, lens = single_agent_episodes(2, 6, seed=3)
     qpos = [S[e, :7, env_mamujoco.HC_QPOS[j]] for e in range(2) for j in env_mamujoco.HC_JOINTS]      # state: qpos[1:] (8), qvel (9)
     qvel = [S[e, :7, env_mamujoco.HC_QPOS[j] + 9] for e in range(2) for j in env_mamujoco.HC_JOINTS]
