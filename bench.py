@@ -9,7 +9,7 @@
     python bench.py markdown results/bench/*.json  # the README's table from saved rows (speed --json)
     python bench.py gpu --threads 4              # the prepared GPU run (about 8 minutes): results/bench/gpu.json
 
-`speed` times the trainer's own update, `train.QLearner.update(store.batch(ep), ..)`, on
+`speed` times the trainer's own update, `learners.QLearner.update(store.batch(ep), ..)`, on
   * `3m`: the real ODIS file ../shared/data/odis/3m/medium/part_0.h5 (SMAC layout), batch 32;
   * `marine_easy`: the trainer's marine_easy medium datasets (SMAX; generated into --data-dir on
     first use), 3m / 5m / 10m batches in turn as the trainer draws them;
@@ -75,6 +75,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 import datasets
 import envs
+import learners
 import stairs
 import stairs_public
 import train
@@ -169,15 +170,15 @@ def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window:
 
 
 # ----------------------------------------------------------------------------------------------
-# the trainer's own pieces this file drives: train.model_config and train.py's learners (QLearner,
+# the trainer's own pieces this file drives: learners.model_config and the learners (QLearner,
 # TD3BCLearner) here; datasets.EpisodeStore and train.load_task_data in load_batches; train.main in
 # short_training
 
 
 def make_learner(cfg, args: train.Args, device):
-    """train.py's learner for `cfg` (the Q-network and mixer with Adam, or the TD3+BC actor-critic
+    """The trainer's learner for `cfg` (the Q-network and mixer with Adam, or the TD3+BC actor-critic
     with its two optimisers), its weights drawn from the current torch seed."""
-    kind = train.TD3BCLearner if cfg.action_space == "continuous" else train.QLearner
+    kind = learners.TD3BCLearner if cfg.action_space == "continuous" else learners.QLearner
     return kind(cfg, args, device)
 
 
@@ -205,7 +206,7 @@ def make_case(kind: str, args: train.Args, data_dir: str, device, seed: int = 0,
     T_H = stairs.StairsConfig.T_H                                            # the paper's (no --cfg here)
     task, batch = load_batches(kind, data_dir, device, args.batch_size, args.window, T_H, args.quality,
                                args.episodes, odis, n_draws)
-    cfg = train.model_config(args, task)
+    cfg = learners.model_config(args, task)
     torch.manual_seed(seed)
     return Case(args, task, make_learner(cfg, args, device), torch.Generator(device=device).manual_seed(seed), batch)
 

@@ -6,7 +6,7 @@
 
 The loop is the authors' public code's: every iteration shuffles the training tasks and makes one
 update per task on 32 whole episodes of that task. What an update is belongs to the learner of the
-task set's action space (`learner_type`): `QLearner` for the discrete Q-network (one Adam step on
+task set's action space (learners.py): `QLearner` for the discrete Q-network (one Adam step on
 the loss of §4.4, gradient-norm clip 10, hard target copy every `target_interval` updates),
 `TD3BCLearner` for the continuous actor-critic; the loop, evaluation and checkpoints never ask which.
 Missing datasets are generated through `envs.py`.
@@ -25,13 +25,12 @@ learning_curve.png and attention.png.
 stairs_td3bc.make_td3bc_config instead (`--algo updet-bc` for the UPDeT + TD3+BC baseline): one
 `stairs_td3bc.td3bc_update` per task per step (critics every update, actor and Polyak targets every second;
 --grad-clip and --target-interval do not apply), evaluation of the deterministic actor
-(`ActorPolicy`), results as episode returns; its datasets come from hc_behaviour.py, no attention.png.
+(`learners.ActorPolicy`), results as episode returns; its datasets come from hc_behaviour.py, no attention.png.
 `--obs-norm` adds TD3+BC's state normalisation (`datasets.obs_stats`; off by default: the paper does not say).
 """
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import random
 import resource
@@ -47,9 +46,9 @@ from tqdm import tqdm
 
 import datasets
 import envs
+import learners
 import report
 import stairs
-import stairs_public
 import stairs_td3bc
 from checkpoint import RunError, StopRequest, Stopped, atomic_write, command_line, load_checkpoint, save_checkpoint
 
@@ -166,42 +165,7 @@ def fail(msg: str) -> NoReturn:
 
 
 # ----------------------------------------------------------------------------------------------
-# configuration
-
-
-def parse_overrides(items: list[str]) -> dict:
-    """KEY=VALUE strings -> typed StairsConfig overrides; unknown keys name the valid ones."""
-    valid = {f.name: f for f in fields(stairs.StairsConfig)}
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or key not in valid:
-            fail(f"--cfg {item!r}: expected KEY=VALUE with KEY one of {', '.join(valid)}")
-        default = stairs.StairsConfig.__dataclass_fields__[key].default
-        try:
-            if isinstance(default, bool):
-                if value.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                out[key] = value.lower() in ("true", "1")
-            elif isinstance(default, tuple):
-                out[key] = tuple(int(v) for v in value.split(","))
-            else:
-                out[key] = type(default)(value) if default is not None else value
-        except ValueError:
-            fail(f"--cfg {item!r}: cannot read {value!r} as {type(default).__name__}")
-    return out
-
-
-def task_sizes(task: envs.Task) -> dict:
-    """The StairsConfig fields a task set fixes: token and state-entity feature sizes, action layout."""
-    return dict(d_own=task.d_own, d_oa=task.d_oa, d_en=task.d_en, n_base_actions=task.n_base_actions,
-                entity_actions=task.entity_actions, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en)
-
-
-def metric(task: envs.Task) -> tuple[str, str, float]:
-    """What evaluation reports for a task set: (key of evaluate's results, label, display scale):
-    the win rate in % (StarCraft, CN), the episode return (MaMuJoCo, as the paper's table)."""
-    return learner_type(task).metric
+# device and datasets
 
 
 def pick_device(name: str) -> torch.device:
@@ -233,54 +197,6 @@ def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tupl
 # evaluation
 
 
-class GreedyPolicy:
-    """The trained agent as an envs.Policy: greedy over available actions, histories carried."""
-
-    def __init__(self, agent: stairs.StairsAgent, task: envs.Task, device, record_attn: bool = False):
-        self.agent, self.task, self.device = agent, task, device
-        self.record_attn, self.attn = record_attn, []
-
-    def reset(self, n_envs: int):
-        self.h_L, self.h_H = self.agent.initial_history(n_envs * self.task.n_agents, self.device)
-        self.attn = []
-
-    @torch.no_grad()
-    def act(self, obs, state, avail, t, active):
-        E, N = obs.shape[:2]
-        x = torch.as_tensor(obs, device=self.device).reshape(E * N, -1)          # [E, N, obs] -> [E*N, obs]
-        own, oa, en = self.task.split_obs(x)                                      # envs' token layout
-        out = self.agent(own, oa, en, self.h_L, self.h_H, t, want_attn=self.record_attn)
-        self.h_L, self.h_H = out.h_L, out.h_H
-        if self.record_attn and active[0]:
-            self.attn.append(out.attn[-1].view(E, N, *out.attn[-1].shape[1:])[0, 0, 0].cpu())  # env 0, agent 0, head 0
-        mask = torch.as_tensor(avail, device=self.device).reshape(E * N, -1).bool()
-        _, a = stairs.masked_max(out.q, mask)
-        return a.view(E, N).cpu().numpy()                                          # [E*N] -> [E, N]
-
-
-class ActorPolicy:
-    """A JointNet actor as an envs.Policy of a continuous task: one action per own joint (padded slots
-    0, padded tokens masked), histories carried; the online counterpart of stairs_td3bc.joint_unroll."""
-
-    def __init__(self, actor: stairs_td3bc.JointNet, task: envs.Task, device, norm: dict | None = None):
-        self.actor, self.task, self.device, self.norm = actor, task, device, norm
-        pad = np.concatenate([task.own_mask, task.other_mask], -1)                # [N, Ko + Kx]
-        self.keep, self.own_mask = (torch.as_tensor(m, device=device) for m in (pad, task.own_mask))
-
-    def reset(self, n_envs: int):
-        self.h_L, self.h_H = self.actor.initial_history(n_envs * self.task.n_agents, self.device)
-
-    @torch.no_grad()
-    def act(self, obs, state, avail, t, active):
-        E, N = obs.shape[:2]
-        x = torch.as_tensor(obs, device=self.device)                              # [E, N, obs_dim]
-        own, other = self.task.split_obs(x if self.norm is None else datasets.normalise_obs(x, self.norm))  # [E, N, Ko | Kx, 2]
-        out = self.actor(own.flatten(0, 1), other.flatten(0, 1), self.h_L, self.h_H, t,   # [E*N, K, 2]
-                         self.keep.repeat(E, 1))
-        self.h_L, self.h_H = out.h_L, out.h_H
-        return (out.q.view(E, N, -1) * self.own_mask).cpu().numpy()                # [E*N, Ko] -> [E, N, Ko]
-
-
 def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device, norm: dict | None = None) -> dict:
     """Greedy win rate and return per task (`agent`: the Q-network, or a continuous task's actor,
     which sees observations normalised by `norm`, obs_stats, if given); deterministic for a seed."""
@@ -292,7 +208,7 @@ def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device, no
         for k, name in enumerate(task_names):
             task = envs.get_task(name, env)
             torch.manual_seed(seed + k)
-            policy = learner_type(task).acting(agent, task, device, norm)
+            policy = learners.learner_type(task).acting(agent, task, device, norm)
             _, stats = task.rollout(policy, n_episodes, seed=seed * 1000 + k, progress=False)
             out[name] = {"win_rate": float(stats["win_rate"]), "return": float(stats["return"]),
                          "length": float(stats["length"])}
@@ -300,152 +216,6 @@ def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device, no
         torch.set_num_threads(threads)
         agent.train()
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# the learners: one interface for the discrete and the continuous model
-#
-# A learner builds its networks and optimisers from a StairsConfig (`Learner(cfg, args, device)`) and
-# has: `policy`, the network that acts in evaluation; `update(batch, gen, update)` -> (diagnostics,
-# gradient norm), update number `update` (0-based) on one batch; `acting(net, task, device, norm)`,
-# its policy as an envs.Policy; `unroll(batch)`, the acting network's forward pass over a batch;
-# `state_dict()` / `load_state_dict(ckpt)`, its entries of a checkpoint ("model" is always the
-# acting network's weights: what --eval-only reads). `learner_type` picks it from the task.
-
-
-class QLearner:
-    """The discrete model (StarCraft, CN): the Q-network StairsAgent and the mixer trained on the
-    loss of §4.4 (TD + regulariser), one Adam step clipped to `grad_clip` per update, a hard copy of
-    both into their target networks every `target_interval` updates; acts greedily (GreedyPolicy)."""
-    metric = report.WIN_RATE
-    draws_attention = True                   # attention.png shows this model's token layout
-    weights = {"model": "agent", "mixer": "mixer", "target_model": "target_agent", "target_mixer": "target_mixer"}
-
-    @staticmethod
-    def config(args: Args, task: envs.Task) -> stairs.StairsConfig:
-        if args.obs_norm:
-            fail(f"--obs-norm: TD3+BC's normalisation is for the continuous task sets "
-                 f"({', '.join(n for n, ts in envs.TASK_SETS.items() if ts.env == 'mamujoco')}), not {args.task_set}")
-        return stairs_public.make_config(args.algo, args.public_code, **task_sizes(task), **parse_overrides(args.cfg))
-
-    def __init__(self, cfg: stairs.StairsConfig, args: Args, device):
-        self.cfg, self.args = cfg, args
-        agent, mixer = stairs_public.make_agent(cfg).to(device), stairs_public.make_mixer(cfg).to(device)
-        target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
-        for p in [*target_agent.parameters(), *target_mixer.parameters()]:
-            p.requires_grad_(False)
-        self.nets = {"agent": agent, "mixer": mixer, "target_agent": target_agent, "target_mixer": target_mixer}
-        self.policy, self.params = agent, [*agent.parameters(), *mixer.parameters()]
-        self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
-
-    def update(self, batch: stairs.Batch, gen: torch.Generator, update: int) -> tuple[dict, torch.Tensor]:
-        """The loss (§4.4), one clipped Adam step, and the hard target copy every `target_interval`
-        updates: with `datasets.EpisodeStore.batch` the whole per-update work of the training loop (what
-        bench.py times)."""
-        nets = self.nets
-        loss, info = stairs_public.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
-                                        batch, gen, precision=self.args.precision, overlap=self.args.overlap)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(self.params, self.args.grad_clip)
-        self.opt.step()
-        if (update + 1) % self.args.target_interval == 0:
-            nets["target_agent"].load_state_dict(nets["agent"].state_dict())
-            nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
-        return info, gnorm
-
-    @staticmethod
-    def acting(net: stairs.StairsAgent, task: envs.Task, device, norm: dict | None = None) -> "GreedyPolicy":
-        return GreedyPolicy(net, task, device)
-
-    def unroll(self, batch: stairs.Batch):
-        return stairs.unroll(self.policy, batch.own, batch.oa, batch.en, batch.filled.sum(1))
-
-    def state_dict(self) -> dict:
-        return {key: self.nets[name].state_dict() for key, name in self.weights.items()} | {"optimizer": self.opt.state_dict()}
-
-    def load_state_dict(self, ckpt: dict):
-        for key, name in self.weights.items():
-            self.nets[name].load_state_dict(ckpt[key])
-        self.opt.load_state_dict(ckpt["optimizer"])
-
-
-class TD3BCLearner:
-    """The continuous model (MaMuJoCo): the TD3+BC actor-critic of stairs_td3bc.make_td3bc_config (actor,
-    twin critics with a mixer each, their targets; stairs_td3bc.build_td3bc), one stairs_td3bc.td3bc_update per
-    update (critics every update, actor and targets on its own schedule, no gradient clipping: the
-    gradient norm is reported as NaN); acts with the deterministic actor (ActorPolicy). Its
-    checkpoint keeps every network under "nets", the actor also as "model", the mixers as "mixer"."""
-    metric = report.RETURN
-    draws_attention = False
-
-    @staticmethod
-    def config(args: Args, task: envs.Task) -> stairs.StairsConfig:
-        if args.public_code:
-            fail("--public-code: the authors' public code has no MaMuJoCo model (stairs_td3bc.py docstring)")
-        return stairs_td3bc.make_td3bc_config(args.algo, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en,
-                                        **parse_overrides(args.cfg))
-
-    def __init__(self, cfg: stairs.StairsConfig, args: Args, device):
-        self.cfg, self.args = cfg, args
-        self.nets = stairs_td3bc.build_td3bc(cfg).to(device)
-        self.policy, self.opt = self.nets["actor"], stairs_td3bc.td3bc_optimisers(self.nets)
-
-    def update(self, batch: stairs_td3bc.JointBatch, gen: torch.Generator, update: int) -> tuple[dict, float]:
-        return stairs_td3bc.td3bc_update(self.nets, self.opt, batch, update, gen, precision=self.args.precision), float("nan")
-
-    @staticmethod
-    def acting(net: stairs_td3bc.JointNet, task: envs.Task, device, norm: dict | None = None) -> "ActorPolicy":
-        return ActorPolicy(net, task, device, norm)
-
-    def unroll(self, batch: stairs_td3bc.JointBatch):
-        return stairs_td3bc.joint_unroll(self.policy, batch, batch.filled.sum(1))
-
-    def state_dict(self) -> dict:
-        return {"model": self.policy.state_dict(), "mixer": self.nets["mixer"].state_dict(),
-                "nets": self.nets.state_dict(), "optimizer": {k: o.state_dict() for k, o in self.opt.items()}}
-
-    def load_state_dict(self, ckpt: dict):
-        self.nets.load_state_dict(ckpt["nets"])
-        for k, o in self.opt.items():
-            o.load_state_dict(ckpt["optimizer"][k])
-
-
-def learner_type(task: envs.Task) -> type[QLearner] | type[TD3BCLearner]:
-    """The learner of a task's action space: the one place that asks whether it is continuous."""
-    return TD3BCLearner if task.continuous else QLearner
-
-
-def model_config(args: Args, task: envs.Task) -> stairs.StairsConfig:
-    """The model of --algo for the task set (its learner's: the discrete Q-network, or the TD3+BC
-    actor-critic of a continuous task); a bad --cfg value raises RunError with stairs' message."""
-    try:
-        return learner_type(task).config(args, task)
-    except RunError:
-        raise
-    except ValueError as e:
-        fail(str(e))
-
-
-def dormant_ratio(learner: QLearner | TD3BCLearner, store: datasets.EpisodeStore, ep, tau: float = 0.05) -> float:
-    """Fraction of dormant FFN neurons of the acting network (Sokar et al. 2023): s_i = E|h_i| / mean_j E|h_j| <= tau."""
-    acts = []
-    hooks = [m.register_forward_hook(lambda mod, i, o: acts.append((mod, o.detach().abs().flatten(0, -2).mean(0))))
-             for m in learner.policy.modules() if isinstance(m, torch.nn.ReLU)]
-    with torch.no_grad():
-        learner.unroll(store.batch(ep))
-    for h in hooks:
-        h.remove()
-    per_mod = {}
-    for mod, a in acts:
-        per_mod.setdefault(mod, []).append(a)
-    dormant = total = 0
-    for a_list in per_mod.values():
-        s = torch.stack(a_list).mean(0)
-        s = s / s.mean().clamp(min=1e-12)
-        dormant += int((s <= tau).sum())
-        total += s.numel()
-    return dormant / max(total, 1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -482,7 +252,7 @@ class Run:
     stores: dict
     props: dict
     device: torch.device
-    learner: QLearner | TD3BCLearner
+    learner: learners.QLearner | learners.TD3BCLearner
     np_rng: np.random.Generator
     gen: torch.Generator
     update: int = 0
@@ -560,8 +330,8 @@ def start_run(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: 
     run_dir.mkdir(parents=True, exist_ok=True)
     random.seed(seed), np.random.seed(seed), torch.manual_seed(seed)
     first = next(iter(stores.values())).task
-    cfg = model_config(args, first)
-    learner = learner_type(first)(cfg, args, device)
+    cfg = learners.model_config(args, first)
+    learner = learners.learner_type(first)(cfg, args, device)
     run = Run(args, seed, run_dir, env, task_set, stores, props, device, learner,
               np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed))
     if resume is not None:
@@ -656,7 +426,7 @@ def finish_run(run: Run) -> dict:
     """The seed's summary (final evaluation, dormant ratio, peak memory) and pictures."""
     final = run.history[-1]["results"]
     any_store = next(iter(run.stores.values()))
-    extras = {"dormant_ratio": dormant_ratio(run.learner, any_store, np.arange(min(64, len(any_store)))),
+    extras = {"dormant_ratio": learners.dormant_ratio(run.learner, any_store, np.arange(min(64, len(any_store)))),
               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     report.plot_learning_curve(run.history, run.task_set, run.dir / "learning_curve.png", run.dir / "metrics.jsonl",
                         run.learner.metric)
@@ -689,7 +459,7 @@ def attention_maps(agent, env: str, task_names, device) -> dict[str, tuple[list[
     maps = {}
     for name in task_names:
         task = envs.get_task(name, env)
-        pol = GreedyPolicy(agent, task, device, record_attn=True)
+        pol = learners.GreedyPolicy(agent, task, device, record_attn=True)
         agent.eval()
         task.rollout(pol, 32, seed=0, progress=False)   # the evaluation's batch shape: no new JIT compile
         agent.train()
@@ -738,7 +508,7 @@ def check_args(args: Args) -> tuple[envs.TaskSet, str]:
     qualities = envs.task_qualities(first)
     if args.quality not in qualities:
         fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
-    model_config(args, first)
+    learners.model_config(args, first)
     attention_tasks(args, task_set)
     return task_set, env
 
@@ -749,7 +519,7 @@ def evaluate_checkpoint(args: Args, device):
     saved = Args(**ckpt["args"])
     task_set = envs.TASK_SETS[saved.task_set]
     env = args.env or saved.env or task_set.env
-    kind = learner_type(envs.get_task(task_set.train[0], env))
+    kind = learners.learner_type(envs.get_task(task_set.train[0], env))
     learner = kind(stairs.StairsConfig(**{**ckpt["config"], "nu": tuple(ckpt["config"]["nu"])}), saved, device)
     learner.policy.load_state_dict(ckpt["model"])
     res = evaluate(learner.policy, env, task_set.eval, args.eval_episodes, args.seed[0], device, ckpt.get("obs_norm"))
@@ -772,7 +542,7 @@ def train_seeds(args: Args, device):
                 for s in args.seed]
     reference = behaviour_reference(args, env, task_set, props)
     title = f"{args.algo} on {task_set.name}, {args.quality} data, {args.steps} steps, seeds {args.seed} ({env})"
-    md, rows = report.results_table(per_seed, task_set, reference, title, metric(envs.get_task(task_set.train[0], env)))
+    md, rows = report.results_table(per_seed, task_set, reference, title, learners.metric(envs.get_task(task_set.train[0], env)))
     report.write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
     print("\n" + md + f"\n\nrun directory: {run_root}")
 

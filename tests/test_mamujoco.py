@@ -375,14 +375,14 @@ def test_rollout_refuses_an_action_on_a_padded_slot():
 
 @pytest.mark.parametrize("name,obs_norm", [("hc-1-2-3", False), ("hc-2-2-2", False), ("hc-1-2-3", True)])
 def test_actor_policy_online_equals_the_offline_unroll(name, obs_norm):
-    """train.ActorPolicy acting in the MaMuJoCo env (tokens from raw observations, histories carried)
+    """learners.ActorPolicy acting in the MaMuJoCo env (tokens from raw observations, histories carried)
     and stairs_td3bc.joint_unroll over the recorded episodes through datasets.EpisodeStore (the training
     batches) give the same actions at every step: the online and offline paths agree, also with
     --obs-norm's statistics (the policy normalises raw observations, the store its dataset); the batch
     is a valid JointBatch that the TD3+BC losses take."""
+    import learners
     import stairs_td3bc
     import torch
-    import train
     t = env_mamujoco.MamujocoTask(name)
     t.episode_limit = 6
     torch.manual_seed(0)
@@ -390,7 +390,7 @@ def test_actor_policy_online_equals_the_offline_unroll(name, obs_norm):
                                    mixer_dim=8, mixer_heads=2, T_H=2)
     nets = stairs_td3bc.build_td3bc(cfg)
     norm = datasets.obs_stats(t, [_episodes("hc-6")]) if obs_norm else None
-    episodes, _ = t.rollout(train.ActorPolicy(nets["actor"], t, torch.device("cpu"), norm), 3, seed=2, progress=False, n_envs=2)
+    episodes, _ = t.rollout(learners.ActorPolicy(nets["actor"], t, torch.device("cpu"), norm), 3, seed=2, progress=False, n_envs=2)
     store = datasets.EpisodeStore(t, episodes, torch.device("cpu"), norm)
     b = store.batch(np.arange(3))
     stairs_td3bc.check_joint_batch(b, cfg)

@@ -19,6 +19,7 @@ from hypothesis import given, strategies as st
 
 import datasets
 import envs
+import learners
 import stairs
 import stairs_public
 import train
@@ -169,13 +170,13 @@ def test_public_code_builds_mt_qattn_and_cfg_switches_back():
     task = envs.get_task("cn-2", "mpe")
     for extra, cls in (([], stairs.MTQattnMixer), (["--cfg", "mixer=qatten"], stairs.QattenMixer)):
         args = train.parse_args(["--task-set", "cn", "--public-code", *extra])
-        nets = train.QLearner(train.model_config(args, task), args, torch.device("cpu")).nets
+        nets = learners.QLearner(learners.model_config(args, task), args, torch.device("cpu")).nets
         assert type(nets["mixer"]) is cls and type(nets["target_mixer"]) is cls
 
 
 def test_evaluation_is_deterministic_for_a_seed():
     task = envs.get_task("cn-2", "mpe")
-    cfg = stairs_public.make_config("stairs", **train.task_sizes(task))
+    cfg = stairs_public.make_config("stairs", **learners.task_sizes(task))
     torch.manual_seed(0)
     agent = stairs.StairsAgent(cfg)
     runs = [train.evaluate(agent, "mpe", ["cn-2", "cn-3"], 4, seed=s, device=torch.device("cpu")) for s in (3, 3, 4)]
@@ -267,8 +268,8 @@ def test_window_trains_on_windows_and_old_runs_still_resume(tmp_path, data_dir, 
     """--window 3: every update's batch is at most 3 steps (+ the bootstrap slot) long; without it the
     whole episodes. A checkpoint's arguments saved before the option existed compare as window 0."""
     seen = []
-    real = train.QLearner.update
-    monkeypatch.setattr(train.QLearner, "update", lambda self, batch, *a: (seen.append(batch.filled.shape[1]), real(self, batch, *a))[1])
+    real = learners.QLearner.update
+    monkeypatch.setattr(learners.QLearner, "update", lambda self, batch, *a: (seen.append(batch.filled.shape[1]), real(self, batch, *a))[1])
     train.main([*TINY, "--steps", "2", "--window", "3", "--data-dir", str(data_dir), "--out", str(tmp_path / "w")])
     assert len(seen) == 4 and max(seen) <= 4
     seen.clear()
