@@ -1,9 +1,10 @@
 """Executable specification of stairs_public.py: the public code's variants (a)-(f) and double Q.
 
-The properties of test_stairs.py run again here on the public code's configurations (`variant`
-swaps the configuration under test of test_stairs.py: stairs_public's make_config, make_agent,
-make_mixer and stairs_loss with one option, or all of them), followed by the properties that only
-the variants have and the checks that the variants build the paper's parameters in the same order.
+The properties of test_stairs.py and test_stairs_loss.py run again here on the public code's
+configurations (`variant` swaps the configuration under test of both: stairs_public's make_config,
+make_agent, make_mixer and stairs_loss with one option, or all of them), followed by the properties
+that only the variants have and the checks that the variants build the paper's parameters in the
+same order.
 """
 import contextlib
 import math
@@ -15,6 +16,7 @@ from hypothesis import given, strategies as st
 import stairs
 import stairs_public
 import test_stairs as paper
+import test_stairs_loss as paper_loss
 from test_stairs import SIZES, SMALL, close, episodes_st, make_batch, networks, randn, seeds
 
 torch.set_num_threads(1)
@@ -26,18 +28,21 @@ EVERY = {k: v for option in stairs_public.PUBLIC_CODE.values() for k, v in optio
 
 @contextlib.contextmanager
 def variant(option: str):
-    """test_stairs.py's configuration under test becomes the public code's `option` ("all": public_code=True)."""
+    """The configuration under test of test_stairs.py and test_stairs_loss.py becomes the public
+    code's `option` ("all": public_code=True)."""
     keys = EVERY if option == "all" else stairs_public.PUBLIC_CODE[option]
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(paper, "make_config", lambda algo="stairs", **kw: stairs_public.make_config(algo, **{**SIZES, **keys, **kw}))
-        mp.setattr(paper, "build_agent", stairs_public.make_agent)
-        mp.setattr(paper, "build_mixer", stairs_public.make_mixer)
-        mp.setattr(paper, "stairs_loss", stairs_public.stairs_loss)
+        for module in (paper, paper_loss):
+            mp.setattr(module, "make_config",
+                       lambda algo="stairs", **kw: stairs_public.make_config(algo, **{**SIZES, **keys, **kw}))
+            mp.setattr(module, "build_agent", stairs_public.make_agent)
+            mp.setattr(module, "build_mixer", stairs_public.make_mixer)
+            mp.setattr(module, "stairs_loss", stairs_public.stairs_loss)
         yield
 
 
 def run(test, option, **kw):
-    """One example of a hypothesis property of test_stairs.py under `variant(option)`."""
+    """One example of a hypothesis property of test_stairs.py or test_stairs_loss.py under `variant(option)`."""
     with variant(option):
         test.hypothesis.inner_test(**kw)
 
@@ -125,10 +130,10 @@ def test_dropping_by_mask_equals_removing_the_token(R, kept_oa, kept_en, t, opti
 
 @given(M=st.integers(1, 3), N=st.integers(1, 15), Ke=st.integers(0, 5), seed=seeds)
 def test_mt_qattn_is_monotone_permutation_invariant_and_ignores_padding(M, N, Ke, seed):
-    """(f): the mixer properties of test_stairs.py for mt_qattn."""
-    for test in (paper.test_mixer_is_monotone, paper.test_mixer_is_permutation_invariant):
+    """(f): the mixer properties of test_stairs_loss.py for mt_qattn."""
+    for test in (paper_loss.test_mixer_is_monotone, paper_loss.test_mixer_is_permutation_invariant):
         run(test, "f", M=M, N=N, Ke=Ke, seed=seed)
-    run(paper.test_mixer_padding_changes_nothing, "f", M=M, N=min(N, 12), Ke=min(Ke, 4), Pn=2, Pe=1, seed=seed)
+    run(paper_loss.test_mixer_padding_changes_nothing, "f", M=M, N=min(N, 12), Ke=min(Ke, 4), Pn=2, Pe=1, seed=seed)
 
 
 @given(episodes=st.lists(st.tuples(st.integers(1, 6), st.booleans(), st.booleans()), min_size=1, max_size=3),
@@ -136,42 +141,42 @@ def test_mt_qattn_is_monotone_permutation_invariant_and_ignores_padding(M, N, Ke
        algo=st.sampled_from(stairs.ALGOS), train=st.booleans(), entity_actions=st.booleans(), option=options,
        seed=seeds)
 def test_loss_equals_per_step_oracle(episodes, N, Ka, Ke, extra, algo, train, entity_actions, option, seed):
-    """(d), (e), double Q: stairs_public.stairs_loss equals test_stairs.loss_oracle, which reads them from cfg."""
-    run(paper.test_loss_equals_per_step_oracle, option, episodes=episodes, N=N, Ka=Ka, Ke=Ke, extra=extra,
+    """(d), (e), double Q: stairs_public.stairs_loss equals test_stairs_loss.loss_oracle, which reads them from cfg."""
+    run(paper_loss.test_loss_equals_per_step_oracle, option, episodes=episodes, N=N, Ka=Ka, Ke=Ke, extra=extra,
         algo=algo, train=train, entity_actions=entity_actions, seed=seed)
 
 
 @given(episodes=episodes_st, N=st.integers(1, 2), Ke=st.integers(1, 2), algo=st.sampled_from(stairs.ALGOS),
        train=st.booleans(), option=options, seed=seeds)
 def test_padded_steps_contribute_nothing(episodes, N, Ke, algo, train, option, seed):
-    run(paper.test_padded_steps_contribute_nothing, option, episodes=episodes, N=N, Ke=Ke, algo=algo, train=train,
+    run(paper_loss.test_padded_steps_contribute_nothing, option, episodes=episodes, N=N, Ke=Ke, algo=algo, train=train,
         seed=seed)
 
 
 @given(algo=st.sampled_from(stairs.ALGOS), option=options, seed=seeds)
 def test_no_gradient_reaches_the_target_network(algo, option, seed):
     """Also the double-Q argmax pass builds no autograd graph."""
-    run(paper.test_no_gradient_reaches_the_target_network, option, algo=algo, seed=seed)
+    run(paper_loss.test_no_gradient_reaches_the_target_network, option, algo=algo, seed=seed)
 
 
 @pytest.mark.parametrize("algo", stairs.ALGOS)
 def test_every_configuration_trains(algo):
     with variant("all"):
-        paper.test_every_configuration_trains(algo)
+        paper_loss.test_every_configuration_trains(algo)
 
 
 @pytest.mark.parametrize("algo", ["stairs", "updet-m"])
 def test_bf16_autocast_loss_is_close_to_fp32(algo):
     """A fully masked attention row of (d) stays uniform, not NaN, under bf16 autocast too."""
     with variant("all"):
-        paper.test_bf16_autocast_loss_is_close_to_fp32(algo)
+        paper_loss.test_bf16_autocast_loss_is_close_to_fp32(algo)
 
 
 @pytest.mark.parametrize("option", ["double_q", "all"])
 def test_overlapped_target_pass_gives_the_same_loss_and_gradients(option):
     """The double-Q pass runs on the second thread too."""
     with variant(option):
-        paper.test_overlapped_target_pass_gives_the_same_loss_and_gradients()
+        paper_loss.test_overlapped_target_pass_gives_the_same_loss_and_gradients()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -258,7 +263,7 @@ def test_mt_qattn_equals_its_formula(M, N, Ke, seed):
     """(f), oracle: the batched mt_qattn equals its formula written as loops, in value
     and in the gradient w.r.t. the Q_i; its parameter count is fixed by the config alone."""
     with variant("f"):
-        mixer, gen = paper.random_mixer(seed), torch.Generator().manual_seed(seed)
+        mixer, gen = paper_loss.random_mixer(seed), torch.Generator().manual_seed(seed)
     assert isinstance(mixer, stairs_public.MTQattnMixer)
     q, ally, en = randn(gen, M, N).requires_grad_(True), randn(gen, M, N, 3), randn(gen, M, Ke, 2)
     y, y_oracle = mixer(q, ally, en), mt_qattn_oracle(mixer, q, ally, en)
