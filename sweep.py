@@ -61,6 +61,7 @@ import torch
 from tqdm import tqdm
 
 import envs
+import pages
 import report
 import stairs_public
 import train
@@ -316,12 +317,12 @@ def main(argv=None):
 
 
 def run(ns):
-    """The command line's work: --report or --readme (report.py's), or run the grid's pending trials."""
+    """The command line's work: --report (report.py's) or --readme (pages.py's), or run the grid's pending trials."""
     if ns.report:
         print(report.report(Path(ns.report)))
         return
     if ns.readme:
-        print(f"{ns.readme}: {report.readme(Path(ns.readme))} result blocks rebuilt")
+        print(f"{ns.readme}: {pages.readme(Path(ns.readme))} result blocks rebuilt")
         return
     t0 = time.perf_counter()
     check_sweep_args(ns)

@@ -1,5 +1,5 @@
 """The committed results and the paper's numbers beside them: README's result tables are exactly
-what `python sweep.py --readme README.md` (report.readme) builds from the files under results/, and
+what `python sweep.py --readme README.md` (pages.readme) builds from the files under results/, and
 results/paper.json is what the paper's .tex says (re-read here by an independent parser)."""
 import json
 import re
@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import envs
+import pages
 import stairs
 import report
 import stairs_public
@@ -27,25 +28,25 @@ GENERATED = ["README.md", *sorted(p.relative_to(ROOT).as_posix() for p in (ROOT 
 
 
 def test_generated_blocks_and_results_pages_are_what_the_committed_results_give(tmp_path):
-    """README.md's and docs/'s generated blocks and every results page are exactly what report.py
+    """README.md's and docs/'s generated blocks and every results page are exactly what pages.py
     writes from the files under results/ (one report per sweep folder, shared by all of them)."""
     shutil.copytree(ROOT / "results", tmp_path / "results", ignore=shutil.ignore_patterns("README.md"))
     for name in GENERATED:
         (tmp_path / name).parent.mkdir(exist_ok=True)
         shutil.copy(ROOT / name, tmp_path / name)
     reports = {}
-    pages = report.pages(tmp_path / "results", reports)
+    texts = pages.pages(tmp_path / "results", reports)
     committed = {p.relative_to(ROOT).as_posix() for p in (ROOT / "results").glob("**/README.md")}
-    assert {p.relative_to(tmp_path).as_posix() for p in pages} == committed, "a results page is missing or extra"
-    for path, text in pages.items():
+    assert {p.relative_to(tmp_path).as_posix() for p in texts} == committed, "a results page is missing or extra"
+    for path, text in texts.items():
         assert text == (ROOT / path.relative_to(tmp_path)).read_text(), \
-            f"{path.relative_to(tmp_path)} differs from its generator: run `python report.py --pages`"
-    blocks = sum(report.readme(tmp_path / name, reports) for name in GENERATED if report.README_BLOCK.search(
+            f"{path.relative_to(tmp_path)} differs from its generator: run `python pages.py --pages`"
+    blocks = sum(pages.readme(tmp_path / name, reports) for name in GENERATED if pages.README_BLOCK.search(
         (tmp_path / name).read_text()))
     assert blocks >= 8
     for name in GENERATED:
         assert (tmp_path / name).read_text() == (ROOT / name).read_text(), \
-            f"{name}'s generated blocks differ from the committed results: run `python report.py --readme {name}`"
+            f"{name}'s generated blocks differ from the committed results: run `python pages.py --readme {name}`"
 
 
 def test_readme_is_short_and_tells_no_work_history():
@@ -80,21 +81,21 @@ def test_verdict_follows_its_stated_rule(a, b):
     of (a, b) mirrors that of (b, a)."""
     from scipy import stats
     a, b = np.array(a), np.array(b)
-    word, p = report.verdict(a, b)
+    word, p = pages.verdict(a, b)
     t, want = stats.ttest_ind(a, b, equal_var=False)
     if np.isfinite(want):
         assert p == pytest.approx(want)
-        assert word == ("level" if want >= report.P_LEVEL else "held" if t > 0 else "reversed")
-    assert report.verdict(a + 10, b + np.linspace(0, 1e-3, len(b)))[0] == "held"
-    assert report.verdict(a - 10, b + np.linspace(0, 1e-3, len(b)))[0] == "reversed"
-    assert {word, report.verdict(b, a)[0]} in ({"level"}, {"held", "reversed"})
+        assert word == ("level" if want >= pages.P_LEVEL else "held" if t > 0 else "reversed")
+    assert pages.verdict(a + 10, b + np.linspace(0, 1e-3, len(b)))[0] == "held"
+    assert pages.verdict(a - 10, b + np.linspace(0, 1e-3, len(b)))[0] == "reversed"
+    assert {word, pages.verdict(b, a)[0]} in ({"level"}, {"held", "reversed"})
 
 
 def test_claims_read_the_committed_trials():
     """The dormant-neuron claim's figures are the committed ablation trials' summary.json values, a
     claim without an experiment is "not shown", and the rule is stated above the table."""
     results = ROOT / "results"
-    rows = report.claim_rows(results, [c for c in report.CLAIMS if c[6] == "dormant" or not c[1]])
+    rows = pages.claim_rows(results, [c for c in pages.CLAIMS if c[6] == "dormant" or not c[1]])
     dormant = [r for r in rows if r["tasks"] == "dormant"]
     assert len(dormant) == 3 and all(r["paper"].startswith("Marine-Hard") for r in dormant)
     ratio = lambda algo: 100 * np.array([json.loads(f.read_text())["dormant_ratio"] for f in sorted(
@@ -102,7 +103,7 @@ def test_claims_read_the_committed_trials():
     wo_t, base = ratio("wo_temporal"), ratio("stairs")
     assert len(wo_t) == 3 and dormant[0]["measured"] == f"{wo_t.mean():.1f} ± {wo_t.std():.1f} vs {base.mean():.1f} ± {base.std():.1f}"
     assert [r["verdict"] for r in rows if not r["experiment"]] == ["not shown"]
-    table = report.claims_table(results, report.CLAIMS[:1])
+    table = pages.claims_table(results, pages.CLAIMS[:1])
     assert table.index("Rule:") < table.index("| claim |")
 
 
@@ -111,7 +112,7 @@ def test_an_empty_readme_block_is_filled_and_the_text_after_it_kept(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text("intro\n<!-- report: results/cn-sweep -->\n<!-- /report -->\nbetween\n"
                       "<!-- report: results/cn-sweep -->\nold table\n<!-- /report -->\nend\n")
-    assert report.readme(readme) == 2
+    assert pages.readme(readme) == 2
     table = report.report(tmp_path / "results" / "cn-sweep")
     block = f"<!-- report: results/cn-sweep -->\n{table}\n<!-- /report -->"
     assert readme.read_text() == f"intro\n{block}\nbetween\n{block}\nend\n"
@@ -120,7 +121,7 @@ def test_an_empty_readme_block_is_filled_and_the_text_after_it_kept(tmp_path):
 def test_readme_without_blocks_is_an_error(tmp_path):
     (tmp_path / "notes.md").write_text("# no result blocks here\n")
     with pytest.raises(ValueError, match="no '<!-- report"):
-        report.readme(tmp_path / "notes.md")
+        pages.readme(tmp_path / "notes.md")
     assert (tmp_path / "notes.md").read_text() == "# no result blocks here\n"
 
 

@@ -1,0 +1,455 @@
+"""The generated Markdown of the project, built from the files under results/: the generated
+blocks of README.md and docs/, the paper's claims with their verdicts, and the results pages
+(results/README.md and one page per experiment folder). A sweep folder's own tables and curves are
+report.py's.
+
+    python pages.py --readme README.md docs/*.md     # rebuild the '<!-- report: ... -->' blocks of files
+    python pages.py --pages                          # rebuild results/README.md and every results/<exp>/README.md
+
+A block `<!-- report: NAME -->` ... `<!-- /report -->` holds what `block` makes of NAME: a sweep
+folder's report, `claims:results` (the paper's claims and their verdicts) or `file:PATH` (a
+results file verbatim). tests/test_results.py checks that every committed block and page is what
+these functions write from results/.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+
+import envs
+import report
+import stairs_public
+from checkpoint import RunError, atomic_write, command_line
+
+README_BLOCK = re.compile(r"(<!-- report: (\S+) -->\n)(.*?)(<!-- /report -->)", re.S)   # a block may be empty
+
+
+# ----------------------------------------------------------------------------------------------
+# the generated blocks of README.md and docs/
+
+
+def cached_report(out: Path, reports: dict) -> str:
+    """report.report(out), once per folder: `reports` maps resolved folders to their Markdown."""
+    key = out.resolve()
+    if key not in reports:
+        reports[key] = report.report(out)
+    return reports[key]
+
+
+def block(base: Path, name: str, reports: dict) -> str:
+    """The text of a `<!-- report: NAME -->` block of a file in `base`: `claims:DIR` the claims table
+    of DIR (results/), `file:PATH` a results file verbatim (a code block), otherwise NAME is a sweep
+    folder and the block its report (cached_report)."""
+    kind, _, arg = name.partition(":")
+    if kind == "claims" and arg:
+        return claims_table(base / arg, link=arg.rstrip("/") + "/")
+    if kind == "datasets" and arg:
+        return datasets_table(base / arg, link=arg.rstrip("/") + "/")
+    if kind == "status" and arg:
+        return status_line(base / arg)
+    if kind == "commands" and arg:
+        return commands_table(base / arg, link=arg.rstrip("/") + "/")
+    if kind == "paper-budget" and arg:
+        return paper_budget(base / arg, link=arg.rstrip("/") + "/")
+    if kind == "bench" and arg:                                # bench.py's own table of its saved rows
+        import contextlib
+        import io
+        import bench
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            bench.markdown([str(f) for f in sorted((base / arg).glob("*.json"))])
+        return buf.getvalue().rstrip("\n")
+    if kind == "file" and arg:
+        return "```\n" + (base / arg).read_text().rstrip("\n") + "\n```"
+    return cached_report(base / name, reports)
+
+
+def readme(path: Path, reports: dict | None = None) -> int:
+    """Rebuild every `<!-- report: NAME -->` ... `<!-- /report -->` block of `path` (block; paths
+    relative to the file); returns the number of blocks. `reports`: cached_report's cache."""
+    text = path.read_text()
+    blocks = README_BLOCK.findall(text)
+    if not blocks:
+        raise RunError(f"{path}: no '<!-- report: NAME -->' ... '<!-- /report -->' blocks in it")
+    reports = {} if reports is None else reports
+    new = README_BLOCK.sub(lambda m: m[1] + block(path.parent, m[2], reports) + "\n" + m[4], text)
+    atomic_write(path, new)
+    return len(blocks)
+
+
+# ----------------------------------------------------------------------------------------------
+# the paper's claims, the results pages
+
+
+# One line per experiment folder under results/: what it is (a sweep folder's tables come from report.report).
+EXPERIMENTS = {
+    "marine-easy-medium-curves": "STAIRS, UPDeT-m and the ablation-table variants on marine_easy, medium data",
+    "medium-comparisons": "STAIRS and UPDeT-m on marine_hard, medium data",
+    "stalker-zealot-medium": "STAIRS and UPDeT-m on stalker_zealot, medium data",
+    "smacv2-medium": "STAIRS and UPDeT-m on the SMAC-v2 races (terran, protoss, zerg) on SMAX, medium data",
+    "cn-sweep": "STAIRS and UPDeT-m on cooperative navigation (grid world), expert and medium data",
+    "public-options": "the public code's options (a)-(f) and double Q, one at a time, beside STAIRS on marine_easy",
+    "hc-comparisons": "STAIRS (TD3+BC) and UPDeT-BC on MaMuJoCo HalfCheetah, medium data",
+    "hc-obs-norm": "the HalfCheetah comparison with TD3+BC's state normalisation (--obs-norm)",
+    "option-d-before-fix": ("option (d) trained by code whose fused attention computed wrong gradients on fully "
+                            "masked query rows (large `grad_norm` in its metrics.jsonl, a high `dormant_ratio`); "
+                            "the option's trials in public-options use the corrected layer, which "
+                            "tests/test_stairs.py checks against an explicit masked_fill layer"),
+    "hc-behaviour": "the HalfCheetah behaviour policy (TD3) and its medium datasets (hc_behaviour.py)",
+    "bench": "training-speed and parameter-count measurements (bench.py) and the side-by-side driver",
+    "quick-run": "the README's quick run, from a fresh clone",
+}
+RULE = ("Rule: per seed, the average over its last {late} evaluations of the tasks named (win rate %; "
+        "HalfCheetah: return), or the dormant-neuron ratio (%) of its final network; a claim "
+        "\"A beats B\" is **held** when A's seeds are above B's by a Welch t-test at p < {p} (a one-sample "
+        "t-test where B is one number, the behaviour policy), **reversed** when below at p < {p}, "
+        "**level** otherwise, and **not shown** where no result file holds the comparison.")
+P_LEVEL = 0.05
+# (claim, experiment folder, task set, quality, A, B, tasks: "source" | "unseen" | "all" | "dormant")
+CLAIMS = [
+    *[("STAIRS beats UPDeT-m on unseen tasks", exp, ts, "medium", "stairs", "updet-m", "unseen")
+      for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("medium-comparisons", "marine_hard"),
+                      ("stalker-zealot-medium", "stalker_zealot"), ("smacv2-medium", "terran"),
+                      ("smacv2-medium", "protoss"), ("smacv2-medium", "zerg")]],
+    ("STAIRS beats UPDeT-m on unseen tasks", "cn-sweep", "cn", "expert", "stairs", "updet-m", "unseen"),
+    ("STAIRS beats UPDeT-m on unseen tasks", "cn-sweep", "cn", "medium", "stairs", "updet-m", "unseen"),
+    ("STAIRS beats UPDeT-m on unseen tasks", "", "marine_hard", "expert", "stairs", "updet-m", "unseen"),
+    ("STAIRS beats UPDeT-BC on all partitions", "hc-comparisons", "halfcheetah", "medium", "stairs", "updet-bc", "all"),
+    *[("STAIRS beats the behaviour policy of its data on source tasks", exp, ts, "medium", "stairs", "behaviour", "source")
+      for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("medium-comparisons", "marine_hard"),
+                      ("stalker-zealot-medium", "stalker_zealot")]],
+    *[("each component matters: STAIRS beats it without", "marine-easy-medium-curves", "marine_easy", "medium",
+       "stairs", a, "unseen") for a in ("wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std")],
+    ("the temporal module lowers the dormant-neuron ratio (the ratio without it is above)", "marine-easy-medium-curves", "marine_easy", "medium",
+     "wo_temporal", "stairs", "dormant"),
+    ("the spatial module lowers the dormant-neuron ratio (the ratio without it is above)", "marine-easy-medium-curves", "marine_easy", "medium",
+     "wo_spatial", "stairs", "dormant"),
+    ("the temporal module lowers it more than the spatial one (w/o temporal above w/o spatial)", "marine-easy-medium-curves", "marine_easy", "medium",
+     "wo_temporal", "wo_spatial", "dormant"),
+]
+PAPER_TASK_SETS = {"marine_easy": "Marine-Easy", "marine_hard": "Marine-Hard", "stalker_zealot": "Stalker-Zealot",
+                   "terran": "SMAC-v2 Terran", "protoss": "SMAC-v2 Protoss", "zerg": "SMAC-v2 Zerg",
+                   "cn": "Cooperative navigation", "halfcheetah": "HalfCheetah"}
+
+
+def task_names(ts: envs.TaskSet, which: str) -> list[str]:
+    return {"source": list(ts.train), "unseen": [n for n in ts.eval if n not in ts.train], "all": list(ts.eval)}[which]
+
+
+def seed_values(runs: list[dict], ts: envs.TaskSet, which: str) -> np.ndarray:
+    """Per seed: the dormant-neuron ratio of its final network (%), or its report.late_average over the tasks
+    `which` names, in the task set's display unit."""
+    if which == "dormant":
+        return 100.0 * np.array([r["summary"]["dormant_ratio"] for r in runs])
+    key, _, scale = report.metric(ts)
+    return scale * report.late_average(runs, task_names(ts, which), key)[0]
+
+
+def verdict(a: np.ndarray, b: np.ndarray) -> tuple[str, float]:
+    """RULE's verdict on "a beats b" and its p-value (two-sided); `b` of one value is a fixed level."""
+    from scipy import stats
+    t, p = stats.ttest_1samp(a, b[0]) if len(b) == 1 else stats.ttest_ind(a, b, equal_var=False)
+    if not np.isfinite(p):                                    # constant seeds: the sign of the gap decides
+        p, t = (0.0, np.sign(a.mean() - b.mean())) if a.mean() != b.mean() else (1.0, 0.0)
+    return ("held" if t > 0 else "reversed") if p < P_LEVEL else "level", float(p)
+
+
+def paper_figure(claim: tuple, paper: dict) -> str:
+    """The paper's numbers for a claim row (results/paper.json), or where the paper shows it."""
+    _, _, ts, q, a, b, which = claim
+    name = PAPER_TASK_SETS[ts]
+    if which == "dormant":
+        return "Marine-Hard, all 12 tasks (figure \"Average dormant neuron ratios of STAIRS vs. ablations\", no numbers)"
+    if ts == "cn":
+        return f"{name} table (not transcribed)"
+    if b.startswith("wo_"):
+        abl = paper["ablation"][ts]
+        return f"{a} {abl[a]['unseen_avg']:.1f} vs {b} {abl[b]['unseen_avg']:.1f} ({name}, mean of four qualities)"
+    per = paper["per_task"][ts][q]
+    names = task_names(envs.TASK_SETS[ts], which)
+    if b == "behaviour":
+        return f"{a} {np.mean([per[a][n][0] for n in names]):.1f} ({name}; its datasets' win rates: appendix)"
+    avg = lambda m: per[m]["avg"][0] if which == "all" else np.mean([per[m][n][0] for n in names])
+    return f"{a} {avg(a):.1f} vs {b} {avg(b):.1f} ({name})"
+
+
+def claim_rows(results: Path, claims=CLAIMS) -> list[dict]:
+    """One row per claim: its measured figures (mean ± std over seeds, as RULE averages them), the
+    seeds, p and the verdict, all from the result files under `results`."""
+    paper, groups, rows = json.loads(report.PAPER.read_text()), {}, []
+    for claim in claims:
+        text, exp, ts_name, q, a, b, which = claim
+        ts = envs.TASK_SETS[ts_name]
+        if exp and exp not in groups:
+            groups[exp] = report.finished(results / exp)
+        runs = {k: groups[exp].get((ts_name, q, k)) for k in (a, b)} if exp else {}
+        row = {"claim": text, "experiment": exp, "task_set": ts_name, "quality": q, "a": a, "b": b, "tasks": which,
+               "paper": paper_figure(claim, paper)}
+        if b == "behaviour" and runs.get(a):
+            ref = json.loads((results / exp / ts_name / f"behaviour-{q}.json").read_text())["reference"]
+            runs[b] = [] if any(n not in ref for n in task_names(ts, which)) else None
+            level = np.array([report.metric(ts)[2] * np.mean([ref[n] for n in task_names(ts, which)])])
+        if not exp or not runs.get(a) or (b != "behaviour" and not runs.get(b)):
+            rows.append({**row, "measured": "", "verdict": "not shown"})
+            continue
+        va = seed_values(runs[a], ts, which)
+        vb = level if b == "behaviour" else seed_values(runs[b], ts, which)
+        word, p = verdict(va, vb)
+        fmt = lambda v: f"{v.mean():.1f} ± {v.std():.1f}" if len(v) > 1 else f"{v[0]:.1f}"
+        rows.append({**row, "measured": f"{fmt(va)} vs {fmt(vb)}", "seeds": f"{len(va)}"
+                     + ("" if len(vb) == 1 else f" + {len(vb)}"), "p": p, "verdict": word})
+    return rows
+
+
+def status_line(results: Path) -> str:
+    """One sentence: how many of CLAIMS each verdict got, and the largest share of the paper's
+    budget that a StarCraft trial behind them used."""
+    rows = claim_rows(results)
+    counts = {w: sum(r["verdict"] == w for r in rows) for w in ("held", "level", "reversed", "not shown")}
+    share = max(r["steps"] for exp in dict.fromkeys(r["experiment"] for r in rows if r["experiment"])
+                for k, runs in report.finished(results / exp).items() if k[0] != "halfcheetah" for r in runs) / PAPER_STEPS
+    return (f"Of the paper's {len(rows)} claims checked here, on this CPU at up to {100 * share:.1f}% of its "
+            f"training budget: " + ", ".join(f"{n} {w}" for w, n in counts.items()) + ".")
+
+
+def claims_table(results: Path, claims=CLAIMS, link: str = "results/") -> str:
+    """The claims at a glance: RULE, then one row per claim (claim_rows)."""
+    lines = [RULE.format(late=report.LATE, p=P_LEVEL), "",
+             "| claim | ours: task set, data | paper | measured here | seeds | p | verdict |", "|---" * 7 + "|"]
+    for r in claim_rows(results, claims):
+        va, _, vb = r["measured"].partition(" vs ")
+        measured = f"{r['a']} {va} vs {r['b']} {vb}" if r["measured"] else ""
+        where = f"[{r['task_set']}, {r['quality']}]({link}{r['experiment']}/README.md)" if r["experiment"] \
+            else f"{r['task_set']}, {r['quality']}"
+        p = "" if "p" not in r else "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
+        lines.append(f"| {r['claim']} | {where} | {r['paper']} | {measured} | "
+                     f"{r.get('seeds', '')} | {p} | {r['verdict']} |")
+    return "\n".join(lines)
+
+
+def datasets_table(results: Path, link: str = "results/") -> str:
+    """The source datasets of every committed sweep (its behaviour-<quality>.json, written by the
+    sweep's driver from the dataset files): trajectories, mean return, win rate and length."""
+    lines = ["| task set | quality | task | trajectories | return | win rate | length | file |", "|---" * 8 + "|"]
+    seen = set()
+    for f in sorted(results.glob("*/*/behaviour-*.json")):
+        ts, q = f.parent.name, f.stem.removeprefix("behaviour-")
+        if (ts, q) in seen:                                  # the same data trained more than one sweep
+            continue
+        seen.add((ts, q))
+        rel = f.relative_to(results).as_posix()
+        for task, d in json.loads(f.read_text())["datasets"].items():
+            win = "n/a" if envs.get_task(task, envs.TASK_SETS[ts].env).continuous else f"{d['win_rate']:.3f}"
+            lines.append(f"| {ts} | {q} | {task} | {d['trajectories']} | {d['return']:.2f} | {win} | "
+                         f"{d['length']:.1f} | [{f.parent.parent.name}]({link}{rel}) |")
+    return "\n".join(lines)
+
+
+def sweep_files(out: Path) -> dict:
+    """The sweep's own records of a folder: trials, ran, skipped, resumed and wall_s summed over its
+    sweep*.json files (one per invocation that is kept)."""
+    recs = [json.loads(f.read_text()) for f in sorted(out.glob("sweep*.json"))]
+    return {"files": [f.name for f in sorted(out.glob("sweep*.json"))],
+            "wall_s": sum(r["wall_s"] for r in recs), "ran": sum(len(r["ran"]) for r in recs),
+            "skipped": sum(len(r["skipped"]) for r in recs),
+            "resumed": {k: v for r in recs for k, v in r["resumed"].items()}}
+
+
+def command(groups: dict) -> str:
+    """The sweep command that makes these trials, read from their config.json: the grid's axes and
+    every other flag whose value is not train.Args's default."""
+    import train
+    defaults = {f: v for f, v in train.field_defaults(train.Args).items()}
+    args = [json.loads((Path(d) / "config.json").read_text())["args"] for d in groups["_dirs"]]
+    axis = lambda k: list(dict.fromkeys(str(a[k]) for a in args))
+    labels = sorted(dict.fromkeys(k[2] for k in groups if k != "_dirs"), key=report.column_order)
+    algos = list(dict.fromkeys(label.partition("+public_")[0] for label in labels))
+    options = [label.partition("+public_")[2] or "none" for label in labels]
+    public_cfg = {f"{k}={v}" for o in stairs_public.PUBLIC_CODE.values() for k, v in o.items()}
+    words = ["python sweep.py", "--task-set", *axis("task_set"), "--quality", *axis("quality"), "--algo", *algos]
+    if any(o != "none" for o in options):
+        words += ["--public-option", *dict.fromkeys(options)]
+    words += ["--seed", *sorted(set(axis("seed")), key=int), "--steps", *axis("steps")]
+    for k, v in args[0].items():
+        if k in ("task_set", "quality", "algo", "seed", "steps", "data_dir", "out", "device", "threads", "resume",
+                 "eval_only"):
+            continue
+        if k == "cfg":
+            v = [c for c in v if c not in public_cfg]
+        if v != defaults.get(k) and v not in ([], "", False):
+            flag = "--" + k.replace("_", "-")
+            words += [flag] if v is True else [flag, *map(str, v)] if isinstance(v, list) else [flag, str(v)]
+    return " ".join(words)
+
+
+def commands_table(results: Path, link: str = "results/") -> str:
+    """Every sweep folder's command (read from its trials) and what its sweep records say it cost."""
+    lines = ["| experiment | command | cost here |", "|---|---|---|"]
+    for name in EXPERIMENTS:
+        out = results / name
+        if not out.is_dir() or not is_sweep(out):
+            continue
+        groups, sw = experiment(out), sweep_files(out)
+        cost = (f"{sw['wall_s'] / 3600:.1f} h wall for {sw['ran']} trials ({', '.join(sw['files'])})" if sw["files"]
+                else f"{len(groups['_dirs'])} trials; no sweep record kept")
+        lines.append(f"| [{name}]({link}{name}/README.md) | `{command(groups)}` | {cost} |")
+    return "\n".join(lines)
+
+
+# (task set, experiment folder whose STAIRS trials give the speed): the paper's budget is 30,000 steps
+PAPER_STEPS = 30_000
+BUDGET_FROM = [("marine_easy", "marine-easy-medium-curves"), ("marine_hard", "medium-comparisons"),
+               ("stalker_zealot", "stalker-zealot-medium"), ("cn", "cn-sweep")]
+
+
+def paper_budget(results: Path, link: str = "results/") -> str:
+    """The paper's 30,000 steps (one update per training task each) per STAIRS trial, at the
+    training speed the committed STAIRS trials logged (updates/s, range over trials)."""
+    lines = ["| task set | updates per trial | STAIRS updates/s here (committed trials) | hours of training per trial |",
+             "|---|---|---|---|"]
+    for ts, exp in BUDGET_FROM:
+        groups = report.finished(results / exp)
+        runs = [r for k, v in groups.items() if k[0] == ts and k[2] == "stairs" for r in v]
+        ups = [np.mean(r["updates_per_s"]) for r in runs]
+        n = PAPER_STEPS * len(envs.TASK_SETS[ts].train)
+        lines.append(f"| {ts} | {n:,} | {min(ups):.2f}-{max(ups):.2f} ([{exp}]({link}{exp}/README.md)) | "
+                     f"{n / max(ups) / 3600:.0f}-{n / min(ups) / 3600:.0f} |")
+    return "\n".join(lines)
+
+
+def provenance(out: Path, groups: dict) -> list[str]:
+    """A page's provenance lines, every figure read from the folder's files."""
+    lines = ["| | |", "|---|---|"]
+    sw = sweep_files(out)
+    if sw["files"]:
+        resumed = ", ".join(f"{k} (from update {v})" for k, v in sw["resumed"].items()) or "none"
+        lines += [f"| sweep records | {', '.join(sw['files'])} |",
+                  f"| wall time | {sw['wall_s']:.0f} s ({sw['wall_s'] / 3600:.2f} h) over {sw['ran']} trials run"
+                  f" ({sw['skipped']} skipped as already finished) |",
+                  f"| resumed trials | {resumed} |"]
+    for f in sorted(out.glob("*.csv")):
+        lines.append(f"| per-trial wall times | [{f.name}]({f.name}) |")
+    for key in (k for k in groups if k != "_dirs"):
+        runs = groups[key]
+        ups = [np.mean(r["updates_per_s"]) for r in runs]
+        rss = [r["summary"]["peak_rss_mb"] / 1024 for r in runs if "peak_rss_mb" in r["summary"]]
+        lines.append(f"| {key[2]} ({key[0]}, {key[1]}) | {len(runs)} seeds; {min(ups):.2f}-{max(ups):.2f} updates/s "
+                     f"per trial" + (f"; peak RSS {min(rss):.2f}-{max(rss):.2f} GiB" if rss else "") + " |")
+    lines.append("| code commit | not recorded in the result files |")
+    return lines
+
+
+def experiment(out: Path) -> dict:
+    """A sweep folder's finished trials with their directories (under "_dirs")."""
+    groups = report.finished(out)
+    groups["_dirs"] = sorted(str(s.parent) for s in out.glob("*/seed*/summary.json"))
+    return groups
+
+
+def page(out: Path, md: str, results: Path) -> str:
+    """results/<experiment>/README.md of a sweep folder: what it is, its command, provenance, the
+    report's tables and curves, and the claims it tests."""
+    groups = experiment(out)
+    sets = list(dict.fromkeys(k[0] for k in groups if k != "_dirs"))
+    mine = [c for c in CLAIMS if c[1] == out.name]
+    lines = [f"# {out.name}", "", EXPERIMENTS[out.name] + ".", "", "Generated by `python pages.py --pages` from the "
+             "files of this folder; do not edit.", "", "## Command", "", "    " + command(groups), "",
+             "## Provenance", "", *provenance(out, groups), "", "## Tables", "", md, ""]
+    lines += [f"![{ts} learning curves]({ts}/learning_curve.png)" for ts in sets]
+    if mine:
+        lines += ["", "## Claims tested here", "", claims_table(results, mine, link="../")]
+    return "\n".join(lines) + "\n"
+
+
+def folder_page(out: Path) -> str:
+    """results/<folder>/README.md of a folder that is not a sweep report: what it is and its files."""
+    files = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file() and p.name != "README.md")
+    return "\n".join([f"# {out.name}", "", EXPERIMENTS[out.name] + ".", "", "Generated by `python pages.py --pages`; "
+                      "do not edit.", "", "## Files", "", *[f"- [{f}]({f})" for f in files]]) + "\n"
+
+
+def is_sweep(out: Path) -> bool:
+    """Whether `out` is a sweep folder with a report (finished trials and a task set's folder)."""
+    return any(out.glob("*/seed*/summary.json")) and any((out / k).is_dir() for k in envs.TASK_SETS)
+
+
+def index(results: Path) -> str:
+    """results/README.md: one row per experiment folder (task set, data, budget, seeds, headline, link)."""
+    lines = ["# Results", "", "Every experiment folder of this directory, generated by `python pages.py --pages` "
+             "from its files (do not edit). Headline: the overall average of each configuration at its last "
+             "evaluation, mean ± std over seeds; the claims these results test are in the "
+             "[README](../README.md#results-at-a-glance).", "",
+             "| experiment | task set | data | budget | seeds | headline | page |", "|---|---|---|---|---|---|---|"]
+    for name in EXPERIMENTS:
+        out = results / name
+        if not out.is_dir():
+            continue
+        if not is_sweep(out):
+            lines.append(f"| {EXPERIMENTS[name]} | | | | | | [{name}]({name}/README.md) |")
+            continue
+        groups = experiment(out)
+        keys = [k for k in groups if k != "_dirs"]
+        sets = list(dict.fromkeys(k[0] for k in keys))
+        budget = "; ".join(dict.fromkeys(f"{r['steps'] * len(envs.TASK_SETS[k[0]].train)} updates"
+                                         for k in keys for r in groups[k]))
+        seeds = "; ".join(dict.fromkeys(str(len(groups[k])) for k in keys))
+        head = []
+        for ts in sets:
+            rows = json.loads((out / ts / "results.json").read_text())["rows"]
+            what = report.metric(envs.TASK_SETS[ts])
+            head += [(f"{ts}: " if len(sets) > 1 else "") + f"{r['algo']} ({r['quality']}) {report.cell(r, what)}"
+                     for r in rows if r["task"] == "overall_avg"]
+        lines.append(f"| {EXPERIMENTS[name]} | {', '.join(sets)} | {', '.join(dict.fromkeys(k[1] for k in keys))} | "
+                     f"{budget} | {seeds} | {'; '.join(head)} | [{name}]({name}/README.md) |")
+    return "\n".join(lines) + "\n"
+
+
+def pages(results: Path, reports: dict | None = None) -> dict[Path, str]:
+    """Every results page's path and text: results/README.md and one README.md per folder of
+    EXPERIMENTS, the sweep folders' reports through cached_report's cache `reports`."""
+    reports = {} if reports is None else reports
+    out = {}
+    for name in EXPERIMENTS:
+        d = results / name
+        if not d.is_dir():
+            continue
+        if is_sweep(d):
+            out[d / "README.md"] = page(d, cached_report(d, reports), results)
+        else:
+            out[d / "README.md"] = folder_page(d)
+    out[results / "README.md"] = index(results)
+    return out
+
+
+def write_pages(results: Path) -> int:
+    """Write every results page (pages); returns their number."""
+    texts = pages(results)
+    for path, text in texts.items():
+        atomic_write(path, text)
+    return len(texts)
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--readme", metavar="FILE", nargs="+", help="rebuild the '<!-- report: ... -->' blocks of each FILE")
+    what.add_argument("--pages", metavar="RESULTS", nargs="?", const=str(report.ROOT / "results"),
+                      help="rebuild RESULTS/README.md and the page of every experiment folder (default results/)")
+    ns = p.parse_args(argv)
+    with command_line():
+        if ns.pages:
+            print(f"{ns.pages}: {write_pages(Path(ns.pages))} pages rebuilt")
+        else:
+            for f in ns.readme:
+                print(f"{f}: {readme(Path(f))} result blocks rebuilt")
+
+
+if __name__ == "__main__":
+    main()
