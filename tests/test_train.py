@@ -168,7 +168,7 @@ def test_public_code_builds_mt_qattn_and_cfg_switches_back():
     """SPEC-NOTES §2 f: --public-code trains with the mt_qattn mixer (online and target), and
     --cfg mixer=qatten switches back to the paper's Qatten."""
     task = envs.get_task("cn-2", "mpe")
-    for extra, cls in (([], stairs.MTQattnMixer), (["--cfg", "mixer=qatten"], stairs.QattenMixer)):
+    for extra, cls in (([], stairs_public.MTQattnMixer), (["--cfg", "mixer=qatten"], stairs.QattenMixer)):
         args = train.parse_args(["--task-set", "cn", "--public-code", *extra])
         nets = learners.QLearner(learners.model_config(args, task), args, torch.device("cpu")).nets
         assert type(nets["mixer"]) is cls and type(nets["target_mixer"]) is cls

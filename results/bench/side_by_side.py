@@ -18,18 +18,33 @@ sys.path.insert(0, os.path.abspath(root))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+import importlib  # noqa: E402
+
 import envs  # noqa: E402
 import stairs  # noqa: E402
-import train  # noqa: E402
+
+
+def found(name: str, *modules: str):
+    """`name` from the first of `modules` that has it: the checkouts compared lay the project out
+    differently (the episode store and dataset loader moved from train / envs to datasets)."""
+    for m in modules:
+        try:
+            return getattr(importlib.import_module(m), name)
+        except (ImportError, AttributeError):
+            pass
+    raise ImportError(f"{name} is in none of {', '.join(modules)} of {root}")
+
+
 
 torch.set_num_threads(threads)
 g = np.random.default_rng(0)
 if kind == "3m":
     task = envs.get_task("3m", env="smac")
     path = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "odis", "3m", "medium", "part_0.h5")
-    store = train.EpisodeStore(task, envs.load_dataset(path, task), torch.device("cpu"))
+    store = found("EpisodeStore", "datasets", "train")(task, found("load_dataset", "datasets", "envs")(path, task),
+                                                       torch.device("cpu"))
     batches = [store.batch(g.choice(len(store), 32, replace=False)) for _ in range(6)]
-    sizes = train.task_sizes(task)
+    sizes = found("task_sizes", "learners", "train")(task)
 else:                                            # 10 agents, 9 + 10 entity tokens, SMAC marine features
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
     import bench  # noqa: E402
