@@ -102,6 +102,7 @@ EXPERIMENTS = {
     "hc-behaviour": "the HalfCheetah behaviour policy (TD3) and its medium datasets (hc_behaviour.py)",
     "bench": "training-speed and parameter-count measurements (bench.py) and the side-by-side driver",
     "quick-run": "the README's quick run, from a fresh clone",
+    "test-times": "the spec tests' and the full suite's times on a fresh clone",
 }
 RULE = ("Rule: per seed, the average over its last {late} evaluations of the tasks named (win rate %; "
         "HalfCheetah: return), or the dormant-neuron ratio (%) of its final network; a claim "
