@@ -82,12 +82,12 @@ import train
 
 ODIS_3M = Path(__file__).resolve().parent.parent / "shared" / "data" / "odis" / "3m" / "medium" / "part_0.h5"
 AUTHORS_CODE = Path(__file__).resolve().parent.parent / "Stairs-Former"    # github.com/Jiwonjeon9603/Stairs-Former
-# SMAC marine sizes (SPEC-NOTES §3): own = 4 move feats + health, ally/enemy blocks of 5, 6 base actions,
-# state entities: ally (health, cooldown, x, y), enemy (health, x, y)
+# SMAC marine sizes (docs/environments.md, the SMAC observation layout): own = 4 move feats + health,
+# ally/enemy blocks of 5, 6 base actions; state entities: ally (health, cooldown, x, y), enemy (health, x, y)
 MARINE = dict(d_own=5, d_oa=5, d_en=5, n_base_actions=6, d_state_ally=4, d_state_en=3)
 # the public code's own token adds a 4-bit agent id, the one-hot last non-attack action (6) and an
-# "attacked" bit; each enemy token adds "I attacked it last step" (SPEC-NOTES §3); its mixer's ally
-# state entities add the one-hot last action (6) and an "attacked" bit
+# "attacked" bit; each enemy token adds "I attacked it last step"; its mixer's ally state entities
+# add the one-hot last action (6) and an "attacked" bit
 MARINE_PUBLIC = dict(MARINE, d_own=5 + 4 + 6 + 1, d_en=5 + 1, d_state_ally=4 + 6 + 1)
 
 

@@ -165,7 +165,7 @@ def flat(tree):
 
 
 def test_public_code_builds_mt_qattn_and_cfg_switches_back():
-    """SPEC-NOTES §2 f: --public-code trains with the mt_qattn mixer (online and target), and
+    """Public-code option (f): --public-code trains with the mt_qattn mixer (online and target), and
     --cfg mixer=qatten switches back to the paper's Qatten."""
     task = envs.get_task("cn-2", "mpe")
     for extra, cls in (([], stairs_public.MTQattnMixer), (["--cfg", "mixer=qatten"], stairs.QattenMixer)):
