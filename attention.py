@@ -203,5 +203,5 @@ def task_tally(task: envs.Task, steps: list, n_his: int, nu: tuple[int, ...]) ->
         if len(s.attn) != len(names):
             raise ValueError(f"{len(s.attn)} recorded attention maps per step, expected {len(names)} (nu={nu})")
         for layer, attn in zip(names, s.attn):
-            tally.add(layer, types, step_statistics(attn.float(), live, attacked, n_his))
+            tally.add(layer, types, step_statistics(attn.double(), live, attacked, n_his))
     return tally

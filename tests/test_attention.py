@@ -1,0 +1,217 @@
+"""attention.py: the statistics on hand-built weights (uniform over live keys gives entropy 1, one-hot
+gives 0, dead / absent keys are excluded, history mass, mass on the attacked enemy), an oracle of the
+entropy, the recording of learners.GreedyPolicy against the weights the model computes, and
+attention_stats end to end on the grid world."""
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+from hypothesis import given, strategies as st
+
+import attention
+import envs
+import learners
+import stairs
+
+torch.set_num_threads(1)
+close = torch.testing.assert_close
+
+
+@st.composite
+def weights(draw, min_live=2, min_L=2):
+    """(attn [R, H, L, L] softmax of random scores, live [R, L] with >= min_live live keys per row)."""
+    R, H, L = draw(st.integers(1, 3)), draw(st.integers(1, 2)), draw(st.integers(max(min_live, min_L), 7))
+    seed = draw(st.integers(0, 2**16))
+    g = torch.Generator().manual_seed(seed)
+    attn = (3 * torch.randn(R, H, L, L, generator=g, dtype=torch.float64)).softmax(-1)
+    live = torch.rand(R, L, generator=g) < 0.7
+    live[:, :min_live] = True
+    return attn, live
+
+
+def uniform_over(live: torch.Tensor, H: int) -> torch.Tensor:
+    """Weights uniform over each row's live keys (0 on the others) -> [R, H, L, L]."""
+    R, L = live.shape
+    w = live.double() / live.sum(-1, keepdim=True).double()                   # [R, L]
+    return w[:, None, None, :].expand(R, H, L, L).clone()
+
+
+@given(weights(), st.integers(1, 3))
+def test_uniform_over_live_keys_has_entropy_one(case, H):
+    _, live = case
+    ent = attention.normalised_entropy(uniform_over(live, H), live)
+    close(ent[live[:, None, :].expand_as(ent)], torch.ones(int(live.sum()) * H, dtype=torch.float64))
+    assert ent[~live[:, None, :].expand_as(ent)].isnan().all()                # dead queries left out
+
+
+@given(weights(), st.data())
+def test_one_hot_on_a_live_key_has_entropy_zero(case, data):
+    attn, live = case
+    R, H, L, _ = attn.shape
+    key = torch.tensor([data.draw(st.sampled_from(torch.nonzero(live[r]).flatten().tolist())) for r in range(R)])
+    one_hot = torch.nn.functional.one_hot(key, L).double()[:, None, None, :].expand(R, H, L, L)
+    ent = attention.normalised_entropy(one_hot, live)
+    assert (ent[live[:, None, :].expand_as(ent)] == 0).all()
+
+
+@given(weights(min_live=1))
+def test_entropy_matches_a_loop_over_rows(case):
+    attn, live = case
+    ent = attention.normalised_entropy(attn, live)
+    R, H, L, _ = attn.shape
+    for r in range(R):
+        keys = [k for k in range(L) if live[r, k]]
+        for h in range(H):
+            for i in range(L):
+                if not live[r, i] or len(keys) < 2:
+                    assert math.isnan(ent[r, h, i])
+                    continue
+                p = [float(attn[r, h, i, k]) for k in keys]
+                p = [x / sum(p) for x in p]
+                want = -sum(x * math.log(x) for x in p if x > 0) / math.log(len(keys))
+                assert abs(float(ent[r, h, i]) - want) < 1e-9
+
+
+def test_a_row_with_one_live_key_is_left_out():
+    live = torch.tensor([[True, False, False]])
+    attn = torch.full((1, 1, 3, 3), 1 / 3, dtype=torch.float64)
+    assert attention.normalised_entropy(attn, live).isnan().all()
+    close(attention.history_mass(attn, live, 1)[0, 0, 0], torch.tensor(0.0, dtype=torch.float64))
+
+
+@given(weights(min_L=4), st.floats(0.0, 0.9), st.integers(0, 1))
+def test_a_masked_key_changes_nothing(case, w, at):
+    """Insert a token that is not live (as key with weight w, the others scaled by 1 - w, and as query)
+    among the entity tokens (before the 2 history tokens): every statistic of the other rows is
+    unchanged, the new query row is left out."""
+    attn, live = case
+    R, H, L, _ = attn.shape
+    pos = 1 + at * (L - 3)                                                    # just after own, or just before h_L
+    col = torch.full((R, H, L, 1), w, dtype=attn.dtype)
+    big = torch.cat([attn[..., :pos] * (1 - w), col, attn[..., pos:] * (1 - w)], -1)       # [R, H, L, L+1]
+    big = torch.cat([big[:, :, :pos], torch.full((R, H, 1, L + 1), 1 / (L + 1), dtype=attn.dtype), big[:, :, pos:]], 2)
+    big_live = torch.cat([live[:, :pos], torch.zeros(R, 1, dtype=torch.bool), live[:, pos:]], 1)
+    key = torch.randint(0, L, (R,), generator=torch.Generator().manual_seed(L))
+    key = torch.where(live.gather(1, key[:, None])[:, 0], key, -1)
+    big_key = torch.where(key >= pos, key + 1, key)
+    drop = lambda x: torch.cat([x[..., :pos], x[..., pos + 1:]], -1)          # the new query row out
+    for f, args, big_args in ((attention.normalised_entropy, (), ()), (attention.history_mass, (2,), (2,)),
+                              (attention.key_mass, (key,), (big_key,))):
+        close(drop(f(big, big_live, *big_args)), f(attn, live, *args), equal_nan=True)
+        assert f(big, big_live, *big_args)[..., pos].isnan().all()
+    close(drop(attention.masked_mass(big, big_live)) - w,
+          attention.masked_mass(attn, live) * (1 - w), equal_nan=True)
+
+
+def test_history_and_attacked_mass_on_hand_built_weights():
+    # tokens: own, ally, enemy0, enemy1, LH, HH; enemy1 is absent (unseen)
+    live = torch.tensor([[True, True, True, False, True, True]])
+    row = torch.tensor([0.1, 0.1, 0.2, 0.2, 0.3, 0.1], dtype=torch.float64)
+    attn = row.expand(1, 1, 6, 6)
+    close(attention.history_mass(attn, live, 2), torch.full((1, 1, 6), 0.4 / 0.8, dtype=torch.float64)
+          .masked_fill(~live[:, None], torch.nan), equal_nan=True)
+    close(attention.history_mass(attn, live, 1)[0, 0, 0], torch.tensor(0.1 / 0.8, dtype=torch.float64))
+    close(attention.masked_mass(attn, live)[0, 0, 0], torch.tensor(0.2, dtype=torch.float64))
+    # actions: 5 base actions, then attack enemy j = 5 + j; rows of 4 agents: stop, attack 0, attack 1, move
+    attacked = attention.attacked_token(torch.tensor([4, 5, 6, 0]), n_base_actions=5, n_oa=1, n_en=2)
+    assert attacked.tolist() == [-1, 2, 3, -1]
+    m = attention.key_mass(attn.expand(4, 1, 6, 6), live.expand(4, 6), attacked)
+    assert m[[0, 3]].isnan().all()
+    close(m[1, 0, 0], torch.tensor(0.2 / 0.8, dtype=torch.float64))
+    assert m[2, 0, 3].isnan() and math.isclose(float(m[2, 0, 0]), 0.0)       # on an absent key: 0 of the live mass
+
+
+def test_live_tokens_dead_agent_and_absent_units():
+    own = torch.tensor([[1.0, 0.5], [0.0, 0.0]])                               # agent 1 dead
+    oa = torch.tensor([[[0.0, 0.0]], [[1.0, 1.0]]])
+    en = torch.tensor([[[0.3, 0.0], [0.0, 0.0]], [[1.0, 1.0], [1.0, 1.0]]])
+    live = attention.live_tokens(own, oa, en, n_his=2)
+    assert live.tolist() == [[True, False, True, False, True, True], [False] * 6]
+    assert attention.token_types(1, 2, 2) == ["own", "ally", "enemy", "enemy", "LH", "HH"]
+    assert attention.layer_names((2, 1)) == ["layer1.rec1", "layer1.rec2", "layer2.rec1"]
+
+
+def test_bad_shapes_are_named():
+    attn = torch.full((1, 1, 3, 3), 1 / 3)
+    for live in (torch.ones(1, 4, dtype=torch.bool), torch.ones(1, 3)):
+        try:
+            attention.normalised_entropy(attn, live)
+        except ValueError as e:
+            assert "live mask [R, L]" in str(e)
+        else:
+            raise AssertionError("no error")
+
+
+# ----------------------------------------------------------------------------------------------
+# the recorded attention is the model's
+
+
+def small_agent(task: envs.Task, seed: int = 0) -> stairs.StairsAgent:
+    torch.manual_seed(seed)
+    cfg = stairs.make_config("stairs", **learners.task_sizes(task), embed_dim=16, ffn_mult=2, n_heads=2)
+    return stairs.StairsAgent(cfg).double()
+
+
+def test_recorded_attention_is_the_softmax_of_q_and_k():
+    """GreedyPolicy's record of every layer application equals softmax(q k^T / (tau sqrt(Dh))) recomputed
+    from each SpatialLayer's input, and acting with the recording gives the same actions as without."""
+    task = envs.get_task("cn-3", "grid")
+    agent = small_agent(task)
+    inputs = []
+    hooks = [layer.register_forward_pre_hook(lambda m, a: inputs.append((m, a[0]))) for layer in agent.layers]
+    obs = np.random.default_rng(0).integers(0, 5, (2, task.n_agents, task.obs_dim)).astype(np.float64)
+    avail = np.ones((2, task.n_agents, task.n_actions))
+    pol, plain = (learners.GreedyPolicy(agent, task, "cpu", record_attn=True, record_steps=True),
+                  learners.GreedyPolicy(agent, task, "cpu"))
+    for p in (pol, plain):
+        p.reset(2)
+    active = np.array([True, True])
+    acts = [(pol.act(obs, None, avail, t, active), plain.act(obs, None, avail, t, active)) for t in range(4)]
+    for h in hooks:
+        h.remove()
+    assert all((a == b).all() for a, b in acts)
+    assert len(pol.steps) == 4 and len(inputs) == 2 * 4 * 3                  # both policies x steps x sum(nu)
+    recorded = [w for s in pol.steps for w in s.attn]
+    for (layer, z), w in zip([x for t in range(4) for x in inputs[6 * t:6 * t + 3]], recorded):
+        R, L, D = z.shape
+        q, k, _ = layer.qkv(z).view(R, L, 3, layer.H, D // layer.H).transpose(1, 3).unbind(2)
+        close(w, ((q @ k.transpose(-1, -2)) * layer.scale).softmax(-1))
+    close(torch.stack(pol.attn), torch.stack([s.attn[-1][0, 0] for s in pol.steps]))  # env 0 agent 0 head 0
+    assert (pol.steps[0].actions == acts[0][0]).all() and pol.steps[0].obs.shape == obs.shape
+
+
+def test_task_tally_leaves_out_finished_episodes():
+    """Uniform weights over the live keys of running episodes, one-hot in a finished one: every
+    entropy is 1, and the finished episode's rows are not counted."""
+    N, Ke = 2, 2
+    task = SimpleNamespace(n_agents=N, n_entities=Ke, n_base_actions=1, entity_actions=True,
+                           split_obs=lambda x: (x[:, :1], x[:, 1:2, None], x[:, 2:, None]))
+    obs = np.array([[[1, 1, 0, 1], [1, 0, 1, 1]], [[1, 1, 1, 1], [1, 1, 1, 1]]], np.float64)  # [E=2, N, 4]
+    live = attention.live_tokens(*task.split_obs(torch.as_tensor(obs).reshape(4, -1)), 2)
+    w = uniform_over(live, 1)
+    w[2:] = torch.nn.functional.one_hot(torch.tensor(0), live.shape[1]).double()   # env 1: one-hot
+    step = learners.AttnStep(obs, [w, w, w], np.array([[2, 0], [2, 0]]), np.array([True, False]))
+    table = attention.task_tally(task, [step], 2, (2, 1)).table()
+    assert set(table) == {"layer1.rec1", "layer1.rec2", "layer2.rec1"}
+    cell = table["layer2.rec1"]
+    assert set(cell) == set(attention.TOKEN_TYPES) and all(math.isclose(c["entropy"], 1.0) for c in cell.values())
+    assert cell["own"]["entropy_rows"] == 2 and cell["enemy"]["entropy_rows"] == 3 and cell["ally"]["entropy_rows"] == 1
+    # env 0, agent 0 (ally seen, enemy 0 unseen) attacks enemy 1 (token 3): uniform over its 5 live keys
+    assert math.isclose(cell["own"]["attacked_mass"], 0.2) and cell["own"]["attacked_mass_rows"] == 1
+    assert math.isclose(cell["own"]["history_mass"], 0.4) and math.isclose(cell["own"]["masked_mass"], 0.0)
+
+
+def test_attention_stats_on_the_grid_world():
+    task = envs.get_task("cn-2", "grid")
+    agent = small_agent(task).float()
+    agent.train()
+    stats = attention.attention_stats(agent, "grid", ["cn-2"], n_episodes=3, seed=1, device="cpu")
+    assert agent.training
+    json.dumps(stats, allow_nan=False)
+    assert set(stats) == {"per_task", "all"} and stats["per_task"]["cn-2"] == stats["all"]
+    cell = stats["all"]["layer1.rec1"]["own"]
+    assert cell["entropy_rows"] > 0 and 0 <= cell["entropy"] <= 1 and 0 <= cell["history_mass"] <= 1
+    assert cell["attacked_mass"] is None and cell["attacked_mass_rows"] == 0   # CN has no attack actions
+    assert stats == attention.attention_stats(agent, "grid", ["cn-2"], n_episodes=3, seed=1, device="cpu")
