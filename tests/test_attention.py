@@ -1,7 +1,7 @@
 """attention.py: the statistics on hand-built weights (uniform over live keys gives entropy 1, one-hot
 gives 0, dead / absent keys are excluded, history mass, mass on the attacked enemy), an oracle of the
 entropy, the recording of learners.GreedyPolicy against the weights the model computes, and
-attention_stats end to end on the grid world."""
+attention_stats end to end on the grid world, the attacked enemy on SMAX."""
 import json
 import math
 from types import SimpleNamespace
@@ -215,3 +215,26 @@ def test_attention_stats_on_the_grid_world():
     assert cell["entropy_rows"] > 0 and 0 <= cell["entropy"] <= 1 and 0 <= cell["history_mass"] <= 1
     assert cell["attacked_mass"] is None and cell["attacked_mass_rows"] == 0   # CN has no attack actions
     assert stats == attention.attention_stats(agent, "grid", ["cn-2"], n_episodes=3, seed=1, device="cpu")
+
+
+def test_the_attacked_enemy_is_a_live_token_in_smax():
+    """On SMAX (3m), with an agent made to attack whenever it can, every attacking row of a running
+    episode has a live agent and its target's token is live (an attack is available only on a seen,
+    living enemy), so the mass on the attacked enemy is over a token the statistics keep."""
+    task = envs.get_task("3m", "smax")
+    agent = small_agent(task).float()
+    with torch.no_grad():
+        agent.q_entity.bias += 100.0                                          # attack when available ...
+        agent.q_base.bias[1] += 50.0                                          # ... else move +x, towards the enemy
+    pol = learners.GreedyPolicy(agent, task, "cpu", record_steps=True)
+    task.rollout(pol, 4, seed=0, progress=False, n_envs=4)
+    n_attacks = 0
+    for s in pol.steps:
+        E, N = s.actions.shape
+        live = attention.live_tokens(*task.split_obs(torch.as_tensor(s.obs).reshape(E * N, -1)), 2)
+        attacked = attention.attacked_token(torch.as_tensor(s.actions).reshape(-1), task.n_base_actions,
+                                            N - 1, task.n_entities)
+        rows = (attacked >= 0) & torch.as_tensor(s.active).repeat_interleave(N)
+        assert live[rows, 0].all() and live[rows, attacked[rows]].all()
+        n_attacks += int(rows.sum())
+    assert n_attacks > 0
