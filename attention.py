@@ -154,7 +154,8 @@ class Tally:
 def attention_stats(agent, env: str, task_names, n_episodes: int, seed: int, device) -> dict:
     """The attention statistics of `agent` (a discrete task's Q-network) acting greedily
     (learners.GreedyPolicy) on `n_episodes` episodes of each task, simulator seed `seed` as
-    train.evaluate uses it (one batch of n_episodes simulators).
+    train.evaluate uses it, in one batch of n_episodes simulators (32, the
+    evaluation's batch, reuses SMAX's compiled simulator; another size compiles once more).
 
     Returns {"per_task": {task: table}, "all": table over all tasks' rows}, each table
     {layer application ("layer1.rec1", ... as stairs.SpatioTemporal.spatial applies them):

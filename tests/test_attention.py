@@ -7,6 +7,7 @@ import math
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import given, strategies as st
 
@@ -148,9 +149,9 @@ def test_bad_shapes_are_named():
 # the recorded attention is the model's
 
 
-def small_agent(task: envs.Task, seed: int = 0) -> stairs.StairsAgent:
+def small_agent(task: envs.Task, seed: int = 0, algo: str = "stairs") -> stairs.StairsAgent:
     torch.manual_seed(seed)
-    cfg = stairs.make_config("stairs", **learners.task_sizes(task), embed_dim=16, ffn_mult=2, n_heads=2)
+    cfg = stairs.make_config(algo, **learners.task_sizes(task), embed_dim=16, ffn_mult=2, n_heads=2)
     return stairs.StairsAgent(cfg).double()
 
 
@@ -203,14 +204,17 @@ def test_task_tally_leaves_out_finished_episodes():
     assert math.isclose(cell["own"]["history_mass"], 0.4) and math.isclose(cell["own"]["masked_mass"], 0.0)
 
 
-def test_attention_stats_on_the_grid_world():
+@pytest.mark.parametrize("algo, layers, types", [("stairs", ["layer1.rec1", "layer1.rec2", "layer2.rec1"], attention.TOKEN_TYPES),
+                                                  ("updet-m", ["layer1.rec1"], attention.TOKEN_TYPES[:4])])
+def test_attention_stats_on_the_grid_world(algo, layers, types):
     task = envs.get_task("cn-2", "grid")
-    agent = small_agent(task).float()
+    agent = small_agent(task, algo=algo).float()
     agent.train()
     stats = attention.attention_stats(agent, "grid", ["cn-2"], n_episodes=3, seed=1, device="cpu")
     assert agent.training
     json.dumps(stats, allow_nan=False)
     assert set(stats) == {"per_task", "all"} and stats["per_task"]["cn-2"] == stats["all"]
+    assert list(stats["all"]) == layers and all(list(c) == list(types) for c in stats["all"].values())
     cell = stats["all"]["layer1.rec1"]["own"]
     assert cell["entropy_rows"] > 0 and 0 <= cell["entropy"] <= 1 and 0 <= cell["history_mass"] <= 1
     assert cell["attacked_mass"] is None and cell["attacked_mass_rows"] == 0   # CN has no attack actions
