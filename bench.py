@@ -79,6 +79,7 @@ import learners
 import stairs
 import stairs_public
 import train
+from checkpoint import atomic_write
 
 ODIS_3M = Path(__file__).resolve().parent.parent / "shared" / "data" / "odis" / "3m" / "medium" / "part_0.h5"
 AUTHORS_CODE = Path(__file__).resolve().parent.parent / "Stairs-Former"    # github.com/Jiwonjeon9603/Stairs-Former
@@ -590,27 +591,19 @@ def gpu(a):
            "authors_code": {"checkout": a.authors_code,
                             "timed": any(c["config"] == "authors" and "skipped" not in c for c in cases)},
            "goals": goals(a.task_set, [c for c in cases if "skipped" not in c], name)}
-    save_json(out, res)
+    atomic_write(out, json.dumps(res, indent=1))
     print("losses against the CPU", flush=True)
     res["loss_check"] = check_losses(a, device)
-    save_json(out, res)
+    atomic_write(out, json.dumps(res, indent=1))
     print("short training", flush=True)
     try:                                   # its evaluation needs the task set's simulator installed on this machine
         res["training"] = short_training(a, device)
     except (Exception, SystemExit) as e:   # train.py's own clear errors exit; the timings above still get written
         res["training"] = {"failed": repr(e)}
     res.update(wall_s=time.perf_counter() - t0, complete=True)
-    save_json(out, res)
+    atomic_write(out, json.dumps(res, indent=1))
     print_gpu(res)
     print(f"\nwritten to {out}")
-
-
-def save_json(path: Path, obj):
-    """Write `obj` as JSON to `path` atomically (a temporary file beside it, then os.replace)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
 
 
 def print_gpu(res: dict):

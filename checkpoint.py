@@ -48,6 +48,25 @@ def command_line():
         raise SystemExit(e.code) from None
 
 
+@contextlib.contextmanager
+def descriptors_to(path, fds: tuple[int, ...] = (1, 2)):
+    """Point this process's file descriptors `fds` (1 stdout, 2 stderr) at `path`, appended, until the
+    block ends: jaxmarl resets sys.stdout when imported and C libraries write to the descriptors, so
+    contextlib.redirect_stdout does not reach them."""
+    sys.stdout.flush(), sys.stderr.flush()
+    saved = [os.dup(fd) for fd in fds]
+    with open(path, "a") as f:
+        for fd in fds:
+            os.dup2(f.fileno(), fd)
+    try:
+        yield
+    finally:
+        sys.stdout.flush(), sys.stderr.flush()
+        for fd, old in zip(fds, saved):
+            os.dup2(old, fd)
+            os.close(old)
+
+
 def atomic_write_with(path: Path, write: Callable[[Path], None]) -> None:
     """`write(tmp)` into a temporary file beside `path`, then rename it to `path` (os.replace, atomic
     on one file system): readers see the old file or the whole new one, and a failure (also a second

@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -28,6 +26,7 @@ import torch
 import envs
 import stairs
 import stairs_td3bc
+from checkpoint import atomic_write_with
 from env_mamujoco import HC_JOINTS
 from envs import Task
 
@@ -39,25 +38,18 @@ PAPER_DATASETS_FILE = Path(__file__).resolve().parent / "results" / "paper_datas
 # ----------------------------------------------------------------------------------------------
 def save_dataset(path, episodes: dict, attrs: dict | None = None, keys: tuple[str, ...] = envs.DATA_KEYS) -> None:
     """Write ``episodes`` (the ``keys``: ``envs.DATA_KEYS``, or a continuous task's
-    ``envs.CONTINUOUS_KEYS``) as gzip HDF5, atomically: into a temp file in the same folder, then
-    ``os.replace``; a failure leaves no partial file behind. ``attrs`` (metadata such as per-episode
-    wins) go to the file's HDF5 attributes."""
+    ``envs.CONTINUOUS_KEYS``) as gzip HDF5, atomically (``checkpoint.atomic_write_with``: a failure
+    leaves no partial file behind). ``attrs`` (metadata such as per-episode wins) go to the file's
+    HDF5 attributes."""
     import h5py
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    def write(tmp: Path):
         with h5py.File(tmp, "w") as f:
             for k in keys:
                 f.create_dataset(k, data=np.asarray(episodes[k]), compression="gzip")
             for k, v in (attrs or {}).items():
                 f.attrs[k] = v
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    atomic_write_with(Path(path), write)
 
 
 def _data_shapes(task: Task, E: int, T1: int) -> dict[str, tuple[int, ...]]:

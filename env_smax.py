@@ -17,16 +17,15 @@ scripted tactics (``SMAX_POLICY``), not QMIX.
 """
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
 import re
-import sys
 from pathlib import Path
 
 import numpy as np
 
 import envs
+from checkpoint import descriptors_to
 from envs import Task, gather, one_of
 
 # SMAC-v2 on SMAX (paper appendix "SMAC-V2", tables tab:smacv2_race_configs and tab:smacv2): a race's
@@ -157,26 +156,10 @@ def race_unit_types(race: str, n_allies: int, n_enemies: int):
     return RaceUnitTypes(n_allies, n_enemies, SMAX_MAP_SIZE, SMAX_MAP_SIZE)
 
 
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Silence stdout at the file-descriptor level (an import inside jaxmarl resets sys.stdout,
-    so contextlib.redirect_stdout does not catch its prints)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    with open(os.devnull, "w") as null:
-        os.dup2(null.fileno(), 1)
-    try:
-        yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 def _jax():
     """Import jax + jaxmarl on first use (silencing jaxmarl's import prints), with a persistent
     compilation cache in ``$STAIRS_JAX_CACHE`` (default ``~/.cache/stairs/jax``)."""
-    with _quiet_stdout():
+    with descriptors_to(os.devnull, (1,)):                  # jaxmarl prints when imported
         import jax
         import jaxmarl
     if not getattr(_jax, "configured", False):

@@ -17,7 +17,6 @@ import torch
 
 import datasets
 import envs
-import report
 import stairs
 import stairs_public
 import stairs_td3bc
@@ -55,6 +54,9 @@ def task_sizes(task: envs.Task) -> dict:
     """The StairsConfig fields a task set fixes: token and state-entity feature sizes, action layout."""
     return dict(d_own=task.d_own, d_oa=task.d_oa, d_en=task.d_en, n_base_actions=task.n_base_actions,
                 entity_actions=task.entity_actions, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en)
+
+
+WIN_RATE, RETURN = ("win_rate", "win rate %", 100.0), ("return", "return", 1.0)   # (results key, label, display scale)
 
 
 def metric(task: envs.Task) -> tuple[str, str, float]:
@@ -146,7 +148,7 @@ class QLearner:
     """The discrete model (StarCraft, CN): the Q-network StairsAgent and the mixer trained on the
     loss of §4.4 (TD + regulariser), one Adam step clipped to `grad_clip` per update, a hard copy of
     both into their target networks every `target_interval` updates; acts greedily (GreedyPolicy)."""
-    metric = report.WIN_RATE
+    metric = WIN_RATE
     draws_attention = True                   # attention.png shows this model's token layout
     weights = {"model": "agent", "mixer": "mixer", "target_model": "target_agent", "target_mixer": "target_mixer"}
 
@@ -205,7 +207,7 @@ class TD3BCLearner:
     update (critics every update, actor and targets on its own schedule, no gradient clipping: the
     gradient norm is reported as NaN); acts with the deterministic actor (ActorPolicy). Its
     checkpoint keeps every network under "nets", the actor also as "model", the mixers as "mixer"."""
-    metric = report.RETURN
+    metric = RETURN
     draws_attention = False
 
     @staticmethod

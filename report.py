@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 import envs
+import learners
 import stairs
 import stairs_public
 import stairs_td3bc
@@ -23,21 +24,12 @@ ROOT = Path(__file__).resolve().parent
 PAPER = ROOT / "results" / "paper.json"      # the paper's result tables, transcribed (checked against the .tex)
 PAPER_ALGOS = ("stairs", "updet-m", "updet-bc")  # its methods that this project also runs
 
-WIN_RATE, RETURN = ("win_rate", "win rate %", 100.0), ("return", "return", 1.0)   # (results key, label, display scale)
-
-
-def task_metric(task: envs.Task) -> tuple[str, str, float]:
-    """What evaluation reports for a task set: (key of evaluate's results, label, display scale):
-    the win rate in % (StarCraft, CN), the episode return (MaMuJoCo, as the paper's table)."""
-    return RETURN if task.continuous else WIN_RATE
-
-
 # ----------------------------------------------------------------------------------------------
 # one run
 
 
-def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=WIN_RATE):
-    """Evaluation (`what` = task_metric) and loss terms over updates."""
+def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=learners.WIN_RATE):
+    """Evaluation (`what` = learners.metric) and loss terms over updates."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -61,9 +53,9 @@ def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=WIN_R
 
 
 def results_table(per_seed: list[dict], task_set, reference: dict, title: str,
-                  what=WIN_RATE) -> tuple[str, list[dict]]:
+                  what=learners.WIN_RATE) -> tuple[str, list[dict]]:
     """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- std over seeds.
-    `what` (task_metric): the win rate in %, or the return of a MaMuJoCo task set."""
+    `what` (learners.metric): the win rate in %, or the return of a MaMuJoCo task set."""
     key, label_, scale = what
     rows = []
     def fmt(vals):
@@ -152,11 +144,11 @@ def finished(out: Path) -> dict:
 
 
 def metric(ts: envs.TaskSet) -> tuple[str, str, float]:
-    """What a task set's tables show (task_metric): win rate % (StarCraft, CN) or return (MaMuJoCo)."""
-    return task_metric(envs.get_task(ts.train[0], ts.env))
+    """What a task set's tables show (learners.metric): win rate % (StarCraft, CN) or return (MaMuJoCo)."""
+    return learners.metric(envs.get_task(ts.train[0], ts.env))
 
 
-def cell(row: dict, what=WIN_RATE) -> str:
+def cell(row: dict, what=learners.WIN_RATE) -> str:
     key, _, scale = what
     m, s = scale * row[f"{key}_mean"], scale * row[f"{key}_std"]
     return f"{m:.1f} ± {s:.1f}" if row["seeds"] > 1 else f"{m:.1f}"
@@ -188,7 +180,7 @@ def paper_column(per_task: dict, rows: list[dict]) -> list[str]:
 
 
 def averages_table(title: str, q: str, table: dict, labels: list[str], table4: dict | None = None,
-                   what=WIN_RATE) -> str:
+                   what=learners.WIN_RATE) -> str:
     """Table 4's layout for one quality: each configuration's number of seeds and averages; with
     `table4` (the paper's ablation numbers of this task set) those beside."""
     head = ["configuration", "seeds", "source avg", "unseen avg", "overall avg"]
@@ -226,7 +218,7 @@ def late_average(runs: list[dict], names: list[str], key: str, k: int = LATE) ->
     return per[:, -k:].mean(1), updates[-k:]
 
 
-def late_table(ts, configs: dict, what=WIN_RATE) -> str:
+def late_table(ts, configs: dict, what=learners.WIN_RATE) -> str:
     """The number of seeds and the source / unseen / overall averages of each configuration over the
     last LATE evaluations (late_average), mean ± std over seeds: a level less sensitive to where a
     noisy curve ends."""
@@ -334,8 +326,8 @@ def column_order(label: str) -> tuple[int, int]:
     return stairs_td3bc.ALL_ALGOS.index(algo), (list(stairs_public.PUBLIC_CODE).index(option) + 1 if option else 0)
 
 
-def plot_curves(configs: dict, ts, refs: dict, path: Path, what=WIN_RATE):
-    """Source and unseen average win rate (or return: `what`, task_metric) vs update, mean (line) and
+def plot_curves(configs: dict, ts, refs: dict, path: Path, what=learners.WIN_RATE):
+    """Source and unseen average win rate (or return: `what`, learners.metric) vs update, mean (line) and
     std (band) over seeds; the behaviour policy's average of each quality as a dashed line."""
     key, label, scale = what
     import matplotlib

@@ -46,7 +46,6 @@ Layout of --out DIR (deterministic, so a second invocation finds everything):
 from __future__ import annotations
 
 import argparse
-import contextlib
 import itertools
 import json
 import logging
@@ -65,7 +64,7 @@ import pages
 import report
 import stairs_public
 import train
-from checkpoint import RunError, Stopped, atomic_write, command_line, load_checkpoint
+from checkpoint import RunError, Stopped, atomic_write, command_line, descriptors_to, load_checkpoint
 
 ROOT = Path(__file__).resolve().parent
 SHIPPED_EXCLUDES = ["data", "runs", "sweeps", "**/__pycache__", ".pytest_cache", ".hypothesis"]
@@ -136,8 +135,7 @@ def trial_state(t: Trial) -> str:
     cfg = t.dir / "config.json"
     if cfg.exists():
         saved = json.loads(cfg.read_text())["args"]
-        want, had = train.comparable(asdict(t.args) | {"seed": t.seed}), train.comparable(saved)
-        diff = sorted(k for k in set(want) | set(had) if had.get(k) != want.get(k))
+        diff = train.differing(train.comparable(saved), train.comparable(asdict(t.args) | {"seed": t.seed}))
         if diff:
             train.fail(f"{t.dir} was made with another configuration (differs in: {', '.join(diff)}); "
                        f"use another --out")
@@ -161,7 +159,7 @@ def run_trial(args: train.Args, seed: int, run_dir: str) -> dict:
     for stale in ("summary.json", "error.txt"):
         (run_dir / stale).unlink(missing_ok=True)
     ckpt = run_dir / "ckpt.pt"
-    with output_to(run_dir / "trial.log"):
+    with descriptors_to(run_dir / "trial.log"):
         print(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} attempt in pid {os.getpid()}", flush=True)
         torch.set_num_threads(args.threads)
         device = train.pick_device(args.device)
@@ -178,23 +176,6 @@ def run_trial(args: train.Args, seed: int, run_dir: str) -> dict:
         stores, props = train.load_task_data(args, env, task_set, device)
         summary = train.run_seed(args, seed, run_dir, env, task_set, stores, props, resume, device)
     return {"summary": summary, "resumed_from": start if resume else None}
-
-
-@contextlib.contextmanager
-def output_to(path: Path):
-    """Append this process's stdout and stderr to path at the file-descriptor level: jaxmarl resets
-    sys.stdout when imported (see env_smax._quiet_stdout), and C libraries write to the descriptors."""
-    sys.stdout.flush(), sys.stderr.flush()
-    saved = os.dup(1), os.dup(2)
-    with open(path, "a") as f:
-        os.dup2(f.fileno(), 1), os.dup2(f.fileno(), 2)
-    try:
-        yield
-    finally:
-        sys.stdout.flush(), sys.stderr.flush()
-        for fd, old in zip((1, 2), saved):
-            os.dup2(old, fd)
-            os.close(old)
 
 
 def trim_metrics(path: Path, upto: int):

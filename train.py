@@ -237,6 +237,11 @@ def comparable(cfg: dict) -> dict:
                                                                       "save_interval", "threads", "device", "seed")}
 
 
+def differing(a: dict, b: dict) -> list[str]:
+    """The keys, sorted, whose values differ between two configurations (a key missing on one side differs)."""
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
 @dataclass
 class Run:
     """One seed's training state (what its checkpoint holds) and where it runs. The checkpoint: the
@@ -288,9 +293,8 @@ class Run:
     def restore(self, ckpt: dict):
         """Continue from a checkpoint of the same configuration (RunError naming what differs)."""
         saved, cfg = {**field_defaults(stairs.StairsConfig), **ckpt["config"]}, asdict(self.learner.cfg)
-        if comparable(ckpt["args"]) != comparable(self.seed_args()) or saved != cfg:
-            diff = sorted(k for k in set(saved) | set(cfg) if saved.get(k) != cfg.get(k))
-            diff += sorted(k for k, v in comparable(ckpt["args"]).items() if comparable(asdict(self.args)).get(k) != v)
+        diff = differing(saved, cfg) + differing(comparable(ckpt["args"]), comparable(self.seed_args()))
+        if diff:
             fail(f"--resume {self.args.resume}: checkpoint was made with another configuration (differs in: {', '.join(diff)})")
         self.learner.load_state_dict(ckpt)
         self.update, self.order, self.history = ckpt["update"], ckpt["order"], ckpt["history"]
