@@ -73,6 +73,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+import baselines
 import datasets
 import envs
 import hissd
@@ -111,7 +112,7 @@ def params():
     a, m = stairs.count_parameters(odis.ODISAgent(cfg)), stairs.count_parameters(odis.make_mixer(cfg))
     label = f"odis (the authors' inputs, {cfg.mixer})"
     print(f"{label:<42}{a:>10,}{m:>10,}{a + m:>10,}   agent 215,324 + mixer 22,833")
-    learner = hissd.Learner(hissd.HissdConfig(**MARINE), SimpleNamespace(), torch.device("cpu"))
+    learner = baselines.HissdLearner(hissd.HissdConfig(**MARINE), SimpleNamespace(), torch.device("cpu"))
     a, v, m = (stairs.count_parameters(learner.nets[k]) for k in ("agent", "value", "mixer"))
     print(f"{'hissd (agent + value net ' + f'{v:,})':<42}{a + v:>10,}{m:>10,}{a + v + m:>10,}   679,335 "
           "(209,356 of them in modules the authors' code builds and never uses: hissd.py)")

@@ -40,7 +40,7 @@ Legend of tensor dimensions (used in every shape comment)
     d_sa', d_se'   predicted state sizes: d_state_ally + n_base_actions + 1, d_state_en + 1
     P   contrastive negatives          M   contrastive anchors
 
-Stages and steps (`Learner.update`). Without a pre-training stage (the authors' configuration:
+Stages and steps (`baselines.HissdLearner.update`). Without a pre-training stage (the authors' configuration:
 `pretrain: False`), every update on one task's batch makes three optimiser steps, in the authors'
 order: (1) skill step, action loss + beta * contrastive loss (`skill_losses`); (2) value step, the
 expectile TD loss (`value_loss`); (3) planner step, exp-advantage-weighted next-state prediction +
@@ -101,21 +101,16 @@ no loss trains them (their output is only read by the target network under no_gr
 """
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import envs
 import learners
 import stairs
-import stairs_public
-from checkpoint import RunError
 
 
 @dataclass(frozen=True)
@@ -689,146 +684,3 @@ def planner_loss(agent, mixer, value, target_value, target_mixer, batch, tok, cf
         weight = advantage_weight(adv, m_td, cfg.td_weight, cfg.weight_max)
     info = {"pred": pred.detach(), "commit": commit.detach(), "weight": weight, "advantage": masked_mean(adv, m_td)}
     return weight * (pred + commit), info, plan
-
-
-# ----------------------------------------------------------------------------------------------
-# The learner (learners.py's interface)
-
-
-def task_key(batch: stairs.Batch) -> str:
-    """The task of a batch as its agent and entity counts, "N,Ke" (the contrastive negatives' key)."""
-    return f"{batch.actions.shape[2]},{batch.en.shape[3]}"
-
-
-class Learner:
-    """HiSSD in the trainer: `update` on one task's batch (module docstring: stages and steps; it returns
-    the skill step's gradient norm, the value and planner steps' are in its diagnostics), greedy acting
-    (`HissdPolicy`), checkpoint entries of plain tensors (the contrastive negatives: one stored agent's
-    tokens of each task's last batch)."""
-    metric = learners.WIN_RATE
-    draws_attention = False
-
-    @staticmethod
-    def config(args, task: envs.Task) -> HissdConfig:
-        if args.public_code:
-            raise RunError("--public-code: the STAIRS authors' public-code variants are for --algo stairs and its "
-                           "ablations, not hissd (whose defaults are its authors' already)")
-        if args.obs_norm:
-            raise RunError("--obs-norm: TD3+BC's normalisation is for the continuous task sets, not hissd")
-        if task.continuous:
-            raise RunError(f"--algo hissd: HiSSD is a discrete-action method (StarCraft, CN); {task.name} "
-                           f"({task.env}) has continuous actions")
-        return HissdConfig(**learners.task_sizes(task), **learners.parse_overrides(args.cfg, HissdConfig))
-
-    def __init__(self, cfg: HissdConfig, args, device):
-        self.cfg, self.args = cfg, args
-        agent, value = HissdAgent(cfg).to(device), ValueNet(cfg).to(device)
-        mixer = stairs_public.MTQattnMixer(layer_config(cfg)).to(device)
-        targets = {"target_task_skill": copy.deepcopy(agent.task_skill), "target_value": copy.deepcopy(value),
-                   "target_mixer": copy.deepcopy(mixer)}
-        for net in targets.values():
-            net.requires_grad_(False)
-        self.nets = {"agent": agent, "value": value, "mixer": mixer, **targets}
-        self.policy, self.pretrain_updates = agent, cfg.pretrain_steps
-        self.params = [*agent.parameters(), *value.parameters(), *mixer.parameters()]
-        self.opt = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.pre_opt = torch.optim.AdamW(self.params, lr=cfg.pretrain_lr, weight_decay=cfg.weight_decay)
-        self.stored: dict[str, dict] = {}                                         # task key -> stored agent tokens
-
-    def step(self, opt, loss) -> torch.Tensor:
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(self.params, self.args.grad_clip)
-        opt.step()
-        return gnorm
-
-    def negatives(self, key: str) -> torch.Tensor | None:
-        """The target task skill's embeddings of the stored agents of every other task, [P, D] (None if none)."""
-        others = [negatives_of(self.nets["target_task_skill"], s) for k, s in self.stored.items() if k != key]
-        return torch.cat(others) if others else None
-
-    def store(self, key: str, tok: Tokens, batch: stairs.Batch, gen: torch.Generator):
-        """Keep one random agent's tokens of this batch as the task's future negatives."""
-        k = int(torch.randint(batch.actions.shape[2], (1,), generator=gen, device=gen.device))
-        self.stored[key] = {"own": tok.own[:, :, k].detach(), "oa": tok.oa[:, :, k].detach(),
-                            "en": tok.en[:, :, k].detach(), "real": batch.filled.clone()}
-
-    def update(self, batch: stairs.Batch, gen: torch.Generator, update: int):
-        cfg, nets = self.cfg, self.nets
-        stairs.check_batch(batch, layer_config(cfg))
-        batch = by_length(batch)
-        agent, tok, key = nets["agent"], batch_tokens(batch, cfg), task_key(batch)
-        codebook = agent.planner.codebook
-        pretrain = update < self.pretrain_updates
-        # (1) skill step: action loss (+ beta * contrastive loss in the main stage)
-        dec, ssl, u = skill_losses(agent, batch, tok, None if pretrain else self.negatives(key), gen, cfg)
-        gnorm = self.step(self.pre_opt if pretrain else self.opt, dec + cfg.beta * ssl)
-        real = batch.filled[:, :, None, None].expand_as(u.idx)                     # [B, T1, N, K]
-        codebook.ema_update(u.z_e.detach()[real], u.idx[real])
-        info = {"loss": (dec + cfg.beta * ssl).detach(), "dec": dec.detach(), "ssl": ssl.detach(),
-                "codes_used": torch.tensor(float(u.idx[real].unique().numel()))}
-        if pretrain:
-            return info, gnorm
-        self.store(key, tok, batch, gen)
-        # (2) value step
-        v_loss, _ = value_loss(nets["value"], nets["mixer"], nets["target_value"], nets["target_mixer"], batch, tok, cfg)
-        gnorm_v = self.step(self.opt, v_loss)
-        # (3) planner step
-        p_loss, p_info, plan = planner_loss(agent, nets["mixer"], nets["value"], nets["target_value"],
-                                            nets["target_mixer"], batch, tok, cfg)
-        gnorm_p = self.step(self.opt, p_loss)
-        codebook.ema_update(plan.z_e.detach()[real], plan.idx[real])
-        if (update - self.pretrain_updates + 1) % self.args.target_interval == 0:
-            nets["target_task_skill"].load_state_dict(agent.task_skill.state_dict())
-            nets["target_value"].load_state_dict(nets["value"].state_dict())
-            nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
-        info.update(loss=info["loss"] + v_loss.detach() + p_loss.detach(), td=v_loss.detach(),
-                    planner=p_loss.detach(), grad_norm_value=gnorm_v, grad_norm_planner=gnorm_p, **p_info)
-        return info, gnorm
-
-    @staticmethod
-    def acting(net: HissdAgent, task: envs.Task, device, norm: dict | None = None) -> "HissdPolicy":
-        return HissdPolicy(net, task, device)
-
-    def unroll(self, batch: stairs.Batch) -> torch.Tensor:
-        """The acting network's logits over a batch, [B, T1, N, A]."""
-        return unroll_policy(self.policy, batch_tokens(batch, self.cfg)).logits
-
-    def state_dict(self) -> dict:
-        return {"model": self.policy.state_dict(), "mixer": self.nets["mixer"].state_dict(),
-                "nets": {k: v.state_dict() for k, v in self.nets.items()},
-                "optimizer": {"main": self.opt.state_dict(), "pretrain": self.pre_opt.state_dict()},
-                "stored": self.stored}
-
-    def load_state_dict(self, ckpt: dict):
-        for k, v in self.nets.items():
-            v.load_state_dict(ckpt["nets"][k])
-        self.opt.load_state_dict(ckpt["optimizer"]["main"])
-        self.pre_opt.load_state_dict(ckpt["optimizer"]["pretrain"])
-        self.stored = dict(ckpt["stored"])
-
-
-class HissdPolicy:
-    """The trained agent as an envs.Policy: greedy over available actions of the controller's
-    logits; planner and controller histories and the previous actions carried."""
-
-    def __init__(self, agent: HissdAgent, task: envs.Task, device):
-        self.agent, self.task, self.device = agent, task, device
-
-    def reset(self, n_envs: int):
-        R = n_envs * self.task.n_agents
-        self.h_plan, self.h_dec = self.agent.initial_history(R, self.device)
-        self.prev = torch.full((R,), -1, dtype=torch.long, device=self.device)
-
-    @torch.no_grad()
-    def act(self, obs, state, avail, t, active):
-        E, N = obs.shape[:2]
-        x = torch.as_tensor(obs, device=self.device, dtype=torch.float32).reshape(E * N, -1)  # [E, N, obs] -> [E*N, obs]
-        own, oa, en = self.task.split_obs(x)
-        own, en = with_last_action(own, en, self.prev, self.agent.cfg)
-        q, plan, self.h_dec, _ = self.agent.step(own, oa, en, self.h_plan, self.h_dec)
-        self.h_plan = plan.h
-        mask = torch.as_tensor(np.asarray(avail), device=self.device).reshape(E * N, -1).bool()
-        _, a = stairs.masked_max(q, mask)
-        self.prev = a
-        return a.view(E, N).cpu().numpy()                                           # [E*N] -> [E, N]

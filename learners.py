@@ -1,7 +1,7 @@
 """The learners: one interface for the discrete and the continuous model and the baselines, so that
 train.py's loop, evaluation and checkpoints never ask which. `learner_type` picks the learner of a
 task and --algo (`QLearner`: the Q-network and mixer on the loss of §4.4; `TD3BCLearner`: the TD3+BC
-actor-critic of stairs_td3bc.py; the `Learner` of a baseline's module, BASELINES), `model_config`
+actor-critic of stairs_td3bc.py; a baseline's learner in baselines.py, BASELINES), `model_config`
 builds its config from --algo and --cfg, `GreedyPolicy` / `ActorPolicy` act with
 the trained network in an environment, `dormant_ratio` measures §5.6's dormant-neuron ratio.
 `args` below is a run's train.Args (only read: train.py imports this module, not the reverse); bad
@@ -266,8 +266,8 @@ class TD3BCLearner:
 
 
 # The baselines of the paper's tables that are methods of their own (not a StairsConfig): --algo ->
-# the module whose `Learner` trains it. Those modules import this one, so they are loaded by name.
-BASELINES = {"odis": "odis", "hissd": "hissd"}
+# its learner in baselines.py. That module imports this one, so it is loaded when first asked for.
+BASELINES = {"odis": "ODISLearner", "hissd": "HissdLearner"}
 ALGOS = stairs_td3bc.ALL_ALGOS + tuple(BASELINES)        # every --algo, in the order of the report's columns
 
 
@@ -278,7 +278,7 @@ def learner_type(task: envs.Task, algo: str = "stairs") -> type:
         if task.continuous:
             raise RunError(f"--algo {algo}: a discrete-action method; the continuous task sets take "
                            f"{', '.join(stairs_td3bc.TD3BC_ALGOS)}")
-        return importlib.import_module(BASELINES[algo]).Learner
+        return getattr(importlib.import_module("baselines"), BASELINES[algo])
     return TD3BCLearner if task.continuous else QLearner
 
 

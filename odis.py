@@ -89,7 +89,6 @@ Legend of tensor dimensions (as stairs.py)
 """
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 
@@ -97,11 +96,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import envs
 import learners
 import stairs
 import stairs_public
-from checkpoint import RunError
 from stairs import need
 
 
@@ -120,7 +117,7 @@ class ODISConfig(learners.TaskSizes):
     agent_id: bool = False         # obs_agent_id: agent i's id (i + 1 in id_length bits) in its own token (code: True)
     id_length: int = 4             #   (at most 2^id_length - 1 agents)
     state_last_action: bool = True  # the previous joint action in the skill encoder's ally entities (the
-                                    #   authors' StarCraft state; Learner.config: on SMAX only, whose state lacks it)
+                                    #   authors' StarCraft state; baselines.ODISLearner.config: on SMAX only, whose state lacks it)
     c_step: int = 1                # steps a skill is held (only 1 here)
     # -- stage 1: skill discovery
     pretrain_steps: int = 15000
@@ -474,114 +471,3 @@ def policy_loss(agent: ODISAgent, mixer, target_agent: ODISAgent, target_mixer, 
     dist = stairs.bc_loss(agent.skill_encoder.skill_head(x[:, :-1]), z_t, None, batch.filled[:, :-1])
     loss, info = stairs.total_loss(td, cfg.coef_conservative * cons + cfg.coef_dist * dist, 1.0, terms)
     return loss, {**info, "cons": cons.detach(), "dist": dist.detach()}
-
-
-# ----------------------------------------------------------------------------------------------
-# Acting and the learner of the trainer (learners.py's interface)
-
-
-class SkillPolicy:
-    """The trained ODIS agent as an envs.Policy: at every step the greedy skill of Q_i(tau^i_t, .),
-    then the decoder's greedy available action given that skill; both histories and the previous
-    actions (the token features) carried."""
-
-    def __init__(self, agent: ODISAgent, task: envs.Task, device):
-        self.agent, self.task, self.device = agent, task, device
-
-    def reset(self, n_envs: int):
-        R = n_envs * self.task.n_agents
-        self.h_obs, _ = self.agent.obs_encoder.initial_history(R, self.device)
-        self.h_dec, _ = self.agent.decoder.initial_history(R, self.device)
-        self.prev = None                                                        # [R] actions of step t-1
-
-    @torch.no_grad()
-    def act(self, obs, state, avail, t, active):
-        E, N = obs.shape[:2]
-        cfg, Ke = self.agent.cfg, self.task.n_entities
-        own, oa, en = self.task.split_obs(torch.as_tensor(obs, device=self.device))   # [E, N, ...] each
-        prev = torch.zeros(E, N, dtype=torch.long, device=self.device) if self.prev is None else self.prev.view(E, N)
-        own, en = observation_features(own, en, prev, torch.full((E,), self.prev is not None, device=self.device), cfg)
-        own, oa, en = own.flatten(0, 1), oa.flatten(0, 1), en.flatten(0, 1)    # [E, N, ...] -> [R, ...]
-        out = self.agent.obs_encoder.step(self.agent.obs_encoder.embed(own, oa, en), Ke, self.h_obs, None, t)
-        self.h_obs = out.h_L
-        z = F.one_hot(self.agent.q_skill(out.q).argmax(-1), cfg.skill_dim).to(out.q.dtype)   # [R, Z]
-        dec = self.agent.decoder.step(self.agent.decoder.embed(own, oa, en, z), Ke, self.h_dec, None, t)
-        self.h_dec = dec.h_L
-        mask = torch.as_tensor(avail, device=self.device).reshape(E * N, -1).bool()
-        _, a = stairs.masked_max(dec.q, mask)                                   # [R]
-        self.prev = a
-        return a.view(E, N).cpu().numpy()                                       # [R] -> [E, N]
-
-
-class Learner:
-    """ODIS in the trainer: updates 0 .. pretrain_updates-1 are stage 1 (skill_loss, Adam on the skill
-    encoder and the decoder), later ones stage 2 (policy_loss, a second Adam on the observation
-    encoder, Q head and mixer; the stage-1 networks frozen; hard target copies every
-    `target_interval` updates counted from the stage's start). Each step is clipped to `grad_clip`."""
-    metric = learners.WIN_RATE
-    draws_attention = False
-    weights = {"model": "agent", "mixer": "mixer", "target_model": "target_agent", "target_mixer": "target_mixer"}
-
-    @staticmethod
-    def config(args, task: envs.Task) -> ODISConfig:
-        if args.public_code:
-            raise RunError("--public-code selects STAIRS-Former's public-code variants; ODIS has none (odis.py docstring)")
-        if args.obs_norm:
-            raise RunError("--obs-norm: TD3+BC's normalisation is for the continuous task sets, not --algo odis")
-        if args.overlap:
-            raise RunError("--overlap: the second-thread target pass is STAIRS's (stairs.passes), not --algo odis's")
-        # the authors' StarCraft state holds the previous joint action: SMAX's lacks it (added here), the real
-        # SMAC's has it (env_smac folds it into the state entities); their CN world's state has none
-        world = {"state_last_action": task.env == "smax"}
-        return ODISConfig(**learners.task_sizes(task), **{**world, **learners.parse_overrides(args.cfg, ODISConfig)})
-
-    def __init__(self, cfg: ODISConfig, args, device):
-        self.cfg, self.args = cfg, args
-        agent, mixer = ODISAgent(cfg).to(device), make_mixer(cfg).to(device)
-        target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
-        for p in [*target_agent.parameters(), *target_mixer.parameters()]:
-            p.requires_grad_(False)
-        self.nets = nn.ModuleDict({"agent": agent, "mixer": mixer, "target_agent": target_agent,
-                                   "target_mixer": target_mixer})
-        self.policy, self.pretrain_updates = agent, cfg.pretrain_steps
-        self.params = {"pretrain": agent.parts(ODISAgent.SKILL_PARTS),
-                       "train": agent.parts(ODISAgent.POLICY_PARTS) + list(mixer.parameters())}
-        self.opt = {stage: torch.optim.Adam(ps, lr=cfg.lr) for stage, ps in self.params.items()}
-
-    def update(self, batch: stairs.Batch, gen: torch.Generator, update: int) -> tuple[dict, torch.Tensor]:
-        nets = self.nets
-        stage = "pretrain" if update < self.pretrain_updates else "train"
-        if stage == "pretrain":
-            loss, info = skill_loss(nets["agent"], batch, gen, self.args.precision)
-        else:
-            for p in self.params["pretrain"]:                                   # stage 1's networks are frozen
-                p.requires_grad_(False)
-                p.grad = None
-            loss, info = policy_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"], batch,
-                                     self.args.precision)
-        opt = self.opt[stage]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(self.params[stage], self.args.grad_clip)
-        opt.step()
-        if stage == "train" and (update - self.pretrain_updates + 1) % self.args.target_interval == 0:
-            nets["target_agent"].load_state_dict(nets["agent"].state_dict())
-            nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
-        return info, gnorm
-
-    @staticmethod
-    def acting(net: ODISAgent, task: envs.Task, device, norm: dict | None = None) -> SkillPolicy:
-        return SkillPolicy(net, task, device)
-
-    def unroll(self, batch: stairs.Batch):
-        return self.policy.greedy_logits(batch)
-
-    def state_dict(self) -> dict:
-        return ({key: self.nets[name].state_dict() for key, name in self.weights.items()}
-                | {"optimizer": {stage: o.state_dict() for stage, o in self.opt.items()}})
-
-    def load_state_dict(self, ckpt: dict):
-        for key, name in self.weights.items():
-            self.nets[name].load_state_dict(ckpt[key])
-        for stage, o in self.opt.items():
-            o.load_state_dict(ckpt["optimizer"][stage])

@@ -47,7 +47,7 @@ def units(task, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def enemy_targets(task, obs: np.ndarray) -> np.ndarray:
     """The ally each enemy attacked in the step before `obs` [N, obs_dim], as the living allies see
     it -> [K] ally index, -1 where no ally sees an attack."""
-    N, K = task.n_agents, task.n_entities
+    N = task.n_agents
     action = np.rint(obs[:, task.en_idx[:, 5]] * (N + 4)).astype(int).max(0)      # [N, K] -> [K]; 0 where unseen
     return np.where(action >= 5, N - 1 - (action - 5), -1)
 

@@ -18,6 +18,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
+import baselines
 import hissd
 import stairs
 import train
@@ -34,10 +35,10 @@ def make_config(**overrides) -> hissd.HissdConfig:
     return hissd.HissdConfig(**{**SIZES, **SMALL, **overrides})
 
 
-def make_learner(seed=0, **overrides) -> hissd.Learner:
+def make_learner(seed=0, **overrides) -> baselines.HissdLearner:
     """A learner in float64 whose target networks differ from the online ones (so they matter)."""
     torch.manual_seed(seed)
-    learner = hissd.Learner(make_config(**overrides), ARGS, torch.device("cpu"))
+    learner = baselines.HissdLearner(make_config(**overrides), ARGS, torch.device("cpu"))
     for net in learner.nets.values():
         net.double()
     with torch.no_grad():
@@ -379,7 +380,7 @@ def test_each_objective_trains_only_its_parameters(seed):
     learner, batch, gen = trained_batch(seed)
     cfg, nets = learner.cfg, learner.nets
     tok = hissd.batch_tokens(batch, cfg)
-    neg = learner.negatives(hissd.task_key(batch))
+    neg = learner.negatives(baselines.task_key(batch))
     dec, ssl, _ = hissd.skill_losses(learner.policy, batch, tok, neg, gen, cfg)
     assert trained_groups(learner, dec) == {"planner core", "skill decoder", "act_ff", "task skill core", "act_proj", "controller"}
     dec, ssl, _ = hissd.skill_losses(learner.policy, batch, tok, neg, gen, cfg)
@@ -401,7 +402,7 @@ def test_stop_gradients_positive_and_planner_weight(seed):
     learner, batch, gen = trained_batch(seed)
     cfg, nets, agent = learner.cfg, learner.nets, learner.policy
     tok = hissd.batch_tokens(batch, cfg)
-    neg = learner.negatives(hissd.task_key(batch))
+    neg = learner.negatives(baselines.task_key(batch))
     W = agent.task_skill.ssl_proj[0].weight
     state = gen.get_state()
     _, ssl, u = hissd.skill_losses(agent, batch, tok, neg, gen, cfg)
@@ -532,7 +533,7 @@ def test_acting_picks_only_available_actions_and_is_the_unroll(E, N, Ke, entity,
     obs = torch.randn(T, E, N, obs_dim, generator=gen)
     avail = torch.rand(T, E, N, A, generator=gen) < 0.4
     avail[..., int(torch.randint(A, (1,), generator=gen))] = True
-    policy = hissd.Learner.acting(agent, task, torch.device("cpu"))
+    policy = baselines.HissdLearner.acting(agent, task, torch.device("cpu"))
     policy.reset(E)
     taken = []
     for t in range(T):

@@ -15,9 +15,9 @@ import types
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 from hypothesis import given, settings, strategies as st
 
+import baselines
 import datasets
 import envs
 import learners
@@ -39,7 +39,7 @@ def small_config(entity_actions: bool = True, **kw) -> odis.ODISConfig:
 
 
 def learner_args(target_interval: int):
-    """What odis.Learner reads of train.Args."""
+    """What baselines.ODISLearner reads of train.Args."""
     return types.SimpleNamespace(grad_clip=10.0, target_interval=target_interval, precision="fp32")
 
 
@@ -147,7 +147,7 @@ def test_one_set_of_weights_runs_3m_and_5m_batches():
     """The same learner trains on a 3m-sized and a 5m-sized batch in both stages: the action logits
     have n_base + Ke columns for each, and every reported value is finite."""
     cfg = small_config(pretrain_steps=2)
-    learner = odis.Learner(cfg, learner_args(target_interval=80), torch.device("cpu"))
+    learner = baselines.ODISLearner(cfg, learner_args(target_interval=80), torch.device("cpu"))
     gen = torch.Generator().manual_seed(0)
     for update in range(4):
         N = (3, 5)[update % 2]
@@ -303,11 +303,10 @@ def test_each_stage_trains_only_its_networks():
     """Stage 1 moves the skill encoder and decoder only; stage 2 the observation encoder, Q head and
     mixer only (the stage-1 networks frozen, no gradient), and the targets only at their copy."""
     args = learner_args(target_interval=2)
-    learner = odis.Learner(small_config(pretrain_steps=1), args, torch.device("cpu"))
+    learner = baselines.ODISLearner(small_config(pretrain_steps=1), args, torch.device("cpu"))
     nets, gen = learner.nets, torch.Generator().manual_seed(0)
     b = make_batch(3, 2, [4, 3, 2], dtype=torch.float32)
     skill = {f"{p}." for p in odis.ODISAgent.SKILL_PARTS}
-    policy = {f"{p}." for p in odis.ODISAgent.POLICY_PARTS}
     before = {k: snapshot(m) for k, m in nets.items()}
     learner.update(b, gen, 0)                                                    # stage 1
     moved = changed(before["agent"], nets["agent"])
@@ -345,7 +344,7 @@ def stub_task(N: int, Ke: int):
 @settings(max_examples=10)
 def test_acting_picks_available_actions_as_the_batch_pass_does(nk, E, T, ea, agent_id, seed):
     """The policy only picks available actions, and over an episode it picks the actions of the
-    batch pass (`Learner.unroll`: greedy skill, then the decoder) given what it saw and did (with and
+    batch pass (`ODISLearner.unroll`: greedy skill, then the decoder) given what it saw and did (with and
     without the agent-id option)."""
     N, Ke = nk
     cfg = small_config(ea, agent_id=agent_id)
@@ -355,7 +354,7 @@ def test_acting_picks_available_actions_as_the_batch_pass_does(nk, E, T, ea, age
     obs = torch.randn(E, T, N, task.obs_dim, generator=g)
     avail = (torch.rand(E, T, N, A, generator=g) < 0.4)
     avail[..., 0] |= ~avail.any(-1)                                              # at least one available action
-    policy = odis.SkillPolicy(agent, task, torch.device("cpu"))
+    policy = baselines.SkillPolicy(agent, task, torch.device("cpu"))
     policy.reset(E)
     acts = []
     for t in range(T):
@@ -481,13 +480,13 @@ def test_bad_arguments_name_the_problem(flags, message):
 
 
 def stub_sizes(env: str):
-    """What Learner.config reads of an envs.Task."""
+    """What ODISLearner.config reads of an envs.Task."""
     return types.SimpleNamespace(env=env, continuous=False, d_own=D_OWN, d_oa=D_OA, d_en=D_EN, n_base_actions=N_BASE,
                                  entity_actions=env != "grid", d_state_ally=D_SA, d_state_en=D_SE)
 
 
 def run_args(**flags):
-    """What Learner.config reads of train.Args."""
+    """What ODISLearner.config reads of train.Args."""
     return types.SimpleNamespace(**{**dict(public_code=False, obs_norm=False, overlap=False, cfg=[], algo="odis",
                                            task_set="cn"), **flags})
 
@@ -508,10 +507,10 @@ def test_skill_discovery_fits_the_authors_3m_data():
     the decoder's cross-entropy."""
     task = envs.get_task("3m", "smac")
     store = datasets.EpisodeStore(task, datasets.load_dataset(ODIS_3M, task), torch.device("cpu"))
-    cfg = odis.Learner.config(run_args(task_set="marine_easy"), task)
+    cfg = baselines.ODISLearner.config(run_args(task_set="marine_easy"), task)
     assert not cfg.state_last_action
     torch.manual_seed(0)
-    learner = odis.Learner(dataclasses.replace(cfg, embed_dim=16, pretrain_steps=10, lr=3e-3), learner_args(80),
+    learner = baselines.ODISLearner(dataclasses.replace(cfg, embed_dim=16, pretrain_steps=10, lr=3e-3), learner_args(80),
                            torch.device("cpu"))
     b, gen = store.batch(np.arange(4)), torch.Generator().manual_seed(0)
     first = float(learner.update(b, gen, 0)[0]["dec"])

@@ -375,7 +375,7 @@ def test_attention_weights_for_inspection(nu, R, Ka, Ke, n_heads, tau, seed):
     gen = torch.Generator().manual_seed(seed)
     own, oa, en = tokens(gen, (R,), Ka, Ke)
     h_L, h_H = histories(agent, gen, R)
-    K, L = 1 + Ka + Ke, 3 + Ka + Ke
+    L = 3 + Ka + Ke
     keep = stairs.token_keep_mask((R,), Ka, Ke, 0.5, generator=gen)
     out = agent(own, oa, en, h_L, h_H, 1, keep=keep, want_attn=True)
     keep_all = torch.cat([keep, torch.ones(R, 2, dtype=torch.bool)], 1)                # [R, L]

@@ -5,7 +5,6 @@ TD3+BC, Fujimoto & Gu 2021): JointNet actor and critics on the discrete model's 
 As tests/test_stairs.py: properties over hypothesis-drawn partitions and sizes, oracles (the losses
 equal a slow per-sample loop), comparisons in float64.
 """
-import itertools
 
 import pytest
 import torch
@@ -200,7 +199,7 @@ def slow_losses(nets, b, seed):
     noise = stairs_td3bc.smoothing_noise(b.actions.shape, cfg, torch.Generator().manual_seed(seed), dtype=torch.float64)
     B, T1, N, _ = b.actions.shape
     crit = torch.zeros((), dtype=torch.float64)
-    n_td, q_pi, q_abs, n_steps, bc, n_joints = 0, [], [], 0, 0.0, 0
+    n_td, q_pi, bc, n_joints = 0, [], 0.0, 0
 
     def agent_tokens(bi, t, i, with_action=None):
         o, x = int(b.own_mask[bi, i].sum()), int(b.other_mask[bi, i].sum())
