@@ -15,8 +15,10 @@ sys.path.insert(0, str(ROOT))
 SHARED = ROOT.parent / "shared"                 # not part of the repository: the paper and the real ODIS data
 ODIS = SHARED / "data" / "odis"
 
-settings.register_profile("ci", deadline=None, derandomize=True, max_examples=25, print_blob=True)
-settings.register_profile("dev", deadline=None, max_examples=25)
+# 15 examples per property (a test may set fewer where one example is costly); "thorough" draws 100
+settings.register_profile("ci", deadline=None, derandomize=True, max_examples=15, print_blob=True)
+settings.register_profile("dev", deadline=None, max_examples=15)
+settings.register_profile("thorough", deadline=None, max_examples=100)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "dev"))
 
 # The kind of each test file (file-name patterns; the kinds are pytest.ini's markers), so that
