@@ -26,7 +26,6 @@ from checkpoint import RunError
 # ODIS: the skill discovery stage, then the coordination policy over skills
 
 
-
 class SkillPolicy:
     """The trained ODIS agent as an envs.Policy: at every step the greedy skill of Q_i(tau^i_t, .),
     then the decoder's greedy available action given that skill; both histories and the previous
@@ -138,14 +137,13 @@ class ODISLearner:
 # HiSSD: three optimiser steps per update (skill, value, planner)
 
 
-
 def task_key(batch: stairs.Batch) -> str:
     """The task of a batch as its agent and entity counts, "N,Ke" (the contrastive negatives' key)."""
     return f"{batch.actions.shape[2]},{batch.en.shape[3]}"
 
 
 class HissdLearner:
-    """HiSSD in the trainer: `update` on one task's batch (module docstring: stages and steps; it returns
+    """HiSSD in the trainer: `update` on one task's batch (hissd.py's docstring: stages and steps; it returns
     the skill step's gradient norm, the value and planner steps' are in its diagnostics), greedy acting
     (`HissdPolicy`), checkpoint entries of plain tensors (the contrastive negatives: one stored agent's
     tokens of each task's last batch)."""
