@@ -6,7 +6,6 @@ odis.py and hissd.py hold the methods themselves (networks and losses) and do no
 """
 from __future__ import annotations
 
-import copy
 
 import numpy as np
 import torch
@@ -84,11 +83,8 @@ class ODISLearner:
     def __init__(self, cfg: odis.ODISConfig, args, device):
         self.cfg, self.args = cfg, args
         agent, mixer = odis.ODISAgent(cfg).to(device), odis.make_mixer(cfg).to(device)
-        target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
-        for p in [*target_agent.parameters(), *target_mixer.parameters()]:
-            p.requires_grad_(False)
-        self.nets = nn.ModuleDict({"agent": agent, "mixer": mixer, "target_agent": target_agent,
-                                   "target_mixer": target_mixer})
+        self.nets = nn.ModuleDict({"agent": agent, "mixer": mixer, "target_agent": learners.target_copy(agent),
+                                   "target_mixer": learners.target_copy(mixer)})
         self.policy, self.pretrain_updates = agent, cfg.pretrain_steps
         self.params = {"pretrain": agent.parts(odis.ODISAgent.SKILL_PARTS),
                        "train": agent.parts(odis.ODISAgent.POLICY_PARTS) + list(mixer.parameters())}
@@ -104,12 +100,8 @@ class ODISLearner:
                 p.requires_grad_(False)
                 p.grad = None
             loss, info = odis.policy_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"], batch,
-                                     self.args.precision)
-        opt = self.opt[stage]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(self.params[stage], self.args.grad_clip)
-        opt.step()
+                                          self.args.precision)
+        gnorm = learners.clipped_step(self.opt[stage], loss, self.params[stage], self.args.grad_clip)
         if stage == "train" and (update - self.pretrain_updates + 1) % self.args.target_interval == 0:
             nets["target_agent"].load_state_dict(nets["agent"].state_dict())
             nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
@@ -166,10 +158,8 @@ class HissdLearner:
         self.cfg, self.args = cfg, args
         agent, value = hissd.HissdAgent(cfg).to(device), hissd.ValueNet(cfg).to(device)
         mixer = stairs_public.MTQattnMixer(hissd.layer_config(cfg)).to(device)
-        targets = {"target_task_skill": copy.deepcopy(agent.task_skill), "target_value": copy.deepcopy(value),
-                   "target_mixer": copy.deepcopy(mixer)}
-        for net in targets.values():
-            net.requires_grad_(False)
+        targets = {"target_task_skill": learners.target_copy(agent.task_skill), "target_value": learners.target_copy(value),
+                   "target_mixer": learners.target_copy(mixer)}
         self.nets = {"agent": agent, "value": value, "mixer": mixer, **targets}
         self.policy, self.pretrain_updates = agent, cfg.pretrain_steps
         self.params = [*agent.parameters(), *value.parameters(), *mixer.parameters()]
@@ -178,11 +168,7 @@ class HissdLearner:
         self.stored: dict[str, dict] = {}                                         # task key -> stored agent tokens
 
     def step(self, opt, loss) -> torch.Tensor:
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(self.params, self.args.grad_clip)
-        opt.step()
-        return gnorm
+        return learners.clipped_step(opt, loss, self.params, self.args.grad_clip)
 
     def negatives(self, key: str) -> torch.Tensor | None:
         """The target task skill's embeddings of the stored agents of every other task, [P, D] (None if none)."""

@@ -165,6 +165,21 @@ class ActorPolicy:
 # `learner_type` picks it from the task and --algo.
 
 
+def target_copy(net: torch.nn.Module) -> torch.nn.Module:
+    """A target network: a copy of `net` whose parameters take no gradient (moved by hard copies)."""
+    return copy.deepcopy(net).requires_grad_(False)
+
+
+def clipped_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, grad_clip: float) -> torch.Tensor:
+    """One optimiser step on `loss`, the gradient of `params` clipped to norm `grad_clip`; returns that
+    norm before clipping."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    gnorm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    opt.step()
+    return gnorm
+
+
 class QLearner:
     """The discrete model (StarCraft, CN): the Q-network StairsAgent and the mixer trained on the
     loss of §4.4 (TD + regulariser), one Adam step clipped to `grad_clip` per update, a hard copy of
@@ -184,10 +199,7 @@ class QLearner:
     def __init__(self, cfg: stairs.StairsConfig, args, device):
         self.cfg, self.args = cfg, args
         agent, mixer = stairs_public.make_agent(cfg).to(device), stairs_public.make_mixer(cfg).to(device)
-        target_agent, target_mixer = copy.deepcopy(agent), copy.deepcopy(mixer)
-        for p in [*target_agent.parameters(), *target_mixer.parameters()]:
-            p.requires_grad_(False)
-        self.nets = {"agent": agent, "mixer": mixer, "target_agent": target_agent, "target_mixer": target_mixer}
+        self.nets = {"agent": agent, "mixer": mixer, "target_agent": target_copy(agent), "target_mixer": target_copy(mixer)}
         self.policy, self.params = agent, [*agent.parameters(), *mixer.parameters()]
         self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
 
@@ -198,10 +210,7 @@ class QLearner:
         nets = self.nets
         loss, info = stairs_public.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
                                         batch, gen, precision=self.args.precision, overlap=self.args.overlap)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(self.params, self.args.grad_clip)
-        self.opt.step()
+        gnorm = clipped_step(self.opt, loss, self.params, self.args.grad_clip)
         if (update + 1) % self.args.target_interval == 0:
             nets["target_agent"].load_state_dict(nets["agent"].state_dict())
             nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
