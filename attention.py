@@ -145,13 +145,18 @@ class Tally:
         self.sum, self.n = {}, {}
 
     def add(self, layer: str, types: list[str], stats: dict):
+        """Add the non-NaN values of each statistic (x [R, H, L]) to the sums of their query's token type."""
+        kinds = list(dict.fromkeys(types))
+        onehot = torch.tensor([[t == k for k in kinds] for t in types], dtype=torch.float64)  # [L, types]
         for name, x in stats.items():                                          # x [R, H, L]
-            for tt in dict.fromkeys(types):
-                v = x[..., [i for i, t in enumerate(types) if t == tt]].double()
-                ok = ~v.isnan()
+            x = x.double()
+            ok = ~x.isnan()
+            sums = (torch.where(ok, x, 0.0).sum((0, 1)) @ onehot).tolist()     # [L] -> [types]
+            counts = (ok.sum((0, 1)).double() @ onehot).long().tolist()
+            for tt, total, n in zip(kinds, sums, counts):
                 key = (layer, tt, name)
-                self.sum[key] = self.sum.get(key, 0.0) + float(v[ok].sum())
-                self.n[key] = self.n.get(key, 0) + int(ok.sum())
+                self.sum[key] = self.sum.get(key, 0.0) + total
+                self.n[key] = self.n.get(key, 0) + n
 
     def merge(self, other: "Tally"):
         for key in other.n:
@@ -167,7 +172,7 @@ class Tally:
         return out
 
 
-def attention_stats(agent, env: str, task_names, n_episodes: int, seed: int, device) -> dict:
+def attention_stats(agent, env: str, task_names, n_episodes: int, seed: int, device, pictures=()) -> dict:
     """The attention statistics of `agent` (a discrete task's Q-network) acting greedily
     (learners.GreedyPolicy) on `n_episodes` episodes of each task, simulator seed `seed` as
     train.evaluate uses it, in one batch of n_episodes simulators (32, the
@@ -184,11 +189,12 @@ def attention_stats(agent, env: str, task_names, n_episodes: int, seed: int, dev
       attacked_mass  weight on the enemy the agent attacks at that step (rows whose greedy action
                      attacks an enemy);
       masked_mass    raw weight the row puts on dead / absent tokens (before the renormalisation).
+    With task names in `pictures`, also "pictures": {task: picture of its first episode} (`picture`).
     """
     agent_was_training = agent.training
     agent.eval()
     n_his, nu = agent.cfg.n_his, agent.cfg.nu
-    per_task, pooled = {}, Tally()
+    per_task, pooled, pics = {}, Tally(), {}
     try:
         for k, name in enumerate(task_names):
             task = envs.get_task(name, env)
@@ -196,9 +202,23 @@ def attention_stats(agent, env: str, task_names, n_episodes: int, seed: int, dev
             tally = task_tally(task, steps, n_his, nu)
             per_task[name] = tally.table()
             pooled.merge(tally)
+            if name in pictures:
+                pics[name] = picture(task, steps, n_his)
     finally:
         agent.train(agent_was_training)
-    return {"per_task": per_task, "all": pooled.table()}
+    return {"per_task": per_task, "all": pooled.table(), **({"pictures": pics} if pictures else {})}
+
+
+def picture(task: envs.Task, steps: list, n_his: int) -> tuple[list[np.ndarray], list[str]]:
+    """The data of report.plot_attention for one task: the last layer application's attention (queries x
+    keys) of episode 0, agent 0, head 0 at each of its steps, tokens reordered own / enemy / ally / h_L
+    / h_H, and those token labels."""
+    Ka, Ke = task.n_agents - 1, task.n_entities
+    his = ["h_L", "h_H"][:n_his]
+    order = [0, *range(1 + Ka, 1 + Ka + Ke), *range(1, 1 + Ka), *range(1 + Ka + Ke, 1 + Ka + Ke + n_his)]
+    labels = ["own", *[f"en{j}" for j in range(Ke)], *[f"al{j}" for j in range(Ka)], *his]
+    maps = [s.attn[-1][0, 0][order][:, order].numpy() for s in steps if s.active[0]]  # row 0 = env 0, agent 0
+    return maps, labels
 
 
 def greedy_steps(agent, task: envs.Task, n_episodes: int, seed: int, k: int, device) -> tuple[list, dict, dict]:
@@ -280,16 +300,18 @@ def checked_task(agent: stairs.StairsAgent, name: str, env: str) -> envs.Task:
     return task
 
 
-def write_stats(run_dir: Path, agent, env: str, task_names, n_episodes: int, seed: int, device) -> dict:
+def write_stats(run_dir: Path, agent, env: str, task_names, n_episodes: int, seed: int, device, pictures=()) -> dict:
     """attention_stats of `agent` on the tasks, with what they were computed from, written to
     run_dir/attention.json (atomically); returns that dict: "episodes", "seed" (attention_stats'
     arguments), "tasks", "layers" (the layer applications in order), "last_layer" (the one the Q
-    head reads), "per_task" and "all" (attention_stats')."""
+    head reads), "per_task" and "all" (attention_stats'), and "pictures" (not in the file) when asked."""
     names = layer_names(agent.cfg.nu)
+    stats = attention_stats(agent, env, task_names, n_episodes, seed, device, pictures)
+    pics = stats.pop("pictures", None)
     out = {"episodes": n_episodes, "seed": seed, "tasks": list(task_names), "layers": names, "last_layer": names[-1],
-           **attention_stats(agent, env, task_names, n_episodes, seed, device)}
+           **stats}
     atomic_write(Path(run_dir) / "attention.json", json.dumps(out, indent=1, allow_nan=False))
-    return out
+    return out if pics is None else {**out, "pictures": pics}
 
 
 HEADLINE = ("entropy", "history_mass", "attacked_mass")

@@ -96,29 +96,24 @@ class AttnStep(NamedTuple):
 
 class GreedyPolicy:
     """The trained agent as an envs.Policy: greedy over available actions, histories carried.
-    `record_attn`: `attn` gets the last layer's attention of env 0, agent 0, head 0 at each step of its
-    episode (the picture of train.attention_maps); `record_steps`: `steps` gets an AttnStep per step
-    (every layer application, env, agent and head; what attention.attention_stats reads). Both are
-    emptied by `reset`."""
+    `record_steps`: `steps` gets an AttnStep per step (every layer application, env, agent and head;
+    what attention.attention_stats reads), emptied by `reset`."""
 
-    def __init__(self, agent: stairs.StairsAgent, task: envs.Task, device, record_attn: bool = False,
-                 record_steps: bool = False):
+    def __init__(self, agent: stairs.StairsAgent, task: envs.Task, device, record_steps: bool = False):
         self.agent, self.task, self.device = agent, task, device
-        self.record_attn, self.record_steps, self.attn, self.steps = record_attn, record_steps, [], []
+        self.record_steps, self.steps = record_steps, []
 
     def reset(self, n_envs: int):
         self.h_L, self.h_H = self.agent.initial_history(n_envs * self.task.n_agents, self.device)
-        self.attn, self.steps = [], []
+        self.steps = []
 
     @torch.no_grad()
     def act(self, obs, state, avail, t, active):
         E, N = obs.shape[:2]
         x = torch.as_tensor(obs, device=self.device).reshape(E * N, -1)          # [E, N, obs] -> [E*N, obs]
         own, oa, en = self.task.split_obs(x)                                      # envs' token layout
-        out = self.agent(own, oa, en, self.h_L, self.h_H, t, want_attn=self.record_attn or self.record_steps)
+        out = self.agent(own, oa, en, self.h_L, self.h_H, t, want_attn=self.record_steps)
         self.h_L, self.h_H = out.h_L, out.h_H
-        if self.record_attn and active[0]:
-            self.attn.append(out.attn[-1].view(E, N, *out.attn[-1].shape[1:])[0, 0, 0].cpu())  # env 0, agent 0, head 0
         mask = torch.as_tensor(avail, device=self.device).reshape(E * N, -1).bool()
         _, a = stairs.masked_max(out.q, mask)
         actions = a.view(E, N).cpu().numpy()                                       # [E*N] -> [E, N]

@@ -98,7 +98,7 @@ def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
 
 
 def plot_attention(maps: dict[str, tuple[list[np.ndarray], list[str]]], path: Path, n_times: int = 4):
-    """Attention maps like the paper's figures: one row per task of `maps` (train.attention_maps:
+    """Attention maps like the paper's figures: one row per task of `maps` (attention.picture:
     queries x keys per step and the token labels), at `n_times` steps spread over the episode."""
     import matplotlib
     matplotlib.use("Agg")

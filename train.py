@@ -452,10 +452,10 @@ def finish_run(run: Run) -> dict:
               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     report.plot_learning_curve(run.history, run.task_set, run.dir / "learning_curve.png", run.dir / "metrics.jsonl",
                         run.learner.metric)
-    if run.learner.draws_attention:
-        report.plot_attention(attention_maps(run.learner.policy, run.env, attention_tasks(run.args, run.task_set),
-                                             run.device), run.dir / "attention.png")
-        attention.write_stats(run.dir, run.learner.policy, run.env, run.task_set.eval, run.args.eval_episodes, run.seed, run.device)
+    if run.learner.draws_attention:   # attention.json, and attention.png of the first episode of two of its tasks
+        out = attention.write_stats(run.dir, run.learner.policy, run.env, run.task_set.eval, run.args.eval_episodes,
+                                    run.seed, run.device, pictures=attention_tasks(run.args, run.task_set))
+        report.plot_attention(out["pictures"], run.dir / "attention.png")
     atomic_write(run.dir / "summary.json", json.dumps({"results": final, **extras}, indent=2))
     print(f"seed {run.seed}: dormant-neuron ratio (tau=0.05) {extras['dormant_ratio']:.3f}, "
           f"peak RSS {extras['peak_rss_mb']:.0f} MB")
@@ -469,29 +469,6 @@ def attention_tasks(args: Args, task_set) -> list[str]:
         return [args.attention_task]
     unseen = [n for n in task_set.eval if n not in task_set.train]
     return [task_set.train[0]] + unseen[:1]
-
-
-# ----------------------------------------------------------------------------------------------
-# attention pictures' data
-
-
-def attention_maps(agent, env: str, task_names, device) -> dict[str, tuple[list[np.ndarray], list[str]]]:
-    """Per task, the last Spatial-Former layer's attention (queries x keys) of agent 0 at every step
-    of one greedy episode, tokens reordered own / enemy / ally / h_L / h_H, and those token labels
-    (for report.plot_attention)."""
-    maps = {}
-    for name in task_names:
-        task = envs.get_task(name, env)
-        pol = learners.GreedyPolicy(agent, task, device, record_attn=True)
-        agent.eval()
-        task.rollout(pol, 32, seed=0, progress=False)   # the evaluation's batch shape: no new JIT compile
-        agent.train()
-        Ka, Ke = task.n_agents - 1, task.n_entities
-        his = ["h_L", "h_H"][:agent.cfg.n_his]
-        order = [0, *range(1 + Ka, 1 + Ka + Ke), *range(1, 1 + Ka), *range(1 + Ka + Ke, 1 + Ka + Ke + len(his))]
-        labels = ["own", *[f"en{j}" for j in range(Ke)], *[f"al{j}" for j in range(Ka)], *his]
-        maps[name] = [a[order][:, order].numpy() for a in pol.attn], labels
-    return maps
 
 
 # ----------------------------------------------------------------------------------------------

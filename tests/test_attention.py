@@ -164,7 +164,7 @@ def test_recorded_attention_is_the_softmax_of_q_and_k():
     hooks = [layer.register_forward_pre_hook(lambda m, a: inputs.append((m, a[0]))) for layer in agent.layers]
     obs = np.random.default_rng(0).integers(0, 5, (2, task.n_agents, task.obs_dim)).astype(np.float64)
     avail = np.ones((2, task.n_agents, task.n_actions))
-    pol, plain = (learners.GreedyPolicy(agent, task, "cpu", record_attn=True, record_steps=True),
+    pol, plain = (learners.GreedyPolicy(agent, task, "cpu", record_steps=True),
                   learners.GreedyPolicy(agent, task, "cpu"))
     for p in (pol, plain):
         p.reset(2)
@@ -179,7 +179,6 @@ def test_recorded_attention_is_the_softmax_of_q_and_k():
         R, L, D = z.shape
         q, k, _ = layer.qkv(z).view(R, L, 3, layer.H, D // layer.H).transpose(1, 3).unbind(2)
         close(w, ((q @ k.transpose(-1, -2)) * layer.scale).softmax(-1))
-    close(torch.stack(pol.attn), torch.stack([s.attn[-1][0, 0] for s in pol.steps]))  # env 0 agent 0 head 0
     assert (pol.steps[0].actions == acts[0][0]).all() and pol.steps[0].obs.shape == obs.shape
 
 
@@ -204,6 +203,31 @@ def test_task_tally_leaves_out_finished_episodes():
     assert math.isclose(cell["own"]["history_mass"], 0.4) and math.isclose(cell["own"]["masked_mass"], 0.0)
 
 
+@given(weights(), st.integers(0, 2**16))
+def test_tally_equals_a_loop_over_rows(w, seed):
+    """Tally's sums and counts per (layer, token type, statistic) equal a loop over every row, head and
+    query position that adds the non-NaN values, over two adds (NaN where a row is left out)."""
+    attn, live = w
+    R, H, L, _ = attn.shape
+    g = torch.Generator().manual_seed(seed)
+    types = [["own", "ally", "enemy", "LH", "HH"][int(i)] for i in torch.randint(0, 5, (L,), generator=g)]
+    adds = [{"entropy": attention.normalised_entropy(attn, live), "masked_mass": torch.rand(R, H, L, generator=g)}
+            for _ in range(2)]
+    tally, want_sum, want_n = attention.Tally(), {}, {}
+    for stats in adds:
+        tally.add("layer1.rec1", types, stats)
+        for name, x in stats.items():
+            for r in range(R):
+                for h in range(H):
+                    for i in range(L):
+                        key = ("layer1.rec1", types[i], name)
+                        want_sum.setdefault(key, 0.0)
+                        want_n[key] = want_n.get(key, 0) + (not math.isnan(x[r, h, i]))
+                        want_sum[key] += 0.0 if math.isnan(x[r, h, i]) else float(x[r, h, i])
+    assert tally.n == want_n
+    assert tally.sum == pytest.approx(want_sum, rel=1e-12, abs=1e-12)
+
+
 @pytest.mark.parametrize("algo, layers, types", [("stairs", ["layer1.rec1", "layer1.rec2", "layer2.rec1"], attention.TOKEN_TYPES),
                                                   ("updet-m", ["layer1.rec1"], attention.TOKEN_TYPES[:4])])
 def test_attention_stats_on_the_grid_world(algo, layers, types):
@@ -218,7 +242,16 @@ def test_attention_stats_on_the_grid_world(algo, layers, types):
     cell = stats["all"]["layer1.rec1"]["own"]
     assert cell["entropy_rows"] > 0 and 0 <= cell["entropy"] <= 1 and 0 <= cell["history_mass"] <= 1
     assert cell["attacked_mass"] is None and cell["attacked_mass_rows"] == 0   # CN has no attack actions
-    assert stats == attention.attention_stats(agent, "grid", ["cn-2"], n_episodes=3, seed=1, device="cpu")
+    with_pictures = attention.attention_stats(agent, "grid", ["cn-2"], n_episodes=3, seed=1, device="cpu",
+                                              pictures=["cn-2"])
+    maps, labels = with_pictures.pop("pictures")["cn-2"]
+    assert with_pictures == stats                                              # the same episodes
+    steps, eps, _ = attention.greedy_steps(agent, task, 3, 1, 0, "cpu")
+    L = 1 + task.n_agents - 1 + task.n_entities + agent.cfg.n_his
+    assert len(maps) == int(eps["filled"][0].sum()) - 1 and len(labels) == L  # one map per step of episode 0
+    assert labels[0] == "own" and labels[1] == "en0" and labels[-1] == ("h_H" if algo == "stairs" else "h_L")
+    first = steps[0].attn[-1][0, 0]                                            # env 0, agent 0, head 0, step 0
+    assert np.allclose(maps[0].sum(-1), 1.0) and np.isclose(maps[0][0, 0], first[0, 0].item())
 
 
 def test_the_attacked_enemy_is_a_live_token_in_smax():
