@@ -51,6 +51,13 @@ def pytest_collection_modifyitems(config, items):
             unknown.add(name)
         for kind in sorted(kinds):
             item.add_marker(kind)
+    # files with Ray sweeps first, then those with the most trainings, each file's tests kept together and
+    # in order: the long files start first, so that two xdist workers (-n 2 --dist loadfile) end together
+    ray, runs = {}, {}
+    for item in items:
+        ray[item.path] = ray.get(item.path, False) or bool(item.get_closest_marker("ray"))
+        runs[item.path] = runs.get(item.path, 0) + bool(item.get_closest_marker("train"))
+    items.sort(key=lambda item: (not ray[item.path], -runs[item.path]))
     if unknown:
         warnings.warn(f"tests/conftest.py FILE_KINDS gives no kind (spec, sim, train, ray, results) to "
                       f"{', '.join(sorted(unknown))}")
