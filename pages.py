@@ -7,7 +7,8 @@ report.py's.
     python pages.py --pages                          # rebuild results/README.md and every results/<exp>/README.md
 
 A block `<!-- report: NAME -->` ... `<!-- /report -->` holds what `block` makes of NAME: a sweep
-folder's report, `claims:results` (the paper's claims and their verdicts) or `file:PATH` (a
+folder's report, `claims:results` (the paper's claims and their verdicts, in brief; the full table is
+in results/README.md) or `file:PATH` (a
 results file verbatim). tests/test_results.py checks that every committed block and page is what
 these functions write from results/.
 """
@@ -46,7 +47,7 @@ def block(base: Path, name: str, reports: dict) -> str:
     folder and the block its report (cached_report)."""
     kind, _, arg = name.partition(":")
     if kind == "claims" and arg:
-        return claims_table(base / arg, link=arg.rstrip("/") + "/")
+        return claims_brief(base / arg, link=arg.rstrip("/") + "/")
     if kind == "datasets" and arg:
         return datasets_table(base / arg, link=arg.rstrip("/") + "/")
     if kind == "status" and arg:
@@ -92,7 +93,8 @@ EXPERIMENTS = {
                                   "are in their attempts.jsonl)"),
     "marine-easy-6000": "STAIRS and UPDeT-m on marine_easy, medium data, at five times the budget of the other "
                         "marine_easy trials (2,000 steps = 6,000 updates, an evaluation every 600)",
-    "medium-comparisons": "STAIRS and UPDeT-m on marine_hard, medium data",
+    "medium-comparisons": ("STAIRS, UPDeT-m and ODIS on marine_hard, medium data (STAIRS and UPDeT-m ran on an earlier "
+                           "commit, not recorded; ODIS's commits are in its attempts.jsonl)"),
     "stalker-zealot-medium": "STAIRS and UPDeT-m on stalker_zealot, medium data",
     "smacv2-medium": "STAIRS and UPDeT-m on the SMAC-v2 races (terran, protoss, zerg) on SMAX, medium data",
     "cn-sweep": "STAIRS and UPDeT-m on cooperative navigation (grid world), expert and medium data",
@@ -178,26 +180,30 @@ def verdict(a: np.ndarray, b: np.ndarray) -> tuple[str, float]:
     return ("held" if t > 0 else "reversed") if p < P_LEVEL else "level", float(p)
 
 
-def paper_figure(claim: tuple, paper: dict) -> str:
-    """The paper's numbers for a claim row (results/paper.json), or where the paper shows it."""
+def paper_figure(claim: tuple, paper: dict, brief: bool = False) -> str:
+    """The paper's numbers for a claim row (results/paper.json), or where the paper shows it; `brief`:
+    the numbers alone (A vs B, as the claim names them) or "figure" / "not transcribed"."""
     _, _, ts, q, a, b, which = claim
     name = PAPER_TASK_SETS[ts]
     if which == "dormant":
-        return "Marine-Hard, all 12 tasks (figure \"Average dormant neuron ratios of STAIRS vs. ablations\", no numbers)"
+        return "figure" if brief else \
+            "Marine-Hard, all 12 tasks (figure \"Average dormant neuron ratios of STAIRS vs. ablations\", no numbers)"
     if which == "attention":
-        return ("\"Attention Dynamics over Time\": a basic transformer's maps \"nearly uniform\", STAIRS's \"sharper "
-                "token-level concentration\" (figures, no numbers)")
+        return "figures" if brief else ("\"Attention Dynamics over Time\": a basic transformer's maps \"nearly uniform\", "
+                                        "STAIRS's \"sharper token-level concentration\" (figures, no numbers)")
     if ts == "cn":
-        return f"{name} table (not transcribed)"
+        return "not transcribed" if brief else f"{name} table (not transcribed)"
     if b.startswith("wo_"):
         abl = paper["ablation"][ts]
-        return f"{a} {abl[a]['unseen_avg']:.1f} vs {b} {abl[b]['unseen_avg']:.1f} ({name}, mean of four qualities)"
+        x, y = abl[a]["unseen_avg"], abl[b]["unseen_avg"]
+        return f"{x:.1f} vs {y:.1f}" if brief else f"{a} {x:.1f} vs {b} {y:.1f} ({name}, mean of four qualities)"
     per = paper["per_task"][ts][q]
     names = task_names(envs.TASK_SETS[ts], which)
     if b == "behaviour":
-        return f"{a} {np.mean([per[a][n][0] for n in names]):.1f} ({name}; its datasets' win rates: appendix)"
+        x = np.mean([per[a][n][0] for n in names])
+        return f"{x:.1f}" if brief else f"{a} {x:.1f} ({name}; its datasets' win rates: appendix)"
     avg = lambda m: per[m]["avg"][0] if which == "all" else np.mean([per[m][n][0] for n in names])
-    return f"{a} {avg(a):.1f} vs {b} {avg(b):.1f} ({name})"
+    return f"{avg(a):.1f} vs {avg(b):.1f}" if brief else f"{a} {avg(a):.1f} vs {b} {avg(b):.1f} ({name})"
 
 
 def claim_rows(results: Path, claims=CLAIMS) -> list[dict]:
@@ -212,7 +218,7 @@ def claim_rows(results: Path, claims=CLAIMS) -> list[dict]:
             groups[exp] = report.finished(results / exp)
         runs = {k: groups[exp].get((ts_name, q, k)) for k in (a, b)} if exp else {}
         row = {"claim": text, "experiment": exp, "task_set": ts_name, "quality": q, "a": a, "b": b, "tasks": which,
-               "paper": paper_figure(claim, paper)}
+               "paper": paper_figure(claim, paper), "paper_brief": paper_figure(claim, paper, brief=True)}
         if b == "behaviour" and runs.get(a):
             ref = json.loads((results / exp / ts_name / f"behaviour-{q}.json").read_text())["reference"]
             runs[b] = [] if any(n not in ref for n in task_names(ts, which)) else None
@@ -250,14 +256,30 @@ def claims_table(results: Path, claims=CLAIMS, link: str = "results/") -> str:
     for r in claim_rows(results, claims):
         va, _, vb = r["measured"].partition(" vs ")
         measured = f"{r['a']} {va} vs {r['b']} {vb}" if r["measured"] else ""
-        budget = f", {r['updates']} updates" if r.get("updates") else ""
-        where = f"[{r['task_set']}, {r['quality']}{budget}]({link}{r['experiment']}/README.md)" \
-            if r["experiment"] and (results / r["experiment"]).is_dir() \
-            else f"{r['task_set']}, {r['quality']}"
         p = "" if "p" not in r else "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
-        lines.append(f"| {r['claim']} | {where} | {r['paper']} | {measured} | "
+        lines.append(f"| {r['claim']} | {where(r, results, link)} | {r['paper']} | {measured} | "
                      f"{r.get('seeds', '')} | {p} | {r['verdict']} |")
     return "\n".join(lines)
+
+
+def claims_brief(results: Path, claims=CLAIMS, link: str = "results/") -> str:
+    """The README's claims: one row per claim (claim_rows) with what was measured and the verdict;
+    the rule, the paper's figures and the seeds are in claims_table (results/README.md)."""
+    lines = [f"Figures are A vs B as each claim names them (win rate %, HalfCheetah: return); the rule, the "
+             f"paper's sources and the seeds: [results/README.md]({link}README.md#claims).",
+             "", "| claim | ours: task set, data | paper | here | verdict (p) |", "|---" * 5 + "|"]
+    for r in claim_rows(results, claims):
+        p = "" if "p" not in r else " (< 0.001)" if r["p"] < 0.001 else f" ({r['p']:.3f})"
+        lines.append(f"| {r['claim']} | {where(r, results, link)} | {r['paper_brief']} | {r['measured']} | "
+                     f"{r['verdict']}{p} |")
+    return "\n".join(lines)
+
+
+def where(r: dict, results: Path, link: str) -> str:
+    """A claim row's task set, data and budget, linked to its experiment's page where that exists."""
+    budget = f", {r['updates']} updates" if r.get("updates") else ""
+    return (f"[{r['task_set']}, {r['quality']}{budget}]({link}{r['experiment']}/README.md)"
+            if r["experiment"] and (results / r["experiment"]).is_dir() else f"{r['task_set']}, {r['quality']}")
 
 
 def datasets_table(results: Path, link: str = "results/") -> str:
@@ -375,7 +397,8 @@ def provenance(out: Path, groups: dict) -> list[str]:
         runs = groups[key]
         ups = [np.mean(r["updates_per_s"]) for r in runs]
         rss = [r["summary"]["peak_rss_mb"] / 1024 for r in runs if "peak_rss_mb" in r["summary"]]
-        lines.append(f"| {key[2]} ({key[0]}, {key[1]}) | {len(runs)} seeds; {min(ups):.2f}-{max(ups):.2f} updates/s "
+        lines.append(f"| {key[2]} ({key[0]}, {key[1]}) | {len(runs)} seed{'s' if len(runs) > 1 else ''}; "
+                     f"{min(ups):.2f}-{max(ups):.2f} updates/s "
                      f"per trial" + (f"; peak RSS {min(rss):.2f}-{max(rss):.2f} GiB" if rss else "") + " |")
     lines += attempt_lines(out)
     return lines
@@ -439,8 +462,7 @@ def index(results: Path) -> str:
     """results/README.md: one row per experiment folder (task set, data, budget, seeds, headline, link)."""
     lines = ["# Results", "", "Every experiment folder of this directory, generated by `python pages.py --pages` "
              "from its files (do not edit). Headline: the overall average of each configuration at its last "
-             "evaluation, mean ± std over seeds; the claims these results test are in the "
-             "[README](../README.md#results-at-a-glance).", "",
+             "evaluation, mean ± std over seeds; the claims these results test are [below](#claims).", "",
              "| experiment | task set | data | budget | seeds | headline | page |", "|---|---|---|---|---|---|---|"]
     for name in EXPERIMENTS:
         out = results / name
@@ -463,6 +485,7 @@ def index(results: Path) -> str:
                      for r in rows if r["task"] == "overall_avg"]
         lines.append(f"| {EXPERIMENTS[name]} | {', '.join(sets)} | {', '.join(dict.fromkeys(k[1] for k in keys))} | "
                      f"{budget} | {seeds} | {'; '.join(head)} | [{name}]({name}/README.md) |")
+    lines += ["", "## Claims", "", claims_table(results, link="")]
     return "\n".join(lines) + "\n"
 
 

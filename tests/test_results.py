@@ -108,6 +108,18 @@ def test_claims_read_the_committed_trials():
     assert table.index("Rule:") < table.index("| claim |")
 
 
+def test_the_readme_claims_are_the_full_tables_rows_in_brief():
+    """Every row of the README's brief claims table has the full table's measured figures and verdict,
+    and the paper's figures of the full row (its numbers, without the algorithm names)."""
+    results = ROOT / "results"
+    rows, brief = pages.claim_rows(results), pages.claims_brief(results)
+    assert len(brief.splitlines()) == 4 + len(rows)
+    for r in rows:
+        assert f"| {r['paper_brief']} | {r['measured']} | {r['verdict']}" in brief, r["claim"]
+        for number in r["paper_brief"].split(" vs "):
+            assert number in ("figure", "figures", "not transcribed") or number in r["paper"], (r["claim"], number)
+
+
 def test_an_empty_readme_block_is_filled_and_the_text_after_it_kept(tmp_path):
     shutil.copytree(ROOT / "results", tmp_path / "results")
     readme = tmp_path / "README.md"
