@@ -132,8 +132,10 @@ CLAIMS = [
     ("STAIRS beats UPDeT-m on unseen tasks", "cn-sweep", "cn", "medium", "stairs", "updet-m", "unseen"),
     ("STAIRS beats UPDeT-m on unseen tasks", "", "marine_hard", "expert", "stairs", "updet-m", "unseen"),
     ("STAIRS beats UPDeT-BC on all partitions", "hc-comparisons", "halfcheetah", "medium", "stairs", "updet-bc", "all"),
-    *[(f"STAIRS beats ODIS on {words} tasks", "marine-easy-medium-curves", "marine_easy", "medium", "stairs", "odis", which)
-      for words, which in (("source", "source"), ("unseen", "unseen"), ("all", "all"))],
+    *[(f"STAIRS beats {name} on {which} tasks", exp, ts, "medium", "stairs", algo, which)
+      for algo, name in (("odis", "ODIS"), ("hissd", "HiSSD")) for which in ("source", "unseen", "all")
+      for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("medium-comparisons", "marine_hard"),
+                      ("stalker-zealot-medium", "stalker_zealot")]],
     *[("STAIRS beats the behaviour policy of its data on source tasks", exp, ts, "medium", "stairs", "behaviour", "source")
       for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("marine-easy-6000", "marine_easy"),
                       ("medium-comparisons", "marine_hard"), ("stalker-zealot-medium", "stalker_zealot")]],
@@ -268,10 +270,18 @@ def claims_brief(results: Path, claims=CLAIMS, link: str = "results/") -> str:
     lines = [f"Figures are A vs B as each claim names them (win rate %, HalfCheetah: return); the rule, the "
              f"paper's sources and the seeds: [results/README.md]({link}README.md#claims).",
              "", "| claim | ours: task set, data | paper | here | verdict (p) |", "|---" * 5 + "|"]
+    missing = {}
     for r in claim_rows(results, claims):
-        p = "" if "p" not in r else " (< 0.001)" if r["p"] < 0.001 else f" ({r['p']:.3f})"
+        if r["verdict"] == "not shown":                        # listed below the table, by claim
+            missing.setdefault(r["claim"], []).append(f"{r['task_set']} ({r['quality']}"
+                                                      + (f", {r['experiment']})" if r["experiment"] else ")"))
+            continue
+        p = " (< 0.001)" if r["p"] < 0.001 else f" ({r['p']:.3f})"
         lines.append(f"| {r['claim']} | {where(r, results, link)} | {r['paper_brief']} | {r['measured']} | "
                      f"{r['verdict']}{p} |")
+    if missing:
+        lines += ["", "Not shown yet (no result files with two seeds a side): "
+                  + "; ".join(f"{claim}: {', '.join(dict.fromkeys(sets))}" for claim, sets in missing.items()) + "."]
     return "\n".join(lines)
 
 

@@ -109,12 +109,19 @@ def test_claims_read_the_committed_trials():
 
 
 def test_the_readme_claims_are_the_full_tables_rows_in_brief():
-    """Every row of the README's brief claims table has the full table's measured figures and verdict,
-    and the paper's figures of the full row (its numbers, without the algorithm names)."""
+    """Every shown row of the README's brief claims table has the full table's measured figures and
+    verdict, and the paper's figures of the full row (its numbers, without the algorithm names); the
+    claims not shown are listed under it, each with its task sets."""
     results = ROOT / "results"
     rows, brief = pages.claim_rows(results), pages.claims_brief(results)
-    assert len(brief.splitlines()) == 4 + len(rows)
+    shown = [r for r in rows if r["verdict"] != "not shown"]
+    assert len([line for line in brief.splitlines() if line.startswith("| ")]) == 1 + len(shown)
+    missing = brief.split("Not shown yet")[1]
     for r in rows:
+        if r["verdict"] == "not shown":
+            label = f"{r['task_set']} ({r['quality']}" + (f", {r['experiment']})" if r["experiment"] else ")")
+            assert label in missing.split(r["claim"] + ": ")[1].split(";")[0], r["claim"]
+            continue
         assert f"| {r['paper_brief']} | {r['measured']} | {r['verdict']}" in brief, r["claim"]
         for number in r["paper_brief"].split(" vs "):
             assert number in ("figure", "figures", "not transcribed") or number in r["paper"], (r["claim"], number)
