@@ -139,7 +139,7 @@ CLAIMS = [
     *[("STAIRS beats the behaviour policy of its data on source tasks", exp, ts, "medium", "stairs", "behaviour", "source")
       for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("marine-easy-6000", "marine_easy"),
                       ("medium-comparisons", "marine_hard"), ("stalker-zealot-medium", "stalker_zealot")]],
-    *[("each component matters: STAIRS beats it without", "marine-easy-medium-curves", "marine_easy", "medium",
+    *[(f"each component matters: STAIRS beats {a}", "marine-easy-medium-curves", "marine_easy", "medium",
        "stairs", a, "unseen") for a in ("wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std")],
     ("the temporal module lowers the dormant-neuron ratio (the ratio without it is above)", "marine-easy-medium-curves", "marine_easy", "medium",
      "wo_temporal", "stairs", "dormant"),
