@@ -306,12 +306,11 @@ def write_stats(run_dir: Path, agent, env: str, task_names, n_episodes: int, see
     arguments), "tasks", "layers" (the layer applications in order), "last_layer" (the one the Q
     head reads), "per_task" and "all" (attention_stats'), and "pictures" (not in the file) when asked."""
     names = layer_names(agent.cfg.nu)
-    stats = attention_stats(agent, env, task_names, n_episodes, seed, device, pictures)
-    pics = stats.pop("pictures", None)
     out = {"episodes": n_episodes, "seed": seed, "tasks": list(task_names), "layers": names, "last_layer": names[-1],
-           **stats}
-    atomic_write(Path(run_dir) / "attention.json", json.dumps(out, indent=1, allow_nan=False))
-    return out if pics is None else {**out, "pictures": pics}
+           **attention_stats(agent, env, task_names, n_episodes, seed, device, pictures)}
+    atomic_write(Path(run_dir) / "attention.json",
+                 json.dumps({k: v for k, v in out.items() if k != "pictures"}, indent=1, allow_nan=False))
+    return out
 
 
 HEADLINE = ("entropy", "history_mass", "attacked_mass")

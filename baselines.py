@@ -6,7 +6,6 @@ odis.py and hissd.py hold the methods themselves (networks and losses) and do no
 """
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 import torch.nn as nn

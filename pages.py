@@ -258,9 +258,8 @@ def claims_table(results: Path, claims=CLAIMS, link: str = "results/") -> str:
     for r in claim_rows(results, claims):
         va, _, vb = r["measured"].partition(" vs ")
         measured = f"{r['a']} {va} vs {r['b']} {vb}" if r["measured"] else ""
-        p = "" if "p" not in r else "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
         lines.append(f"| {r['claim']} | {where(r, results, link)} | {r['paper']} | {measured} | "
-                     f"{r.get('seeds', '')} | {p} | {r['verdict']} |")
+                     f"{r.get('seeds', '')} | {p_text(r)} | {r['verdict']} |")
     return "\n".join(lines)
 
 
@@ -276,13 +275,17 @@ def claims_brief(results: Path, claims=CLAIMS, link: str = "results/") -> str:
             missing.setdefault(r["claim"], []).append(f"{r['task_set']} ({r['quality']}"
                                                       + (f", {r['experiment']})" if r["experiment"] else ")"))
             continue
-        p = " (< 0.001)" if r["p"] < 0.001 else f" ({r['p']:.3f})"
         lines.append(f"| {r['claim']} | {where(r, results, link)} | {r['paper_brief']} | {r['measured']} | "
-                     f"{r['verdict']}{p} |")
+                     f"{r['verdict']} ({p_text(r)}) |")
     if missing:
         lines += ["", "Not shown yet (no result files with two seeds a side): "
                   + "; ".join(f"{claim}: {', '.join(dict.fromkeys(sets))}" for claim, sets in missing.items()) + "."]
     return "\n".join(lines)
+
+
+def p_text(r: dict) -> str:
+    """A claim row's p-value as the tables print it ("" where it has none)."""
+    return "" if "p" not in r else "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
 
 
 def where(r: dict, results: Path, link: str) -> str:
