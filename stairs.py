@@ -21,17 +21,6 @@ Legend of tensor dimensions (used in every shape comment)
     d_own, d_oa, d_en                     raw feature sizes of the three token types
     d_sa, d_se                            raw feature sizes of ally / enemy state entities (mixer)
 
-Configurations (`make_config(algo, **sizes)`)
-    "stairs"       the paper: D=64, 1 head, M=2 layers with nu=(2,1) recursions, T_H=3, p_drop=0.1,
-                   attention temperature tau=1, lambda=1, gamma=0.99, Adam 5e-4, Qatten.
-    ablations      "wo_temporal" (no h_H token, no GRU: one history token as in UPDeT),
-                   "wo_spatial" (M=1, nu=(1,)), "wo_dropout" (p_drop=0), "wo_st" (both),
-                   "wo_std" (all three = UPDeT-like transformer with the STAIRS loss),
-                   "wo_dual_ffn" (one shared FFN for entity and history tokens, eq. 5 off).
-    "updet-m"      the UPDeT-m baseline: one transformer layer, single history token read back
-                   from the output, shared FFN, no token dropout, Qatten, and the conservative term
-                   5 * [Q_tot(s, argmax a) - Q_tot(s, a_data)] instead of BC.
-
 Why the BC term is a cross-entropy: eq. (7) writes the regulariser as -lambda/N sum_i Q_i(a_i).
 That term is unbounded below for a Q-network (adding a constant to every Q_i(.) lowers the loss
 forever, only the TD term pushes back), so it is not well-posed on its own; TD3+BC for discrete
@@ -50,17 +39,19 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-ALGOS = ("stairs", "wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std", "wo_dual_ffn", "updet-m")
-ABLATIONS = {
-    "stairs": {},
-    "wo_temporal": dict(temporal=False),
-    "wo_spatial": dict(nu=(1,)),
+ABLATIONS = {   # `make_config(algo)`: the paper, the table "Ablation results on Seen and Unseen tasks", UPDeT-m
+    "stairs": {},                            # the paper: StairsConfig's defaults
+    "wo_temporal": dict(temporal=False),     # no h_H token, no GRU: one history token as in UPDeT
+    "wo_spatial": dict(nu=(1,)),             # M = 1 layer, one recursion
     "wo_dropout": dict(p_drop=0.0),
     "wo_st": dict(temporal=False, nu=(1,)),
-    "wo_std": dict(temporal=False, nu=(1,), p_drop=0.0),
-    "wo_dual_ffn": dict(dual_ffn=False),
+    "wo_std": dict(temporal=False, nu=(1,), p_drop=0.0),  # all three: UPDeT-like transformer, STAIRS loss
+    "wo_dual_ffn": dict(dual_ffn=False),     # one shared FFN for entity and history tokens (eq. 5 off)
+    # the UPDeT-m baseline: one layer, one history token read back from the output, shared FFN, no token
+    # dropout, and the conservative term 5 * [Q_tot(s, argmax a) - Q_tot(s, a_data)] instead of BC
     "updet-m": dict(temporal=False, nu=(1,), p_drop=0.0, dual_ffn=False, regulariser="conservative", lam=5.0),
 }
+ALGOS = tuple(ABLATIONS)
 ACTION_SPACES = ("discrete", "continuous")
 MIXERS = ("qatten", "mt_qattn")
 MASKED = torch.finfo(torch.bfloat16).min   # attention-bias fill of a masked pair (see attention_bias)
@@ -206,7 +197,9 @@ def token_keep_mask(shape: tuple[int, ...], n_oa: int, n_en: int, p: float,
     entity token tied to the dataset action (`target_entity` [*shape] long, the index j of the
     acted-on entity or -1). (2) History tokens are not part of this mask: they are never dropped.
     """
-    check_dropout(shape, p, target_entity)
+    need(0.0 <= p < 1.0, f"p must be in [0, 1), got {p!r}")
+    need(target_entity is None or target_entity.shape == tuple(shape),
+         f"target_entity must have shape {tuple(shape)}, got {None if target_entity is None else tuple(target_entity.shape)}")
     K = n_own + n_oa + n_en
     keep = torch.rand(*shape, K, generator=generator, device=device) >= p     # [*shape, K]
     keep[..., :n_own] = True                                                    # (1) own token(s)
@@ -707,12 +700,6 @@ def check_steps(n_steps: torch.Tensor, B: int, T1: int):
         raise ValueError(f"n_steps must be [B={B}] with values in [0, T1={T1}], got {n_steps.tolist()}")
 
 
-def check_dropout(shape, p: float, target_entity):
-    need(0.0 <= p < 1.0, f"p must be in [0, 1), got {p!r}")
-    need(target_entity is None or target_entity.shape == tuple(shape),
-         f"target_entity must have shape {tuple(shape)}, got {None if target_entity is None else tuple(target_entity.shape)}")
-
-
 def check_state_sizes(cfg: StairsConfig, mixer: str):
     need(cfg.d_state_ally >= 1 and cfg.d_state_en >= 1, f"{mixer} needs d_state_ally >= 1 and d_state_en >= 1 in the config")
 
@@ -727,24 +714,22 @@ BATCH_LAYOUT = {
 }
 
 
-def check_fields(batch: NamedTuple, layout: dict, sizes: dict, derive=None, note=None) -> dict:
+def check_fields(batch: NamedTuple, layout: dict, sizes: dict, notes: dict | None = None) -> dict:
     """Every field a tensor of its layout's rank (field -> (dims, dtype kind)) whose named dims agree
     with `sizes` and with each other (the first field with a dim fixes it), and of its dtype kind; else
-    "<Type>.<field> must have ..." with the expected and the given shape or dtype. derive(sizes) runs
-    before each field, note(dims, sizes) adds to a shape error. Returns the sizes found."""
+    "<Type>.<field> must have ..." with the expected and the given shape or dtype, and notes[dim] for
+    each dim the field has. Returns the sizes found."""
     kind_name = type(batch).__name__
     for name, (dims, kind) in layout.items():
         x = getattr(batch, name)
         need(isinstance(x, torch.Tensor), f"{kind_name}.{name} must be a torch.Tensor, got {type(x).__name__}")
-        if derive is not None:
-            derive(sizes)
         if x.dim() == len(dims):
             for d, n in zip(dims, x.shape):
                 sizes.setdefault(d, n)
         if x.dim() != len(dims) or any(sizes[d] != n for d, n in zip(dims, x.shape)):
             want = ", ".join(f"{d}={sizes[d]}" if d in sizes else d for d in dims)
-            raise ValueError(f"{kind_name}.{name} must have shape [{want}]{note(dims, sizes) if note else ''}, "
-                             f"got {tuple(x.shape)}")
+            note = "".join((notes or {}).get(d, "") for d in dims)
+            raise ValueError(f"{kind_name}.{name} must have shape [{want}]{note}, got {tuple(x.shape)}")
         ok = {"float": x.is_floating_point(), "long": x.dtype == torch.long, "bool": x.dtype == torch.bool}[kind]
         want = {"float": "a floating-point dtype", "long": "dtype torch.long", "bool": "dtype torch.bool"}[kind]
         need(ok, f"{kind_name}.{name} must have {want}, got {x.dtype}")
@@ -756,16 +741,10 @@ def check_batch(batch: Batch, cfg: StairsConfig):
     [+ Ke]), and every action in [0, A) on real steps. Shapes and dtypes only (it runs at every update)."""
     sizes = {"d_own": cfg.d_own, "d_oa": cfg.d_oa, "d_en": cfg.d_en}
     sizes.update({k: d for k, d in (("d_sa", cfg.d_state_ally), ("d_se", cfg.d_state_en)) if d >= 1})
-
-    def derive(sizes):                                                        # A follows from Ke
-        if "Ke" in sizes:
-            sizes.setdefault("A", cfg.n_base_actions + (sizes["Ke"] if cfg.entity_actions else 0))
-
-    def note(dims, sizes):
-        return (f" (A = n_base_actions + Ke = {cfg.n_base_actions} + {sizes.get('Ke', 'Ke')})"
-                if "A" in dims and cfg.entity_actions else "")
-    check_fields(batch, BATCH_LAYOUT, sizes, derive, note)
-    A = sizes["A"]
+    Ke = batch.en.shape[-2] if isinstance(batch.en, torch.Tensor) and batch.en.dim() >= 2 else 0  # (en is checked before avail)
+    A = sizes["A"] = cfg.n_base_actions + (Ke if cfg.entity_actions else 0)
+    check_fields(batch, BATCH_LAYOUT, sizes,
+                 {"A": f" (A = n_base_actions + Ke = {cfg.n_base_actions} + {Ke})" if cfg.entity_actions else ""})
     real = batch.actions[batch.filled]
     if real.numel() and (int(real.min()) < 0 or int(real.max()) >= A):
         raise ValueError(f"actions must be in [0, {A}) on real steps, got range [{int(real.min())}, {int(real.max())}]")
