@@ -115,6 +115,8 @@ EXPERIMENTS = {
                  "(attention.py, replay.py; the commands and checkpoints in commands.md)",
     "quick-run": "the README's quick run, from a fresh clone",
     "test-times": "the spec tests' and the full suite's times on a fresh clone",
+    "verify": ("verify.py on seed 0 of the comparisons' trials: which committed trials today's code and "
+               "datasets reproduce bit for bit (and so compare like for like with new trials)"),
 }
 RULE = ("Rule: per seed, the average over its last {late} evaluations of the tasks named (win rate %; "
         "HalfCheetah: return), or the dormant-neuron ratio (%) of its final network; a claim "
