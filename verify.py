@@ -4,7 +4,8 @@ arguments and the properties of the datasets it trained on) with today's code an
 
     python verify.py results/marine-easy-medium-curves/marine_easy-medium-stairs/seed0 --updates 40
 
-Prints whether today's datasets have the properties the trial recorded and, for every training record
+Prints the commits the trial trained at (its attempts.jsonl, written by sweep.py) and this checkout's,
+whether today's datasets have the properties the trial recorded and, for every training record
 up to --updates (metrics.jsonl logs every 20th update), whether its task and every logged term (loss
 terms, diagnostics, gradient norm) are bit-identical, or which differ. The replay stops before the
 trial's first evaluation. Exit status 0 when everything is identical, 1 when something differs.
@@ -24,7 +25,7 @@ from pathlib import Path
 import torch
 
 import train
-from checkpoint import RunError, command_line
+from checkpoint import RunError, command_line, git_commit
 
 SPEED_KEYS = ("updates_per_s",)           # a record's measurements of time, not of training
 
@@ -46,6 +47,16 @@ def trial_args(trial: Path, data_dir: str) -> tuple[train.Args, dict, list[dict]
     return args, saved["datasets"], records
 
 
+def provenance(trial: Path) -> str:
+    """The commits the trial's attempts ran at (its attempts.jsonl, written by sweep.py), and this checkout's."""
+    path = trial / "attempts.jsonl"
+    commits = list(dict.fromkeys(json.loads(line)["commit"][:7] for line in path.read_text().splitlines())) \
+        if path.is_file() else []
+    then = f"commit {', '.join(commits)}" if commits else "no recorded commit (no attempts.jsonl)"
+    now = git_commit()
+    return f"trained at {then}; replayed at {now[:7] + now[40:] if len(now) >= 40 else now}"
+
+
 def differences(got: dict, want: dict) -> dict:
     """{key: (replayed, recorded)} for every logged key whose values are not identical."""
     keys = [k for k in want if k not in ("update", *SPEED_KEYS)]
@@ -60,6 +71,7 @@ def replay(trial: Path, n_updates: int, data_dir: str) -> bool:
         torch.set_num_threads(args.threads)                    # as the trial ran: sums may depend on it
     device = train.pick_device("cpu" if args.device == "auto" else args.device)
     stores, props = train.load_task_data(args, env, task_set, device)
+    print(provenance(trial))
     same_data = props == props_then
     print(f"datasets ({data_dir}): {'the properties the trial recorded' if same_data else 'DIFFERENT properties'}")
     for name in props_then:

@@ -31,6 +31,7 @@ def test_the_code_that_trained_a_trial_reproduces_it(trial, capsys):
     seed_dir, data = trial
     assert verify.main([str(seed_dir), "--updates", "4", "--data-dir", str(data)]) == 0
     out = capsys.readouterr().out
+    assert "trained at no recorded commit (no attempts.jsonl); replayed at " in out
     assert "datasets (" in out and "the properties the trial recorded" in out
     assert [line for line in out.splitlines() if line.startswith("update")] == [
         f"update     4 ({json.loads(line)['task']}): identical"
@@ -58,8 +59,11 @@ def test_datasets_with_other_properties_are_named(trial, tmp_path, capsys):
     name = next(iter(config["datasets"]))
     config["datasets"][name]["return"] += 0.001
     (copy / "config.json").write_text(json.dumps(config))
+    (copy / "attempts.jsonl").write_text("".join(json.dumps({"commit": c * 40, "from_update": u}) + "\n"
+                                                 for c, u in (("a", 0), ("a", 2), ("b", 2))))  # as sweep.py writes it
     assert verify.main([str(copy), "--updates", "4", "--data-dir", str(data)]) == 1
     out = capsys.readouterr().out
+    assert "trained at commit aaaaaaa, bbbbbbb; replayed at " in out
     assert "DIFFERENT properties" in out and f"\n  {name}: recorded {config['datasets'][name]}\n" in out
     assert ": identical" in out and out.endswith("reproduced: no\n")    # same training, other data record
 
