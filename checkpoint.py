@@ -152,6 +152,11 @@ class StopRequest:
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
 
 
+def short_commit(commit: str) -> str:
+    """A `git_commit` string as the pages print it: 7 characters of the hash and its uncommitted-changes mark."""
+    return commit[:7] + (" (uncommitted changes)" if "uncommitted" in commit else "")
+
+
 def git_commit() -> str:
     """The commit this file's checkout is at, marked when tracked files differ from it (provenance of
     a benchmark or a trial)."""

@@ -24,7 +24,7 @@ import numpy as np
 import envs
 import report
 import stairs_public
-from checkpoint import RunError, atomic_write, command_line
+from checkpoint import RunError, atomic_write, command_line, short_commit
 
 README_BLOCK = re.compile(r"(<!-- report: (\S+) -->\n)(.*?)(<!-- /report -->)", re.S)   # a block may be empty
 
@@ -435,8 +435,7 @@ def attempt_lines(out: Path) -> list[str]:
     for d, recs in logs.items():
         started = [r for r in recs if "finished" not in r]
         ends = [r["from_update"] for r in started[1:]] + ["end"]
-        commits = ", ".join(f"{r['commit'][:7]}{' (uncommitted changes)' if 'uncommitted' in r['commit'] else ''} "
-                            f"(updates {r['from_update']}-{e})" for r, e in zip(started, ends))
+        commits = ", ".join(f"{short_commit(r['commit'])} (updates {r['from_update']}-{e})" for r, e in zip(started, ends))
         wall = sum(r["wall_s"] for r in recs if "wall_s" in r)
         lines.append(f"| {d.parent.name}/{d.name} | commits {commits}; {len(started)} attempt{'s' if len(started) != 1 else ''}, the finishing one "
                      f"{wall / 3600:.2f} h wall |")

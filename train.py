@@ -412,8 +412,7 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
                 now = time.perf_counter()
                 ups = (run.update - u_last) / (now - t_last)
                 t_last, u_last = now, run.update
-                rec = {"update": run.update, **({"stage": stage} if stage != "train" else {}), "task": name,
-                       **{k: float(v) for k, v in info.items()}, "grad_norm": float(gnorm), "updates_per_s": ups}
+                rec = {**training_record(run.update, stage, name, info, gnorm), "updates_per_s": ups}
                 log.write(json.dumps(rec) + "\n")
                 bar.set_postfix({k: f"{rec[k]:.3f}" for k in ("loss", "td") if k in rec} | {"ups": f"{ups:.2f}"})
             if stage == "train" and ((eval_every and (run.update - start) % eval_every == 0) or run.update == run.total):
@@ -422,6 +421,13 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
                 run.save()
     finally:
         bar.close()
+
+
+def training_record(update: int, stage: str, task: str, info: dict, gnorm) -> dict:
+    """A metrics.jsonl training record without its speed: the update, the stage (a pre-training stage's
+    only), the task, the learner's logged terms and the gradient norm."""
+    return {"update": update, **({"stage": stage} if stage != "train" else {}), "task": task,
+            **{k: float(v) for k, v in info.items()}, "grad_norm": float(gnorm)}
 
 
 def evaluate_now(run: Run, bar, log) -> float:

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 import train
-from checkpoint import RunError, command_line, git_commit
+from checkpoint import RunError, command_line, git_commit, short_commit
 
 SPEED_KEYS = ("updates_per_s",)           # a record's measurements of time, not of training
 
@@ -50,11 +50,10 @@ def trial_args(trial: Path, data_dir: str) -> tuple[train.Args, dict, list[dict]
 def provenance(trial: Path) -> str:
     """The commits the trial's attempts ran at (its attempts.jsonl, written by sweep.py), and this checkout's."""
     path = trial / "attempts.jsonl"
-    commits = list(dict.fromkeys(json.loads(line)["commit"][:7] for line in path.read_text().splitlines())) \
+    commits = list(dict.fromkeys(short_commit(json.loads(line)["commit"]) for line in path.read_text().splitlines())) \
         if path.is_file() else []
     then = f"commit {', '.join(commits)}" if commits else "no recorded commit (no attempts.jsonl)"
-    now = git_commit()
-    return f"trained at {then}; replayed at {now[:7] + now[40:] if len(now) >= 40 else now}"
+    return f"trained at {then}; replayed at {short_commit(git_commit())}"
 
 
 def differences(got: dict, want: dict) -> dict:
@@ -88,10 +87,8 @@ def replay(trial: Path, n_updates: int, data_dir: str) -> bool:
         while run.update < last:
             name, info, gnorm = train.train_step(run)
             if run.update in wanted:
-                got = {"task": name, **{k: float(v) for k, v in info.items()}, "grad_norm": float(gnorm)}
-                if run.update <= run.learner.pretrain_updates:
-                    got["stage"] = "pretrain"
-                diff = differences(got, wanted[run.update])
+                stage = "pretrain" if run.update <= run.learner.pretrain_updates else "train"
+                diff = differences(train.training_record(run.update, stage, name, info, gnorm), wanted[run.update])
                 same &= not diff
                 print(f"update {run.update:>5} ({name}): " + ("identical" if not diff else "differs in " + ", ".join(
                     f"{k} (replayed {a}, recorded {b})" for k, (a, b) in diff.items())))
