@@ -549,9 +549,9 @@ def unroll_predictor(predictor: NextStatePredictor, skill: torch.Tensor, tok: To
     entities [B, T, Ke, d_se']), zeros where `tok.live` skips a step."""
     B, n_oa = skill.shape[0], tok.oa.shape[3]
     ally, ent, h = [], [], None
-    for t in range(skill.shape[1] - 1):
-        n = n_live(tok, t)
-        a, e, h_new = predictor.step(skill[:n, t, :, 0], skill[:n, t, :, 1 + n_oa:], None if h is None else h[:n])
+    for t, s in enumerate(skill.unbind(1)[:-1]):                                   # s: [B, N, K, D] (one backward
+        n = n_live(tok, t)                                                         # node, not one per step)
+        a, e, h_new = predictor.step(s[:n, :, 0], s[:n, :, 1 + n_oa:], None if h is None else h[:n])
         ally.append(pad_rows(a, B)), ent.append(pad_rows(e, B))
         h = h_new if h is None else carry(h_new, h)
     return torch.stack(ally, 1), torch.stack(ent, 1)
