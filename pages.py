@@ -88,7 +88,7 @@ def readme(path: Path, reports: dict | None = None) -> int:
 
 # One line per experiment folder under results/: what it is (a sweep folder's tables come from report.report).
 EXPERIMENTS = {
-    "marine-easy-medium-curves": ("STAIRS, UPDeT-m, ODIS and the ablation-table variants on marine_easy, medium data "
+    "marine-easy-medium-curves": ("STAIRS, UPDeT-m, ODIS, HiSSD and the ablation-table variants on marine_easy, medium data "
                                   "(the ablations ran on an earlier commit, not recorded; the other trials' commits "
                                   "are in their attempts.jsonl)"),
     "marine-easy-6000": "STAIRS and UPDeT-m on marine_easy, medium data, at five times the budget of the other "
