@@ -277,7 +277,8 @@ def load_agent(path, device="cpu") -> tuple[stairs.StairsAgent, dict, str]:
         raise RunError(f"{what}: the continuous actor-critic (stairs_td3bc.JointNet) attends over joint tokens, not "
                        f"STAIRS's token layout (own, ally, enemy, LH, HH) that the attention statistics and figures read")
     try:
-        agent = stairs_public.make_agent(stairs.StairsConfig(**{**config, "nu": tuple(config.get("nu", ()))})).to(device)
+        config = learners.config_record(config, stairs_public.PublicConfig)
+        agent = stairs_public.make_agent(stairs_public.PublicConfig(**{**config, "nu": tuple(config.get("nu", ()))})).to(device)
         agent.load_state_dict(ckpt["model"])
     except (TypeError, ValueError, RuntimeError) as e:
         raise RunError(f"{what}: not a Q-network with STAIRS's token layout (own, ally, enemy, LH, HH) "

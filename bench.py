@@ -81,6 +81,7 @@ import learners
 import odis
 import stairs
 import stairs_public
+import stairs_td3bc
 import train
 from checkpoint import atomic_write, git_commit
 
@@ -193,7 +194,7 @@ def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window:
 def make_learner(cfg, args: train.Args, device):
     """The trainer's learner for `cfg` (the Q-network and mixer with Adam, or the TD3+BC actor-critic
     with its two optimisers), its weights drawn from the current torch seed."""
-    kind = learners.TD3BCLearner if cfg.action_space == "continuous" else learners.QLearner
+    kind = learners.TD3BCLearner if isinstance(cfg, stairs_td3bc.TD3BCConfig) else learners.QLearner
     return kind(cfg, args, device)
 
 

@@ -111,6 +111,7 @@ import torch.nn.functional as F
 
 import learners
 import stairs
+import stairs_public
 
 
 @dataclass(frozen=True)
@@ -164,10 +165,10 @@ class HissdConfig(learners.TaskSizes):
         return 1
 
 
-def layer_config(cfg: HissdConfig) -> stairs.StairsConfig:
-    """The StairsConfig of the shared parts: UPDeT's transformer layer (one FFN, no history split) and
+def layer_config(cfg: HissdConfig) -> stairs_public.PublicConfig:
+    """The config of the shared parts: UPDeT's transformer layer (one FFN, no history split) and
     ODIS's mt_qattn mixer, at HiSSD's sizes."""
-    return stairs.StairsConfig(
+    return stairs_public.PublicConfig(
         **learners.task_sizes(cfg),
         embed_dim=cfg.embed_dim, n_heads=cfg.n_heads, nu=(1,) * cfg.depth, dual_ffn=False, temporal=False,
         p_drop=0.0, mixer="mt_qattn", mixer_dim=cfg.mixer_dim, mixer_entity_dim=cfg.mixer_entity_dim,

@@ -29,7 +29,7 @@ from checkpoint import RunError
 # configuration
 
 
-def parse_overrides(items: list[str], config_type: type = stairs.StairsConfig) -> dict:
+def parse_overrides(items: list[str], config_type: type) -> dict:
     """KEY=VALUE strings -> typed overrides of `config_type`'s fields (a model's config dataclass);
     unknown keys name the valid ones."""
     valid = {f.name: f for f in fields(config_type)}
@@ -148,7 +148,7 @@ class ActorPolicy:
 # ----------------------------------------------------------------------------------------------
 # the learners: one interface for the discrete and the continuous model
 #
-# A learner builds its config from a run's arguments (`config(args, task)`: a StairsConfig, or a
+# A learner builds its config from a run's arguments (`config(args, task)`: a StairsConfig subclass, or a
 # baseline's own dataclass), its networks and optimisers from that (`Learner(cfg, args, device)`) and
 # has: `policy`, the network that acts in evaluation; `nets`, every network by name (with "mixer");
 # `pretrain_updates`, the updates of a pre-training stage that come before the --steps (0: none);
@@ -185,13 +185,14 @@ class QLearner:
     weights = {"model": "agent", "mixer": "mixer", "target_model": "target_agent", "target_mixer": "target_mixer"}
 
     @staticmethod
-    def config(args, task: envs.Task) -> stairs.StairsConfig:
+    def config(args, task: envs.Task) -> stairs_public.PublicConfig:
         if args.obs_norm:
             raise RunError(f"--obs-norm: TD3+BC's normalisation is for the continuous task sets "
                            f"({', '.join(n for n, ts in envs.TASK_SETS.items() if ts.env == 'mamujoco')}), not {args.task_set}")
-        return stairs_public.make_config(args.algo, args.public_code, **task_sizes(task), **parse_overrides(args.cfg))
+        return stairs_public.make_config(args.algo, args.public_code, **task_sizes(task),
+                                         **parse_overrides(args.cfg, stairs_public.PublicConfig))
 
-    def __init__(self, cfg: stairs.StairsConfig, args, device):
+    def __init__(self, cfg: stairs_public.PublicConfig, args, device):
         self.cfg, self.args = cfg, args
         agent, mixer = stairs_public.make_agent(cfg).to(device), stairs_public.make_mixer(cfg).to(device)
         self.nets = {"agent": agent, "mixer": mixer, "target_agent": target_copy(agent), "target_mixer": target_copy(mixer)}
@@ -238,13 +239,13 @@ class TD3BCLearner:
     pretrain_updates = 0
 
     @staticmethod
-    def config(args, task: envs.Task) -> stairs.StairsConfig:
+    def config(args, task: envs.Task) -> stairs_td3bc.TD3BCConfig:
         if args.public_code:
             raise RunError("--public-code: the authors' public code has no MaMuJoCo model (stairs_td3bc.py docstring)")
         return stairs_td3bc.make_td3bc_config(args.algo, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en,
-                                        **parse_overrides(args.cfg))
+                                        **parse_overrides(args.cfg, stairs_td3bc.TD3BCConfig))
 
-    def __init__(self, cfg: stairs.StairsConfig, args, device):
+    def __init__(self, cfg: stairs_td3bc.TD3BCConfig, args, device):
         self.cfg, self.args = cfg, args
         self.nets = stairs_td3bc.build_td3bc(cfg).to(device)
         self.policy, self.opt = self.nets["actor"], stairs_td3bc.td3bc_optimisers(self.nets)
@@ -287,8 +288,8 @@ def learner_type(task: envs.Task, algo: str = "stairs") -> type:
 
 
 def model_config(args, task: envs.Task):
-    """The model of --algo for the task set (its learner's config: a StairsConfig for the Q-network or
-    the TD3+BC actor-critic, a baseline's own dataclass); a bad --cfg value raises RunError."""
+    """The model of --algo for the task set (its learner's config: a PublicConfig for the Q-network, a
+    TD3BCConfig for the TD3+BC actor-critic, a baseline's own dataclass); a bad --cfg value raises RunError."""
     try:
         return learner_type(task, args.algo).config(args, task)
     except RunError:
@@ -297,10 +298,30 @@ def model_config(args, task: envs.Task):
         raise RunError(str(e))
 
 
+# The fields a config record held before the public code's options and TD3+BC's moved out of StairsConfig
+# (into stairs_public.PublicConfig and stairs_td3bc.TD3BCConfig), each with the value every record of the
+# other model had: a record that holds one at that value reads as today's config (`config_record`).
+FORMER_FIELDS = {**stairs_public.PAPER_VALUES, "mixer_entity_dim": 64, "mixer_attn_dim": 8, "hypernet_dim": 64,
+                 "action_space": "discrete", "alpha": 2.5, "policy_noise": 0.2, "noise_clip": 0.5, "policy_delay": 2,
+                 "target_update": "polyak", "polyak": 0.005, "target_interval": 80}
+
+
+def config_record(saved: dict, config_type: type) -> dict:
+    """A checkpoint's config record (a dict) with `config_type`'s fields only: FORMER_FIELDS at their
+    value are dropped, any other field that `config_type` lacks is a RunError naming it."""
+    names = [f.name for f in fields(config_type)]
+    extra = [f"{k}={v!r}" for k, v in saved.items() if k not in names and FORMER_FIELDS.get(k, ...) != v]
+    if extra:
+        raise RunError(f"the checkpoint's config has {', '.join(extra)}, which {config_type.__name__} does not have "
+                       f"(its fields: {', '.join(names)})")
+    return {k: v for k, v in saved.items() if k in names}
+
+
 def saved_config(args, task: envs.Task, saved: dict):
     """The config a checkpoint saved (a dict, as config.json holds it) as its learner's dataclass: the
     config of the saved `args` with the saved values over it (lists back to tuples)."""
     cfg = model_config(args, task)
+    saved = config_record(saved, type(cfg))
     return replace(cfg, **{k: tuple(v) if isinstance(getattr(cfg, k), tuple) else v for k, v in saved.items()})
 
 

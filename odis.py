@@ -173,10 +173,10 @@ class ODISConfig(learners.TaskSizes):
         return self.d_state_ally + d_a * (2 if self.state_last_action else 1), self.d_state_en + d_e
 
 
-def stairs_config(cfg: ODISConfig) -> stairs.StairsConfig:
-    """The StairsConfig of the shared parts: the batch checks, stairs.SpatialLayer (depth layers, no
+def stairs_config(cfg: ODISConfig) -> stairs_public.PublicConfig:
+    """The config of the shared parts: the batch checks, stairs.SpatialLayer (depth layers, no
     dual FFN, one history token), the mixer."""
-    return stairs.StairsConfig(
+    return stairs_public.PublicConfig(
         **learners.task_sizes(cfg),
         embed_dim=cfg.embed_dim, n_heads=cfg.n_heads, ffn_mult=cfg.ffn_mult, nu=(1,) * cfg.depth, dual_ffn=False,
         temporal=False, p_drop=0.0, mixer=cfg.mixer, mixer_heads=cfg.mixer_heads, mixer_dim=cfg.mixer_dim,

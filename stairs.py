@@ -52,20 +52,14 @@ ABLATIONS = {   # `make_config(algo)`: the paper, the table "Ablation results on
     "updet-m": dict(temporal=False, nu=(1,), p_drop=0.0, dual_ffn=False, regulariser="conservative", lam=5.0),
 }
 ALGOS = tuple(ABLATIONS)
-ACTION_SPACES = ("discrete", "continuous")
-MIXERS = ("qatten", "mt_qattn")
 MASKED = torch.finfo(torch.bfloat16).min   # attention-bias fill of a masked pair (see attention_bias)
-# The paper's values of the config keys that select the authors' public-code variants; the modules
-# here implement only these values (`check_paper`), `stairs_public.py` implements the others.
-PAPER_VALUES = dict(one_step_grad=False, out_proj=False, gru_before_spatial=False, dropout_mode="remove",
-                    mixer="qatten", bc_masked=True, bc_padded=False, double_q=False)
-LOSS_OPTIONS = ("dropout_mode", "bc_masked", "bc_padded", "double_q")   # the ones that change the objective
 
 
 @dataclass(frozen=True)
 class StairsConfig:
-    """Everything that defines a model and its loss (one record for every variant, as checkpoints
-    store it). Defaults are the paper's; `check_config` validates every field."""
+    """Everything that defines the paper's model and its loss (what checkpoints store). Defaults are the
+    paper's; `check_config` validates every field. The public code's options and the continuous model's
+    TD3+BC fields are in subclasses: `stairs_public.PublicConfig`, `stairs_td3bc.TD3BCConfig`."""
     # -- task-set sizes (feature sizes of tokens and state entities; identical across a task set)
     d_own: int
     d_oa: int
@@ -86,35 +80,14 @@ class StairsConfig:
     T_H: int = 3
     # -- token dropout (§4.3)
     p_drop: float = 0.1
-    dropout_mode: str = "remove"   # "remove" (paper) | "attn_mask" (public code, stairs_public)
-    # -- mixer (§4.4): "qatten" (paper) | "mt_qattn" (public code, stairs_public)
-    mixer: str = "qatten"
-    mixer_heads: int = 4           # Qatten heads
-    mixer_dim: int = 32            # mixing embed dim of both mixers (Qatten; QMIX hidden layer)
-    mixer_entity_dim: int = 64     # mt_qattn: state-entity embedding
-    mixer_attn_dim: int = 8        # mt_qattn: attention query / key size
-    hypernet_dim: int = 64         # mt_qattn: hidden size of the two-layer hypernetworks
+    # -- the Qatten mixer (§4.4)
+    mixer_heads: int = 4
+    mixer_dim: int = 32            # mixing embed dim
     # -- loss (§4.4)
     gamma: float = 0.99
     lam: float = 1.0               # weight of the regulariser (BC; 5 for the conservative term)
     regulariser: str = "bc"        # "bc" (paper) | "conservative" (UPDeT-m)
-    bc_masked: bool = True         # public code: False = BC softmax over all actions
-    bc_padded: bool = False        # public code: BC over every slot of the padded batch
-    double_q: bool = False         # public code: TD argmax from a no-dropout online pass
     lr: float = 5e-4
-    # -- public-code architecture options (stairs_public)
-    one_step_grad: bool = False
-    out_proj: bool = False
-    gru_before_spatial: bool = False
-    # -- continuous control (stairs_td3bc: MaMuJoCo with TD3+BC)
-    action_space: str = "discrete"  # "discrete" (Q-network: SMAC, CN) | "continuous" (actor-critic: MaMuJoCo)
-    alpha: float = 2.5             # TD3+BC: lambda = alpha / mean |Q_tot|
-    policy_noise: float = 0.2      # target policy smoothing: std of the noise on the target action ...
-    noise_clip: float = 0.5        # ... clipped to [-noise_clip, noise_clip]
-    policy_delay: int = 2          # one actor (and target) update every policy_delay critic updates
-    target_update: str = "polyak"  # "polyak" (TD3: target <- polyak * online + (1 - polyak) * target)
-    polyak: float = 0.005          #   | "hard" (the SMAC model's copy every target_interval critic updates)
-    target_interval: int = 80
 
     def __post_init__(self):
         check_config(self)
@@ -125,12 +98,12 @@ class StairsConfig:
         return 2 if self.temporal else 1
 
 
-def make_config(algo: str = "stairs", **kw) -> StairsConfig:
-    """The paper's configuration, an ablation or UPDeT-m. `kw` gives the task-set sizes (d_own,
-    d_oa, d_en, n_base_actions, ...) and any override."""
+def make_config(algo: str = "stairs", config_type: type = StairsConfig, **kw) -> StairsConfig:
+    """The paper's configuration, an ablation or UPDeT-m, as `config_type` (StairsConfig or a subclass).
+    `kw` gives the task-set sizes (d_own, d_oa, d_en, n_base_actions, ...) and any override."""
     if algo not in ALGOS:
         raise ValueError(f"unknown algo {algo!r}; valid: {', '.join(ALGOS)}")
-    return StairsConfig(**{**ABLATIONS[algo], **kw})
+    return config_type(**{**ABLATIONS[algo], **kw})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -239,11 +212,12 @@ class SpatioTemporal(nn.Module):
     (eq. 3) and dual FFN (eq. 5), and the temporal module g(.; psi) (eq. 4). Subclasses give the token
     embeddings of eq. (2) (`embed`, created first) and the head (`step`): StairsAgent, JointNet."""
     layer_type = SpatialLayer
-    paper_only = ("one_step_grad", "out_proj", "gru_before_spatial", "dropout_mode")
+    paper_part = "agent"           # check_paper: this class implements the paper's agent only
 
     def __init__(self, cfg: StairsConfig, embeddings: dict[str, nn.Module]):
         super().__init__()
-        check_paper(cfg, self.paper_only, type(self).__name__)
+        if self.paper_part:
+            check_paper(cfg, self.paper_part, type(self).__name__)
         self.cfg, D = cfg, cfg.embed_dim
         for name, module in embeddings.items():                           # eq. (2)
             setattr(self, name, module)
@@ -477,7 +451,7 @@ class QattenMixer(nn.Module):
 
 def make_mixer(cfg: StairsConfig) -> nn.Module:
     """The paper's mixer, Qatten (`stairs_public.make_mixer` also builds the public code's)."""
-    check_paper(cfg, ("mixer",), "make_mixer")
+    check_paper(cfg, "mixer", "make_mixer")
     return QattenMixer(cfg)
 
 
@@ -621,7 +595,7 @@ def stairs_loss(agent, mixer, target_agent, target_mixer, batch: Batch,
     autograd (`overlap`: on a second thread, see `passes`). `precision` is the agents' compute
     precision (`unroll`); mixers, targets and loss terms are in the model's dtype."""
     cfg = agent.cfg
-    check_paper(cfg, LOSS_OPTIONS, "stairs_loss")
+    check_paper(cfg, "loss", "stairs_loss")
     lens, actions, keep = loss_inputs(batch, cfg, generator, train)
     n_next = (lens + 1).clamp(max=actions.shape[1])
     q, q_tgt = passes(lambda: unroll(agent, batch.own, batch.oa, batch.en, lens, keep, precision),  # [B, T1, N, A]
@@ -652,12 +626,10 @@ def need(cond: bool, msg: str):
         raise ValueError(msg)
 
 
-def check_config(c: StairsConfig):
-    """The fields of the discrete model (the continuous model's own: `stairs_td3bc.check_td3bc_config`)."""
-    need(c.action_space in ACTION_SPACES, f"action_space must be one of {', '.join(ACTION_SPACES)}, got {c.action_space!r}")
-    low = 0 if c.action_space == "continuous" else 1                             # no entities / base actions there
+def check_config(c: StairsConfig, entities: bool = True):
+    """The fields of StairsConfig; `entities=False` (the continuous model) allows d_en = n_base_actions = 0."""
     for name in ("d_own", "d_oa", "d_en", "n_base_actions", "embed_dim", "n_heads", "ffn_mult"):
-        least = low if name in ("d_en", "n_base_actions") else 1
+        least = 0 if name in ("d_en", "n_base_actions") and not entities else 1
         need(isinstance(getattr(c, name), int) and getattr(c, name) >= least,
              f"{name} must be an integer >= {least}, got {getattr(c, name)!r}")
     need(c.embed_dim % c.n_heads == 0, f"embed_dim ({c.embed_dim}) must be divisible by n_heads ({c.n_heads})")
@@ -667,16 +639,13 @@ def check_config(c: StairsConfig):
     need(0.0 <= c.p_drop < 1.0, f"p_drop must be in [0, 1), got {c.p_drop!r}")
     need(c.tau > 0, f"tau (attention temperature) must be > 0, got {c.tau!r}")
     need(0.0 <= c.gamma <= 1.0, f"gamma must be in [0, 1], got {c.gamma!r}")
-    need(c.dropout_mode in ("remove", "attn_mask"), f"dropout_mode must be 'remove' or 'attn_mask', got {c.dropout_mode!r}")
     need(c.regulariser in ("bc", "conservative"), f"regulariser must be 'bc' or 'conservative', got {c.regulariser!r}")
-    need(c.mixer in MIXERS, f"mixer must be one of {', '.join(MIXERS)}, got {c.mixer!r}")
-    need(not (c.bc_padded and c.bc_masked), "bc_padded=True counts padded rows, which have no available action: "
-         "it needs bc_masked=False (the public code masks neither)")
 
 
-def check_paper(cfg: StairsConfig, keys, what: str):
-    """`what` implements the paper's value of each config key in `keys` only (PAPER_VALUES)."""
-    other = [f"{k}={getattr(cfg, k)!r}" for k in keys if getattr(cfg, k) != PAPER_VALUES[k]]
+def check_paper(cfg: StairsConfig, part: str, what: str):
+    """`what` implements the paper's `part` ("agent", "mixer", "loss") only: a config that selects the
+    public code's options for it (`stairs_public.PublicConfig.public_options`) is refused, not ignored."""
+    other = cfg.public_options(part) if hasattr(cfg, "public_options") else []
     need(not other, f"{what} is the paper's; {', '.join(other)} selects the authors' public code, which "
          "stairs_public implements for the discrete model (stairs_public.make_agent, make_mixer, stairs_loss)")
 

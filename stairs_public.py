@@ -1,8 +1,8 @@
 """The authors' public code's variants of STAIRS-Former (discrete model), beside the paper's in `stairs.py`.
 
 The released code of the paper differs from the paper's text in a few places. Each difference is a
-named config option (`PUBLIC_CODE`, one entry per letter, so that each can be switched on alone);
-`make_config(algo, public_code=True)` switches on all of them. The entry points here accept every
+named config option (a field of `PublicConfig`, grouped in `PUBLIC_CODE` by letter, so that each can
+be switched on alone); `make_config(algo, public_code=True)` switches on all of them. The entry points here accept every
 configuration and fall back to the paper's code when no option of the public code is set:
 `make_agent`, `make_mixer`, `stairs_loss` (the trainer builds and trains through them).
 
@@ -40,6 +40,7 @@ The continuous model (`stairs_td3bc`) has none of these options.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -57,18 +58,52 @@ PUBLIC_CODE = {
     "f": dict(mixer="mt_qattn"),
     "double_q": dict(double_q=True),
 }
+# the paper's values of PublicConfig's options, by the part of the model each changes (check_paper)
+PAPER_VALUES = dict(one_step_grad=False, out_proj=False, gru_before_spatial=False, dropout_mode="remove",
+                    mixer="qatten", bc_masked=True, bc_padded=False, double_q=False)
+PARTS = {"agent": ("one_step_grad", "out_proj", "gru_before_spatial", "dropout_mode"), "mixer": ("mixer",),
+         "loss": ("dropout_mode", "bc_masked", "bc_padded", "double_q")}
+MIXERS = ("qatten", "mt_qattn")
 
 
-def make_config(algo: str = "stairs", public_code: bool = False, **kw) -> stairs.StairsConfig:
-    """`stairs.make_config` with, if `public_code`, every option of PUBLIC_CODE ((a)-(f), double Q);
-    `kw` (the task-set sizes, single options, overrides) takes precedence."""
+@dataclass(frozen=True)
+class PublicConfig(stairs.StairsConfig):
+    """StairsConfig with the public code's options (defaults: the paper's, `PAPER_VALUES`)."""
+    one_step_grad: bool = False     # (a)
+    out_proj: bool = False          # (a)
+    gru_before_spatial: bool = False  # (c)
+    dropout_mode: str = "remove"    # (d): "remove" (paper) | "attn_mask"
+    bc_masked: bool = True          # (e): False = BC softmax over all actions
+    bc_padded: bool = False         # (e): BC over every slot of the padded batch
+    mixer: str = "qatten"           # (f): "qatten" (paper) | "mt_qattn"
+    mixer_entity_dim: int = 64      # (f) mt_qattn: state-entity embedding
+    mixer_attn_dim: int = 8         # (f) mt_qattn: attention query / key size
+    hypernet_dim: int = 64          # (f) mt_qattn: hidden size of the two-layer hypernetworks
+    double_q: bool = False          # TD argmax from a no-dropout online pass
+
+    def __post_init__(self):
+        super().__post_init__()
+        need = stairs.need
+        need(self.dropout_mode in ("remove", "attn_mask"), f"dropout_mode must be 'remove' or 'attn_mask', got {self.dropout_mode!r}")
+        need(self.mixer in MIXERS, f"mixer must be one of {', '.join(MIXERS)}, got {self.mixer!r}")
+        need(not (self.bc_padded and self.bc_masked), "bc_padded=True counts padded rows, which have no available "
+             "action: it needs bc_masked=False (the public code masks neither)")
+
+    def public_options(self, part: str) -> list[str]:
+        """"key=value" of each option of `part` (PARTS) set to a value other than the paper's."""
+        return [f"{k}={getattr(self, k)!r}" for k in PARTS[part] if getattr(self, k) != PAPER_VALUES[k]]
+
+
+def make_config(algo: str = "stairs", public_code: bool = False, **kw) -> PublicConfig:
+    """`stairs.make_config` as a PublicConfig with, if `public_code`, every option of PUBLIC_CODE
+    ((a)-(f), double Q); `kw` (the task-set sizes, single options, overrides) takes precedence."""
     public = {k: v for option in PUBLIC_CODE.values() for k, v in option.items()} if public_code else {}
-    return stairs.make_config(algo, **{**public, **kw})
+    return stairs.make_config(algo, PublicConfig, **{**public, **kw})
 
 
-def uses(cfg: stairs.StairsConfig, keys) -> bool:
-    """Whether cfg sets any of these keys to a value other than the paper's."""
-    return any(getattr(cfg, k) != stairs.PAPER_VALUES[k] for k in keys)
+def uses(cfg: stairs.StairsConfig, part: str) -> bool:
+    """Whether cfg sets any option of `part` to a value other than the paper's (never for a plain StairsConfig)."""
+    return bool(cfg.public_options(part)) if isinstance(cfg, PublicConfig) else False
 
 
 # ----------------------------------------------------------------------------------------------
@@ -108,7 +143,7 @@ class PublicAgent(stairs.StairsAgent):
     (c) GRU before the spatial pass, (d) attention masked as key and query. The parameters (names,
     order of creation) are the paper agent's, plus `out_proj` before the Q head."""
     layer_type = PublicSpatialLayer
-    paper_only = ()
+    paper_part = None
 
     def build_head(self, cfg: stairs.StairsConfig):
         self.out_proj = nn.Linear(cfg.embed_dim, cfg.embed_dim) if cfg.out_proj else None   # (a)
@@ -136,7 +171,7 @@ class PublicAgent(stairs.StairsAgent):
 
 def make_agent(cfg: stairs.StairsConfig) -> stairs.StairsAgent:
     """The local Q-network of cfg: the paper's StairsAgent, or PublicAgent with (a), (c) or (d)."""
-    return (PublicAgent if uses(cfg, stairs.SpatioTemporal.paper_only) else stairs.StairsAgent)(cfg)
+    return (PublicAgent if uses(cfg, "agent") else stairs.StairsAgent)(cfg)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -157,7 +192,7 @@ class MTQattnMixer(nn.Module):
     Linear; the public code scores query entity j against key entity k and normalises over j, which
     is this attention with the names of W_q and W_k swapped (the same family of functions).
     """
-    def __init__(self, cfg: stairs.StairsConfig):
+    def __init__(self, cfg: PublicConfig):
         super().__init__()
         stairs.check_state_sizes(cfg, "MTQattnMixer")
         E, Dm, Hd = cfg.mixer_entity_dim, cfg.mixer_dim, cfg.hypernet_dim
@@ -191,7 +226,7 @@ class MTQattnMixer(nn.Module):
 
 def make_mixer(cfg: stairs.StairsConfig) -> nn.Module:
     """The mixer `cfg.mixer` names: the paper's Qatten (`stairs.make_mixer`) or (f) MTQattnMixer."""
-    return MTQattnMixer(cfg) if cfg.mixer == "mt_qattn" else stairs.make_mixer(cfg)
+    return MTQattnMixer(cfg) if uses(cfg, "mixer") else stairs.make_mixer(cfg)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -255,5 +290,5 @@ def stairs_loss(agent, mixer, target_agent, target_mixer, batch: stairs.Batch,
                 overlap: bool = False):
     """The objective of cfg: the paper's (`stairs.stairs_loss`) unless cfg sets a loss option of the
     public code ((d), (e), double Q; then `public_loss`). Returns (loss, info)."""
-    loss = public_loss if uses(agent.cfg, stairs.LOSS_OPTIONS) else stairs.stairs_loss
+    loss = public_loss if uses(agent.cfg, "loss") else stairs.stairs_loss
     return loss(agent, mixer, target_agent, target_mixer, batch, generator, train, precision, overlap)

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import torch
@@ -55,18 +56,36 @@ UPDET_BC = {k: v for k, v in stairs.ABLATIONS["updet-m"].items() if k not in ("r
 JOINT_FEATURES = 2                          # a MaMuJoCo joint token: (qpos, qvel)
 
 
-def make_td3bc_config(algo: str = "stairs", **kw) -> StairsConfig:
+@dataclass(frozen=True)
+class TD3BCConfig(StairsConfig):
+    """The continuous model's config: StairsConfig's fields (trunk, mixer, gamma, lr) and TD3+BC's."""
+    action_space: str = "continuous"  # what a checkpoint's config record says of its model
+    alpha: float = 2.5             # TD3+BC: lambda = alpha / mean |Q_tot|
+    policy_noise: float = 0.2      # target policy smoothing: std of the noise on the target action ...
+    noise_clip: float = 0.5        # ... clipped to [-noise_clip, noise_clip]
+    policy_delay: int = 2          # one actor (and target) update every policy_delay critic updates
+    target_update: str = "polyak"  # "polyak" (TD3: target <- polyak * online + (1 - polyak) * target)
+    polyak: float = 0.005          #   | "hard" (the SMAC model's copy every target_interval critic updates)
+    target_interval: int = 80
+
+    def __post_init__(self):
+        stairs.check_config(self, entities=False)                   # joint tokens: no entity actions
+        check_td3bc_config(self)
+
+
+def make_td3bc_config(algo: str = "stairs", **kw) -> TD3BCConfig:
     """The continuous-control model of the MaMuJoCo appendix: joint tokens (qpos, qvel), actor-critic
     TD3+BC, the SMAC hyper-parameters (the appendix: "the same as those used in SMAC"). `algo` is
     STAIRS, an ablation or "updet-bc" (UPDeT + TD3+BC, the appendix's baseline: UPDeT-m's
     architecture with TD3+BC's loss). `kw`: the task-set sizes (d_state_ally, d_state_en) and overrides."""
     if algo not in TD3BC_ALGOS:
         raise ValueError(f"unknown continuous-control algo {algo!r}; valid: {', '.join(TD3BC_ALGOS)}")
-    base = dict(action_space="continuous", d_own=JOINT_FEATURES, d_oa=JOINT_FEATURES, d_en=0,
-                n_base_actions=0, entity_actions=False)
-    cfg = StairsConfig(**{**base, **(UPDET_BC if algo == "updet-bc" else stairs.ABLATIONS[algo]), **kw})
-    check_td3bc_config(cfg)
-    return cfg
+    valid = [f.name for f in fields(TD3BCConfig)]
+    unknown = [k for k in kw if k not in valid]
+    stairs.need(not unknown, f"the continuous model has no option {', '.join(unknown)} (the public code's options "
+                "are the discrete model's, stairs_public); valid: " + ", ".join(valid))
+    base = dict(d_own=JOINT_FEATURES, d_oa=JOINT_FEATURES, d_en=0, n_base_actions=0, entity_actions=False)
+    return TD3BCConfig(**{**base, **(UPDET_BC if algo == "updet-bc" else stairs.ABLATIONS[algo]), **kw})
 
 
 class JointNet(stairs.SpatioTemporal):
@@ -157,15 +176,15 @@ def joint_dropout(batch: JointBatch, cfg: StairsConfig, generator=None) -> torch
                            batch.own.device, n_own=Ko)
 
 
-def smoothing_noise(shape, cfg: StairsConfig, generator=None, device=None, dtype=None) -> torch.Tensor:
+def smoothing_noise(shape, cfg: TD3BCConfig, generator=None, device=None, dtype=None) -> torch.Tensor:
     """TD3's target policy smoothing noise: clip(N(0, policy_noise^2), -noise_clip, noise_clip)."""
     noise = torch.randn(*shape, generator=generator, device=device, dtype=dtype) * cfg.policy_noise
     return noise.clamp(-cfg.noise_clip, cfg.noise_clip)
 
 
-def build_td3bc(cfg: StairsConfig) -> nn.ModuleDict:
+def build_td3bc(cfg: TD3BCConfig) -> nn.ModuleDict:
     """The TD3+BC networks: actor, twin critics with one mixer each, and a target copy of each
-    (`target_actor`, `target_critic`, `target_mixer`; no autograd). The public code's options are refused."""
+    (`target_actor`, `target_critic`, `target_mixer`; no autograd)."""
     check_td3bc_config(cfg)
     nets = nn.ModuleDict(dict(actor=JointNet(cfg), critic=nn.ModuleList(JointNet(cfg, critic=True) for _ in range(2)),
                               mixer=nn.ModuleList(stairs.make_mixer(cfg) for _ in range(2))))
@@ -305,11 +324,10 @@ def td3bc_update(nets: nn.ModuleDict, opts: dict, batch: JointBatch, update: int
 # Validation: every check of this module, each a ValueError naming the problem
 
 
-def check_td3bc_config(c: StairsConfig):
-    """The config fields of TD3+BC (the others: `stairs.check_config`, run when a config is made); the
-    public code's options are refused."""
+def check_td3bc_config(c: TD3BCConfig):
+    """The config fields of TD3+BC (the trunk's: `stairs.check_config`, run when a config is made)."""
     need = stairs.need
-    stairs.check_paper(c, tuple(stairs.PAPER_VALUES), "the continuous model")
+    need(isinstance(c, TD3BCConfig), f"the continuous model needs a TD3BCConfig (make_td3bc_config), got {type(c).__name__}")
     need(c.action_space == "continuous", f"the TD3+BC model needs action_space='continuous', got {c.action_space!r}")
     need(isinstance(c.policy_delay, int) and c.policy_delay >= 1, f"policy_delay must be an integer >= 1, got {c.policy_delay!r}")
     need(c.target_update in ("polyak", "hard"), f"target_update must be 'polyak' or 'hard', got {c.target_update!r}")

@@ -82,7 +82,7 @@ class Args:
     eval_interval: int = field(default=500, metadata={"help": "training steps between evaluations (0: only at the end)"})
     eval_episodes: int = field(default=32, metadata={"help": "greedy episodes per task per evaluation"})
     public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(f), see stairs_public.py"})
-    cfg: list = field(default_factory=list, metadata={"help": "override a StairsConfig field, KEY=VALUE (repeatable), e.g. T_H=5"})
+    cfg: list = field(default_factory=list, metadata={"help": "override a field of the model's config (stairs_public.PublicConfig, stairs_td3bc.TD3BCConfig or a baseline's), KEY=VALUE (repeatable), e.g. T_H=5"})
     attention_task: str = field(default="", metadata={"help": "task of attention.png (default: first training task and first unseen task)"})
     threads: int = field(default=1, metadata={"help": "torch threads (0: all cores). 1 is robust: beside one other busy process "
                                                   "2 threads made a 3m update 12x slower; idle, 2 threads gain 1.25-1.4x "
@@ -248,7 +248,7 @@ def differing(a: dict, b: dict) -> list[str]:
 @dataclass
 class Run:
     """One seed's training state (what its checkpoint holds) and where it runs. The checkpoint: the
-    learner's entries, "args" (this seed's arguments), "config" (the StairsConfig), "update" (updates
+    learner's entries, "args" (this seed's arguments), "config" (the learner's config), "update" (updates
     done), "order" (this iteration's task order), "rng" (python, numpy, torch and dropout-generator
     states), "history" (the evaluations) and "obs_norm" (obs_stats with --obs-norm, else None): all
     tensors and plain values, for the safe loader."""
@@ -296,7 +296,8 @@ class Run:
 
     def restore(self, ckpt: dict):
         """Continue from a checkpoint of the same configuration (RunError naming what differs)."""
-        saved, cfg = {**field_defaults(type(self.learner.cfg)), **ckpt["config"]}, asdict(self.learner.cfg)
+        kind = type(self.learner.cfg)
+        saved, cfg = {**field_defaults(kind), **learners.config_record(ckpt["config"], kind)}, asdict(self.learner.cfg)
         diff = differing(saved, cfg) + differing(comparable(ckpt["args"]), comparable(self.seed_args()))
         if diff:
             fail(f"--resume {self.args.resume}: checkpoint was made with another configuration (differs in: {', '.join(diff)})")

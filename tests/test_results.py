@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 import envs
 import learners
 import pages
-import stairs
 import report
 import stairs_public
 import sweep
@@ -236,10 +235,10 @@ def test_public_options_are_one_grid_axis_each_alone(tmp_path):
         f"marine_easy-medium-stairs+public_{o}/seed0" for o in stairs_public.PUBLIC_CODE]
     sizes = dict(d_own=10, d_oa=13, d_en=13, n_base_actions=5)
     for t, option in zip(trials[::2], ["none", *stairs_public.PUBLIC_CODE]):
-        cfg = stairs.make_config("stairs", **sizes, **learners.parse_overrides(t.args.cfg))
-        assert cfg == stairs.make_config("stairs", **sizes, lr=0.001, **stairs_public.PUBLIC_CODE.get(option, {}))
+        cfg = stairs_public.make_config("stairs", **sizes, **learners.parse_overrides(t.args.cfg, stairs_public.PublicConfig))
+        assert cfg == stairs_public.make_config("stairs", **sizes, lr=0.001, **stairs_public.PUBLIC_CODE.get(option, {}))
     everything = {k: v for o in stairs_public.PUBLIC_CODE.values() for k, v in o.items()}
-    assert stairs_public.make_config("stairs", True, **sizes) == stairs.make_config("stairs", **sizes, **everything)
+    assert stairs_public.make_config("stairs", True, **sizes) == stairs_public.make_config("stairs", **sizes, **everything)
 
 
 def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):

@@ -18,11 +18,12 @@ import torch
 from hypothesis import given, strategies as st
 
 import stairs
+import stairs_public
 
 torch.set_num_threads(1)
 
 SIZES = dict(d_own=3, d_oa=4, d_en=5, n_base_actions=4, d_state_ally=3, d_state_en=2)
-SMALL = dict(embed_dim=16, ffn_mult=2, mixer_dim=8, mixer_heads=2, mixer_entity_dim=8, hypernet_dim=8)
+SMALL = dict(embed_dim=16, ffn_mult=2, mixer_dim=8, mixer_heads=2)
 seeds = st.integers(0, 2**16)
 close = torch.testing.assert_close  # float64 defaults: rtol 1e-7, atol 1e-7
 
@@ -33,6 +34,12 @@ def make_config(algo="stairs", **overrides):
 
 
 build_agent, build_mixer, stairs_loss = stairs.StairsAgent, stairs.make_mixer, stairs.stairs_loss
+
+
+def option(cfg, key: str):
+    """cfg's value of a public-code option (test_stairs_public runs these properties on
+    stairs_public.PublicConfig); the paper's value for a StairsConfig, which has none."""
+    return getattr(cfg, key, stairs_public.PAPER_VALUES[key])
 
 
 def make_agent(algo="stairs", seed=0, **overrides):
@@ -237,7 +244,7 @@ def test_history_schedule(T, T_H, R, seed):
         assert (out.h_L != h_L).any(-1).all(), f"h_L did not change at t={t}"
         if not fires:
             assert torch.equal(out.h_H, h_H), f"h_H changed at t={t}, T_H={T_H}"
-        elif agent.cfg.gru_before_spatial:
+        elif option(agent.cfg, "gru_before_spatial"):
             close(out.h_H, agent.gru(h_L, h_H))
             if T_H > 1:  # the fresh h_H is the token of this step: same Q as a non-firing step fed it
                 close(out.q, agent(own[t], oa[t], en[t], h_L, agent.gru(h_L, h_H), 1).q)
@@ -283,7 +290,7 @@ def spatial_oracle(agent, own, oa, en, h_L, h_H):
         z_l = torch.zeros_like(z)                                                        # z^l_0 = 0
         for j in range(nu_l):
             z_l = agent.layers[l](z_l + z, None)[0]                                     # eq. (3)
-            if agent.cfg.one_step_grad and l == 0 and j == 0 and nu_l > 1:
+            if option(agent.cfg, "one_step_grad") and l == 0 and j == 0 and nu_l > 1:
                 z_l = z_l.detach()
         z = z_l
     out = z if getattr(agent, "out_proj", None) is None else agent.out_proj(z)
@@ -386,7 +393,7 @@ def test_attention_weights_for_inspection(nu, R, Ka, Ke, n_heads, tau, seed):
         kept_query = keep_all[:, None, :, None].expand_as(a)
         dropped_key = ~keep_all[:, None, None, :].expand_as(a)
         assert not a[kept_query & dropped_key].any()
-        if agent.cfg.dropout_mode == "remove":
+        if option(agent.cfg, "dropout_mode") == "remove":
             assert not a[dropped_key].any()
         else:
             close(a[~kept_query], torch.full_like(a[~kept_query], 1 / L))
@@ -411,7 +418,7 @@ def test_layer_gradients_equal_masked_fill_attention(R, K, n_heads, p, want_attn
     the training dtype."""
     torch.manual_seed(seed)
     agent = build_agent(make_config(**SMALL, n_heads=n_heads))
-    cfg, layer, mode = agent.cfg, agent.layers[0], agent.cfg.dropout_mode
+    cfg, layer, mode = agent.cfg, agent.layers[0], option(agent.cfg, "dropout_mode")
     n_his, D, H = cfg.n_his, cfg.embed_dim, n_heads
     L = K + n_his
     gen = torch.Generator().manual_seed(seed)
@@ -575,21 +582,10 @@ def _bad_inputs():
         "nu": (lambda: cfg(nu=()), r"nu must be a non-empty tuple"),
         "heads": (lambda: cfg(embed_dim=10, n_heads=4), r"embed_dim \(10\) must be divisible by n_heads \(4\)"),
         "tau": (lambda: cfg(tau=0.0), r"tau .* must be > 0"),
-        "dropout_mode": (lambda: cfg(dropout_mode="drop"), r"dropout_mode must be 'remove' or 'attn_mask'"),
         "mixer sizes": (lambda: stairs.QattenMixer(stairs.make_config(d_own=1, d_oa=1, d_en=1, n_base_actions=1)),
                         r"d_state_ally >= 1"),
-        "mixer name": (lambda: cfg(mixer="qmix"), r"mixer must be one of qatten, mt_qattn, got 'qmix'"),
-        "bc_padded masked": (lambda: cfg(bc_padded=True), r"bc_padded=True .* needs bc_masked=False"),
         "plain unroll n_steps": (lambda: stairs.unroll_plain(a, *ep, z(1, 2, 1, 1, 5), torch.tensor([3])),
                                  r"n_steps must be \[B=1\] with values in \[0, T1=2\]"),
-        # the paper's modules refuse the public code's options instead of ignoring them
-        "agent with (a)": (lambda: stairs.StairsAgent(cfg(one_step_grad=True)),
-                           r"StairsAgent is the paper's; one_step_grad=True selects the authors' public code"),
-        "agent with (d)": (lambda: stairs.StairsAgent(cfg(dropout_mode="attn_mask")), r"dropout_mode='attn_mask'"),
-        "mixer (f)": (lambda: stairs.make_mixer(cfg(mixer="mt_qattn")),
-                      r"make_mixer is the paper's; mixer='mt_qattn'"),
-        "loss with double Q": (lambda: stairs.stairs_loss(make_agent(double_q=True), *nets[1:], b),
-                               r"stairs_loss is the paper's; double_q=True"),
     }
 
 
@@ -607,13 +603,12 @@ def test_bad_input_raises_named_value_error(case):
 
 def test_paper_defaults():
     """Appendix table: D = 64, 1 head, M = 2 with nu = (2, 1), T_H = 3, p = 0.1, tau = 1, lambda = 1,
-    gamma = 0.99, Adam 5e-4, Qatten, and none of the public code's options."""
+    gamma = 0.99, Adam 5e-4, and none of the public code's options (those are stairs_public.PublicConfig's)."""
     c = stairs.make_config(**SIZES)
     assert (c.embed_dim, c.n_heads, c.nu, c.T_H, c.p_drop, c.tau) == (64, 1, (2, 1), 3, 0.1, 1.0)
     assert (c.lam, c.gamma, c.lr) == (1.0, 0.99, 5e-4)
-    assert c.dual_ffn and c.temporal and c.n_his == 2 and c.dropout_mode == "remove" and c.regulariser == "bc"
-    assert c.bc_masked and not (c.double_q or c.one_step_grad or c.out_proj or c.gru_before_spatial or c.bc_padded)
-    assert c.mixer == "qatten" and all(getattr(c, k) == v for k, v in stairs.PAPER_VALUES.items())
+    assert c.dual_ffn and c.temporal and c.n_his == 2 and c.regulariser == "bc"
+    assert type(c) is stairs.StairsConfig and not any(hasattr(c, k) for k in stairs_public.PAPER_VALUES)
     u = stairs.make_config("updet-m", **SIZES)
     assert len(u.nu) == 1 and u.nu == (1,) and u.n_his == 1 and not u.dual_ffn and u.p_drop == 0
     assert u.regulariser == "conservative" and u.lam == 5.0

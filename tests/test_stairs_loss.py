@@ -16,7 +16,7 @@ from hypothesis import given, strategies as st
 
 import stairs
 from test_stairs import (SMALL, build_agent, build_mixer, close, episodes_st, make_agent, make_batch, make_config,
-                         make_mixer, networks, randn, recording_unroll, seeds, stairs_loss, step_loop)
+                         make_mixer, networks, option, randn, recording_unroll, seeds, stairs_loss, step_loop)
 
 torch.set_num_threads(1)
 
@@ -103,15 +103,15 @@ def loss_oracle(agent, mixer, target, target_mixer, b, keep):
     """
     cfg, B, T1, N = agent.cfg, *b.actions.shape
     n_base, Ka = cfg.n_base_actions, b.oa.shape[-2]
-    padded = cfg.regulariser == "bc" and cfg.bc_padded
+    padded = cfg.regulariser == "bc" and option(cfg, "bc_padded")
     td, reg, bc_divisor = [], [], 0
 
     def mixed(mx, q_i, t, bb):                                 # one mixer call: Q_tot of episode bb, step t
         return mx(q_i[None], b.state_ally[bb, t][None], b.state_en[bb, t][None])[0]
 
     def bc_rows(q_t, a, av, bb, t):                            # cross-entropy of each agent at one step
-        allowed = av.clone() if cfg.bc_masked else torch.ones_like(av)
-        if keep is not None and cfg.dropout_mode == "remove" and cfg.entity_actions:
+        allowed = av.clone() if option(cfg, "bc_masked") else torch.ones_like(av)
+        if keep is not None and option(cfg, "dropout_mode") == "remove" and cfg.entity_actions:
             allowed[:, n_base:] &= keep[bb, t, :, 1 + Ka:]
         return list(-q_t.masked_fill(~allowed, -math.inf).log_softmax(1).gather(1, a[:, None])[:, 0])
     for bb in range(B):
@@ -124,7 +124,7 @@ def loss_oracle(agent, mixer, target, target_mixer, b, keep):
         else:
             q = step_loop(agent, *x, n, k)
         q_tgt = step_loop(target, *x, min(n + 1, T1))
-        q_on = step_loop(agent, *x, min(n + 1, T1)) if cfg.double_q else None       # no dropout
+        q_on = step_loop(agent, *x, min(n + 1, T1)) if option(cfg, "double_q") else None       # no dropout
         for t in range(n):
             a, av = b.actions[bb, t], b.avail[bb, t]
             q_tot = mixed(mixer, q[t].gather(1, a[:, None])[:, 0], t, bb)
@@ -133,7 +133,7 @@ def loss_oracle(agent, mixer, target, target_mixer, b, keep):
                 td.append((q_tot - b.reward[bb, t]) ** 2)
             elif avn.any():
                 with torch.no_grad():
-                    greedy_src = q_on[t + 1] if cfg.double_q else q_tgt[t + 1]
+                    greedy_src = q_on[t + 1] if option(cfg, "double_q") else q_tgt[t + 1]
                     a_next = greedy_src.masked_fill(~avn, -math.inf).argmax(1)
                     q_next = q_tgt[t + 1].gather(1, a_next[:, None])[:, 0]
                     y = b.reward[bb, t] + cfg.gamma * mixed(target_mixer, q_next, t + 1, bb)
@@ -225,7 +225,7 @@ def test_no_gradient_reaches_the_target_network(algo, seed):
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in mixer.parameters())
     graph = [(ag, q.requires_grad) for ag, _, q in calls]
-    assert graph == [(agent, True), (target, False)] + ([(agent, False)] if agent.cfg.double_q else [])
+    assert graph == [(agent, True), (target, False)] + ([(agent, False)] if option(agent.cfg, "double_q") else [])
 
 
 def test_conservative_regulariser_formula():

@@ -24,6 +24,7 @@ torch.set_num_threads(1)
 OPTIONS = [*stairs_public.PUBLIC_CODE, "all"]
 options = st.sampled_from(OPTIONS)
 EVERY = {k: v for option in stairs_public.PUBLIC_CODE.values() for k, v in option.items()}
+SMALL_MT = dict(mixer_entity_dim=8, hypernet_dim=8)          # (f)'s mixer at test_stairs.SMALL's scale
 
 
 @contextlib.contextmanager
@@ -34,7 +35,7 @@ def variant(option: str):
     with pytest.MonkeyPatch.context() as mp:
         for module in (paper, paper_loss):
             mp.setattr(module, "make_config",
-                       lambda algo="stairs", **kw: stairs_public.make_config(algo, **{**SIZES, **keys, **kw}))
+                       lambda algo="stairs", **kw: stairs_public.make_config(algo, **{**SIZES, **SMALL_MT, **keys, **kw}))
             mp.setattr(module, "build_agent", stairs_public.make_agent)
             mp.setattr(module, "build_mixer", stairs_public.make_mixer)
             mp.setattr(module, "stairs_loss", stairs_public.stairs_loss)
@@ -298,10 +299,11 @@ def test_public_code_configuration():
     assert p.T_H == 5 and p.one_step_grad and p.out_proj and p.gru_before_spatial and p.double_q
     assert p.dropout_mode == "attn_mask" and not p.bc_masked and p.bc_padded and p.mixer == "mt_qattn"
     assert stairs_public.make_config(public_code=True, **SIZES, mixer="qatten").mixer == "qatten"
-    paper_cfg = stairs.make_config(**SIZES)
+    plain = stairs_public.make_config(**SIZES)
+    assert {k: getattr(plain, k) for k in stairs.make_config(**SIZES).__dict__} == stairs.make_config(**SIZES).__dict__
+    assert not any(plain.public_options(part) for part in stairs_public.PARTS)
     for keys in stairs_public.PUBLIC_CODE.values():
-        assert stairs_public.make_config(**SIZES, **keys) == stairs.StairsConfig(**{**paper_cfg.__dict__, **keys})
-    assert stairs_public.make_config(**SIZES) == paper_cfg
+        assert stairs_public.make_config(**SIZES, **keys) == stairs_public.PublicConfig(**{**plain.__dict__, **keys})
 
 
 @pytest.mark.parametrize("option", OPTIONS)
@@ -328,7 +330,7 @@ def test_same_parameters_in_the_same_order_as_the_paper(option):
 
 def test_public_agent_without_options_is_the_paper_agent():
     """PublicAgent on the paper's configuration computes the paper agent's Q and histories bit for bit."""
-    cfg = paper.make_config(**SMALL)
+    cfg = stairs_public.make_config(**SIZES, **SMALL)
     torch.manual_seed(0)
     a = stairs.StairsAgent(cfg)
     torch.manual_seed(0)
@@ -341,11 +343,23 @@ def test_public_agent_without_options_is_the_paper_agent():
 
 def _bad():
     tiny = dict(d_own=1, d_oa=1, d_en=1, n_base_actions=1)
+    cfg = lambda **kw: stairs_public.make_config(**SIZES, **SMALL, **kw)
+    nets = networks("stairs", 0)
+    b = make_batch(nets[0].cfg, [(3, True, False)], 2, 1, 2, seed=0)
     return {
-        "mt_qattn sizes": (lambda: stairs_public.make_mixer(stairs.make_config(**tiny, mixer="mt_qattn")),
+        "mt_qattn sizes": (lambda: stairs_public.make_mixer(stairs_public.make_config(**tiny, mixer="mt_qattn")),
                            r"MTQattnMixer needs d_state_ally >= 1"),
         "unknown algo": (lambda: stairs_public.make_config("qmix", True, **SIZES), r"unknown algo 'qmix'; valid: stairs"),
-        "bc_padded masked": (lambda: stairs_public.make_config(**SIZES, bc_padded=True), r"needs bc_masked=False"),
+        "bc_padded masked": (lambda: cfg(bc_padded=True), r"bc_padded=True .* needs bc_masked=False"),
+        "dropout_mode": (lambda: cfg(dropout_mode="drop"), r"dropout_mode must be 'remove' or 'attn_mask'"),
+        "mixer name": (lambda: cfg(mixer="qmix"), r"mixer must be one of qatten, mt_qattn, got 'qmix'"),
+        # the paper's modules refuse the public code's options instead of ignoring them
+        "agent with (a)": (lambda: stairs.StairsAgent(cfg(one_step_grad=True)),
+                           r"StairsAgent is the paper's; one_step_grad=True selects the authors' public code"),
+        "agent with (d)": (lambda: stairs.StairsAgent(cfg(dropout_mode="attn_mask")), r"dropout_mode='attn_mask'"),
+        "mixer (f)": (lambda: stairs.make_mixer(cfg(mixer="mt_qattn")), r"make_mixer is the paper's; mixer='mt_qattn'"),
+        "loss with double Q": (lambda: stairs.stairs_loss(stairs_public.make_agent(cfg(double_q=True)).double(), *nets[1:], b),
+                               r"stairs_loss is the paper's; double_q=True"),
     }
 
 

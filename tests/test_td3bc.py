@@ -11,11 +11,13 @@ import torch
 from hypothesis import given, strategies as st
 
 import stairs
+import stairs_public
 import stairs_td3bc
 
 torch.set_num_threads(1)
 
 MIX = dict(d_state_ally=3, d_state_en=2)
+PUBLIC_SIZES = dict(d_own=2, d_oa=2, d_en=1, n_base_actions=1, **MIX)       # a discrete config (stairs_public)
 SMALL = dict(embed_dim=16, ffn_mult=2, mixer_dim=8, mixer_heads=2)
 seeds = st.integers(0, 2**16)
 close = torch.testing.assert_close
@@ -333,7 +335,8 @@ def test_config_defaults():
     c = stairs_td3bc.make_td3bc_config(**MIX)
     assert (c.embed_dim, c.n_heads, c.nu, c.T_H, c.p_drop, c.gamma, c.lr) == (64, 1, (2, 1), 3, 0.1, 0.99, 5e-4)
     assert (c.alpha, c.policy_noise, c.noise_clip, c.policy_delay, c.target_update, c.polyak) == (2.5, 0.2, 0.5, 2, "polyak", 0.005)
-    assert (c.action_space, c.d_own, c.d_oa, c.d_en, c.n_base_actions, c.mixer) == ("continuous", 2, 2, 0, 0, "qatten")
+    assert (c.action_space, c.d_own, c.d_oa, c.d_en, c.n_base_actions) == ("continuous", 2, 2, 0, 0)
+    assert isinstance(stairs_td3bc.build_td3bc(c)["mixer"][0], stairs.QattenMixer)                   # the paper's mixer
 
 
 def _bad():
@@ -359,16 +362,12 @@ def _bad():
         "policy_delay": (lambda: stairs_td3bc.make_td3bc_config(**MIX, policy_delay=0), r"policy_delay must be an integer >= 1"),
         "target_update": (lambda: stairs_td3bc.make_td3bc_config(**MIX, target_update="soft"), r"target_update must be 'polyak' or 'hard'"),
         "public option (d)": (lambda: stairs_td3bc.make_td3bc_config(**MIX, dropout_mode="attn_mask"),
-                              r"the continuous model is the paper's; dropout_mode='attn_mask' selects the authors'"),
-        "public option (f)": (lambda: stairs_td3bc.make_td3bc_config(**MIX, mixer="mt_qattn"), r"mixer='mt_qattn'"),
-        "public option (e)": (lambda: stairs_td3bc.make_td3bc_config(**MIX, bc_masked=False),
-                              r"bc_masked=False selects the authors' public code"),
-        "JointNet with (a)": (lambda: stairs_td3bc.JointNet(stairs.StairsConfig(**{**make_nets(0)["actor"].cfg.__dict__,
-                                                                                   "one_step_grad": True})),
+                              r"the continuous model has no option dropout_mode \(the public code's options are the discrete"),
+        "public option (f)": (lambda: stairs_td3bc.make_td3bc_config(**MIX, mixer="mt_qattn"), r"no option mixer .*valid: d_own"),
+        "JointNet with (a)": (lambda: stairs_td3bc.JointNet(stairs_public.make_config(**PUBLIC_SIZES, one_step_grad=True)),
                               r"JointNet is the paper's; one_step_grad=True"),
-        "build_td3bc with (c)": (lambda: stairs_td3bc.build_td3bc(stairs.StairsConfig(
-                                     **{**make_nets(0)["actor"].cfg.__dict__, "gru_before_spatial": True})),
-                                 r"the continuous model is the paper's; gru_before_spatial=True"),
+        "build_td3bc with (c)": (lambda: stairs_td3bc.build_td3bc(stairs_public.make_config(**PUBLIC_SIZES, gru_before_spatial=True)),
+                                 r"the continuous model needs a TD3BCConfig \(make_td3bc_config\), got PublicConfig"),
         "discrete needs entities": (lambda: stairs.make_config(d_own=1, d_oa=1, d_en=0, n_base_actions=1), r"d_en must be an integer >= 1"),
     }
 

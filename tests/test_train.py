@@ -22,7 +22,9 @@ import envs
 import learners
 import stairs
 import stairs_public
+import stairs_td3bc
 import train
+from checkpoint import RunError
 from conftest import ROOT
 
 TINY = ["--task-set", "cn", "--quality", "expert", "--episodes", "12", "--eval-episodes", "3",
@@ -89,14 +91,16 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path, data
     """Training 4 steps equals training 2 steps, stopping, and resuming to 4 (same seed), in both
     precisions; the resumed checkpoint (read with the safe loader) is cut down to the entries resuming
     reads and its arguments to those of a run saved before --window existed, so a checkpoint of that
-    older layout resumes exactly too. The 2-step parameters differ from the 4-step ones, so the
-    comparison can fail."""
+    older layout resumes exactly too, as does its config record in the layout of before the public
+    code's and TD3+BC's fields left StairsConfig (`learners.FORMER_FIELDS`). The 2-step parameters
+    differ from the 4-step ones, so the comparison can fail."""
     common = [*TINY, "--data-dir", str(data_dir), "--save-interval", "1", "--precision", precision]
     train.main([*common, "--steps", "4", "--out", str(tmp_path / "a")])
     train.main([*common, "--steps", "2", "--out", str(tmp_path / "b")])
     half, path_b = final_params(tmp_path / "b")
     old = {k: v for k, v in torch.load(path_b, weights_only=True).items() if k in RESUMED}
     old["args"] = {k: v for k, v in old["args"].items() if k != "window"}
+    old["config"] = {**learners.FORMER_FIELDS, **old["config"]}
     torch.save(old, path_b)
     train.main([*common, "--steps", "4", "--resume", str(path_b)])
     a, _ = final_params(tmp_path / "a")
@@ -206,6 +210,18 @@ def test_bad_input_names_the_problem(argv, message, capfd, data_dir):
         train.main([*argv, "--data-dir", str(data_dir), "--steps", "1", "--episodes", "12"])
     assert e.value.code == 2
     assert message in capfd.readouterr().err
+
+
+def test_a_config_record_of_the_former_layout_reads_as_todays():
+    """Records written when StairsConfig held every model's fields: the public code's and TD3+BC's at
+    the value every record of the other model had are dropped; at another value the record is refused,
+    naming the field."""
+    pub = dataclasses.asdict(stairs_public.make_config(d_own=3, d_oa=4, d_en=5, n_base_actions=4))
+    assert learners.config_record({**learners.FORMER_FIELDS, **pub}, stairs_public.PublicConfig) == pub
+    td = dataclasses.asdict(stairs_td3bc.make_td3bc_config(d_state_ally=3, d_state_en=2))
+    assert learners.config_record({**learners.FORMER_FIELDS, **td}, stairs_td3bc.TD3BCConfig) == td
+    with pytest.raises(RunError, match=r"alpha=3\.0, which PublicConfig does not have"):
+        learners.config_record({**learners.FORMER_FIELDS, **pub, "alpha": 3.0}, stairs_public.PublicConfig)
 
 
 def test_unwritable_data_dir_and_foreign_checkpoint(tmp_path, capfd, data_dir):
