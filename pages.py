@@ -93,10 +93,8 @@ EXPERIMENTS = {
                                   "are in their attempts.jsonl)"),
     "marine-easy-6000": "STAIRS and UPDeT-m on marine_easy, medium data, at five times the budget of the other "
                         "marine_easy trials (2,000 steps = 6,000 updates, an evaluation every 600)",
-    "medium-comparisons": ("STAIRS, UPDeT-m and ODIS on marine_hard, medium data (STAIRS ran on an earlier "
-                           "commit, not recorded, and on a 9m_vs_10m dataset that today's generation does not "
-                           "reproduce exactly: compare the datasets in each trial's config.json; UPDeT-m's and ODIS's "
-                           "commits are in their attempts.jsonl, their data is today's)"),
+    "medium-comparisons": ("STAIRS, UPDeT-m and ODIS on marine_hard, medium data, on today's datasets (each "
+                           "trial's commits are in its attempts.jsonl)"),
     "stalker-zealot-medium": ("STAIRS and UPDeT-m on stalker_zealot, medium data (an earlier commit, not recorded; "
                               "today's generation of the three datasets differs slightly from the ones in each trial's "
                               "config.json)"),
