@@ -103,7 +103,7 @@ def make_config(algo: str = "stairs", public_code: bool = False, **kw) -> Public
 
 def uses(cfg: stairs.StairsConfig, part: str) -> bool:
     """Whether cfg sets any option of `part` to a value other than the paper's (never for a plain StairsConfig)."""
-    return bool(cfg.public_options(part)) if isinstance(cfg, PublicConfig) else False
+    return isinstance(cfg, PublicConfig) and bool(cfg.public_options(part))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -184,8 +184,8 @@ def smoothing_noise(shape, cfg: TD3BCConfig, generator=None, device=None, dtype=
 
 def build_td3bc(cfg: TD3BCConfig) -> nn.ModuleDict:
     """The TD3+BC networks: actor, twin critics with one mixer each, and a target copy of each
-    (`target_actor`, `target_critic`, `target_mixer`; no autograd)."""
-    check_td3bc_config(cfg)
+    (`target_actor`, `target_critic`, `target_mixer`; no autograd). cfg was validated when it was made."""
+    stairs.need(isinstance(cfg, TD3BCConfig), f"the continuous model needs a TD3BCConfig (make_td3bc_config), got {type(cfg).__name__}")
     nets = nn.ModuleDict(dict(actor=JointNet(cfg), critic=nn.ModuleList(JointNet(cfg, critic=True) for _ in range(2)),
                               mixer=nn.ModuleList(stairs.make_mixer(cfg) for _ in range(2))))
     for name in ("actor", "critic", "mixer"):
@@ -327,7 +327,6 @@ def td3bc_update(nets: nn.ModuleDict, opts: dict, batch: JointBatch, update: int
 def check_td3bc_config(c: TD3BCConfig):
     """The config fields of TD3+BC (the trunk's: `stairs.check_config`, run when a config is made)."""
     need = stairs.need
-    need(isinstance(c, TD3BCConfig), f"the continuous model needs a TD3BCConfig (make_td3bc_config), got {type(c).__name__}")
     need(c.action_space == "continuous", f"the TD3+BC model needs action_space='continuous', got {c.action_space!r}")
     need(isinstance(c.policy_delay, int) and c.policy_delay >= 1, f"policy_delay must be an integer >= 1, got {c.policy_delay!r}")
     need(c.target_update in ("polyak", "hard"), f"target_update must be 'polyak' or 'hard', got {c.target_update!r}")
