@@ -93,8 +93,8 @@ EXPERIMENTS = {
                                   "are in their attempts.jsonl)"),
     "marine-easy-6000": "STAIRS and UPDeT-m on marine_easy, medium data, at five times the budget of the other "
                         "marine_easy trials (2,000 steps = 6,000 updates, an evaluation every 600)",
-    "medium-comparisons": ("STAIRS, UPDeT-m and ODIS on marine_hard, medium data, on today's datasets (each "
-                           "trial's commits are in its attempts.jsonl)"),
+    "medium-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on marine_hard, medium data, on today's datasets "
+                           "(HiSSD: seeds 0 and 1; each trial's commits are in its attempts.jsonl)"),
     "stalker-zealot-medium": ("STAIRS and UPDeT-m on stalker_zealot, medium data (an earlier commit, not recorded; "
                               "today's generation of the three datasets differs slightly from the ones in each trial's "
                               "config.json)"),
@@ -275,15 +275,15 @@ def claims_brief(results: Path, claims=CLAIMS, link: str = "results/") -> str:
              "", "| claim | ours: task set, data | paper | here | verdict (p) |", "|---" * 5 + "|"]
     missing = {}
     for r in claim_rows(results, claims):
-        if r["verdict"] == "not shown":                        # listed below the table, by claim
-            missing.setdefault(r["claim"], []).append(f"{r['task_set']} ({r['quality']}"
-                                                      + (f", {r['experiment']})" if r["experiment"] else ")"))
+        if r["verdict"] == "not shown":                        # listed below the table, by task set and data
+            label = f"{r['task_set']} ({r['quality']}" + (f", {r['experiment']})" if r["experiment"] else ")")
+            missing.setdefault(label, []).append(r["claim"])
             continue
         lines.append(f"| {r['claim']} | {where(r, results, link)} | {r['paper_brief']} | {r['measured']} | "
                      f"{r['verdict']} ({p_text(r)}) |")
     if missing:
         lines += ["", "Not shown yet (no result files with two seeds a side): "
-                  + "; ".join(f"{claim}: {', '.join(dict.fromkeys(sets))}" for claim, sets in missing.items()) + "."]
+                  + "; ".join(f"{label}: {', '.join(dict.fromkeys(claims))}" for label, claims in missing.items()) + "."]
     return "\n".join(lines)
 
 

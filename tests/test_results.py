@@ -110,7 +110,7 @@ def test_claims_read_the_committed_trials():
 def test_the_readme_claims_are_the_full_tables_rows_in_brief():
     """Every shown row of the README's brief claims table has the full table's measured figures and
     verdict, and the paper's figures of the full row (its numbers, without the algorithm names); the
-    claims not shown are listed under it, each with its task sets."""
+    claims not shown are listed under it, by task set and data."""
     results = ROOT / "results"
     rows, brief = pages.claim_rows(results), pages.claims_brief(results)
     shown = [r for r in rows if r["verdict"] != "not shown"]
@@ -119,7 +119,7 @@ def test_the_readme_claims_are_the_full_tables_rows_in_brief():
     for r in rows:
         if r["verdict"] == "not shown":
             label = f"{r['task_set']} ({r['quality']}" + (f", {r['experiment']})" if r["experiment"] else ")")
-            assert label in missing.split(r["claim"] + ": ")[1].split(";")[0], r["claim"]
+            assert r["claim"] in missing.split(label + ": ")[1].split(";")[0], (label, r["claim"])
             continue
         assert f"| {r['paper_brief']} | {r['measured']} | {r['verdict']}" in brief, r["claim"]
         for number in r["paper_brief"].split(" vs "):
