@@ -94,7 +94,7 @@ EXPERIMENTS = {
     "marine-easy-6000": "STAIRS and UPDeT-m on marine_easy, medium data, at five times the budget of the other "
                         "marine_easy trials (2,000 steps = 6,000 updates, an evaluation every 600)",
     "medium-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on marine_hard, medium data, on today's datasets "
-                           "(HiSSD: seeds 0 and 1; each trial's commits are in its attempts.jsonl)"),
+                           "(each trial's commits are in its attempts.jsonl)"),
     "stalker-zealot-medium": ("STAIRS and UPDeT-m on stalker_zealot, medium data (an earlier commit, not recorded; "
                               "today's generation of the three datasets differs slightly from the ones in each trial's "
                               "config.json)"),
