@@ -273,17 +273,19 @@ def claims_brief(results: Path, claims=CLAIMS, link: str = "results/") -> str:
     lines = [f"Figures are A vs B as each claim names them (win rate %, HalfCheetah: return); the rule, the "
              f"paper's sources and the seeds: [results/README.md]({link}README.md#claims).",
              "", "| claim | ours: task set, data | paper | here | verdict (p) |", "|---" * 5 + "|"]
-    missing = {}
+    missing, refs = {}, {}                                     # refs: the experiments' pages, linked by reference
     for r in claim_rows(results, claims):
         if r["verdict"] == "not shown":                        # listed below the table, by task set and data
             label = f"{r['task_set']} ({r['quality']}" + (f", {r['experiment']})" if r["experiment"] else ")")
             missing.setdefault(label, []).append(r["claim"])
             continue
-        lines.append(f"| {r['claim']} | {where(r, results, link)} | {r['paper_brief']} | {r['measured']} | "
+        lines.append(f"| {r['claim']} | {where(r, results, link, refs)} | {r['paper_brief']} | {r['measured']} | "
                      f"{r['verdict']} ({p_text(r)}) |")
     if missing:
         lines += ["", "Not shown yet (no result files with two seeds a side): "
                   + "; ".join(f"{label}: {', '.join(dict.fromkeys(claims))}" for label, claims in missing.items()) + "."]
+    if refs:
+        lines += [""] + [f"[{name}]: {target}" for name, target in refs.items()]
     return "\n".join(lines)
 
 
@@ -292,11 +294,17 @@ def p_text(r: dict) -> str:
     return "" if "p" not in r else "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
 
 
-def where(r: dict, results: Path, link: str) -> str:
-    """A claim row's task set, data and budget, linked to its experiment's page where that exists."""
+def where(r: dict, results: Path, link: str, refs: dict | None = None) -> str:
+    """A claim row's task set, data and budget, linked to its experiment's page where that exists;
+    given refs, the link is a reference [text][experiment] and refs gets the experiment's target."""
     budget = f", {r['updates']} updates" if r.get("updates") else ""
-    return (f"[{r['task_set']}, {r['quality']}{budget}]({link}{r['experiment']}/README.md)"
-            if r["experiment"] and (results / r["experiment"]).is_dir() else f"{r['task_set']}, {r['quality']}")
+    if not (r["experiment"] and (results / r["experiment"]).is_dir()):
+        return f"{r['task_set']}, {r['quality']}"
+    target = f"{link}{r['experiment']}/README.md"
+    if refs is None:
+        return f"[{r['task_set']}, {r['quality']}{budget}]({target})"
+    refs[r["experiment"]] = target
+    return f"[{r['task_set']}, {r['quality']}{budget}][{r['experiment']}]"
 
 
 def datasets_table(results: Path, link: str = "results/") -> str:

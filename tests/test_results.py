@@ -124,6 +124,10 @@ def test_the_readme_claims_are_the_full_tables_rows_in_brief():
         assert f"| {r['paper_brief']} | {r['measured']} | {r['verdict']}" in brief, r["claim"]
         for number in r["paper_brief"].split(" vs "):
             assert number in ("figure", "figures", "not transcribed") or number in r["paper"], (r["claim"], number)
+    used = set(re.findall(r"\]\[([^\]]+)\]", brief))                # the rows' reference links ...
+    defined = dict(re.findall(r"^\[([^\]]+)\]: (\S+)$", brief, re.M))  # ... and their targets
+    assert used == set(defined) == {r["experiment"] for r in shown if r["experiment"] and (results / r["experiment"]).is_dir()}
+    assert all((ROOT / target).is_file() for target in defined.values()), defined
 
 
 def test_an_empty_readme_block_is_filled_and_the_text_after_it_kept(tmp_path):
