@@ -268,18 +268,21 @@ def claims_table(results: Path, claims=CLAIMS, link: str = "results/") -> str:
 
 
 def claims_brief(results: Path, claims=CLAIMS, link: str = "results/") -> str:
-    """The README's claims: one row per claim (claim_rows) with what was measured and the verdict;
-    the rule, the paper's figures and the seeds are in claims_table (results/README.md)."""
+    """The README's claims: one row per claim (claim_rows) with what was measured and the verdict,
+    the claim named once over its consecutive rows; the rule, the paper's figures and the seeds are
+    in claims_table (results/README.md)."""
     lines = [f"Figures are A vs B as each claim names them (win rate %, HalfCheetah: return); the rule, the "
              f"paper's sources and the seeds: [results/README.md]({link}README.md#claims).",
              "", "| claim | ours: task set, data | paper | here | verdict (p) |", "|---" * 5 + "|"]
-    missing, refs = {}, {}                                     # refs: the experiments' pages, linked by reference
+    missing, refs, shown_claim = {}, {}, None                  # refs: the experiments' pages, linked by reference
     for r in claim_rows(results, claims):
         if r["verdict"] == "not shown":                        # listed below the table, by task set and data
             label = f"{r['task_set']} ({r['quality']}" + (f", {r['experiment']})" if r["experiment"] else ")")
             missing.setdefault(label, []).append(r["claim"])
             continue
-        lines.append(f"| {r['claim']} | {where(r, results, link, refs)} | {r['paper_brief']} | {r['measured']} | "
+        claim = "" if r["claim"] == shown_claim else r["claim"]
+        shown_claim = r["claim"]
+        lines.append(f"| {claim} | {where(r, results, link, refs)} | {r['paper_brief']} | {r['measured']} | "
                      f"{r['verdict']} ({p_text(r)}) |")
     if missing:
         lines += ["", "Not shown yet (no result files with two seeds a side): "

@@ -109,12 +109,15 @@ def test_claims_read_the_committed_trials():
 
 def test_the_readme_claims_are_the_full_tables_rows_in_brief():
     """Every shown row of the README's brief claims table has the full table's measured figures and
-    verdict, and the paper's figures of the full row (its numbers, without the algorithm names); the
-    claims not shown are listed under it, by task set and data."""
+    verdict, and the paper's figures of the full row (its numbers, without the algorithm names), the
+    claim named on its first row only; the claims not shown are listed under it, by task set and data."""
     results = ROOT / "results"
     rows, brief = pages.claim_rows(results), pages.claims_brief(results)
     shown = [r for r in rows if r["verdict"] != "not shown"]
-    assert len([line for line in brief.splitlines() if line.startswith("| ")]) == 1 + len(shown)
+    cells = [line.split(" | ")[0].removeprefix("|").strip() for line in brief.splitlines() if line.startswith("| ")][1:]
+    named = [c for c in cells if c]
+    read = [named[sum(map(bool, cells[:k + 1])) - 1] for k in range(len(cells))]  # an empty cell: the claim above
+    assert read == [r["claim"] for r in shown] and len(named) == len(set(named)), "a claim is not named once over its rows"
     missing = brief.split("Not shown yet")[1]
     for r in rows:
         if r["verdict"] == "not shown":
