@@ -172,7 +172,6 @@ def run_trial(args: train.Args, seed: int, run_dir: str, commit: str) -> dict:
         except RunError as e:
             raise RuntimeError(f"cannot resume from {ckpt} ({e}); delete it to restart the trial") from None
         start = resume["update"] if resume else 0
-        trim_metrics(run_dir / "metrics.jsonl", start)
         attempt = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit, "from_update": start}
         log_attempt(run_dir, attempt)
         print(f"resuming from {ckpt} at update {start}" if resume else "starting", flush=True)
@@ -190,21 +189,6 @@ def log_attempt(run_dir: Path, record: dict):
     commit trained which stretch of updates, and the wall time of the attempt that finished."""
     with open(run_dir / "attempts.jsonl", "a") as f:
         f.write(json.dumps(record) + "\n")
-
-
-def trim_metrics(path: Path, upto: int):
-    """Keep metrics.jsonl's records up to the checkpoint being resumed (those after it come again);
-    a line cut short when a process was killed is dropped."""
-    if not path.exists():
-        return
-    keep = []
-    for line in path.read_text().splitlines(keepends=True):
-        try:
-            if json.loads(line)["update"] <= upto:
-                keep.append(line)
-        except ValueError:
-            pass
-    atomic_write(path, "".join(keep))
 
 
 # ----------------------------------------------------------------------------------------------

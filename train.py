@@ -374,7 +374,10 @@ def train_loop(run: Run):
     --steps, each stage with its progress bar; logging every 20 updates, evaluating every
     --eval-interval steps of the main stage and at the end, checkpointing every --save-interval steps
     (in either stage) and at the end. The first Ctrl-C / SIGTERM stops after the current update with a
-    checkpoint (Stopped); a second one at once."""
+    checkpoint (Stopped); a second one at once. The log is flushed with every checkpoint, and a resumed
+    run first drops the records after its checkpoint (log_upto), so that a run killed without warning
+    (SIGKILL, a lost machine) and resumed logs every record once, as an uninterrupted run does."""
+    log_upto(run.dir / "metrics.jsonl", run.update)
     log = open(run.dir / "metrics.jsonl", "a")
     pre = run.learner.pretrain_updates
     stop = StopRequest()
@@ -382,7 +385,7 @@ def train_loop(run: Run):
         for stage, start, end in (("pretrain", 0, pre), ("train", pre, run.total)):
             if run.update < end:
                 train_stage(run, stage, start, end, log, stop)
-        run.save()
+        log.flush(), run.save()
     except KeyboardInterrupt:                                                  # a second signal, inside an update
         last = (f"resume from the last checkpoint with\n  {resume_command(run.args, run.ckpt)}"
                 if run.ckpt.is_file() else "no checkpoint was saved yet")
@@ -391,6 +394,21 @@ def train_loop(run: Run):
     finally:
         stop.restore()
         log.close()
+
+
+def log_upto(path: Path, update: int) -> None:
+    """Keep the records of metrics.jsonl at `update` or before (the checkpoint being resumed; those
+    after it come again), atomically; a line cut short when a process was killed is dropped."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines(keepends=True):
+        try:
+            if line.endswith("\n") and json.loads(line)["update"] <= update:
+                keep.append(line)
+        except ValueError:
+            pass
+    atomic_write(path, "".join(keep))
 
 
 def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopRequest):
@@ -403,7 +421,7 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
     try:
         while run.update < end:
             if stop.signum is not None:                                        # between two updates
-                run.save()
+                log.flush(), run.save()
                 print(f"\n{stop.name} at update {run.update}/{run.total}: checkpoint saved to {run.ckpt}; resume with\n"
                       f"  {resume_command(run.args, run.ckpt)}")
                 raise Stopped(stop.code)
@@ -419,7 +437,7 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
             if stage == "train" and ((eval_every and (run.update - start) % eval_every == 0) or run.update == run.total):
                 t_last += evaluate_now(run, bar, log)                          # updates/s excludes evaluation
             if run.update % save_every == 0:
-                run.save()
+                log.flush(), run.save()                                        # the records of the checkpoint first
     finally:
         bar.close()
 

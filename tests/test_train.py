@@ -112,6 +112,29 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path, data
     assert not all(torch.equal(v, half["model"][k]) for k, v in a["model"].items())   # 2 more steps trained them
 
 
+def test_every_checkpoint_has_its_records_on_disk_and_a_resume_drops_the_later_ones(tmp_path, data_dir, monkeypatch):
+    """A run killed without warning (SIGKILL, a lost machine) loses no record it checkpointed: when a
+    checkpoint is written, metrics.jsonl on disk already holds every record up to it; and resuming
+    from a checkpoint first drops the records after it and a line cut short (train.log_upto), so each
+    update is logged once."""
+    on_disk, save = [], train.Run.save
+    def spy(run):
+        records = [json.loads(line) for line in open(run.dir / "metrics.jsonl")]
+        on_disk.append((run.update, [r["update"] for r in records if "eval" not in r]))   # the training records
+        save(run)
+    monkeypatch.setattr(train.Run, "save", spy)
+    train.main([*TINY, "--steps", "30", "--save-interval", "10", "--data-dir", str(data_dir), "--out", str(tmp_path)])
+    assert [u for u, _ in on_disk] == [20, 40, 60, 60]                              # 10 steps x 2 tasks; the end
+    for update, records in on_disk[:3]:
+        assert records == list(range(20, update + 1, 20)), (update, records)        # a training record every 20
+    (seed_dir,) = tmp_path.glob("*/seed0")
+    log = seed_dir / "metrics.jsonl"
+    with open(log, "a") as f:
+        f.write('{"update": 80, "los')                                             # torn by a kill
+    train.log_upto(log, 40)
+    assert [json.loads(line)["update"] for line in open(log)] == [20, 40]
+
+
 def test_sigterm_checkpoints_and_the_printed_command_resumes_exactly(tmp_path, data_dir):
     """SIGTERM (kill, a SLURM time limit, Ray) is handled like Ctrl-C: the CLI, killed once its first
     checkpoint exists (at whatever update it has reached), stops after that update, saves, prints
