@@ -330,9 +330,9 @@ def datasets_table(results: Path, link: str = "results/") -> str:
 
 def sweep_files(out: Path) -> dict:
     """The sweep's own records of a folder: trials, ran, skipped, resumed and wall_s summed over its
-    sweep*.json files (one per invocation that is kept)."""
+    sweep*.json files (one per invocation that is kept), and ran_names, the trials they ran."""
     recs = [json.loads(f.read_text()) for f in sorted(out.glob("sweep*.json"))]
-    return {"files": [f.name for f in sorted(out.glob("sweep*.json"))],
+    return {"files": [f.name for f in sorted(out.glob("sweep*.json"))], "ran_names": {t for r in recs for t in r["ran"]},
             "wall_s": sum(r["wall_s"] for r in recs), "ran": sum(len(r["ran"]) for r in recs),
             "skipped": sum(len(r["skipped"]) for r in recs),
             "resumed": {k: v for r in recs for k, v in r["resumed"].items()}}
@@ -382,7 +382,9 @@ def commands_table(results: Path, link: str = "results/") -> str:
         if not out.is_dir() or not is_sweep(out):
             continue
         groups, sw = experiment(out), sweep_files(out)
-        cost = (f"{sw['wall_s'] / 3600:.1f} h wall for {sw['ran']} trials ({', '.join(sw['files'])})" if sw["files"]
+        unrecorded = [d for d in groups["_dirs"] if Path(d).relative_to(out).as_posix() not in sw["ran_names"]]
+        cost = (f"{sw['wall_s'] / 3600:.1f} h wall for {sw['ran']} trials ({', '.join(sw['files'])})"
+                + (f"; {len(unrecorded)} more without a sweep record" if unrecorded else "") if sw["files"]
                 else f"{len(groups['_dirs'])} trial{'s' if len(groups['_dirs']) != 1 else ''}; no sweep record kept")
         lines.append(f"| [{name}]({link}{name}/README.md) | " + "<br>".join(f"`{c}`" for c in commands(groups)) + f" | {cost} |")
     return "\n".join(lines)
