@@ -374,18 +374,19 @@ def train_loop(run: Run):
     --steps, each stage with its progress bar; logging every 20 updates, evaluating every
     --eval-interval steps of the main stage and at the end, checkpointing every --save-interval steps
     (in either stage) and at the end. The first Ctrl-C / SIGTERM stops after the current update with a
-    checkpoint (Stopped); a second one at once. The log is flushed with every checkpoint, and a resumed
-    run first drops the records after its checkpoint (log_upto), so that a run killed without warning
-    (SIGKILL, a lost machine) and resumed logs every record once, as an uninterrupted run does."""
+    checkpoint (Stopped); a second one at once. The log is line-buffered (each record is on disk before
+    the next checkpoint), and a resumed run first drops the records after its checkpoint (log_upto), so
+    that a run killed without warning (SIGKILL, a lost machine) and resumed logs every record once, as an
+    uninterrupted run does."""
     log_upto(run.dir / "metrics.jsonl", run.update)
-    log = open(run.dir / "metrics.jsonl", "a")
+    log = open(run.dir / "metrics.jsonl", "a", buffering=1)
     pre = run.learner.pretrain_updates
     stop = StopRequest()
     try:
         for stage, start, end in (("pretrain", 0, pre), ("train", pre, run.total)):
             if run.update < end:
                 train_stage(run, stage, start, end, log, stop)
-        log.flush(), run.save()
+        run.save()
     except KeyboardInterrupt:                                                  # a second signal, inside an update
         last = (f"resume from the last checkpoint with\n  {resume_command(run.args, run.ckpt)}"
                 if run.ckpt.is_file() else "no checkpoint was saved yet")
@@ -421,7 +422,7 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
     try:
         while run.update < end:
             if stop.signum is not None:                                        # between two updates
-                log.flush(), run.save()
+                run.save()
                 print(f"\n{stop.name} at update {run.update}/{run.total}: checkpoint saved to {run.ckpt}; resume with\n"
                       f"  {resume_command(run.args, run.ckpt)}")
                 raise Stopped(stop.code)
@@ -437,7 +438,7 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
             if stage == "train" and ((eval_every and (run.update - start) % eval_every == 0) or run.update == run.total):
                 t_last += evaluate_now(run, bar, log)                          # updates/s excludes evaluation
             if run.update % save_every == 0:
-                log.flush(), run.save()                                        # the records of the checkpoint first
+                run.save()
     finally:
         bar.close()
 
@@ -459,7 +460,6 @@ def evaluate_now(run: Run, bar, log) -> float:
     eps = args.eval_episodes * len(ts.eval) / t_eval
     run.history.append({"update": run.update, "results": res})
     log.write(json.dumps({"update": run.update, "eval": res, "eval_episodes_per_s": eps}) + "\n")
-    log.flush()
     src = np.mean([res[n][key] for n in ts.train])
     uns = [res[n][key] for n in ts.eval if n not in ts.train]
     word, pct = ("win", "%") if key == "win_rate" else (key, "")

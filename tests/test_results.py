@@ -115,8 +115,9 @@ def test_the_readme_claims_are_the_full_tables_rows_in_brief():
     rows, brief = pages.claim_rows(results), pages.claims_brief(results)
     shown = [r for r in rows if r["verdict"] != "not shown"]
     cells = [line.split(" | ")[0].removeprefix("|").strip() for line in brief.splitlines() if line.startswith("| ")][1:]
-    named = [c for c in cells if c]
-    read = [named[sum(map(bool, cells[:k + 1])) - 1] for k in range(len(cells))]  # an empty cell: the claim above
+    named, read = [c for c in cells if c], []
+    for c in cells:
+        read.append(c or read[-1])                                               # an empty cell: the claim above
     assert read == [r["claim"] for r in shown] and len(named) == len(set(named)), "a claim is not named once over its rows"
     missing = brief.split("Not shown yet")[1]
     for r in rows:
