@@ -235,9 +235,10 @@ def field_defaults(cls) -> dict:
 
 
 def comparable(cfg: dict) -> dict:
-    """The arguments that must agree to resume a run (`field_defaults` for those saved before they existed)."""
+    """The arguments that must agree to resume a run (`field_defaults` for those saved before they existed);
+    those that change only its speed or schedule (threads, the bit-identical --overlap) may differ."""
     return {k: v for k, v in {**field_defaults(Args), **cfg}.items() if k not in ("steps", "eval_only", "resume", "out", "eval_interval",
-                                                                      "save_interval", "threads", "device", "seed")}
+                                                                      "save_interval", "threads", "overlap", "device", "seed")}
 
 
 def differing(a: dict, b: dict) -> list[str]:

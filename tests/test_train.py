@@ -319,6 +319,14 @@ def test_window_trains_on_windows_and_old_runs_still_resume(tmp_path, data_dir, 
     assert train.comparable(old) == train.comparable(args) != train.comparable({**args, "window": 3})
 
 
+def test_a_run_resumes_under_other_speed_flags_but_not_other_training_flags():
+    """--threads and --overlap change only the speed (the overlapped target pass is bit-identical:
+    tests/test_stairs_loss.py), so a checkpoint resumes under other values; --window changes the training."""
+    args = dataclasses.asdict(train.Args())
+    assert train.comparable({**args, "overlap": True, "threads": 2}) == train.comparable(args)
+    assert train.differing(train.comparable(args), train.comparable({**args, "overlap": True, "window": 3})) == ["window"]
+
+
 # a bad value of every numeric flag (train.LIMITS) and the message naming the flag and its valid range
 BAD_NUMBERS = [
     ("--seed", "-3", "--seed -3: must be an integer in [0, 2**32 - 1]"),
