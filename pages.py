@@ -152,7 +152,8 @@ CLAIMS = [
     ("the temporal module lowers it more than the spatial one (w/o temporal above w/o spatial)", "marine-easy-medium-curves", "marine_easy", "medium",
      "wo_temporal", "wo_spatial", "dormant"),
     *[(ATTENTION_CLAIM, exp, ts, q, "updet-m", "stairs", "attention")
-      for exp, ts, q in [("marine-easy-medium-curves", "marine_easy", "medium"), ("medium-comparisons", "marine_hard", "medium"),
+      for exp, ts, q in [("marine-easy-medium-curves", "marine_easy", "medium"), ("marine-easy-6000", "marine_easy", "medium"),
+                         ("medium-comparisons", "marine_hard", "medium"),
                          ("stalker-zealot-medium", "stalker_zealot", "medium"), ("cn-sweep", "cn", "expert"),
                          ("cn-sweep", "cn", "medium")]],
 ]
@@ -448,9 +449,27 @@ def attempt_lines(out: Path) -> list[str]:
         ends = [r["from_update"] for r in started[1:]] + ["end"]
         commits = ", ".join(f"{short_commit(r['commit'])} (updates {r['from_update']}-{e})" for r, e in zip(started, ends))
         wall = sum(r["wall_s"] for r in recs if "wall_s" in r)
+        gaps = ", ".join(f"{a}-{b}" if a < b else f"{a}" for a, b in record_gaps(d / "metrics.jsonl"))
         lines.append(f"| {d.parent.name}/{d.name} | commits {commits}; {len(started)} attempt{'s' if len(started) != 1 else ''}, the finishing one "
-                     f"{wall / 3600:.2f} h wall |")
+                     f"{wall / 3600:.2f} h wall" + (f"; no training record at updates {gaps} (lost with a killed run: its "
+                                                   f"evaluations are complete)" if gaps else "") + " |")
     return lines
+
+
+def record_gaps(metrics: Path, every: int = 20) -> list[tuple[int, int]]:
+    """The runs of missing training records in a metrics.jsonl, as (first, last) updates: train.py
+    logs one at every `every`-th update. (A log flushed only at evaluations lost its later records
+    when a run was killed without warning.)"""
+    logged = {r["update"] for r in map(json.loads, metrics.read_text().splitlines()) if "eval" not in r}
+    runs = []
+    for u in range(every, max(logged, default=0), every):
+        if u in logged:
+            continue
+        if runs and runs[-1][1] == u - every:
+            runs[-1] = (runs[-1][0], u)      # extends the run that ends just before
+        else:
+            runs.append((u, u))
+    return runs
 
 
 def experiment(out: Path) -> dict:

@@ -351,3 +351,18 @@ def test_report_has_the_late_averages_of_the_committed_marine_hard_trials():
     row = next(x for x in md.splitlines() if x.startswith("| stairs (medium) |")).split(" | ")
     assert row[1:3] == ["3", ", ".join(map(str, updates))]
     assert row[-1] == f"{100 * per.mean():.1f} ± {100 * per.std():.1f} |"
+
+
+@given(logged=st.sets(st.integers(1, 30)), last=st.integers(1, 30))
+@settings(deadline=None)
+def test_record_gaps_are_the_runs_of_missing_multiples_of_the_log_interval(logged, last, tmp_path_factory):
+    """Oracle: every missing multiple of 20 below the last record lies in exactly one reported run, and
+    each run is missing throughout, bounded by logged updates (or the start)."""
+    updates = sorted({20 * k for k in logged} | {20 * last})
+    path = tmp_path_factory.mktemp("m") / "metrics.jsonl"
+    path.write_text("".join(json.dumps({"update": u, "td": 1.0}) + "\n" + json.dumps({"update": u, "eval": {}}) + "\n"
+                            for u in updates))
+    runs = pages.record_gaps(path)
+    missing = [u for u in range(20, max(updates), 20) if u not in updates]
+    assert [u for a, b in runs for u in range(a, b + 1, 20)] == missing
+    assert all(a - 20 in updates or a == 20 for a, _ in runs) and all(b + 20 in updates for _, b in runs)
