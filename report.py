@@ -128,8 +128,9 @@ def plot_attention(maps: dict[str, tuple[list[np.ndarray], list[str]]], path: Pa
 def finished(out: Path) -> dict:
     """{(task set, quality, label): [{seed, steps, summary, evals, updates_per_s}]} of every finished
     trial under out, label being the algorithm or algorithm+public_x (the folder's name after
-    `<task set>-<quality>-`): evals are the metrics.jsonl evaluation records, updates_per_s its training-speed
-    readings (one per logged window), attention its attention.json (attention.write_stats) or None."""
+    `<task set>-<quality>-`): evals are the metrics.jsonl evaluation records, training its main stage's
+    training records, updates_per_s its training-speed readings (one per logged window), attention its
+    attention.json (attention.write_stats) or None."""
     groups = {}
     for summary in sorted(out.glob("*/seed*/summary.json")):
         d = summary.parent
@@ -140,6 +141,7 @@ def finished(out: Path) -> dict:
             {"seed": args["seed"], "steps": args["steps"], "summary": json.loads(summary.read_text()),
              "evals": [r for r in records if "eval" in r],
              "updates_per_s": [r["updates_per_s"] for r in records if "updates_per_s" in r],
+             "training": [r for r in records if "eval" not in r and r.get("stage") != "pretrain"],
              "attention": json.loads((d / "attention.json").read_text()) if (d / "attention.json").exists() else None})
     for runs in groups.values():
         runs.sort(key=lambda r: r["seed"])
@@ -240,6 +242,43 @@ def late_table(ts, configs: dict, what=learners.WIN_RATE) -> str:
                       *lines])
 
 
+VALUES = {"q_taken": "Q_tot", "td": "TD loss"}   # terms of the objective of §4.4 (eqs. (6), (7)) that train.py logs
+
+
+def value_blocks(run: dict, key: str) -> dict[int, float]:
+    """{k: the mean of training-record term `key` over the updates after evaluation k - 1, up to
+    evaluation k} for k = 1, 2, ... (blocks without a record are left out)."""
+    blocks, prev = {}, 0
+    for k, e in enumerate(run["evals"], 1):
+        vals = [r[key] for r in run["training"] if prev < r["update"] <= e["update"] and key in r]
+        if vals:
+            blocks[k] = float(np.mean(vals))
+        prev = e["update"]
+    return blocks
+
+
+def values_table(ts_name: str, configs: dict) -> str:
+    """Each configuration's Q_tot and TD loss by block of updates between evaluations, mean over seeds
+    (a block that some seed lacks is blank): whether the values have settled where the win rates are read."""
+    rows = {}
+    for (q, algo), runs in configs.items():
+        for key, name in VALUES.items():
+            blocks = [value_blocks(r, key) for r in runs]
+            if all(blocks):
+                common = set.intersection(*map(set, blocks))
+                rows[f"{algo} ({q}): {name}"] = {k: np.mean([b[k] for b in blocks]) for k in common}
+    if not rows:
+        return ""
+    ks = range(1, max(max(v, default=0) for v in rows.values()) + 1)
+    return "\n".join([f"### {ts_name}: Q_tot and TD loss by block of updates (mean over seeds)", "",
+                      "Column k: the mean of the training records (every 20th update) after evaluation k - 1, up to "
+                      "evaluation k (the evaluations' updates: the curves), of Q_tot of the data's actions "
+                      "(`q_taken` in metrics.jsonl) and of the TD term of the loss.", "",
+                      "| configuration | " + " | ".join(map(str, ks)) + " |", "|---" * (len(ks) + 1) + "|",
+                      *[f"| {label} | " + " | ".join(f"{v[k]:.2f}" if k in v else "" for k in ks) + " |"
+                        for label, v in rows.items()]])
+
+
 ATTENTION_COLUMNS = {"entropy": "own-query entropy", "history_mass": "history mass", "attacked_mass": "attacked-enemy mass"}
 
 
@@ -338,6 +377,8 @@ def report(out: Path) -> str:
         lines += ["", late_table(ts, configs, what)]
         att = attention_table(ts_name, configs)
         lines += ["", att] if att else []
+        values = values_table(ts_name, configs)
+        lines += ["", values] if values else []
         lines += ["", "Training speed per trial (mean over its logged windows, updates/s): " + "; ".join(
             f"{a} ({q}) {np.mean([np.mean(r['updates_per_s']) for r in groups[(ts_name, q, a)]]):.2f}"
             for q, a in columns) + "."]

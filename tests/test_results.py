@@ -366,3 +366,25 @@ def test_record_gaps_are_the_runs_of_missing_multiples_of_the_log_interval(logge
     missing = [u for u in range(20, max(updates), 20) if u not in updates]
     assert [u for a, b in runs for u in range(a, b + 1, 20)] == missing
     assert all(a - 20 in updates or a == 20 for a, _ in runs) and all(b + 20 in updates for _, b in runs)
+
+
+def test_values_table_is_the_committed_logs_binned_by_600_updates():
+    """Oracle: marine-easy-6000 evaluates every 600 updates, so block k of its Q_tot/TD table is the mean
+    over seeds of each trial's training records with update in (600 (k - 1), 600 k], read straight from
+    metrics.jsonl; ODIS's blocks on marine_easy leave its pre-training records out."""
+    out = ROOT / "results" / "marine-easy-6000"
+    groups = report.finished(out)
+    runs = groups[("marine_easy", "medium", "updet-m")]
+    md = report.values_table("marine_easy", {("medium", "updet-m"): runs})
+    row = next(x for x in md.splitlines() if x.startswith("| updet-m (medium): TD loss |")).strip("| ").split(" | ")[1:]
+    want = []
+    for k in range(1, 11):
+        per_seed = []
+        for d in sorted(out.glob("marine_easy-medium-updet-m/seed*")):
+            recs = [json.loads(x) for x in (d / "metrics.jsonl").read_text().splitlines()]
+            per_seed.append(np.mean([r["td"] for r in recs if "td" in r and 600 * (k - 1) < r["update"] <= 600 * k]))
+        want.append(f"{np.mean(per_seed):.2f}")
+    assert row == want
+    odis = report.finished(ROOT / "results" / "marine-easy-medium-curves")[("marine_easy", "medium", "odis")]
+    assert all(r.get("stage") != "pretrain" for run in odis for r in run["training"])
+    assert report.value_blocks(odis[0], "td")      # its main stage logs the TD term
