@@ -126,7 +126,7 @@ def plot_attention(maps: dict[str, tuple[list[np.ndarray], list[str]]], path: Pa
 
 
 def finished(out: Path) -> dict:
-    """{(task set, quality, label): [{seed, steps, summary, evals, updates_per_s}]} of every finished
+    """{(task set, quality, label): [{seed, steps, summary, evals, updates_per_s, training, attention}]} of every finished
     trial under out, label being the algorithm or algorithm+public_x (the folder's name after
     `<task set>-<quality>-`): evals are the metrics.jsonl evaluation records, training its main stage's
     training records, updates_per_s its training-speed readings (one per logged window), attention its
