@@ -346,16 +346,19 @@ GROUPS = {
 
 
 def trained_groups(learner, loss) -> set:
-    """The GROUPS whose every parameter tensor gets a gradient from `loss` (none of the others gets any)."""
+    """The GROUPS that `loss` trains: the backward pass reaches every parameter tensor of the group and
+    moves some; in every other group it moves none. (Reached, not moved, for each tensor: at these
+    small widths a head's ReLU units can all be dead on a batch, which zeroes its first layer's gradient.)"""
     for p in learner.params:
         p.grad = None
     loss.backward()
     out = set()
     for name, get in GROUPS.items():
         ps = [p for m in get(learner) for p in ([m] if isinstance(m, torch.nn.Parameter) else m.parameters())]
-        got = [p.grad is not None and bool(p.grad.abs().sum() > 0) for p in ps]
-        assert all(got) or not any(got), (name, got)
-        if all(got):
+        reached = [p.grad is not None for p in ps]
+        moved = [p.grad is not None and bool(p.grad.abs().sum() > 0) for p in ps]
+        assert all(reached) or not any(moved), (name, reached, moved)
+        if all(reached) and any(moved):
             out.add(name)
     for name in ("target_task_skill", "target_value", "target_mixer"):
         assert all(p.grad is None for p in learner.nets[name].parameters())
