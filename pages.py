@@ -98,6 +98,9 @@ EXPERIMENTS = {
     "stalker-zealot-medium": ("STAIRS and UPDeT-m on stalker_zealot, medium data (an earlier commit, not recorded; "
                               "today's generation of the three datasets differs slightly from the ones in each trial's "
                               "config.json)"),
+    "stalker-zealot-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on stalker_zealot, medium data, on the datasets the "
+                                   "current generator writes (each trial's commits are in its attempts.jsonl; it replaces "
+                                   "stalker-zealot-medium once STAIRS and UPDeT-m have run on them)"),
     "smacv2-medium": "STAIRS and UPDeT-m on the SMAC-v2 races (terran, protoss, zerg) on SMAX, medium data",
     "cn-sweep": "STAIRS and UPDeT-m on cooperative navigation (grid world), expert and medium data",
     "public-options": "the public code's options (a)-(f) and double Q, one at a time, beside STAIRS on marine_easy",
@@ -139,7 +142,7 @@ CLAIMS = [
     *[(f"STAIRS beats {name} on {which} tasks", exp, ts, "medium", "stairs", algo, which)
       for algo, name in (("odis", "ODIS"), ("hissd", "HiSSD")) for which in ("source", "unseen", "all")
       for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("medium-comparisons", "marine_hard"),
-                      ("stalker-zealot-medium", "stalker_zealot")]],
+                      ("stalker-zealot-comparisons", "stalker_zealot")]],
     *[("STAIRS beats the behaviour policy of its data on source tasks", exp, ts, "medium", "stairs", "behaviour", "source")
       for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("marine-easy-6000", "marine_easy"),
                       ("medium-comparisons", "marine_hard"), ("stalker-zealot-medium", "stalker_zealot")]],
