@@ -350,7 +350,7 @@ def commands(groups: dict) -> list[str]:
     import train
     defaults = {f: v for f, v in train.field_defaults(train.Args).items()}
     axes = ("task_set", "quality", "algo", "seed", "steps")
-    local = ("data_dir", "out", "device", "threads", "overlap", "resume", "eval_only")   # where and how fast, not what
+    local = ("data_dir", "out", "resume", "eval_only", *train.SPEED_ONLY)   # where and how fast, not what
     public_cfg = {f"{k}={v}" for o in stairs_public.PUBLIC_CODE.values() for k, v in o.items()}
     shared = lambda a: json.dumps({k: [c for c in v if c not in public_cfg] if k == "cfg" else v
                                    for k, v in a.items() if k not in axes + local})
@@ -459,10 +459,12 @@ def attempt_lines(out: Path) -> list[str]:
     return lines
 
 
-def record_gaps(metrics: Path, every: int = 20) -> list[tuple[int, int]]:
+def record_gaps(metrics: Path) -> list[tuple[int, int]]:
     """The runs of missing training records in a metrics.jsonl, as (first, last) updates: train.py
-    logs one at every `every`-th update. (A log flushed only at evaluations lost its later records
-    when a run was killed without warning.)"""
+    logs one at every train.LOG_EVERY-th update. (A log flushed only at evaluations lost its later
+    records when a run was killed without warning.)"""
+    import train
+    every = train.LOG_EVERY
     logged = {r["update"] for r in map(json.loads, metrics.read_text().splitlines()) if "eval" not in r}
     runs = []
     for u in range(every, max(logged, default=0), every):

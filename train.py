@@ -234,11 +234,15 @@ def field_defaults(cls) -> dict:
     return {f.name: f.default for f in fields(cls) if f.default is not MISSING}
 
 
+SPEED_ONLY = ("threads", "overlap", "device")   # flags that change how fast a run goes, not what it computes
+LOG_EVERY = 20                                  # a training record in metrics.jsonl every LOG_EVERY updates
+
+
 def comparable(cfg: dict) -> dict:
     """The arguments that must agree to resume a run (`field_defaults` for those saved before they existed);
-    those that change only its speed or schedule (threads, the bit-identical --overlap) may differ."""
-    return {k: v for k, v in {**field_defaults(Args), **cfg}.items() if k not in ("steps", "eval_only", "resume", "out", "eval_interval",
-                                                                      "save_interval", "threads", "overlap", "device", "seed")}
+    those of its schedule and SPEED_ONLY (the overlapped target pass is bit-identical) may differ."""
+    return {k: v for k, v in {**field_defaults(Args), **cfg}.items()
+            if k not in ("steps", "eval_only", "resume", "out", "eval_interval", "save_interval", "seed", *SPEED_ONLY)}
 
 
 def differing(a: dict, b: dict) -> list[str]:
@@ -372,7 +376,7 @@ def train_step(run: Run) -> tuple[str, dict, torch.Tensor | float]:
 
 def train_loop(run: Run):
     """Update until the run's total: the learner's pre-training stage first (if it has one), then
-    --steps, each stage with its progress bar; logging every 20 updates, evaluating every
+    --steps, each stage with its progress bar; logging every LOG_EVERY updates, evaluating every
     --eval-interval steps of the main stage and at the end, checkpointing every --save-interval steps
     (in either stage) and at the end. The first Ctrl-C / SIGTERM stops after the current update with a
     checkpoint (Stopped); a second one at once. The log is line-buffered (each record is on disk before
@@ -429,7 +433,7 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
                 raise Stopped(stop.code)
             name, info, gnorm = train_step(run)
             bar.update(1)
-            if run.update % 20 == 0 or run.update == end:
+            if run.update % LOG_EVERY == 0 or run.update == end:
                 now = time.perf_counter()
                 ups = (run.update - u_last) / (now - t_last)
                 t_last, u_last = now, run.update
