@@ -148,6 +148,11 @@ class HissdLearner:
                            "ablations, not hissd (whose defaults are its authors' already)")
         if args.obs_norm:
             raise RunError("--obs-norm: TD3+BC's normalisation is for the continuous task sets, not hissd")
+        if args.overlap:
+            raise RunError("--overlap: the second-thread target pass is STAIRS's (stairs.passes), not --algo hissd's")
+        if args.precision != "fp32":
+            raise RunError(f"--precision {args.precision}: --algo hissd runs in fp32 only (its unrolls take no "
+                           f"compute precision); valid: fp32")
         if task.continuous:
             raise RunError(f"--algo hissd: HiSSD is a discrete-action method (StarCraft, CN); {task.name} "
                            f"({task.env}) has continuous actions")

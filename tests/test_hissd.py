@@ -16,7 +16,7 @@ import types
 
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 
 import baselines
 import hissd
@@ -421,6 +421,9 @@ def test_stop_gradients_positive_and_planner_weight(seed):
     constant = hissd.contrastive_loss(emb[live, t, i], emb[live, t, j].detach(), neg, agent.task_skill.W)
     (g_const,) = torch.autograd.grad(constant, W)
     close(g, g_const)
+    # the two can be told apart only where the positive's own gradient reaches W: not when every ReLU unit
+    # on its path is dead on this batch (seed 91 at this width)
+    assume(not torch.allclose(g_through, g_const))
     assert not torch.allclose(g, g_through)
     p_loss, info, plan = hissd.planner_loss(agent, nets["mixer"], nets["value"], nets["target_value"],
                                             nets["target_mixer"], batch, tok, cfg)
@@ -570,6 +573,22 @@ def test_bad_config_names_the_problem():
         make_config(embed_dim=6, n_heads=4)
     with pytest.raises(ValueError, match="n_codes must be an integer >= 1"):
         make_config(n_codes=0)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (dict(public_code=True), "--public-code"),
+    (dict(overlap=True), "--overlap: the second-thread target pass is STAIRS's"),
+    (dict(precision="bf16"), "--precision bf16: --algo hissd runs in fp32 only"),
+    (dict(cfg=["expectile=2"]), "expectile must be in"),
+])
+def test_flags_hissd_does_not_take_are_refused_by_name(flags, message):
+    """No flag is silently ignored: the trainer's flags that HiSSD has no use for stop the run."""
+    import envs
+    import learners
+    task = envs.get_task("3m", "smax")
+    assert isinstance(learners.model_config(train.Args(algo="hissd"), task), hissd.HissdConfig)
+    with pytest.raises(learners.RunError, match=message):
+        learners.model_config(train.Args(algo="hissd", **flags), task)
 
 
 # ----------------------------------------------------------------------------------------------
