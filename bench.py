@@ -6,17 +6,23 @@
     python bench.py scaling                      # cost per update against T and against N = Ke
     python bench.py speed --device cuda          # s/update and peak GPU memory
     python bench.py speed --batches halfcheetah --config paper --window 0 50 --batch-size 1 8 32
+    python bench.py speed --batches stalker_zealot --algo stairs updet-m odis hissd --config paper --precision fp32
     python bench.py markdown results/bench/*.json  # the README's table from saved rows (speed --json)
     python bench.py gpu --threads 4              # the prepared GPU run (about 8 minutes): results/bench/gpu.json
 
-`speed` times the trainer's own update, `learners.QLearner.update(store.batch(ep), ..)`, on
+`speed` times the trainer's own update of `--algo` (stairs by default; its learner as train.py
+builds it, `learners.learner_type`: `learner.update(store.batch(ep), ..)`) on
   * `3m`: the real ODIS file ../shared/data/odis/3m/medium/part_0.h5 (SMAC layout), batch 32;
-  * `marine_easy`: the trainer's marine_easy medium datasets (SMAX; generated into --data-dir on
-    first use), 3m / 5m / 10m batches in turn as the trainer draws them;
+  * `marine_easy` (or another discrete task set): the trainer's medium datasets of the task set
+    (SMAX; generated into --data-dir on first use), its source tasks' batches in turn as the trainer
+    draws them (marine_easy: 3m / 5m / 10m);
   * `halfcheetah`: the MaMuJoCo medium datasets in --data-dir (made by hc_behaviour.py; 1000-step
     episodes), the three source partitions in turn, TD3+BC updates (critics every update, the actor
     every second); `--window W` cuts each sampled episode to a window of W steps as train.py --window.
-`--batch-size` sets the episodes per update (the trainer's 32 by default).
+`--batch-size` sets the episodes per update (the trainer's 32 by default). A method with a
+pre-training stage (odis) gets one row per stage: the stage's own update (its updates are numbered
+from the stage's start, as the trainer numbers them). The baselines have no public-code
+configuration: `--config public` makes rows for the STAIRS methods only.
 Every row runs in a fresh process (peak RSS is per row: datasets + model + one update's graph);
 "busy" rows run one other CPU-bound process for the whole row. GFLOP/update is counted by torch's
 FlopCounterMode on the timed batches; the matmul peak is measured in the row's process at the
@@ -191,10 +197,11 @@ def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window:
 # short_training
 
 
-def make_learner(cfg, args: train.Args, device):
-    """The trainer's learner for `cfg` (the Q-network and mixer with Adam, or the TD3+BC actor-critic
-    with its two optimisers), its weights drawn from the current torch seed."""
-    kind = learners.TD3BCLearner if isinstance(cfg, stairs_td3bc.TD3BCConfig) else learners.QLearner
+def make_learner(cfg, args: train.Args, device, task: envs.Task | None = None):
+    """The trainer's learner for `cfg` on `task` (`learners.learner_type`: the Q-network and mixer with
+    Adam, the TD3+BC actor-critic with its two optimisers, or a baseline's own; without a task, the
+    Q-learner), its weights drawn from the current torch seed."""
+    kind = learners.QLearner if task is None else learners.learner_type(task, args.algo)
     return kind(cfg, args, device)
 
 
@@ -207,11 +214,12 @@ class Case:
     learner: object
     gen: torch.Generator
     batch: object
+    first: int = 0                                                           # the trainer's number of update 0
 
     def update(self, i: int, args: train.Args | None = None) -> dict:
-        """train.py's update number i on batch i (with `args` instead of the case's, if given)."""
+        """train.py's update number first + i on batch i (with `args` instead of the case's, if given)."""
         self.learner.args = args or self.args
-        info, _ = self.learner.update(self.batch(i), self.gen, i)
+        info, _ = self.learner.update(self.batch(i), self.gen, self.first + i)
         return info
 
 
@@ -224,16 +232,24 @@ def make_case(kind: str, args: train.Args, data_dir: str, device, seed: int = 0,
                                args.episodes, odis, n_draws)
     cfg = learners.model_config(args, task)
     torch.manual_seed(seed)
-    return Case(args, task, make_learner(cfg, args, device), torch.Generator(device=device).manual_seed(seed), batch)
+    return Case(args, task, make_learner(cfg, args, device, task), torch.Generator(device=device).manual_seed(seed), batch)
+
+
+def stages(algo: str) -> list[str]:
+    """The training stages of --algo whose update `speed` times: ["pretrain", "train"] for a method with
+    a pre-training stage by default (odis), else ["train"]."""
+    return ["pretrain", "train"] if algo == "odis" else ["train"]
 
 
 def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_updates: int, data_dir: str,
-        device_name: str, batch_size: int = 32, window: int = 0) -> dict:
+        device_name: str, batch_size: int = 32, window: int = 0, algo: str = "stairs", stage: str = "train") -> dict:
     torch.set_num_threads(threads)
     device = torch.device(device_name)
-    args = train.Args(task_set="marine_easy" if kind == "3m" else kind, precision=precision, overlap=overlap,
+    args = train.Args(task_set="marine_easy" if kind == "3m" else kind, algo=algo, precision=precision, overlap=overlap,
                       public_code=config == "public", batch_size=batch_size, window=window)
     case = make_case(kind, args, data_dir, device)
+    if stage == "train":                                                     # the main stage's updates
+        case.first = getattr(case.learner, "pretrain_updates", 0)
     warm = 3                                                                 # one batch of each task
     for i in range(warm):
         case.update(i)
@@ -249,7 +265,7 @@ def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_u
         for i in range(warm, warm + n_updates):
             case.update(i, dataclasses.replace(args, overlap=False))
     flops = fc.get_total_flops() / n_updates
-    out = {"batches": kind, "config": config, "precision": precision, "threads": threads, "overlap": overlap,
+    out = {"batches": kind, "algo": algo, "stage": stage, "config": config, "precision": precision, "threads": threads, "overlap": overlap,
            "device": device_name, "batch_size": batch_size, "window": window,
            "s_per_update": dt, "gflop_per_update": flops / 1e9, "matmul_peak_gflops": matmul_gflops(precision, device),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
@@ -272,13 +288,18 @@ def run_row(spec: dict, busy: bool) -> dict:
     return {**json.loads(res.stdout.strip().splitlines()[-1]), "busy": busy}
 
 
-HEADER = (f"{'batches':<12}{'config':<8}{'prec':<6}{'thr':>4}{'ovl':>4}{'B':>4}{'win':>5}{'load':>6}{'s/update':>10}{'upd/s':>8}"
+def method(r: dict) -> str:
+    """A row's method: --algo, and the stage when it is the pre-training one (rows before --algo: stairs)."""
+    return r.get("algo", "stairs") + (" pre-training" if r.get("stage") == "pretrain" else "")
+
+
+HEADER = (f"{'batches':<16}{'method':<20}{'config':<8}{'prec':<6}{'thr':>4}{'ovl':>4}{'B':>4}{'win':>5}{'load':>6}{'s/update':>10}{'upd/s':>8}"
           f"{'GFLOP/upd':>11}{'% matmul':>10}{'RSS MB':>8}{'GPU MiB':>9}")
 
 
 def format_row(r: dict) -> str:
     share = 100 * r["gflop_per_update"] / r["s_per_update"] / r["matmul_peak_gflops"]
-    return (f"{r['batches']:<12}{r['config']:<8}{r['precision']:<6}{r['threads']:>4}{'yes' if r.get('overlap') else '':>4}"
+    return (f"{r['batches']:<16}{method(r):<20}{r['config']:<8}{r['precision']:<6}{r['threads']:>4}{'yes' if r.get('overlap') else '':>4}"
             f"{r.get('batch_size', 32):>4}{r.get('window', 0) or '':>5}"
             f"{'busy' if r['busy'] else 'idle':>6}"
             f"{r['s_per_update']:>10.3f}{1 / r['s_per_update']:>8.2f}{r['gflop_per_update']:>11.1f}{share:>9.1f}%"
@@ -287,27 +308,49 @@ def format_row(r: dict) -> str:
 
 def markdown(paths: list[str]):
     """The README's speed table from the JSON files of `speed --json`."""
-    print("| batches | episodes per update | configuration | precision | threads | overlap | machine | s/update | updates/s "
-          "| GFLOP/update | % of matmul peak | peak RSS (GB) |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| batches | method | episodes per update | configuration | precision | threads | overlap | machine | s/update | updates/s "
+          "| GFLOP/update | % of matmul peak | peak RSS (GB) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for path in paths:
         for r in json.loads(Path(path).read_text()):
             share = 100 * r["gflop_per_update"] / r["s_per_update"] / r["matmul_peak_gflops"]
             episodes = f"{r.get('batch_size', 32)}" + (f" x {r['window']} steps" if r.get("window") else "")
-            print(f"| {r['batches']} | {episodes} | {r['config']} | {r['precision']} | {r['threads']} | {'yes' if r.get('overlap') else ''} | "
+            print(f"| {r['batches']} | {method(r)} | {episodes} | {r['config']} | {r['precision']} | {r['threads']} | {'yes' if r.get('overlap') else ''} | "
                   f"{'one core busy' if r['busy'] else 'idle'} | {r['s_per_update']:.3f} | {1 / r['s_per_update']:.2f} | "
                   f"{r['gflop_per_update']:.1f} | {share:.1f}% | {r['peak_rss_mb'] / 1024:.1f} |")
+
+
+def baseline_skips(algo: str, config: str, precision: str, overlap: bool) -> str:
+    """Why a baseline has no row of this configuration ("" if it has one): the flags its trainer refuses."""
+    if algo not in learners.BASELINES:
+        return ""
+    return ("no public-code configuration" if config == "public" else "no --overlap" if overlap else
+            "fp32 only" if algo == "hissd" and precision != "fp32" else "")
 
 
 def speed(a):
     rows = []
     if "halfcheetah" in a.batches and "public" in a.config:
         raise SystemExit("--batches halfcheetah: the continuous model has no public-code configuration; use --config paper")
-    specs = list(itertools.product(a.batches, a.config, a.precision, a.threads, [False, True] if a.overlap else [False],
-                                   a.batch_size, a.window, [False, True] if a.busy else [False]))
-    print(f"torch {torch.__version__}, {len(specs)} rows, {a.updates} timed updates each, device {a.device}\n{HEADER}")
-    for kind, config, precision, threads, overlap, batch_size, window, busy in specs:
-        spec = dict(kind=kind, config=config, precision=precision, threads=threads, overlap=overlap, n_updates=a.updates,
-                    data_dir=a.data_dir, device_name=a.device, batch_size=batch_size, window=window)
+    if "halfcheetah" in a.batches and set(a.algo) & set(learners.BASELINES):
+        raise SystemExit(f"--batches halfcheetah: {', '.join(learners.BASELINES)} are discrete-action methods; "
+                         f"halfcheetah takes {', '.join(stairs_td3bc.TD3BC_ALGOS)}")
+    grid = itertools.product(a.batches, a.algo, a.config, a.precision, a.threads, [False, True] if a.overlap else [False],
+                             a.batch_size, a.window, [False, True] if a.busy else [False])
+    specs, skipped = [], []
+    for kind, algo, config, precision, threads, overlap, batch_size, window, busy in grid:
+        why = baseline_skips(algo, config, precision, overlap)
+        if why:
+            skipped.append(f"{algo} {config} {precision}{' overlap' if overlap else ''}: {why}")
+            continue
+        specs += [dict(kind=kind, algo=algo, stage=stage, config=config, precision=precision, threads=threads,
+                       overlap=overlap, n_updates=a.updates, data_dir=a.data_dir, device_name=a.device,
+                       batch_size=batch_size, window=window, busy=busy) for stage in stages(algo)]
+    print(f"torch {torch.__version__}, {len(specs)} rows, {a.updates} timed updates each, device {a.device}")
+    for line in sorted(set(skipped)):
+        print(f"no row for {line}")
+    print(HEADER)
+    for spec in specs:
+        busy = spec.pop("busy")
         rows.append(run_row(spec, busy))
         print(format_row(rows[-1]), flush=True)
     if a.json:
@@ -642,7 +685,9 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=["params", "speed", "scaling", "markdown", "gpu"])
     p.add_argument("files", nargs="*", help="markdown: JSON files written by speed --json")
-    p.add_argument("--batches", nargs="+", default=["3m", "marine_easy"], choices=["3m", "marine_easy", "halfcheetah"])
+    p.add_argument("--batches", nargs="+", default=["3m", "marine_easy"], choices=["3m", *envs.TASK_SETS],
+                   help="3m (the real ODIS file) or a task set's datasets")
+    p.add_argument("--algo", nargs="+", default=["stairs"], choices=list(learners.ALGOS), help="the methods timed")
     p.add_argument("--config", nargs="+", default=["paper", "public"], choices=["paper", "public"])
     p.add_argument("--precision", nargs="+", default=list(stairs.PRECISIONS), choices=list(stairs.PRECISIONS))
     p.add_argument("--threads", nargs="+", type=int, default=[2])

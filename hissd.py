@@ -678,8 +678,9 @@ def planner_loss(agent, mixer, value, target_value, target_mixer, batch, tok, cf
     commit = cfg.commit_coef * commitment_loss(plan.z_e, plan.code, batch.filled)
     with torch.no_grad():
         v_tot = stairs.mix(mixer, unroll_value(value, tok)[:, :-1], batch.state_ally[:, :-1], batch.state_en[:, :-1])
-        y = value_targets(target_value, target_mixer, batch, tok,
-                          skill_tokens=planner.by_type(planner.value_ff, plan.skill, n_oa), gamma=cfg.gamma)
+        # plan.skill detached (the same values): views of a graph tensor taken under no_grad trip torch's FLOP counter
+        skill_tokens = planner.by_type(planner.value_ff, plan.skill.detach(), n_oa)
+        y = value_targets(target_value, target_mixer, batch, tok, skill_tokens=skill_tokens, gamma=cfg.gamma)
         m_td = stairs.td_mask(batch.filled, batch.terminated, batch.avail)
         adv = y - v_tot                                                            # [B, T]
         weight = advantage_weight(adv, m_td, cfg.td_weight, cfg.weight_max)

@@ -1,22 +1,29 @@
 """bench.py gpu, the prepared device run, in its small mode on the CPU: the whole command end to end
 on the grid world's tiny datasets (and the real 3m file where ../shared has it), asserting on the
-values of the JSON file it writes."""
+values of the JSON file it writes; and which rows `speed` makes for each method (the trainer's own
+flag checks as the oracle)."""
 import json
 import math
 import subprocess
 import sys
 
 import numpy as np
+import pytest
 from hypothesis import given, strategies as st
 
 import bench
 import envs
+import learners
+import stairs
+import train
+from checkpoint import RunError
 from conftest import ODIS, ROOT
 
 ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"
 SMALL = ["--device", "cpu", "--threads", "1", "--task-set", "cn", "--quality", "expert", "--episodes", "6",
          "--batch-size", "2", "--warmup", "0", "--updates", "1", "--reps", "2", "--check-updates", "2",
          "--train-updates", "2", "--eval-episodes", "1"]
+TASK_3M = envs.get_task("3m", "smax")
 
 
 def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
@@ -72,3 +79,27 @@ def test_union_length_counts_overlaps_once(pairs):
     spans = sorted((float(s), float(s + n)) for s, n in pairs)
     cells = {x for s, n in pairs for x in range(s, s + n)}
     assert bench.union_length(spans) == len(cells)
+
+
+@pytest.mark.parametrize("algo", ["stairs", "updet-m", "odis", "hissd"])
+@pytest.mark.parametrize("config", ["paper", "public"])
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+@pytest.mark.parametrize("overlap", [False, True])
+def test_speed_leaves_out_exactly_the_rows_the_trainer_refuses(algo, config, precision, overlap):
+    """Oracle: the trainer's own configuration check. `speed` makes a row of a method, configuration,
+    precision and --overlap if and only if train.py takes those flags for that method."""
+    args = train.Args(algo=algo, public_code=config == "public", precision=precision, overlap=overlap)
+    try:
+        learners.model_config(args, TASK_3M)
+        refused = False
+    except RunError:
+        refused = True
+    assert bool(bench.baseline_skips(algo, config, precision, overlap)) == refused
+
+
+def test_a_method_with_a_pretraining_stage_is_timed_in_both_stages():
+    """`speed`'s stages are the trainer's: odis pre-trains by default (pretrain_steps > 0), the others not."""
+    for algo in (*stairs.ALGOS, *learners.BASELINES):
+        cfg = learners.model_config(train.Args(algo=algo), TASK_3M)
+        has_stage = getattr(cfg, "pretrain_steps", 0) > 0
+        assert bench.stages(algo) == (["pretrain", "train"] if has_stage else ["train"]), algo
