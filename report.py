@@ -308,6 +308,36 @@ def attention_table(ts_name: str, configs: dict) -> str:
                       "| configuration | seeds | " + " | ".join(ATTENTION_COLUMNS.values()) + " |", "|---" * 5 + "|", *lines])
 
 
+def attention_layers_table(ts_name: str, configs: dict) -> str:
+    """Every layer application and query token type of each configuration's attention.json (attention.py:
+    `all`, over every task of the set), mean ± std over the seeds that have it, in a folded block; ""
+    where no trial has one. The headline table's figures are this table's `own` row of the last layer."""
+    lines = []
+    for (q, algo), runs in configs.items():
+        stats = [r["attention"] for r in runs if r["attention"]]
+        if not stats:
+            continue
+        for layer in stats[0]["layers"]:
+            for kind in attention.TOKEN_TYPES:
+                per_seed = [s["all"][layer][kind] for s in stats if kind in s["all"].get(layer, {})]
+                if not per_seed:
+                    continue
+                vals = [100.0 * np.array([x[k] for x in per_seed if x[k] is not None]) for k in ATTENTION_COLUMNS]
+                lines.append(f"| {algo} ({q}) | {layer} | {kind} | {len(per_seed)} | " + " | ".join(
+                    cell({"v_mean": v.mean(), "v_std": v.std(), "seeds": len(v)}, ("v", "", 1.0)) if len(v) else "n/a"
+                    for v in vals) + " |")
+    if not lines:
+        return ""
+    return "\n".join([f"<details><summary>{ts_name}: attention by layer application and query token type</summary>", "",
+                      "Each row is one layer application (layerM.recJ: layer M, J-th application of the recursion) "
+                      "and one type of query token (own, ally, enemy; LH, HH: the history tokens), over every task "
+                      "of the set (attention.json): the query's entropy normalised by log(number of live keys) "
+                      "(100 = uniform), its weight on the history tokens, and on the enemy the agent attacks (at the "
+                      "steps it attacks).", "",
+                      "| configuration | layer | query | seeds | entropy | history mass | attacked-enemy mass |",
+                      "|---" * 7 + "|", *lines, "", "</details>"])
+
+
 def report(out: Path) -> str:
     """Write every table and learning curve of `out` from its finished trials; returns the Markdown.
 
@@ -376,7 +406,7 @@ def report(out: Path) -> str:
         configs = {c: groups[(ts_name, *c)] for c in columns}
         lines += ["", late_table(ts, configs, what)]
         att = attention_table(ts_name, configs)
-        lines += ["", att] if att else []
+        lines += ["", att, "", attention_layers_table(ts_name, configs)] if att else []
         values = values_table(ts_name, configs)
         lines += ["", values] if values else []
         lines += ["", "Training speed per trial (mean over its logged windows, updates/s): " + "; ".join(

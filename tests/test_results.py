@@ -368,6 +368,33 @@ def test_record_gaps_are_the_runs_of_missing_multiples_of_the_log_interval(logge
     assert all(a - 20 in updates or a == 20 for a, _ in runs) and all(b + 20 in updates for _, b in runs)
 
 
+def test_attention_layers_table_is_every_seeds_attention_json_averaged():
+    """Oracle: each row of the per-layer attention table is, for one layer application and query token
+    type, the mean ± std over seeds of the values in each trial's attention.json, read straight from the
+    files; its last layer's own row repeats the headline table's figures."""
+    out = ROOT / "results" / "marine-easy-6000"
+    groups = report.finished(out)
+    configs = {("medium", a): groups[("marine_easy", "medium", a)] for a in ("stairs", "updet-m")}
+    md = report.attention_layers_table("marine_easy", configs)
+    rows = {tuple(x.strip("| ").split(" | ")[:3]): x.strip("| ").split(" | ")[3:]
+            for x in md.splitlines() if x.startswith("| stairs") or x.startswith("| updet-m")}
+    for algo in ("stairs", "updet-m"):
+        files = [json.loads(f.read_text()) for f in sorted(out.glob(f"marine_easy-medium-{algo}/seed*/attention.json"))]
+        assert files
+        n_rows = 0
+        for layer in files[0]["layers"]:
+            for kind in files[0]["all"][layer]:
+                got = rows[(f"{algo} (medium)", layer, kind)]
+                vals = [[100 * f["all"][layer][kind][k] for f in files] for k in ("entropy", "history_mass", "attacked_mass")]
+                fmt = (lambda v: f"{np.mean(v):.1f} ± {np.std(v):.1f}") if len(files) > 1 else (lambda v: f"{v[0]:.1f}")
+                assert got == [str(len(files)), *map(fmt, vals)], (algo, layer, kind)
+                n_rows += 1
+        assert n_rows == sum(1 for k in rows if k[0] == f"{algo} (medium)")
+        head = report.attention_table("marine_easy", {("medium", algo): configs[("medium", algo)]})
+        headline = next(x for x in head.splitlines() if x.startswith(f"| {algo} (medium)")).strip("| ").split(" | ")[1:]
+        assert rows[(f"{algo} (medium)", files[0]["last_layer"], "own")] == headline
+
+
 def test_values_table_is_the_committed_logs_binned_by_600_updates():
     """Oracle: marine-easy-6000 evaluates every 600 updates, so block k of its Q_tot/TD table is the mean
     over seeds of each trial's training records with update in (600 (k - 1), 600 k], read straight from
