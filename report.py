@@ -7,7 +7,9 @@ and docs/ blocks, claims, results pages) is pages.py's.
 from __future__ import annotations
 
 import argparse
+import collections
 import csv
+import itertools
 import json
 from pathlib import Path
 
@@ -257,6 +259,13 @@ def value_blocks(run: dict, key: str) -> dict[int, float]:
     return blocks
 
 
+def log_interval(configs: dict) -> int:
+    """The updates between two training records, as the trials logged them: the most common gap."""
+    gaps = collections.Counter(b - a for runs in configs.values() for r in runs
+                               for a, b in itertools.pairwise(sorted(x["update"] for x in r["training"])))
+    return gaps.most_common(1)[0][0]
+
+
 def values_table(ts_name: str, configs: dict) -> str:
     """Each configuration's Q_tot and TD loss by block of updates between evaluations, mean over seeds
     (a block that some seed lacks is blank): whether the values have settled where the win rates are read."""
@@ -271,7 +280,8 @@ def values_table(ts_name: str, configs: dict) -> str:
         return ""
     ks = range(1, max(max(v, default=0) for v in rows.values()) + 1)
     return "\n".join([f"### {ts_name}: Q_tot and TD loss by block of updates (mean over seeds)", "",
-                      "Column k: the mean of the training records (every 20th update) after evaluation k - 1, up to "
+                      f"Column k: the mean of the training records (one every {log_interval(configs)} updates) after "
+                      "evaluation k - 1, up to "
                       "evaluation k (the evaluations' updates: the curves), of Q_tot of the data's actions "
                       "(`q_taken` in metrics.jsonl) and of the TD term of the loss.", "",
                       "| configuration | " + " | ".join(map(str, ks)) + " |", "|---" * (len(ks) + 1) + "|",
