@@ -327,7 +327,7 @@ def attention_layers_table(ts_name: str, configs: dict) -> str:
         stats = [r["attention"] for r in runs if r["attention"]]
         if not stats:
             continue
-        for layer in stats[0]["layers"]:
+        for layer in stats[0]["all"]:                                      # the layer applications, in order
             for kind in attention.TOKEN_TYPES:
                 per_seed = [s["all"][layer][kind] for s in stats if kind in s["all"].get(layer, {})]
                 if not per_seed:

@@ -567,6 +567,7 @@ def test_report_and_claims_show_the_attention_of_the_trials(tmp_path):
     fmt = lambda v: f"{100 * np.mean(v):.1f} ± {100 * np.std(v):.1f}"
     assert f"| stairs (expert) | 2 | {fmt(ours)} | {fmt(np.array(ours) / 2)} | n/a |" in md
     assert f"| updet-m (expert) | 3 | {fmt(updet)} |" in md
+    assert f"| stairs (expert) | layer1.rec1 | own | 2 | {fmt(ours)} | {fmt(np.array(ours) / 2)} | n/a |" in md  # folded table
     assert "attention of the final greedy policy" in (results / "cn-sweep" / "cn-expert-stairs" / "results.md").read_text()
     claim = [c for c in pages.CLAIMS if c[6] == "attention" and c[2:4] == ("cn", "expert")]
     (row,) = pages.claim_rows(results, claim)
