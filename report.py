@@ -259,11 +259,12 @@ def value_blocks(run: dict, key: str) -> dict[int, float]:
     return blocks
 
 
-def log_interval(configs: dict) -> int:
-    """The updates between two training records, as the trials logged them: the most common gap."""
+def log_interval(configs: dict) -> str:
+    """How often the trials logged a training record, as the records show it: " (one every G updates)" with
+    G the most common gap between two, "" where no trial has two."""
     gaps = collections.Counter(b - a for runs in configs.values() for r in runs
                                for a, b in itertools.pairwise(sorted(x["update"] for x in r["training"])))
-    return gaps.most_common(1)[0][0]
+    return f" (one every {gaps.most_common(1)[0][0]} updates)" if gaps else ""
 
 
 def values_table(ts_name: str, configs: dict) -> str:
@@ -280,8 +281,7 @@ def values_table(ts_name: str, configs: dict) -> str:
         return ""
     ks = range(1, max(max(v, default=0) for v in rows.values()) + 1)
     return "\n".join([f"### {ts_name}: Q_tot and TD loss by block of updates (mean over seeds)", "",
-                      f"Column k: the mean of the training records (one every {log_interval(configs)} updates) after "
-                      "evaluation k - 1, up to "
+                      f"Column k: the mean of the training records{log_interval(configs)} after evaluation k - 1, up to "
                       "evaluation k (the evaluations' updates: the curves), of Q_tot of the data's actions "
                       "(`q_taken` in metrics.jsonl) and of the TD term of the loss.", "",
                       "| configuration | " + " | ".join(map(str, ks)) + " |", "|---" * (len(ks) + 1) + "|",

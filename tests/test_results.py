@@ -403,7 +403,8 @@ def test_values_table_is_the_committed_logs_binned_by_600_updates():
     groups = report.finished(out)
     runs = groups[("marine_easy", "medium", "updet-m")]
     md = report.values_table("marine_easy", {("medium", "updet-m"): runs})
-    assert f"(one every {train.LOG_EVERY} updates)" in md                   # the trainer's logging interval
+    assert f"records (one every {train.LOG_EVERY} updates) after" in md     # the trainer's logging interval
+    assert report.log_interval({("medium", "updet-m"): [{"training": runs[0]["training"][:1]}]}) == ""   # one record: no gap
     row = next(x for x in md.splitlines() if x.startswith("| updet-m (medium): TD loss |")).strip("| ").split(" | ")[1:]
     want = []
     for k in range(1, 11):
