@@ -298,6 +298,12 @@ def attention_values(runs: list[dict], key: str) -> np.ndarray:
     return 100.0 * np.array([h[key] for h in heads if h[key] is not None])
 
 
+def spread_cells(values: list[np.ndarray]) -> str:
+    """Table cells "mean ± std" over seeds of each array of per-seed values (one seed: the value; none: n/a)."""
+    return " | ".join(cell({"v_mean": v.mean(), "v_std": v.std(), "seeds": len(v)}, ("v", "", 1.0)) if len(v) else "n/a"
+                      for v in values)
+
+
 def attention_table(ts_name: str, configs: dict) -> str:
     """Each configuration's attention statistics (attention.headline of its trials' attention.json),
     mean ± std over the seeds that have them; "" where no trial has one."""
@@ -305,10 +311,7 @@ def attention_table(ts_name: str, configs: dict) -> str:
     for (q, algo), runs in configs.items():
         n = sum(r["attention"] is not None for r in runs)
         if n:
-            vals = [attention_values(runs, k) for k in ATTENTION_COLUMNS]
-            lines.append(f"| {algo} ({q}) | {n} | " + " | ".join(
-                cell({"v_mean": v.mean(), "v_std": v.std(), "seeds": len(v)}, ("v", "", 1.0)) if len(v) else "n/a"
-                for v in vals) + " |")
+            lines.append(f"| {algo} ({q}) | {n} | " + spread_cells([attention_values(runs, k) for k in ATTENTION_COLUMNS]) + " |")
     if not lines:
         return ""
     return "\n".join([f"### {ts_name}: attention of the final greedy policy (%, mean ± std over seeds)", "",
@@ -333,9 +336,7 @@ def attention_layers_table(ts_name: str, configs: dict) -> str:
                 if not per_seed:
                     continue
                 vals = [100.0 * np.array([x[k] for x in per_seed if x[k] is not None]) for k in ATTENTION_COLUMNS]
-                lines.append(f"| {algo} ({q}) | {layer} | {kind} | {len(per_seed)} | " + " | ".join(
-                    cell({"v_mean": v.mean(), "v_std": v.std(), "seeds": len(v)}, ("v", "", 1.0)) if len(v) else "n/a"
-                    for v in vals) + " |")
+                lines.append(f"| {algo} ({q}) | {layer} | {kind} | {len(per_seed)} | " + spread_cells(vals) + " |")
     if not lines:
         return ""
     return "\n".join([f"<details><summary>{ts_name}: attention by layer application and query token type</summary>", "",
