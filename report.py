@@ -88,6 +88,7 @@ def results_table(per_seed: list[dict], task_set, reference: dict, title: str,
 
 
 def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
+    run_dir.mkdir(parents=True, exist_ok=True)                              # a folder of trials without its task-set one
     (run_dir / "results.md").write_text(md + "\n")
     with open(run_dir / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))

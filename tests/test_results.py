@@ -395,6 +395,17 @@ def test_attention_layers_table_is_every_seeds_attention_json_averaged():
         assert rows[(f"{algo} (medium)", files[0]["last_layer"], "own")] == headline
 
 
+def test_report_writes_a_folder_of_trials_that_has_no_task_set_folder(tmp_path):
+    """A folder of finished trials alone (no `<task set>/` beside them, as a hand-copied record) gets its
+    tables: report.py makes the task-set folder instead of failing halfway with its per-configuration files written."""
+    src = ROOT / "results" / "option-d-before-fix"
+    shutil.copytree(src, tmp_path / "exp")
+    assert not (tmp_path / "exp" / "marine_easy").exists()
+    md = report.report(tmp_path / "exp")
+    assert (tmp_path / "exp" / "marine_easy" / "results.md").read_text() == md + "\n"
+    assert "| stairs+public_d (medium) | 1 |" in md
+
+
 def test_values_table_is_the_committed_logs_binned_by_600_updates():
     """Oracle: marine-easy-6000 evaluates every 600 updates, so block k of its Q_tot/TD table is the mean
     over seeds of each trial's training records with update in (600 (k - 1), 600 k], read straight from
