@@ -8,7 +8,11 @@ Prints the commits the trial trained at (its attempts.jsonl, written by sweep.py
 whether today's datasets have the properties the trial recorded and, for every training record
 up to --updates (metrics.jsonl logs every 20th update), whether its task and every logged term (loss
 terms, diagnostics, gradient norm) are bit-identical, or which differ. The replay stops before the
-trial's first evaluation. Exit status 0 when everything is identical, 1 when something differs.
+trial's first evaluation. Where values differ, each record's line and a last line give the largest
+relative difference |replayed - recorded| / max(|replayed|, |recorded|), to tell the last digits of
+another CPU's kernels (small at the first record, growing with the updates) from other code or other
+data (large from the first record on; docs/reproducing.md). Exit status 0 when everything is
+identical, 1 when something differs.
 A trial that passes ran on code that trains the same, on the same data: its results can stand beside
 new trials'. One that fails ran on other code or other data, and a comparison with it is not like
 for like.
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 import tempfile
 from pathlib import Path
@@ -62,6 +67,20 @@ def differences(got: dict, want: dict) -> dict:
     return {k: (got.get(k), want[k]) for k in keys if got.get(k) != want[k]}
 
 
+def relative_difference(a, b) -> float:
+    """|a - b| / max(|a|, |b|) of two logged values (0 if equal; inf if either is not a number, e.g. a task)."""
+    if a == b:
+        return 0.0
+    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (a, b)):
+        return math.inf
+    return abs(a - b) / max(abs(a), abs(b))
+
+
+def largest(diff: dict) -> tuple[float, str]:
+    """(the largest relative difference, its key) of `differences`' {key: (replayed, recorded)}; (0, "") if none."""
+    return max(((relative_difference(a, b), k) for k, (a, b) in diff.items()), default=(0.0, ""))
+
+
 def replay(trial: Path, n_updates: int, data_dir: str) -> bool:
     """Print the comparison (module docstring); True when everything is identical."""
     args, props_then, records = trial_args(trial, data_dir)
@@ -83,19 +102,23 @@ def replay(trial: Path, n_updates: int, data_dir: str) -> bool:
         if last < n_updates:
             print(f"replaying {last} updates, not {n_updates}: the trial evaluated after update {last}")
         wanted = {r["update"]: r for r in records if r["update"] <= last}
-        same = True
+        same, worst = True, (0.0, "", 0)                        # (relative difference, key, update)
         while run.update < last:
             name, info, gnorm = train.train_step(run)
             if run.update in wanted:
                 stage = "pretrain" if run.update <= run.learner.pretrain_updates else "train"
                 diff = differences(train.training_record(run.update, stage, name, info, gnorm), wanted[run.update])
                 same &= not diff
+                rel, key = largest(diff)
+                worst = max(worst, (rel, key, run.update))
                 print(f"update {run.update:>5} ({name}): " + ("identical" if not diff else "differs in " + ", ".join(
-                    f"{k} (replayed {a}, recorded {b})" for k, (a, b) in diff.items())))
+                    f"{k} (replayed {a}, recorded {b})" for k, (a, b) in diff.items()) + f"; largest relative difference {rel:.1e}"))
     if not wanted:
         first = f"its first is at update {records[0]['update']}" if records else "it has none"
         print(f"metrics.jsonl has no training record up to update {last} ({first})")
         same = False
+    if worst[0] > 0:
+        print(f"largest relative difference: {worst[0]:.1e} ({worst[1]} at update {worst[2]})")
     print("reproduced: yes" if same and same_data else "reproduced: no")
     return same and same_data
 

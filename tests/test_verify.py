@@ -7,6 +7,7 @@ import math
 import shutil
 
 import pytest
+from hypothesis import given, settings, strategies as st
 
 import train
 import verify
@@ -48,8 +49,32 @@ def test_a_record_one_ulp_off_is_named(trial, tmp_path, capsys):
     (copy / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     assert verify.main([str(copy), "--updates", "4", "--data-dir", str(data)]) == 1
     out = capsys.readouterr().out
-    assert f"update     4 ({rec['task']}): differs in loss (replayed {true_loss}, recorded {rec['loss']})\n" in out
-    assert out.endswith("reproduced: no\n")
+    rel = (rec["loss"] - true_loss) / rec["loss"]
+    assert (f"update     4 ({rec['task']}): differs in loss (replayed {true_loss}, recorded {rec['loss']}); "
+            f"largest relative difference {rel:.1e}\n") in out
+    assert out.endswith(f"largest relative difference: {rel:.1e} (loss at update 4)\nreproduced: no\n")
+
+
+numbers = st.floats(-1e6, 1e6, allow_nan=False) | st.integers(-10**6, 10**6)
+
+
+@settings(deadline=None)
+@given(st.dictionaries(st.sampled_from(["loss", "td", "reg", "task"]), st.tuples(numbers | st.text(max_size=3),
+                                                                                  numbers | st.text(max_size=3))))
+def test_the_largest_relative_difference_is_the_slow_one_over_the_differing_keys(diff):
+    """largest's value is the maximum over the keys of |a - b| / max(|a|, |b|), 0 for equal values and
+    infinite for a non-number (a task name) that differs; no differing key: (0, "")."""
+    def slow(a, b):
+        if a == b:
+            return 0.0
+        if isinstance(a, str) or isinstance(b, str):
+            return math.inf
+        return abs(a - b) / max(abs(a), abs(b))
+    rel, key = verify.largest(diff)
+    want = [slow(a, b) for a, b in diff.values()]
+    assert rel == max(want, default=0.0)
+    assert (key == "") if not diff else (slow(*diff[key]) == rel)
+    assert all(verify.relative_difference(b, a) == verify.relative_difference(a, b) for a, b in diff.values())
 
 
 def test_datasets_with_other_properties_are_named(trial, tmp_path, capsys):
