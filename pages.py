@@ -95,12 +95,12 @@ EXPERIMENTS = {
                         "marine_easy trials (2,000 steps = 6,000 updates, an evaluation every 600)",
     "medium-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on marine_hard, medium data, on today's datasets "
                            "(each trial's commits are in its attempts.jsonl)"),
-    "stalker-zealot-medium": ("STAIRS and UPDeT-m on stalker_zealot, medium data (an earlier commit, not recorded; "
-                              "today's generation of the three datasets differs slightly from the ones in each trial's "
-                              "config.json)"),
-    "stalker-zealot-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on stalker_zealot, medium data, on the datasets the "
-                                   "current generator writes (each trial's commits are in its attempts.jsonl; it replaces "
-                                   "stalker-zealot-medium once STAIRS and UPDeT-m have run on them)"),
+    "stalker-zealot-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on stalker_zealot, medium data. The STAIRS and UPDeT-m "
+                                   "trials ran on an earlier commit, not recorded; on a CPU kind whose generator writes "
+                                   "their datasets again, verify.py replays their first records to the last digits, not bit "
+                                   "for bit (results/verify/verify-stalker-zealot.txt). ODIS seed 0 trained on the slightly "
+                                   "different datasets another CPU kind generates (its config.json); the other trials' "
+                                   "commits are in their attempts.jsonl"),
     "smacv2-medium": "STAIRS and UPDeT-m on the SMAC-v2 races (terran, protoss, zerg) on SMAX, medium data",
     "cn-sweep": "STAIRS and UPDeT-m on cooperative navigation (grid world), expert and medium data",
     "public-options": "the public code's options (a)-(f) and double Q, one at a time, beside STAIRS on marine_easy",
@@ -133,7 +133,7 @@ MIN_ATTENTION_SEEDS = 2    # an attention claim is a row only where both sides h
 CLAIMS = [
     *[("STAIRS beats UPDeT-m on unseen tasks", exp, ts, "medium", "stairs", "updet-m", "unseen")
       for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("marine-easy-6000", "marine_easy"),
-                      ("medium-comparisons", "marine_hard"), ("stalker-zealot-medium", "stalker_zealot"), ("smacv2-medium", "terran"),
+                      ("medium-comparisons", "marine_hard"), ("stalker-zealot-comparisons", "stalker_zealot"), ("smacv2-medium", "terran"),
                       ("smacv2-medium", "protoss"), ("smacv2-medium", "zerg")]],
     ("STAIRS beats UPDeT-m on unseen tasks", "cn-sweep", "cn", "expert", "stairs", "updet-m", "unseen"),
     ("STAIRS beats UPDeT-m on unseen tasks", "cn-sweep", "cn", "medium", "stairs", "updet-m", "unseen"),
@@ -145,7 +145,7 @@ CLAIMS = [
                       ("stalker-zealot-comparisons", "stalker_zealot")]],
     *[("STAIRS beats the behaviour policy of its data on source tasks", exp, ts, "medium", "stairs", "behaviour", "source")
       for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("marine-easy-6000", "marine_easy"),
-                      ("medium-comparisons", "marine_hard"), ("stalker-zealot-medium", "stalker_zealot")]],
+                      ("medium-comparisons", "marine_hard"), ("stalker-zealot-comparisons", "stalker_zealot")]],
     *[(f"each component matters: STAIRS beats {a}", "marine-easy-medium-curves", "marine_easy", "medium",
        "stairs", a, "unseen") for a in ("wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std")],
     ("the temporal module lowers the dormant-neuron ratio (the ratio without it is above)", "marine-easy-medium-curves", "marine_easy", "medium",
@@ -157,7 +157,7 @@ CLAIMS = [
     *[(ATTENTION_CLAIM, exp, ts, q, "updet-m", "stairs", "attention")
       for exp, ts, q in [("marine-easy-medium-curves", "marine_easy", "medium"), ("marine-easy-6000", "marine_easy", "medium"),
                          ("medium-comparisons", "marine_hard", "medium"),
-                         ("stalker-zealot-medium", "stalker_zealot", "medium"), ("cn-sweep", "cn", "expert"),
+                         ("stalker-zealot-comparisons", "stalker_zealot", "medium"), ("cn-sweep", "cn", "expert"),
                          ("cn-sweep", "cn", "medium")]],
 ]
 PAPER_TASK_SETS = {"marine_easy": "Marine-Easy", "marine_hard": "Marine-Hard", "stalker_zealot": "Stalker-Zealot",
@@ -397,7 +397,7 @@ def commands_table(results: Path, link: str = "results/") -> str:
 # (task set, experiment folder whose STAIRS trials give the speed): the paper's budget is 30,000 steps
 PAPER_STEPS = 30_000
 BUDGET_FROM = [("marine_easy", "marine-easy-medium-curves"), ("marine_hard", "medium-comparisons"),
-               ("stalker_zealot", "stalker-zealot-medium"), ("cn", "cn-sweep")]
+               ("stalker_zealot", "stalker-zealot-comparisons"), ("cn", "cn-sweep")]
 
 
 def paper_budget(results: Path, link: str = "results/") -> str:
