@@ -339,6 +339,14 @@ def test_bf16_autocast_loss_is_close_to_fp32(algo):
     """`precision="bf16"` (the trainer's `--precision bf16`; autocast, AMX on CPU): on a fixed batch and dropout draw
     the loss and its terms stay within 1% of fp32 and every gradient is finite (a fully masked
     attention row stays uniform, not NaN: see `stairs.MASKED`)."""
+    infos = losses_at_each_precision(algo)
+    for key in ("loss", "td", "reg"):
+        close(infos[1][key], infos[0][key], rtol=0.01, atol=1e-3)
+
+
+def losses_at_each_precision(algo) -> list[dict]:
+    """stairs_loss's diagnostics at each of stairs.PRECISIONS on one fixed batch and dropout draw, each
+    loss float32 and every gradient finite (asserted)."""
     torch.manual_seed(0)
     cfg = make_config(algo, p_drop=0.5)
     nets = [build_agent(cfg), build_mixer(cfg), build_agent(cfg), build_mixer(cfg)]
@@ -351,8 +359,7 @@ def test_bf16_autocast_loss_is_close_to_fp32(algo):
         grads = torch.autograd.grad(loss, list(nets[0].parameters()) + list(nets[1].parameters()))
         assert all(torch.isfinite(g).all() for g in grads)
         infos.append(info)
-    for key in ("loss", "td", "reg"):
-        close(infos[1][key], infos[0][key], rtol=0.01, atol=1e-3)
+    return infos
 
 
 def test_overlapped_target_pass_gives_the_same_loss_and_gradients():

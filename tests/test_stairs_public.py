@@ -28,10 +28,10 @@ SMALL_MT = dict(mixer_entity_dim=8, hypernet_dim=8)          # (f)'s mixer at te
 
 
 @contextlib.contextmanager
-def variant(option: str):
+def variant(option: str, **overrides):
     """The configuration under test of test_stairs.py and test_stairs_loss.py becomes the public
-    code's `option` ("all": public_code=True)."""
-    keys = EVERY if option == "all" else stairs_public.PUBLIC_CODE[option]
+    code's `option` ("all": public_code=True), with `overrides` on top."""
+    keys = {**(EVERY if option == "all" else stairs_public.PUBLIC_CODE[option]), **overrides}
     with pytest.MonkeyPatch.context() as mp:
         for module in (paper, paper_loss):
             mp.setattr(module, "make_config",
@@ -168,9 +168,19 @@ def test_every_configuration_trains(algo):
 
 @pytest.mark.parametrize("algo", ["stairs", "updet-m"])
 def test_bf16_autocast_loss_is_close_to_fp32(algo):
-    """A fully masked attention row of (d) stays uniform, not NaN, under bf16 autocast too."""
-    with variant("all"):
+    """A fully masked attention row of (d) stays uniform, not NaN, under bf16 autocast too: every
+    option but double Q. Double Q's argmax of the online Q-values is not a continuous function of
+    them: bf16 can pick the other of two near-tied actions, and the TD target jumps (it does on this
+    batch on an AVX512-BF16 CPU without AMX); its gradients stay finite (the next test)."""
+    with variant("all", double_q=False):
         paper_loss.test_bf16_autocast_loss_is_close_to_fp32(algo)
+
+
+@pytest.mark.parametrize("algo", ["stairs", "updet-m"])
+def test_bf16_autocast_with_double_q_gives_finite_gradients(algo):
+    """Every option, double Q included, under bf16 autocast: float32 losses and finite gradients."""
+    with variant("all"):
+        paper_loss.losses_at_each_precision(algo)
 
 
 @pytest.mark.parametrize("option", ["double_q", "all"])
