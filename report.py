@@ -293,10 +293,14 @@ def values_table(ts_name: str, configs: dict) -> str:
 ATTENTION_COLUMNS = {"entropy": "own-query entropy", "history_mass": "history mass", "attacked_mass": "attacked-enemy mass"}
 
 
+def percents(stats: list[dict], key: str) -> np.ndarray:
+    """`key` of each seed's attention statistics that has a value, in % -> [seeds]."""
+    return 100.0 * np.array([s[key] for s in stats if s[key] is not None])
+
+
 def attention_values(runs: list[dict], key: str) -> np.ndarray:
     """Per seed with an attention.json and a value: attention.headline's `key`, in % -> [seeds]."""
-    heads = [attention.headline(r["attention"]) for r in runs if r["attention"]]
-    return 100.0 * np.array([h[key] for h in heads if h[key] is not None])
+    return percents([attention.headline(r["attention"]) for r in runs if r["attention"]], key)
 
 
 def spread_cells(values: list[np.ndarray]) -> str:
@@ -336,8 +340,8 @@ def attention_layers_table(ts_name: str, configs: dict) -> str:
                 per_seed = [s["all"][layer][kind] for s in stats if kind in s["all"].get(layer, {})]
                 if not per_seed:
                     continue
-                vals = [100.0 * np.array([x[k] for x in per_seed if x[k] is not None]) for k in ATTENTION_COLUMNS]
-                lines.append(f"| {algo} ({q}) | {layer} | {kind} | {len(per_seed)} | " + spread_cells(vals) + " |")
+                lines.append(f"| {algo} ({q}) | {layer} | {kind} | {len(per_seed)} | "
+                             + spread_cells([percents(per_seed, k) for k in ATTENTION_COLUMNS]) + " |")
     if not lines:
         return ""
     return "\n".join([f"<details><summary>{ts_name}: attention by layer application and query token type</summary>", "",
