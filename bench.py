@@ -24,7 +24,9 @@ pre-training stage (odis) gets one row per stage: the stage's own update (its up
 from the stage's start, as the trainer numbers them). The baselines have no public-code
 configuration: `--config public` makes rows for the STAIRS methods only.
 Every row runs in a fresh process (peak RSS is per row: datasets + model + one update's graph);
-"busy" rows run one other CPU-bound process for the whole row. GFLOP/update is counted by torch's
+"busy" rows run one other CPU-bound process for the whole row. Each row records the CPU's model name
+and the commit (the table's CPU column; rows saved before that record say "not recorded"): speeds of
+two CPU kinds are not comparable. GFLOP/update is counted by torch's
 FlopCounterMode on the timed batches; the matmul peak is measured in the row's process at the
 model's typical shape ([tokens, 64] x [64, 256]) in the row's precision.
 
@@ -241,6 +243,18 @@ def stages(algo: str) -> list[str]:
     return ["pretrain", "train"] if algo == "odis" else ["train"]
 
 
+def cpu_name() -> str:
+    """The CPU's model name (/proc/cpuinfo's first "model name"; else what platform knows): speeds of
+    different CPU kinds are not comparable, so every row records its own."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_updates: int, data_dir: str,
         device_name: str, batch_size: int = 32, window: int = 0, algo: str = "stairs", stage: str = "train") -> dict:
     torch.set_num_threads(threads)
@@ -266,7 +280,7 @@ def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_u
             case.update(i, dataclasses.replace(args, overlap=False))
     flops = fc.get_total_flops() / n_updates
     out = {"batches": kind, "algo": algo, "stage": stage, "config": config, "precision": precision, "threads": threads, "overlap": overlap,
-           "device": device_name, "batch_size": batch_size, "window": window,
+           "device": device_name, "cpu": cpu_name(), "git_commit": git_commit(), "batch_size": batch_size, "window": window,
            "s_per_update": dt, "gflop_per_update": flops / 1e9, "matmul_peak_gflops": matmul_gflops(precision, device),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     if device.type == "cuda":
@@ -307,15 +321,16 @@ def format_row(r: dict) -> str:
 
 
 def markdown(paths: list[str]):
-    """The README's speed table from the JSON files of `speed --json`."""
-    print("| batches | method | episodes per update | configuration | precision | threads | overlap | machine | s/update | updates/s "
-          "| GFLOP/update | % of matmul peak | peak RSS (GB) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    """The README's speed table from the JSON files of `speed --json` (the CPU of rows older than its
+    record: "not recorded")."""
+    print("| batches | method | episodes per update | configuration | precision | threads | overlap | CPU | machine | s/update "
+          "| updates/s | GFLOP/update | % of matmul peak | peak RSS (GB) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for path in paths:
         for r in json.loads(Path(path).read_text()):
             share = 100 * r["gflop_per_update"] / r["s_per_update"] / r["matmul_peak_gflops"]
             episodes = f"{r.get('batch_size', 32)}" + (f" x {r['window']} steps" if r.get("window") else "")
             print(f"| {r['batches']} | {method(r)} | {episodes} | {r['config']} | {r['precision']} | {r['threads']} | {'yes' if r.get('overlap') else ''} | "
-                  f"{'one core busy' if r['busy'] else 'idle'} | {r['s_per_update']:.3f} | {1 / r['s_per_update']:.2f} | "
+                  f"{r.get('cpu', 'not recorded')} | {'one core busy' if r['busy'] else 'idle'} | {r['s_per_update']:.3f} | {1 / r['s_per_update']:.2f} | "
                   f"{r['gflop_per_update']:.1f} | {share:.1f}% | {r['peak_rss_mb'] / 1024:.1f} |")
 
 
@@ -345,7 +360,7 @@ def speed(a):
         specs += [dict(kind=kind, algo=algo, stage=stage, config=config, precision=precision, threads=threads,
                        overlap=overlap, n_updates=a.updates, data_dir=a.data_dir, device_name=a.device,
                        batch_size=batch_size, window=window, busy=busy) for stage in stages(algo)]
-    print(f"torch {torch.__version__}, {len(specs)} rows, {a.updates} timed updates each, device {a.device}")
+    print(f"torch {torch.__version__}, {len(specs)} rows, {a.updates} timed updates each, device {a.device}, CPU {cpu_name()}")
     for line in sorted(set(skipped)):
         print(f"no row for {line}")
     print(HEADER)
@@ -354,7 +369,7 @@ def speed(a):
         rows.append(run_row(spec, busy))
         print(format_row(rows[-1]), flush=True)
     if a.json:
-        Path(a.json).write_text(json.dumps(rows, indent=1))
+        atomic_write(Path(a.json), json.dumps(rows, indent=1))
 
 
 def scaling(a):
@@ -625,7 +640,7 @@ def gpu(a):
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")         # a JAX simulator beside torch on one GPU
     device = torch.device(a.device)
     torch.set_num_threads(a.threads[0])
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({platform.processor() or platform.machine()})"
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({cpu_name()})"
     print(f"device {name}, torch {torch.__version__}, CUDA {torch.version.cuda}; timing the cases", flush=True)
     t0, out = time.perf_counter(), Path(a.out)
     cases = time_cases(a, device)

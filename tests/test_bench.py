@@ -2,6 +2,8 @@
 on the grid world's tiny datasets (and the real 3m file where ../shared has it), asserting on the
 values of the JSON file it writes; and which rows `speed` makes for each method (the trainer's own
 flag checks as the oracle)."""
+import contextlib
+import io
 import json
 import math
 import subprocess
@@ -103,3 +105,23 @@ def test_a_method_with_a_pretraining_stage_is_timed_in_both_stages():
         cfg = learners.model_config(train.Args(algo=algo), TASK_3M)
         has_stage = getattr(cfg, "pretrain_steps", 0) > 0
         assert bench.stages(algo) == (["pretrain", "train"] if has_stage else ["train"]), algo
+
+
+@given(cpus=st.lists(st.one_of(st.none(), st.sampled_from(["AMD EPYC", "Intel(R) Xeon(R) Platinum"])), min_size=1, max_size=5))
+def test_the_speed_table_names_each_rows_cpu_and_says_where_it_was_not_recorded(cpus, tmp_path_factory):
+    """Speeds of different CPU kinds are not comparable: each row of the table shows its own CPU, and
+    a row saved before rows recorded it says "not recorded" (no guess from the other rows)."""
+    base = {"batches": "3m", "algo": "stairs", "stage": "train", "config": "paper", "precision": "fp32", "threads": 1,
+            "overlap": False, "s_per_update": 0.5, "gflop_per_update": 20.0, "matmul_peak_gflops": 100.0,
+            "peak_rss_mb": 1024.0, "busy": False}
+    rows = [base | ({"cpu": c} if c else {}) for c in cpus]
+    path = tmp_path_factory.mktemp("bench") / "rows.json"
+    path.write_text(json.dumps(rows))
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        bench.markdown([str(path)])
+    header, rule, *lines = out.getvalue().splitlines()
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+    column = [c.strip() for c in header.strip("|").split("|")].index("CPU")
+    assert len(rule.split("|")) == len(header.split("|"))
+    assert [c[column] for c in cells] == [c or "not recorded" for c in cpus]
