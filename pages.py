@@ -100,9 +100,9 @@ EXPERIMENTS = {
                                    "their datasets again, verify.py replays their first records to the last digits, not bit "
                                    "for bit (results/verify/verify-stalker-zealot.txt). ODIS seed 0 trained on the slightly "
                                    "different datasets another CPU kind generates (its config.json); the other trials' "
-                                   "commits are in their attempts.jsonl. ODIS seed 1 (from update 268) and HiSSD seed 2 "
-                                   "(from update 594) resumed with 2 torch threads, their earlier updates with 1 (a "
-                                   "config.json records its last attempt's threads)"),
+                                   "commits are in their attempts.jsonl. ODIS seed 1 and HiSSD seed 2 ran their last attempt "
+                                   "(Provenance) with 2 torch threads, their earlier ones with 1 (a config.json records "
+                                   "its last attempt's threads)"),
     "smacv2-medium": "STAIRS and UPDeT-m on the SMAC-v2 races (terran, protoss, zerg) on SMAX, medium data",
     "cn-sweep": "STAIRS and UPDeT-m on cooperative navigation (grid world), expert and medium data",
     "public-options": "the public code's options (a)-(f) and double Q, one at a time, beside STAIRS on marine_easy",
