@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 import envs
+import evidence
 import report
 import stairs_public
 from checkpoint import RunError, atomic_write, command_line, short_commit
@@ -48,6 +49,8 @@ def block(base: Path, name: str, reports: dict) -> str:
     kind, _, arg = name.partition(":")
     if kind == "claims" and arg:
         return claims_brief(base / arg, link=arg.rstrip("/") + "/")
+    if kind == "aggregates" and arg:
+        return aggregates_brief(base / arg, link=arg.rstrip("/") + "/")
     if kind == "datasets" and arg:
         return datasets_table(base / arg, link=arg.rstrip("/") + "/")
     if kind == "status" and arg:
@@ -122,12 +125,16 @@ EXPERIMENTS = {
                "datasets reproduce bit for bit (and so compare like for like with new trials)"),
 }
 RULE = ("Rule: per seed, the average over its last {late} evaluations of the tasks named (win rate %; "
-        "HalfCheetah: return), or the dormant-neuron ratio (%) of its final network; a claim "
-        "\"A beats B\" is **held** when A's seeds are above B's by a Welch t-test at p < {p} (a one-sample "
-        "t-test where B is one number, the behaviour policy), **reversed** when below at p < {p}, "
-        "**level** otherwise, and **not shown** where no result files hold the comparison with at least two seeds "
-        "a side.")
-P_LEVEL = 0.05
+        "HalfCheetah: return), or the dormant-neuron ratio (%) of its final network; figures are mean ± sample "
+        "std (ddof = 1) over seeds. For a claim \"A beats B\": the difference of means with its Welch 95% interval "
+        "(a one-sample t interval where B is one number, the behaviour policy) and Welch's two-sided p; "
+        "**held** / **reversed** where that p, Holm-corrected over the {m} rows of this table that have a test "
+        "(family-wise error rate {alpha}), is below {alpha}, A above / below; **equivalent** otherwise where the "
+        "90% Welch interval lies inside ±δ (two one-sided tests at 5%; δ = {points:g} points of a % scale, "
+        "{ret:g}% of the behaviour policy's return for a return); **inconclusive** otherwise, with the seeds a side "
+        "at which the observed difference and spreads would give the test 80% power at the Bonferroni level "
+        "{alpha} / {m} (or, inside ±δ, the two one-sided tests 80% power); **not shown** where no result "
+        "files hold the comparison with at least two seeds a side. evidence.py implements the rule.")
 ATTENTION_CLAIM = ("STAIRS's attention is sharper than UPDeT-m's (UPDeT-m's own-token query entropy, % of uniform, "
                    "is above)")
 MIN_ATTENTION_SEEDS = 2    # an attention claim is a row only where both sides have attention.json for this many seeds
@@ -183,15 +190,6 @@ def seed_values(runs: list[dict], ts: envs.TaskSet, which: str) -> np.ndarray:
     return scale * report.late_average(runs, task_names(ts, which), key)[0]
 
 
-def verdict(a: np.ndarray, b: np.ndarray) -> tuple[str, float]:
-    """RULE's verdict on "a beats b" and its p-value (two-sided); `b` of one value is a fixed level."""
-    from scipy import stats
-    t, p = stats.ttest_1samp(a, b[0]) if len(b) == 1 else stats.ttest_ind(a, b, equal_var=False)
-    if not np.isfinite(p):                                    # constant seeds: the sign of the gap decides
-        p, t = (0.0, np.sign(a.mean() - b.mean())) if a.mean() != b.mean() else (1.0, 0.0)
-    return ("held" if t > 0 else "reversed") if p < P_LEVEL else "level", float(p)
-
-
 def paper_figure(claim: tuple, paper: dict, brief: bool = False) -> str:
     """The paper's numbers for a claim row (results/paper.json), or where the paper shows it; `brief`:
     the numbers alone (A vs B, as the claim names them) or "figure" / "not transcribed"."""
@@ -219,18 +217,39 @@ def paper_figure(claim: tuple, paper: dict, brief: bool = False) -> str:
 
 
 def claim_rows(results: Path, claims=CLAIMS) -> list[dict]:
-    """One row per claim: its measured figures (mean ± std over seeds, as RULE averages them), the
-    seeds, p and the verdict, all from the result files under `results`; an attention claim has a row
-    only where both sides have an attention.json for MIN_ATTENTION_SEEDS seeds or more."""
-    paper, groups, rows = json.loads(report.PAPER.read_text()), {}, []
-    for claim in claims:
+    """One row per claim of `claims`: its measured figures (mean ± sample std over seeds, as RULE
+    averages them), the seeds, the difference with its 95% interval, p, Holm's p and the verdict, all
+    from the result files under `results`. Holm's correction runs over every row of CLAIMS that has a
+    test, whichever rows are asked for. An attention claim has a row only where both sides have an
+    attention.json for MIN_ATTENTION_SEEDS seeds or more."""
+    rows = [r for r in all_claim_rows(results) if r["key"] in set(claims)]
+    return [{k: v for k, v in r.items() if k != "key"} for r in rows]
+
+
+def all_claim_rows(results: Path) -> list[dict]:
+    """claim_rows of every claim of CLAIMS, each with its claim tuple under "key"; computed once per
+    state of the result files (the pages ask for the rows many times)."""
+    stamp = (results.resolve(), tuple((p.as_posix(), p.stat().st_mtime_ns) for p in sorted(results.rglob("*.json*"))))
+    if stamp not in _ROWS:
+        _ROWS.clear()
+        _ROWS[stamp] = judged_rows(results)
+    return _ROWS[stamp]
+
+
+_ROWS: dict = {}
+
+
+def judged_rows(results: Path) -> list[dict]:
+    """The rows of every claim of CLAIMS with their verdicts (all_claim_rows, uncached)."""
+    paper, groups, rows, tested = json.loads(report.PAPER.read_text()), {}, [], []
+    for claim in CLAIMS:
         text, exp, ts_name, q, a, b, which = claim
         ts = envs.TASK_SETS[ts_name]
         if exp and exp not in groups:
             groups[exp] = report.finished(results / exp)
         runs = {k: groups[exp].get((ts_name, q, k)) for k in (a, b)} if exp else {}
-        row = {"claim": text, "experiment": exp, "task_set": ts_name, "quality": q, "a": a, "b": b, "tasks": which,
-               "paper": paper_figure(claim, paper), "paper_brief": paper_figure(claim, paper, brief=True)}
+        row = {"key": claim, "claim": text, "experiment": exp, "task_set": ts_name, "quality": q, "a": a, "b": b,
+               "tasks": which, "paper": paper_figure(claim, paper), "paper_brief": paper_figure(claim, paper, brief=True)}
         if b == "behaviour" and runs.get(a):
             ref = json.loads((results / exp / ts_name / f"behaviour-{q}.json").read_text())["reference"]
             runs[b] = [] if any(n not in ref for n in task_names(ts, which)) else None
@@ -242,19 +261,56 @@ def claim_rows(results: Path, claims=CLAIMS) -> list[dict]:
             continue
         va = seed_values(runs[a], ts, which)
         vb = level if b == "behaviour" else seed_values(runs[b], ts, which)
-        word, p = verdict(va, vb)
-        fmt = lambda v: f"{v.mean():.1f} ± {v.std():.1f}" if len(v) > 1 else f"{v[0]:.1f}"
+        d, lo, hi, p, _ = evidence.welch(va, vb)
         row["updates"] = "/".join(f"{n:,}" for n in sorted({r["steps"] * len(ts.train) for k in (a, b) for r in runs[k] or []}))
-        rows.append({**row, "measured": f"{fmt(va)} vs {fmt(vb)}", "seeds": f"{len(va)}"
-                     + ("" if len(vb) == 1 else f" + {len(vb)}"), "p": p, "verdict": word})
+        row.update(measured=f"{evidence.spread(va)} vs {evidence.spread(vb)}",
+                   seeds=f"{len(va)}" + ("" if len(vb) == 1 else f" + {len(vb)}"), p=p,
+                   difference=f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]", delta=claim_margin(results, claim, ts))
+        rows.append(row)
+        tested.append((row, va, vb))
+    m = len(tested)
+    for (row, va, vb), p_holm in zip(tested, evidence.holm([r["p"] for r, _, _ in tested])):
+        row.update(p_holm=float(p_holm), verdict=evidence.judge(va, vb, p_holm, row["delta"]))
+        if row["verdict"] == "inconclusive":
+            row["resolve"] = evidence.seeds_to_resolve(va, vb, evidence.ALPHA / m, row["delta"])
     return rows
+
+
+def claim_margin(results: Path, claim: tuple, ts: envs.TaskSet) -> float:
+    """delta of a claim row (evidence.margin): a return's is read off its folder's behaviour policy (its
+    mean return over the tasks it was measured on)."""
+    _, exp, ts_name, q, _, _, which = claim
+    key = report.metric(ts)[0] if which in ("source", "unseen", "all") else "percent"
+    if key != "return":
+        return evidence.margin(which, key)
+    ref = json.loads((results / exp / ts_name / f"behaviour-{q}.json").read_text())["reference"]
+    return evidence.margin(which, key, float(np.mean(list(ref.values()))))
+
+
+def resolve_text(r: dict) -> str:
+    """An inconclusive row's seeds to resolve it (evidence.seeds_to_resolve): "n seeds a side (verdict)",
+    "> MAX_SEEDS seeds a side" where none do."""
+    if r.get("verdict") != "inconclusive":
+        return ""
+    n, word = r["resolve"]
+    return f"{n} seeds a side ({word})" if n else f"> {evidence.MAX_SEEDS} seeds a side"
+
+
+VERDICTS = ("held", "reversed", "equivalent", "inconclusive", "not shown")
+
+
+def rule_text(results: Path) -> str:
+    """RULE with its numbers: the seeds averaged, the family's size, alpha and delta."""
+    m = sum("p" in r for r in all_claim_rows(results))
+    return RULE.format(late=report.LATE, m=m, alpha=evidence.ALPHA, points=evidence.DELTA_POINTS,
+                       ret=100 * evidence.DELTA_RETURN)
 
 
 def status_line(results: Path) -> str:
     """One sentence: how many of CLAIMS each verdict got, and the largest share of the paper's
     budget that a StarCraft trial behind them used."""
     rows = claim_rows(results)
-    counts = {w: sum(r["verdict"] == w for r in rows) for w in ("held", "level", "reversed", "not shown")}
+    counts = {w: sum(r["verdict"] == w for r in rows) for w in VERDICTS}
     share = max(r["steps"] for exp in dict.fromkeys(r["experiment"] for r in rows if r["experiment"] and r["verdict"] != "not shown")
                 for k, runs in report.finished(results / exp).items() if k[0] != "halfcheetah" for r in runs) / PAPER_STEPS
     return (f"Of the paper's {len(rows)} claims checked here, on this CPU at up to {100 * share:.1f}% of its "
@@ -263,44 +319,72 @@ def status_line(results: Path) -> str:
 
 def claims_table(results: Path, claims=CLAIMS, link: str = "results/") -> str:
     """The claims at a glance: RULE, then one row per claim (claim_rows)."""
-    lines = [RULE.format(late=report.LATE, p=P_LEVEL), "",
-             "| claim | ours: task set, data | paper | measured here | seeds | p | verdict |", "|---" * 7 + "|"]
+    lines = [rule_text(results), "",
+             "| claim | ours: task set, data | paper | measured here | seeds | difference [95% CI] | p | p (Holm) | "
+             "verdict | seeds to resolve |", "|---" * 10 + "|"]
     for r in claim_rows(results, claims):
         va, _, vb = r["measured"].partition(" vs ")
         measured = f"{r['a']} {va} vs {r['b']} {vb}" if r["measured"] else ""
         lines.append(f"| {r['claim']} | {where(r, results, link)} | {r['paper']} | {measured} | "
-                     f"{r.get('seeds', '')} | {p_text(r)} | {r['verdict']} |")
+                     f"{r.get('seeds', '')} | {r.get('difference', '')} | {p_text(r)} | {p_text(r, 'p_holm')} | "
+                     f"{r['verdict']} | {resolve_text(r)} |")
     return "\n".join(lines)
 
 
-def claims_brief(results: Path, claims=CLAIMS, link: str = "results/") -> str:
-    """The README's claims: one row per claim (claim_rows) with what was measured and the verdict,
-    the claim named once over its consecutive rows; the rule, the paper's figures and the seeds are
-    in claims_table (results/README.md)."""
-    lines = [f"Figures are A vs B as each claim names them (win rate %, HalfCheetah: return); the rule, the "
-             f"paper's sources and the seeds: [results/README.md]({link}README.md#claims).",
-             "", "| claim | ours: task set, data | paper | here | verdict (p) |", "|---" * 5 + "|"]
-    missing, refs, shown_claim = {}, {}, None                  # refs: the experiments' pages, linked by reference
+COMPARISONS = {"marine-easy-medium-curves": "marine_easy", "medium-comparisons": "marine_hard",
+               "stalker-zealot-comparisons": "stalker_zealot"}   # the three SMAC-like four-method comparisons
+HEADLINE = [c for c in CLAIMS if c[1] in COMPARISONS and c[4] == "stairs" and c[5] in ("updet-m", "odis", "hissd")
+            and c[6] == "unseen"]   # the README's rows: STAIRS against each baseline on the unseen tasks
+
+
+def claims_brief(results: Path, claims=HEADLINE, link: str = "results/") -> str:
+    """The README's claims: the verdict counts of the whole table, then one row per headline claim
+    (claim_rows) with what was measured, the difference and the verdict, the claim named once over its
+    consecutive rows; the rule, the other rows, the paper's sources and the seeds are in claims_table
+    (results/README.md)."""
+    every = claim_rows(results)
+    counts = ", ".join(f"{sum(r['verdict'] == w for r in every)} {w}" for w in VERDICTS)
+    lines = [f"All {len(every)} claim rows: {counts}. Below, the headline rows (STAIRS against each baseline on the "
+             f"unseen tasks of the three SMAC-like comparisons); figures are A vs B as each claim names them (win "
+             f"rate %, mean ± sample std over seeds); the rule, every row, the paper's sources and the seeds: "
+             f"[results/README.md]({link}README.md#claims).",
+             "", "| claim | ours: task set, data | paper | here | difference [95% CI] | verdict (p, Holm's p) |",
+             "|---" * 6 + "|"]
+    refs, shown_claim = {}, None                               # refs: the experiments' pages, linked by reference
     for r in claim_rows(results, claims):
-        if r["verdict"] == "not shown":                        # listed below the table, by task set and data
-            label = f"{r['task_set']} ({r['quality']}" + (f", {r['experiment']})" if r["experiment"] else ")")
-            missing.setdefault(label, []).append(r["claim"])
-            continue
         claim = "" if r["claim"] == shown_claim else r["claim"]
         shown_claim = r["claim"]
+        resolve = f"; resolved at {resolve_text(r)}" if r["verdict"] == "inconclusive" else ""
         lines.append(f"| {claim} | {where(r, results, link, refs)} | {r['paper_brief']} | {r['measured']} | "
-                     f"{r['verdict']} ({p_text(r)}) |")
-    if missing:
-        lines += ["", "Not shown yet (no result files with two seeds a side): "
-                  + "; ".join(f"{label}: {', '.join(dict.fromkeys(claims))}" for label, claims in missing.items()) + "."]
+                     f"{r.get('difference', '')} | {r['verdict']} ({p_text(r)}, {p_text(r, 'p_holm')}{resolve}) |")
     if refs:
         lines += [""] + [f"[{name}]: {target}" for name, target in refs.items()]
     return "\n".join(lines)
 
 
-def p_text(r: dict) -> str:
-    """A claim row's p-value as the tables print it ("" where it has none)."""
-    return "" if "p" not in r else "< 0.001" if r["p"] < 0.001 else f"{r['p']:.3f}"
+def aggregates_brief(results: Path, link: str = "results/") -> str:
+    """The README's aggregate table: per SMAC-like comparison, each method's IQM on the source and the
+    unseen tasks and P(STAIRS > it) on the unseen ones, with 95% intervals (report.aggregate_rows)."""
+    lines = ["Interquartile mean over (seed x task) scores (win rate %, each seed's last "
+             f"{report.LATE} evaluations) and the probability that STAIRS improves on each method, with "
+             "stratified-bootstrap 95% intervals; the tables and plots: each comparison's page.", "",
+             "| task set (page) | method | seeds | source IQM [95% CI] | unseen IQM [95% CI] | P(STAIRS > it), unseen |",
+             "|---" * 6 + "|"]
+    for exp, ts_name in COMPARISONS.items():
+        groups = report.finished(results / exp)
+        ts = envs.TASK_SETS[ts_name]
+        configs = {(q, label): runs for (t, q, label), runs in sorted(groups.items(), key=lambda kv: report.column_order(kv[0][2]))
+                   if t == ts_name and label in ("stairs", "updet-m", "odis", "hissd")}
+        for i, r in enumerate(report.aggregate_rows(ts, configs, report.metric(ts))):
+            first = f"[{ts_name}, {r['quality']}]({link}{exp}/README.md)" if i == 0 else ""
+            lines.append(f"| {first} | {r['algo']} | {r['seeds']} | {report.interval_text(r['iqm_source'])} | "
+                         f"{report.interval_text(r['iqm_unseen'])} | {report.interval_text(r.get('poi_unseen'), 2)} |")
+    return "\n".join(lines)
+
+
+def p_text(r: dict, key: str = "p") -> str:
+    """A claim row's p value (`key`: "p", or Holm's "p_holm") as the tables print it ("" where it has none)."""
+    return "" if key not in r else "< 0.001" if r[key] < 0.001 else f"{r[key]:.3f}"
 
 
 def where(r: dict, results: Path, link: str, refs: dict | None = None) -> str:
@@ -496,6 +580,7 @@ def page(out: Path, md: str, results: Path) -> str:
              "files of this folder; do not edit.", "", "## Command", "", *["    " + c for c in commands(groups)], "",
              "## Provenance", "", *provenance(out, groups), "", "## Tables", "", md, ""]
     lines += [f"![{ts} learning curves]({ts}/learning_curve.png)" for ts in sets]
+    lines += [f"![{ts}: IQM with 95% intervals]({ts}/aggregates.png)" for ts in sets if (out / ts / "aggregates.png").exists()]
     if mine:
         lines += ["", "## Claims tested here", "", claims_table(results, mine, link="../")]
     return "\n".join(lines) + "\n"
@@ -517,7 +602,9 @@ def index(results: Path) -> str:
     """results/README.md: one row per experiment folder (task set, data, budget, seeds, headline, link)."""
     lines = ["# Results", "", "Every experiment folder of this directory, generated by `python pages.py --pages` "
              "from its files (do not edit). Headline: the overall average of each configuration at its last "
-             "evaluation, mean ± std over seeds; the claims these results test are [below](#claims).", "",
+             "evaluation, mean ± std over seeds; the claims these results test are [below](#claims). Every ± of these "
+             "pages and of the README is the sample standard deviation over seeds (ddof = 1); intervals are 95% "
+             "unless a table says otherwise (evidence.py).", "",
              "| experiment | task set | data | budget | seeds | headline | page |", "|---|---|---|---|---|---|---|"]
     for name in EXPERIMENTS:
         out = results / name

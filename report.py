@@ -17,6 +17,7 @@ import numpy as np
 
 import attention
 import envs
+import evidence
 import learners
 import stairs
 import stairs_public
@@ -58,13 +59,11 @@ def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=learn
 
 def results_table(per_seed: list[dict], task_set, reference: dict, title: str,
                   what=learners.WIN_RATE) -> tuple[str, list[dict]]:
-    """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- std over seeds.
+    """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- sample std over seeds.
     `what` (learners.metric): the win rate in %, or the return of a MaMuJoCo task set."""
     key, label_, scale = what
     rows = []
-    def fmt(vals):
-        vals = scale * np.asarray(vals)
-        return f"{vals.mean():.1f} ± {vals.std():.1f}" if len(vals) > 1 else f"{vals.mean():.1f}"
+    fmt = lambda vals: evidence.spread(scale * np.asarray(vals))
     pct = " %" if key == "win_rate" else ""
     lines = [f"### {title}", "", f"| task | {label_} | behaviour policy{pct} |", "|---|---|---|"]
     groups = [("Source", list(task_set.train)), ("Unseen", [n for n in task_set.eval if n not in task_set.train])]
@@ -77,14 +76,19 @@ def results_table(per_seed: list[dict], task_set, reference: dict, title: str,
             ref = reference.get(n)
             lines.append(f"| {n} | {fmt(vals)} | {'n/a' if ref is None else f'{scale * ref:.1f}'} |")
             rows.append({"task": n, "group": label.lower(), f"{key}_mean": float(np.mean(vals)),
-                         f"{key}_std": float(np.std(vals)), "seeds": len(vals), f"behaviour_{key}": ref})
+                         f"{key}_std": seed_sd(vals), "seeds": len(vals), f"behaviour_{key}": ref})
     for label, names in groups + [("Overall", list(task_set.eval))]:
         if names:
             per = [np.mean([r["results"][n][key] for n in names]) for r in per_seed]
             lines.append(f"| *{label} avg* | {fmt(per)} | |")
             rows.append({"task": f"{label.lower()}_avg", "group": "avg", f"{key}_mean": float(np.mean(per)),
-                         f"{key}_std": float(np.std(per)), "seeds": len(per), f"behaviour_{key}": None})
+                         f"{key}_std": seed_sd(per), "seeds": len(per), f"behaviour_{key}": None})
     return "\n".join(lines), rows
+
+
+def seed_sd(vals) -> float | None:
+    """A results row's spread: the sample std over seeds (evidence.sd), None for one seed."""
+    return evidence.sd(vals) if len(vals) > 1 else None
 
 
 def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
@@ -157,9 +161,10 @@ def metric(ts: envs.TaskSet) -> tuple[str, str, float]:
 
 
 def cell(row: dict, what=learners.WIN_RATE) -> str:
+    """'mean ± sample std' of a results row (the mean alone for one seed)."""
     key, _, scale = what
-    m, s = scale * row[f"{key}_mean"], scale * row[f"{key}_std"]
-    return f"{m:.1f} ± {s:.1f}" if row["seeds"] > 1 else f"{m:.1f}"
+    m = scale * row[f"{key}_mean"]
+    return f"{m:.1f} ± {scale * row[f'{key}_std']:.1f}" if row["seeds"] > 1 else f"{m:.1f}"
 
 
 def average_tasks(rows: list[dict]) -> dict[str, list[str]]:
@@ -193,7 +198,7 @@ def averages_table(title: str, q: str, table: dict, labels: list[str], table4: d
     `table4` (the paper's ablation numbers of this task set) those beside."""
     head = ["configuration", "seeds", "source avg", "unseen avg", "overall avg"]
     head += ["paper Table 4: seen", "paper Table 4: unseen"] if table4 is not None else []
-    lines = [f"### {title}, average {what[1]} (mean ± std over seeds)", "",
+    lines = [f"### {title}, average {what[1]} (mean ± sample std over seeds)", "",
              "| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for label in labels:
         avg = {r["task"]: r for r in table[(q, label)] if r["group"] == "avg"}
@@ -228,7 +233,7 @@ def late_average(runs: list[dict], names: list[str], key: str, k: int = LATE) ->
 
 def late_table(ts, configs: dict, what=learners.WIN_RATE) -> str:
     """The number of seeds and the source / unseen / overall averages of each configuration over the
-    last LATE evaluations (late_average), mean ± std over seeds: a level less sensitive to where a
+    last LATE evaluations (late_average), mean ± sample std over seeds: a level less sensitive to where a
     noisy curve ends."""
     key, label, _ = what
     groups = {"source avg": list(ts.train), "unseen avg": [n for n in ts.eval if n not in ts.train],
@@ -238,11 +243,90 @@ def late_table(ts, configs: dict, what=learners.WIN_RATE) -> str:
         cells = []
         for names in groups.values():
             per, updates = late_average(runs, names, key)
-            cells.append(cell({f"{key}_mean": per.mean(), f"{key}_std": per.std(), "seeds": len(per)}, what))
+            cells.append(cell({f"{key}_mean": per.mean(), f"{key}_std": seed_sd(per), "seeds": len(per)}, what))
         lines.append(f"| {algo} ({q}) | {len(runs)} | {', '.join(map(str, updates))} | " + " | ".join(cells) + " |")
-    return "\n".join([f"### {ts.name}: average {label} over the last {LATE} evaluations (mean ± std over seeds)", "",
+    return "\n".join([f"### {ts.name}: average {label} over the last {LATE} evaluations (mean ± sample std over seeds)", "",
                       "| configuration | seeds | updates | " + " | ".join(groups) + " |", "|---" * (len(groups) + 3) + "|",
                       *lines])
+
+
+def task_scores(runs: list[dict], names: list[str], key: str, scale: float) -> np.ndarray:
+    """Per seed and task, the late_average of that task alone (x `scale`) -> [seeds, tasks]."""
+    return np.stack([scale * late_average(runs, [n], key)[0] for n in names], axis=1)
+
+
+def aggregate_rows(ts, configs: dict, what=learners.WIN_RATE) -> list[dict]:
+    """Per configuration with two or more seeds, the interquartile mean of its (seed x task) scores
+    (task_scores) on the source and on the unseen tasks with stratified-bootstrap 95% intervals and, for
+    every configuration beside STAIRS of the same quality, the probability that STAIRS improves on it
+    (evidence.iqm_interval, evidence.poi_interval)."""
+    key, _, scale = what
+    parts = {"source": list(ts.train), "unseen": [n for n in ts.eval if n not in ts.train]}
+    rows = []
+    for (q, algo), runs in configs.items():
+        if len(runs) < 2:
+            continue
+        row = {"quality": q, "algo": algo, "seeds": len(runs)}
+        for part, names in parts.items():
+            if not names:
+                continue
+            row[f"iqm_{part}"] = evidence.iqm_interval(task_scores(runs, names, key, scale))
+            base = configs.get((q, "stairs"))
+            if algo != "stairs" and base and len(base) > 1:
+                row[f"poi_{part}"] = evidence.poi_interval(task_scores(base, names, key, scale),
+                                                           task_scores(runs, names, key, scale))
+        rows.append(row)
+    return rows
+
+
+def interval_text(v: tuple | None, digits: int = 1) -> str:
+    """'x [lo, hi]' of an (estimate, lo, hi), "" for none."""
+    return "" if v is None else f"{v[0]:.{digits}f} [{v[1]:.{digits}f}, {v[2]:.{digits}f}]"
+
+
+def aggregate_table(ts, configs: dict, what=learners.WIN_RATE) -> str:
+    """The aggregate_rows as a Markdown table ("" where no configuration has two seeds)."""
+    rows = aggregate_rows(ts, configs, what)
+    if not rows:
+        return ""
+    lines = [f"### {ts.name}: aggregates over (seed x task) scores, last {LATE} evaluations", "",
+             f"IQM: the interquartile mean of every seed's {what[1]} on every task of the partition (each task's "
+             f"score is the seed's average over its last {LATE} evaluations); P(STAIRS > it): the probability that a "
+             "random STAIRS seed scores above a random seed of the configuration on a task, averaged over tasks. "
+             f"Intervals: stratified percentile bootstrap, 95%, {evidence.N_RESAMPLES:,} resamples (the seeds of "
+             "each task resampled apart; evidence.py).", "",
+             "| configuration | seeds | source IQM [95% CI] | unseen IQM [95% CI] | P(STAIRS > it), source | "
+             "P(STAIRS > it), unseen |", "|---" * 6 + "|"]
+    for r in rows:
+        lines.append(f"| {r['algo']} ({r['quality']}) | {r['seeds']} | " + " | ".join(
+            interval_text(r.get(k), 2 if k.startswith("poi") else 1)
+            for k in ("iqm_source", "iqm_unseen", "poi_source", "poi_unseen")) + " |")
+    return "\n".join(lines)
+
+
+def plot_aggregates(ts, configs: dict, path: Path, what=learners.WIN_RATE) -> bool:
+    """The IQM with its 95% interval of each configuration (rows), source and unseen tasks side by
+    side (aggregate_rows); returns whether there was anything to draw."""
+    rows = aggregate_rows(ts, configs, what)
+    parts = [p for p in ("source", "unseen") if rows and f"iqm_{p}" in rows[0]]
+    if not rows:
+        return False
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(parts), figsize=(4.2 * len(parts), 0.45 * len(rows) + 1.2), sharey=True, squeeze=False)
+    labels = [f"{r['algo']} ({r['quality']}, {r['seeds']} seeds)" for r in rows]
+    for ax, part in zip(axes[0], parts):
+        est = np.array([r[f"iqm_{part}"] for r in rows])                     # [configs, (iqm, lo, hi)]
+        y = np.arange(len(rows))[::-1]
+        ax.errorbar(est[:, 0], y, xerr=[est[:, 0] - est[:, 1], est[:, 2] - est[:, 0]], fmt="o", capsize=3)
+        ax.set(title=f"{ts.name}: {part} tasks", xlabel=f"IQM {what[1]} (95% CI)", yticks=y)
+        ax.set_yticklabels(labels, fontsize=8)
+        ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
 
 
 VALUES = {"q_taken": "Q_tot", "td": "TD loss"}   # terms of the objective of §4.4 (eqs. (6), (7)) that train.py logs
@@ -305,7 +389,7 @@ def attention_values(runs: list[dict], key: str) -> np.ndarray:
 
 def spread_cells(values: list[np.ndarray]) -> str:
     """Table cells "mean ± std" over seeds of each array of per-seed values (one seed: the value; none: n/a)."""
-    return " | ".join(cell({"v_mean": v.mean(), "v_std": v.std(), "seeds": len(v)}, ("v", "", 1.0)) if len(v) else "n/a"
+    return " | ".join(cell({"v_mean": v.mean(), "v_std": seed_sd(v), "seeds": len(v)}, ("v", "", 1.0)) if len(v) else "n/a"
                       for v in values)
 
 
@@ -319,7 +403,7 @@ def attention_table(ts_name: str, configs: dict) -> str:
             lines.append(f"| {algo} ({q}) | {n} | " + spread_cells([attention_values(runs, k) for k in ATTENTION_COLUMNS]) + " |")
     if not lines:
         return ""
-    return "\n".join([f"### {ts_name}: attention of the final greedy policy (%, mean ± std over seeds)", "",
+    return "\n".join([f"### {ts_name}: attention of the final greedy policy (%, mean ± sample std over seeds)", "",
                       "The own token's query in the last Spatial-Former layer application, over every task of the set "
                       "(attention.json): its entropy normalised by log(number of live keys) (100 = uniform), its weight "
                       "on the history tokens, and on the enemy the agent attacks (at the steps it attacks).", "",
@@ -403,7 +487,7 @@ def report(out: Path) -> str:
                 if algo in algos[q] and per_task:
                     header.append(f"{q}: {algo} (paper)")
                     cols.append(paper_column(per_task, first))
-        lines = [f"### {ts_name}: {what[1]}, mean ± std over seeds", "",
+        lines = [f"### {ts_name}: {what[1]}, mean ± sample std over seeds", "",
                  "| task | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
         for i, row in enumerate(first):
             if i == 0 or (row["group"] != first[i - 1]["group"] and row["group"] != "avg"):
@@ -421,6 +505,9 @@ def report(out: Path) -> str:
                                              table, ["stairs", *options], what=what)]
         configs = {c: groups[(ts_name, *c)] for c in columns}
         lines += ["", late_table(ts, configs, what)]
+        agg = aggregate_table(ts, configs, what)
+        if agg and plot_aggregates(ts, configs, ts_dir / "aggregates.png", what):
+            lines += ["", agg]
         att = attention_table(ts_name, configs)
         lines += ["", att, "", attention_layers_table(ts_name, configs)] if att else []
         values = values_table(ts_name, configs)
@@ -450,8 +537,9 @@ def column_order(label: str) -> tuple[int, int]:
 
 
 def plot_curves(configs: dict, ts, refs: dict, path: Path, what=learners.WIN_RATE):
-    """Source and unseen average win rate (or return: `what`, learners.metric) vs update, mean (line) and
-    std (band) over seeds; the behaviour policy's average of each quality as a dashed line."""
+    """Source and unseen average win rate (or return: `what`, learners.metric) vs update, mean over seeds
+    (line) with its 95% t interval (band, evidence.mean_band); the behaviour policy's average of each
+    quality as a dashed line."""
     key, label, scale = what
     import matplotlib
     matplotlib.use("Agg")
@@ -461,9 +549,9 @@ def plot_curves(configs: dict, ts, refs: dict, path: Path, what=learners.WIN_RAT
     for (q, algo), runs in configs.items():
         for ax, names in zip(axes, (ts.train, unseen)):
             updates, per = curve(runs, names, key)
-            per = per * scale                                                          # [seeds, evals]
-            ax.plot(updates, per.mean(0), "o-", ms=3, label=f"{algo} ({q})")
-            ax.fill_between(updates, per.mean(0) - per.std(0), per.mean(0) + per.std(0), alpha=0.2)
+            mean, lo, hi = evidence.mean_band(per * scale)                             # per: [seeds, evals]
+            ax.plot(updates, mean, "o-", ms=3, label=f"{algo} ({q})")
+            ax.fill_between(updates, lo, hi, alpha=0.2)
     for q, ref in refs.items():
         for ax, names in zip(axes, (ts.train, unseen)):
             if ref and all(n in ref for n in names):

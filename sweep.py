@@ -34,12 +34,14 @@ Layout of --out DIR (deterministic, so a second invocation finds everything):
     DIR/<task_set>-<quality>-<algo>/results.*    that configuration over its seeds (train.py's table)
     DIR/<task_set>/results.{md,csv,json}         the paper's layout: rows = source tasks, unseen
                                                  tasks, averages; columns = quality x algorithm
-                                                 (mean +- std over seeds), the behaviour policy and
+                                                 (mean +- sample std over seeds), the behaviour policy and
                                                  the paper's number where it has one; a Table-4
                                                  layout when ablations ran; the averages over
                                                  the last 3 evaluations; training speed
-    DIR/<task_set>/learning_curve.png            source / unseen average vs update, mean +- std over
-                                                 seeds, the behaviour policy's level dashed
+    DIR/<task_set>/learning_curve.png            source / unseen average vs update, mean and its 95%
+                                                 t interval over seeds, the behaviour level dashed
+    DIR/<task_set>/aggregates.png                each configuration's IQM over (seed x task) scores
+                                                 with its stratified-bootstrap 95% interval
     DIR/<task_set>/behaviour-<quality>.json      train.py's behaviour_reference, computed once
     DIR/sweep.json                               the last invocation: ran, skipped, resumed, failed
 """

@@ -564,7 +564,7 @@ def test_report_and_claims_show_the_attention_of_the_trials(tmp_path):
     updet, ours = [0.95, 0.97, 0.96], [0.50, 0.55]
     fake_sweep(results / "cn-sweep", {"stairs": ours, "updet-m": updet})
     md = report.report(results / "cn-sweep")
-    fmt = lambda v: f"{100 * np.mean(v):.1f} ± {100 * np.std(v):.1f}"
+    fmt = lambda v: f"{100 * np.mean(v):.1f} ± {100 * np.std(v, ddof=1):.1f}"
     assert f"| stairs (expert) | 2 | {fmt(ours)} | {fmt(np.array(ours) / 2)} | n/a |" in md
     assert f"| updet-m (expert) | 3 | {fmt(updet)} |" in md
     assert f"| stairs (expert) | layer1.rec1 | own | 2 | {fmt(ours)} | {fmt(np.array(ours) / 2)} | n/a |" in md  # folded table

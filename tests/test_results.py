@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import envs
+import evidence
 import learners
 import pages
 import report
@@ -74,21 +75,21 @@ def test_readme_commands_parse_against_the_command_lines():
         sweep.parse_args(argv)
 
 
-@given(st.lists(st.floats(0, 1), min_size=2, max_size=6), st.lists(st.floats(0, 1), min_size=2, max_size=6))
-@settings(deadline=None)
-def test_verdict_follows_its_stated_rule(a, b):
-    """Oracle: scipy's Welch test; shifting A far above B holds, far below reverses, and the verdict
-    of (a, b) mirrors that of (b, a)."""
-    from scipy import stats
-    a, b = np.array(a), np.array(b)
-    word, p = pages.verdict(a, b)
-    t, want = stats.ttest_ind(a, b, equal_var=False)
-    if np.isfinite(want):
-        assert p == pytest.approx(want)
-        assert word == ("level" if want >= pages.P_LEVEL else "held" if t > 0 else "reversed")
-    assert pages.verdict(a + 10, b + np.linspace(0, 1e-3, len(b)))[0] == "held"
-    assert pages.verdict(a - 10, b + np.linspace(0, 1e-3, len(b)))[0] == "reversed"
-    assert {word, pages.verdict(b, a)[0]} in ({"level"}, {"held", "reversed"})
+def test_claim_verdicts_follow_the_stated_rule():
+    """Every shown row of the claims table: its p is Welch's on the row's seeds, its Holm p the
+    correction over all rows with a test, and its verdict evidence.judge's on those (the rule's one
+    implementation, tested in tests/test_evidence.py); an inconclusive row names the seeds to resolve it."""
+    rows = [r for r in pages.claim_rows(ROOT / "results") if "p" in r]
+    np.testing.assert_allclose([r["p_holm"] for r in rows], evidence.holm([r["p"] for r in rows]))
+    assert {r["verdict"] for r in rows} <= {"held", "reversed", "equivalent", "inconclusive"}
+    for r in rows:
+        if r["verdict"] in ("held", "reversed"):
+            assert r["p_holm"] < evidence.ALPHA and r["difference"].startswith("+" if r["verdict"] == "held" else "-")
+        else:
+            assert r["p_holm"] >= evidence.ALPHA
+        assert (r["verdict"] == "inconclusive") == bool(pages.resolve_text(r)), r["claim"]
+    table = pages.claims_table(ROOT / "results")
+    assert f"Holm-corrected over the {len(rows)} rows" in table
 
 
 def test_claims_read_the_committed_trials():
@@ -101,37 +102,55 @@ def test_claims_read_the_committed_trials():
     ratio = lambda algo: 100 * np.array([json.loads(f.read_text())["dormant_ratio"] for f in sorted(
         (results / "marine-easy-medium-curves" / f"marine_easy-medium-{algo}").glob("seed*/summary.json"))])
     wo_t, base = ratio("wo_temporal"), ratio("stairs")
-    assert len(wo_t) == 3 and dormant[0]["measured"] == f"{wo_t.mean():.1f} ± {wo_t.std():.1f} vs {base.mean():.1f} ± {base.std():.1f}"
+    sd = lambda v: np.std(v, ddof=1)                                       # every ± is a sample std
+    assert len(wo_t) == 3 and dormant[0]["measured"] == f"{wo_t.mean():.1f} ± {sd(wo_t):.1f} vs {base.mean():.1f} ± {sd(base):.1f}"
     assert [r["verdict"] for r in rows if not r["experiment"]] == ["not shown"]
     table = pages.claims_table(results, pages.CLAIMS[:1])
     assert table.index("Rule:") < table.index("| claim |")
 
 
-def test_the_readme_claims_are_the_full_tables_rows_in_brief():
-    """Every shown row of the README's brief claims table has the full table's measured figures and
-    verdict, and the paper's figures of the full row (its numbers, without the algorithm names), the
-    claim named on its first row only; the claims not shown are listed under it, by task set and data."""
+def test_the_readme_claims_are_the_full_tables_headline_rows_in_brief():
+    """The README's brief claims: the verdict counts of the full table, then its headline rows with
+    the full rows' measured figures, difference and verdict, and the paper's figures of the full row
+    (its numbers, without the algorithm names), the claim named on its first row only."""
     results = ROOT / "results"
     rows, brief = pages.claim_rows(results), pages.claims_brief(results)
-    shown = [r for r in rows if r["verdict"] != "not shown"]
+    head = pages.claim_rows(results, pages.HEADLINE)
+    assert len(head) == 9 and all(r["a"] == "stairs" and r["tasks"] == "unseen" for r in head)
+    counts = ", ".join(f"{sum(r['verdict'] == w for r in rows)} {w}" for w in pages.VERDICTS)
+    assert f"All {len(rows)} claim rows: {counts}." in brief
     cells = [line.split(" | ")[0].removeprefix("|").strip() for line in brief.splitlines() if line.startswith("| ")][1:]
     named, read = [c for c in cells if c], []
     for c in cells:
         read.append(c or read[-1])                                               # an empty cell: the claim above
-    assert read == [r["claim"] for r in shown] and len(named) == len(set(named)), "a claim is not named once over its rows"
-    missing = brief.split("Not shown yet")[1]
-    for r in rows:
-        if r["verdict"] == "not shown":
-            label = f"{r['task_set']} ({r['quality']}" + (f", {r['experiment']})" if r["experiment"] else ")")
-            assert r["claim"] in missing.split(label + ": ")[1].split(";")[0], (label, r["claim"])
-            continue
-        assert f"| {r['paper_brief']} | {r['measured']} | {r['verdict']}" in brief, r["claim"]
+    assert read == [r["claim"] for r in head] and len(named) == len(set(named)), "a claim is not named once over its rows"
+    for r in head:
+        assert f"| {r['paper_brief']} | {r['measured']} | {r['difference']} | {r['verdict']} (" in brief, r["claim"]
         for number in r["paper_brief"].split(" vs "):
-            assert number in ("figure", "figures", "not transcribed") or number in r["paper"], (r["claim"], number)
+            assert number in r["paper"], (r["claim"], number)
     used = set(re.findall(r"\]\[([^\]]+)\]", brief))                # the rows' reference links ...
     defined = dict(re.findall(r"^\[([^\]]+)\]: (\S+)$", brief, re.M))  # ... and their targets
-    assert used == set(defined) == {r["experiment"] for r in shown if r["experiment"] and (results / r["experiment"]).is_dir()}
+    assert used == set(defined) == set(pages.COMPARISONS)
     assert all((ROOT / target).is_file() for target in defined.values()), defined
+
+
+def test_every_spread_of_the_tables_is_the_sample_std_of_the_trial_files():
+    """Each configuration's results.json row of every committed sweep folder: the mean and the sample
+    std (ddof = 1) over its seeds' summary.json final evaluations, recomputed here; and each shown cell."""
+    checked = 0
+    for rows_file in sorted((ROOT / "results").glob("*/*-*/results.json")):
+        summaries = [json.loads(f.read_text()) for f in sorted(rows_file.parent.glob("seed*/summary.json"))]
+        if not summaries:
+            continue
+        rows = json.loads(rows_file.read_text())["rows"]
+        for row in rows:
+            key = "win_rate" if "win_rate_mean" in row else "return"
+            names = [row["task"]] if row["group"] != "avg" else report.average_tasks(rows)[row["task"]]
+            vals = np.array([np.mean([s["results"][n][key] for n in names]) for s in summaries])   # [seeds]
+            assert row[f"{key}_mean"] == pytest.approx(vals.mean())
+            assert row[f"{key}_std"] == (pytest.approx(np.std(vals, ddof=1)) if len(vals) > 1 else None)
+            checked += 1
+    assert checked > 500                                   # every row of every folder
 
 
 def test_an_empty_readme_block_is_filled_and_the_text_after_it_kept(tmp_path):
@@ -283,7 +302,7 @@ def test_behaviour_column_averages_only_complete_groups():
 
 
 def test_halfcheetah_report_shows_returns_beside_the_papers(tmp_path):
-    """A MaMuJoCo sweep's tables are episode returns (not win rates x 100): mean ± std over seeds, the
+    """A MaMuJoCo sweep's tables are episode returns (not win rates x 100): mean ± sample std over seeds, the
     datasets' return as the behaviour column, and the paper's STAIRS and UPDeT-BC numbers beside."""
     ts = envs.TASK_SETS["halfcheetah"]
     out = tmp_path / "sweep"
@@ -303,15 +322,15 @@ def test_halfcheetah_report_shows_returns_beside_the_papers(tmp_path):
                                              + json.dumps({"update": 12, "eval": r}) + "\n")
             (d / "summary.json").write_text(json.dumps({"results": r}))
     md = report.report(out)
-    assert "### halfcheetah: return, mean ± std over seeds" in md
+    assert "### halfcheetah: return, mean ± sample std over seeds" in md
     header = next(x for x in md.splitlines() if x.startswith("| task |"))
     assert header == ("| task | medium: stairs | medium: updet-bc | medium: behaviour | medium: stairs (paper) "
                       "| medium: updet-bc (paper) |")
     row = next(x for x in md.splitlines() if x.startswith("| hc-2-2-2 |")).split(" | ")
     k = ts.eval.index("hc-2-2-2")
-    assert row[1:] == [f"{100.0 * k + 6:.1f} ± 5.0", f"{100.0 * k + 5:.1f} ± 5.0", "2001.0", "1410.6", "-66.4 |"]
+    assert row[1:] == [f"{100.0 * k + 6:.1f} ± 7.1", f"{100.0 * k + 5:.1f} ± 7.1", "2001.0", "1410.6", "-66.4 |"]   # sd of x, x + 10
     overall = next(x for x in md.splitlines() if x.startswith("| *Overall avg* |")).split(" | ")
-    assert overall[1] == f"{np.mean([returns[('stairs', s)][n]['return'] for s in (0, 1) for n in ts.eval]):.1f} ± 5.0"
+    assert overall[1] == f"{np.mean([returns[('stairs', s)][n]['return'] for s in (0, 1) for n in ts.eval]):.1f} ± 7.1"
     assert overall[-1] == "*-6.1* |" and (out / "halfcheetah" / "learning_curve.png").stat().st_size > 0
 
 
@@ -350,7 +369,7 @@ def test_report_has_the_late_averages_of_the_committed_marine_hard_trials():
     assert len(updates) == report.LATE and len(per) == 3
     row = next(x for x in md.splitlines() if x.startswith("| stairs (medium) |")).split(" | ")
     assert row[1:3] == ["3", ", ".join(map(str, updates))]
-    assert row[-1] == f"{100 * per.mean():.1f} ± {100 * per.std():.1f} |"
+    assert row[-1] == f"{100 * per.mean():.1f} ± {100 * per.std(ddof=1):.1f} |"
 
 
 @given(logged=st.sets(st.integers(1, 30)), last=st.integers(1, 30))
@@ -386,7 +405,7 @@ def test_attention_layers_table_is_every_seeds_attention_json_averaged():
             for kind in files[0]["all"][layer]:
                 got = rows[(f"{algo} (medium)", layer, kind)]
                 vals = [[100 * f["all"][layer][kind][k] for f in files] for k in ("entropy", "history_mass", "attacked_mass")]
-                fmt = (lambda v: f"{np.mean(v):.1f} ± {np.std(v):.1f}") if len(files) > 1 else (lambda v: f"{v[0]:.1f}")
+                fmt = (lambda v: f"{np.mean(v):.1f} ± {np.std(v, ddof=1):.1f}") if len(files) > 1 else (lambda v: f"{v[0]:.1f}")
                 assert got == [str(len(files)), *map(fmt, vals)], (algo, layer, kind)
                 n_rows += 1
         assert n_rows == sum(1 for k in rows if k[0] == f"{algo} (medium)")

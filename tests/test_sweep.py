@@ -68,17 +68,17 @@ def swept(tmp_path_factory, data_dir):
 
 
 def by_hand(out, algo, seeds):
-    """mean/std over seeds per task and per group average, from each trial's summary.json."""
+    """mean / sample std over seeds per task and per group average, from each trial's summary.json."""
     results = [json.loads((out / f"cn-expert-{algo}" / f"seed{s}" / "summary.json").read_text())["results"]
                for s in seeds]
     unseen = [n for n in CN.eval if n not in CN.train]
     want = {}
     for n in CN.eval:
         vals = [r[n]["win_rate"] for r in results]
-        want[n] = (np.mean(vals), np.std(vals))
+        want[n] = (np.mean(vals), np.std(vals, ddof=1))
     for label, names in (("source_avg", CN.train), ("unseen_avg", unseen), ("overall_avg", CN.eval)):
         per = [np.mean([r[n]["win_rate"] for n in names]) for r in results]
-        want[label] = (np.mean(per), np.std(per))
+        want[label] = (np.mean(per), np.std(per, ddof=1))
     return want
 
 
@@ -128,7 +128,7 @@ def test_report_rebuilds_the_tables_from_the_trial_files(swept, tmp_path):
     (out / "cn-expert-updet-m" / "seed1" / "summary.json").unlink()
     sweep.main(["--report", str(out)])
     rows = table(out)
-    assert (rows[("stairs", "cn-2")]["win_rate_mean"], rows[("stairs", "cn-2")]["win_rate_std"]) == (0.5, 0.25)
+    assert (rows[("stairs", "cn-2")]["win_rate_mean"], rows[("stairs", "cn-2")]["win_rate_std"]) == pytest.approx((0.5, np.std([0.25, 0.75], ddof=1)))
     assert rows[("stairs", "source_avg")]["win_rate_mean"] == pytest.approx(np.mean([(0.25 + 1.0) / 2, 0.75 / 2]))
     assert rows[("stairs", "overall_avg")]["win_rate_mean"] == pytest.approx((1.75 / 4 + 1.25 / 4) / 2)
     assert rows[("updet-m", "cn-2")]["seeds"] == 1

@@ -47,7 +47,7 @@ def test_cli_smoke_run_prints_the_paper_table(tmp_path, data_dir):
     tasks = [r["task"] for r in rows]
     assert tasks == ["cn-2", "cn-4", "cn-3", "cn-5", "source_avg", "unseen_avg", "overall_avg"]
     assert datasets.load_dataset(data_dir / "grid" / "cn-4" / "expert" / "part_0.h5")["obs"].shape[2:] == (4, 16)  # cn: grid
-    assert all(0.0 <= r["win_rate_mean"] <= 1.0 and r["win_rate_std"] == 0.0 for r in rows)
+    assert all(0.0 <= r["win_rate_mean"] <= 1.0 and r["win_rate_std"] is None for r in rows)   # one seed: no spread
     by = {r["task"]: r["win_rate_mean"] for r in rows}
     assert by["overall_avg"] == pytest.approx(np.mean([by[t] for t in ("cn-2", "cn-3", "cn-4", "cn-5")]))
     assert rows[0]["behaviour_win_rate"] is not None and 0.0 <= rows[0]["behaviour_win_rate"] <= 1.0
