@@ -251,7 +251,8 @@ class TD3BCLearner:
         self.policy, self.opt = self.nets["actor"], stairs_td3bc.td3bc_optimisers(self.nets)
 
     def update(self, batch: stairs_td3bc.JointBatch, gen: torch.Generator, update: int) -> tuple[dict, float]:
-        return stairs_td3bc.td3bc_update(self.nets, self.opt, batch, update, gen, precision=self.args.precision), float("nan")
+        info = stairs_td3bc.td3bc_update(self.nets, self.opt, batch, update, gen, precision=self.args.precision)
+        return info, info.pop("grad_norm")                   # the critic step's gradient norm (none is clipped)
 
     @staticmethod
     def acting(net: stairs_td3bc.JointNet, task: envs.Task, device, norm: dict | None = None) -> "ActorPolicy":

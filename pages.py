@@ -506,11 +506,10 @@ def provenance(out: Path, groups: dict) -> list[str]:
     lines = ["| | |", "|---|---|"]
     sw = sweep_files(out)
     if sw["files"]:
-        resumed = ", ".join(f"{k} (from update {v})" for k, v in sw["resumed"].items()) or "none"
         lines += [f"| sweep records | {', '.join(sw['files'])} |",
                   f"| wall time | {sw['wall_s']:.0f} s ({sw['wall_s'] / 3600:.2f} h) over {sw['ran']} trials run"
-                  f" ({sw['skipped']} skipped as already finished) |",
-                  f"| resumed trials | {resumed} |"]
+                  f" ({sw['skipped']} skipped as already finished) |"]
+    lines.append(f"| resumed trials | {', '.join(f'{k} ({v})' for k, v in resumed_trials(out, sw).items()) or 'none'} |")
     for f in sorted(out.glob("*.csv")):
         lines.append(f"| per-trial wall times | [{f.name}]({f.name}) |")
     for key in (k for k in groups if k != "_dirs"):
@@ -522,6 +521,24 @@ def provenance(out: Path, groups: dict) -> list[str]:
                      f"per trial" + (f"; peak RSS {min(rss):.2f}-{max(rss):.2f} GiB" if rss else "") + " |")
     lines += attempt_lines(out)
     return lines
+
+
+def resumed_trials(out: Path, sw: dict) -> dict[str, str]:
+    """{trial: where it resumed} of every finished trial that resumed from a checkpoint, by any record
+    that says so: the sweep records, an attempt of its attempts.jsonl that started after update 0, or
+    (a trial without attempts.jsonl) the resume path its config.json keeps."""
+    found = {k: {v} for k, v in sw["resumed"].items()}                 # trial -> the updates it resumed at
+    unrecorded = set()
+    for summary in sorted(out.glob("*/seed*/summary.json")):
+        d, name = summary.parent, summary.parent.relative_to(out).as_posix()
+        if (d / "attempts.jsonl").exists():
+            starts = {r["from_update"] for r in map(json.loads, (d / "attempts.jsonl").read_text().splitlines())}
+            found.setdefault(name, set()).update(u for u in starts if u > 0)
+        elif json.loads((d / "config.json").read_text())["args"].get("resume"):
+            unrecorded.add(name)
+    text = {k: "from update " + ", ".join(map(str, sorted(v))) for k, v in found.items() if v}
+    text.update({k: "from a checkpoint, update not recorded: config.json's args.resume" for k in unrecorded - set(text)})
+    return dict(sorted(text.items()))
 
 
 def attempt_lines(out: Path) -> list[str]:
@@ -536,7 +553,9 @@ def attempt_lines(out: Path) -> list[str]:
     for d, recs in logs.items():
         started = [r for r in recs if "finished" not in r]
         ends = [r["from_update"] for r in started[1:]] + ["end"]
-        commits = ", ".join(f"{short_commit(r['commit'])} (updates {r['from_update']}-{e})" for r, e in zip(started, ends))
+        commits = ", ".join(f"{short_commit(r['commit'])} (updates {r['from_update']}-{e}"
+                            + (f", {r['threads']} thread{'s' if r['threads'] != 1 else ''})" if "threads" in r else ")")
+                            for r, e in zip(started, ends))
         wall = sum(r["wall_s"] for r in recs if "wall_s" in r)
         gaps = ", ".join(f"{a}-{b}" if a < b else f"{a}" for a, b in record_gaps(d / "metrics.jsonl"))
         lines.append(f"| {d.parent.name}/{d.name} | commits {commits}; {len(started)} attempt{'s' if len(started) != 1 else ''}, the finishing one "

@@ -291,19 +291,28 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float):
             p_t.lerp_(p, tau)
 
 
+def gradient_norm(params) -> torch.Tensor:
+    """The 2-norm of the gradients of `params` taken together (those without a gradient left out)."""
+    with torch.no_grad():
+        norms = [torch.linalg.vector_norm(p.grad.float()) for p in params if p.grad is not None]
+        return torch.linalg.vector_norm(torch.stack(norms)) if norms else torch.tensor(0.0)
+
+
 def td3bc_update(nets: nn.ModuleDict, opts: dict, batch: JointBatch, update: int,
                  generator: torch.Generator | None = None, precision: str = "fp32") -> dict:
     """Update number `update` (0, 1, ...) of TD3+BC: one critic step; on every policy_delay-th update
     ((update + 1) % policy_delay == 0) one actor step and, with target_update "polyak", the soft
     update of every target network; with "hard" a copy of all of them every target_interval updates.
     Returns the diagnostics of both losses: "loss" and "td" the critic loss, "reg" the BC term (NaN on
-    an update without an actor step), "actor_loss", "q_taken", "q_pi", "target", "lambda"."""
+    an update without an actor step), "actor_loss", "q_taken", "q_pi", "target", "lambda", and
+    "grad_norm", the norm of the critic step's gradient (TD3+BC clips no gradient; read, not changed)."""
     cfg = nets["actor"].cfg
     loss, info = critic_loss(nets, batch, generator, precision=precision)
     nan = torch.full_like(loss.detach(), float("nan"))
     info.update(loss=info["td"], reg=nan, actor_loss=nan, q_pi=nan, **{"lambda": nan})
     opts["critic"].zero_grad(set_to_none=True)
     loss.backward()
+    info["grad_norm"] = gradient_norm(p for g in opts["critic"].param_groups for p in g["params"])
     opts["critic"].step()
     if (update + 1) % cfg.policy_delay == 0:
         loss, info_actor = actor_loss(nets, batch, generator, precision=precision)

@@ -174,7 +174,8 @@ def run_trial(args: train.Args, seed: int, run_dir: str, commit: str) -> dict:
         except RunError as e:
             raise RuntimeError(f"cannot resume from {ckpt} ({e}); delete it to restart the trial") from None
         start = resume["update"] if resume else 0
-        attempt = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit, "from_update": start}
+        attempt = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": commit, "from_update": start,
+                   "threads": torch.get_num_threads()}
         log_attempt(run_dir, attempt)
         print(f"resuming from {ckpt} at update {start}" if resume else "starting", flush=True)
         args = replace(args, resume=str(ckpt) if resume else "")
@@ -188,7 +189,8 @@ def run_trial(args: train.Args, seed: int, run_dir: str, commit: str) -> dict:
 
 def log_attempt(run_dir: Path, record: dict):
     """One line of run_dir/attempts.jsonl when an attempt starts and one more when it finishes: which
-    commit trained which stretch of updates, and the wall time of the attempt that finished."""
+    commit trained which stretch of updates with how many torch threads, and the wall time of the
+    attempt that finished."""
     with open(run_dir / "attempts.jsonl", "a") as f:
         f.write(json.dumps(record) + "\n")
 

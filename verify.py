@@ -62,9 +62,11 @@ def provenance(trial: Path) -> str:
 
 
 def differences(got: dict, want: dict) -> dict:
-    """{key: (replayed, recorded)} for every logged key whose values are not identical."""
+    """{key: (replayed, recorded)} for every logged key whose values are not identical (NaN, a term an
+    update does not compute, is identical to NaN)."""
     keys = [k for k in want if k not in ("update", *SPEED_KEYS)]
-    return {k: (got.get(k), want[k]) for k in keys if got.get(k) != want[k]}
+    both_nan = lambda a, b: isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b)
+    return {k: (got.get(k), want[k]) for k in keys if got.get(k) != want[k] and not both_nan(got.get(k), want[k])}
 
 
 def relative_difference(a, b) -> float:

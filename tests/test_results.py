@@ -447,3 +447,29 @@ def test_values_table_is_the_committed_logs_binned_by_600_updates():
     odis = report.finished(ROOT / "results" / "marine-easy-medium-curves")[("marine_easy", "medium", "odis")]
     assert all(r.get("stage") != "pretrain" for run in odis for r in run["training"])
     assert report.value_blocks(odis[0], "td")      # its main stage logs the TD term
+
+
+def test_every_resumed_trial_is_named_with_its_updates_and_threads(tmp_path):
+    """A trial resumed by the sweep's record, by an attempts.jsonl attempt after update 0, or (without
+    attempts.jsonl) by config.json's resume path is in the page's resumed trials; one attempt from
+    update 0 is not; an attempt's recorded torch threads are on its provenance line."""
+    out = tmp_path / "exp"
+    def trial(name, attempts=None, resume=""):
+        d = out / name / "seed0"
+        d.mkdir(parents=True)
+        (d / "summary.json").write_text("{}")
+        (d / "config.json").write_text(json.dumps({"args": {"resume": resume}}))
+        (d / "metrics.jsonl").write_text("")
+        if attempts is not None:
+            (d / "attempts.jsonl").write_text("".join(json.dumps(a) + "\n" for a in attempts))
+    start = lambda u, **kw: {"started": "t", "commit": "0" * 40, "from_update": u, **kw}
+    trial("a", [start(0, threads=1), start(120, threads=2), {**start(120, threads=2), "finished": "t", "wall_s": 3600.0}])
+    trial("b", None, resume="X/ckpt.pt")
+    trial("c", [start(0), {**start(0), "finished": "t", "wall_s": 1.0}])
+    trial("d", None)
+    sw = {"resumed": {"d/seed0": 40}}
+    assert pages.resumed_trials(out, sw) == {
+        "a/seed0": "from update 120", "b/seed0": "from a checkpoint, update not recorded: config.json's args.resume",
+        "d/seed0": "from update 40"}
+    (line,) = [x for x in pages.attempt_lines(out) if x.startswith("| a/seed0 |")]
+    assert "(updates 0-120, 1 thread), 0000000 (updates 120-end, 2 threads); 2 attempts" in line

@@ -6,6 +6,7 @@ As tests/test_stairs.py: properties over hypothesis-drawn partitions and sizes, 
 equal a slow per-sample loop), comparisons in float64.
 """
 
+import copy
 import pytest
 import torch
 from hypothesis import given, strategies as st
@@ -311,6 +312,30 @@ def test_update_schedule(mode):
                 assert same(snap(f"target_{k}"), before[f"target_{k}"])
 
 
+def test_update_reports_the_critic_steps_gradient_norm():
+    """td3bc_update's "grad_norm" is the 2-norm of every critic-optimiser parameter's gradient of the
+    critic loss (a slow sum of squares over a copy that takes the same loss), and reading it changes
+    nothing: the update equals one whose norm is never read."""
+    nets = make_nets(0)
+    twin = copy.deepcopy(nets)
+    b = joint_batch([(3, 1), (3, 1)], [(4, False, True), (3, False, True)], 0)
+    loss, _ = stairs_td3bc.critic_loss(twin, b, torch.Generator().manual_seed(5))
+    loss.backward()
+    critic = [p for g in stairs_td3bc.td3bc_optimisers(twin)["critic"].param_groups for p in g["params"]]
+    want = sum(float((p.grad.double() ** 2).sum()) for p in critic if p.grad is not None) ** 0.5
+    info = stairs_td3bc.td3bc_update(nets, stairs_td3bc.td3bc_optimisers(nets), b, 0, torch.Generator().manual_seed(5))
+    assert float(info["grad_norm"]) == pytest.approx(want, rel=1e-5) and want > 0
+    plain = make_nets(0)                                                           # the same start as nets
+    opts = stairs_td3bc.td3bc_optimisers(plain)
+    orig = stairs_td3bc.gradient_norm
+    try:
+        stairs_td3bc.gradient_norm = lambda params: torch.tensor(float("nan"))     # never reads the gradients
+        stairs_td3bc.td3bc_update(plain, opts, b, 0, torch.Generator().manual_seed(5))
+    finally:
+        stairs_td3bc.gradient_norm = orig
+    assert all(torch.equal(p, q) for p, q in zip(nets.parameters(), plain.parameters()))
+
+
 @pytest.mark.parametrize("algo", stairs_td3bc.TD3BC_ALGOS)
 def test_every_configuration_trains(algo):
     """Every continuous configuration (STAIRS, the ablations, UPDeT + TD3+BC) builds and makes
@@ -324,7 +349,7 @@ def test_every_configuration_trains(algo):
     for u in range(2):
         info = stairs_td3bc.td3bc_update(nets, opts, b, u, torch.Generator().manual_seed(0))
         actor_step = u % 2 == 1                                               # policy_delay 2
-        assert all(torch.isfinite(v) == (actor_step or k in ("loss", "td", "q_taken", "target")) for k, v in info.items())
+        assert all(torch.isfinite(v) == (actor_step or k in ("loss", "td", "q_taken", "target", "grad_norm")) for k, v in info.items())
     sizes = {a: stairs.count_parameters(stairs_td3bc.JointNet(stairs_td3bc.make_td3bc_config(a, **MIX))) for a in stairs_td3bc.TD3BC_ALGOS}
     assert sizes["updet-bc"] == min(sizes.values())
 

@@ -119,3 +119,11 @@ def test_what_cannot_be_replayed_is_one_line(trial, tmp_path, capfd, case, messa
     assert e.value.code == 2
     err = capfd.readouterr().err
     assert err.startswith("error: ") and message in err and err.count("\n") == 1
+
+
+def test_a_term_both_runs_leave_nan_is_no_difference():
+    """A term an update does not compute is NaN in the record and in the replay (TD3+BC's actor terms
+    on a critic-only update): identical; NaN against a number, or a changed value, differs."""
+    nan = float("nan")
+    assert verify.differences({"reg": nan, "td": 1.0}, {"update": 2, "reg": nan, "td": 1.0}) == {}
+    assert set(verify.differences({"reg": 0.5, "td": 1.5}, {"update": 2, "reg": nan, "td": 1.0})) == {"reg", "td"}
