@@ -39,7 +39,8 @@ class Stopped(Exception):
 @contextlib.contextmanager
 def command_line():
     """Around a command line's work: a RunError ends the process with its message on one line and
-    exit status 2 (no traceback), a Stopped run with its own exit status."""
+    exit status 2 (no traceback), a Stopped run with its own exit status, a Ctrl-C outside training
+    (which stops by Stopped) with one line and 130."""
     try:
         yield
     except RunError as e:
@@ -47,6 +48,9 @@ def command_line():
         raise SystemExit(2) from None
     except Stopped as e:
         raise SystemExit(e.code) from None
+    except KeyboardInterrupt:                         # Ctrl-C outside training (dataset generation, evaluation)
+        print("\ninterrupted (Ctrl-C); files are written whole or not at all, so rerun the command", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 @contextlib.contextmanager
@@ -68,19 +72,37 @@ def descriptors_to(path, fds: tuple[int, ...] = (1, 2)):
             os.close(old)
 
 
+TMP_NAME = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp(\.[^.]*)?$")   # atomic_write_with's temporary files
+
+
+def temporary_name(path: Path) -> Path:
+    """The hidden temporary file beside `path` that atomic_write_with writes first: `.NAME.PID.tmp.SUFFIX`
+    (the target's suffix last, for writers that read the format off the name: PNG, GIF)."""
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+
+
 def atomic_write_with(path: Path, write: Callable[[Path], None]) -> None:
     """`write(tmp)` into a temporary file beside `path`, then rename it to `path` (os.replace, atomic
     on one file system): readers see the old file or the whole new one, and a failure (also a second
-    Ctrl-C) leaves no partial file behind."""
+    Ctrl-C) leaves no partial file behind. A write the file system refuses (disk full, no permission)
+    is a RunError naming the path; the file there before, if any, is intact."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = temporary_name(path)
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         write(tmp)
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise RunError(f"{path}: cannot write it ({e.strerror or e}); the file there before, if any, is intact") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def save_figure(fig, path: Path, **kw) -> None:
+    """A matplotlib figure into `path` (its format from the suffix), atomically (atomic_write_with)."""
+    atomic_write_with(Path(path), lambda tmp: fig.savefig(tmp, **kw))
 
 
 def atomic_write(path: Path, text: str) -> None:
@@ -113,11 +135,14 @@ def load_checkpoint(path, required: tuple[str, ...] = ()) -> dict:
         raise RunError(f"{path}: not a checkpoint torch can read ({detail[1] if detail else text.splitlines()[0]})") from None
     except RuntimeError as e:                                                        # not a torch file at all
         raise RunError(f"{path}: not a checkpoint torch can read ({str(e).splitlines()[0]})") from None
+    except (EOFError, OSError) as e:                                                 # empty, or cut short
+        raise RunError(f"{path}: not a checkpoint torch can read (the file is empty or cut short: "
+                       f"{type(e).__name__})") from None
     if not isinstance(ckpt, dict):
         raise RunError(f"{path}: not a checkpoint (a {type(ckpt).__name__}, expected a dict)")
     missing = set(required) - set(ckpt)
     if missing:
-        raise RunError(f"{path}: not a stairs checkpoint (missing {', '.join(sorted(missing))})")
+        raise RunError(f"{path}: not a complete stairs checkpoint (missing {', '.join(sorted(missing))})")
     return ckpt
 
 

@@ -102,7 +102,25 @@ def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
     if 0 < task.episode_limit < longest:
         raise ValueError(f"{path}: an episode lasts {longest} steps, but task {task.name} ({task.env}) ends "
                          f"after {task.episode_limit}")
+    check_values(path, task, data)
     return data
+
+
+def check_values(path, task: Task, data: dict) -> None:
+    """ValueError naming the file, the field and the first bad entry where a value is not finite (NaN,
+    inf) or a discrete action is not one of the task's n_actions."""
+    for k, v in data.items():
+        if v.dtype.kind == "f" and not np.isfinite(v).all():
+            where = tuple(int(i) for i in np.argwhere(~np.isfinite(v))[0])
+            raise ValueError(f"{path}: {k} holds a non-finite value ({v[where]}) at index {where} (episode {where[0]}, "
+                             f"step {where[1]}); the dataset is damaged: regenerate it or fix its source")
+    if not task.continuous:
+        a = data["actions"]
+        bad = (a < 0) | (a >= task.n_actions)
+        if bad.any():
+            where = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"{path}: actions holds {a[where]} at index {where} (episode {where[0]}, step {where[1]}), "
+                             f"not an action of task {task.name} (0 ... {task.n_actions - 1})")
 
 
 
@@ -112,6 +130,23 @@ def read_attrs(path) -> dict:
 
     with h5py.File(path, "r") as f:
         return dict(f.attrs)
+
+
+def readable_attrs(path: Path, task: Task, quality: str, data_dir) -> dict:
+    """read_attrs of an existing dataset file; a file h5py cannot open (cut short, empty, a folder at its
+    path) is a ValueError naming it and how to make it again."""
+    try:
+        return read_attrs(path)
+    except OSError as e:
+        raise ValueError(unreadable(path, task, quality, data_dir, e)) from None
+
+
+def unreadable(path: Path, task: Task, quality: str, data_dir, e: Exception) -> str:
+    """The message of a dataset file that cannot be read: the file, why, and how to make it again."""
+    why = "a folder, not a file" if Path(path).is_dir() else str(e).splitlines()[0] if str(e) else type(e).__name__
+    again = (f"python hc_behaviour.py record ... --data-dir {data_dir}" if task.continuous else
+             f"python envs.py --task-set <its task set> --quality {quality} --data-dir {data_dir}")
+    return f"{path}: not a readable dataset ({why}); delete it and make it again ({again}, or any run that needs it)"
 
 
 def dataset_path(data_dir, task_name: str, quality: str, env: str) -> Path:
@@ -139,7 +174,12 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
         return path
     tag = envs.behaviour_tag(task, quality)
     if path.exists():
-        made = read_attrs(path)
+        made = readable_attrs(path, task, quality, data_dir)
+        wanted = 2 * n_episodes if quality == "medium-expert" else n_episodes
+        if "env" in made and made.get("behaviour") == tag and len(made["wins"]) != wanted:
+            have = len(made["wins"]) // (2 if quality == "medium-expert" else 1)
+            raise ValueError(f"{path}: made with {have} episodes, but --episodes asks for {n_episodes}; pass "
+                             f"--episodes {have} to use it, or another --data-dir to generate {n_episodes}")
         if "env" not in made or made.get("behaviour") == tag:      # an ODIS file, or made by today's policy
             return path
         print(f"{path}: made by another behaviour policy ({made.get('behaviour', 'an older version')}), "
@@ -316,7 +356,10 @@ def load_stores(task_set: envs.TaskSet, env: str, quality: str, data_dir, episod
     for name in task_set.train:
         task = envs.get_task(name, env)
         path = ensure_dataset(data_dir, task, quality, n_episodes=episodes, seed=0)
-        datas[name] = load_dataset(path, task)
+        try:
+            datas[name] = load_dataset(path, task)
+        except (OSError, KeyError) as e:                                   # cut short, empty, a key missing
+            raise ValueError(unreadable(path, task, quality, data_dir, e)) from None
         props[name] = dataset_properties(datas[name], dataset_wins(path, task, datas[name]))
     norm = obs_stats(envs.get_task(task_set.train[0], env), list(datas.values())) if obs_norm else None
     stores = {name: EpisodeStore(envs.get_task(name, env), data, device, norm) for name, data in datas.items()}

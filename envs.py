@@ -41,7 +41,10 @@ import dataclasses
 import functools
 import importlib
 import json
+import os
 import re
+import sys
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -433,17 +436,46 @@ def __getattr__(name: str):
 # Command line
 # ----------------------------------------------------------------------------------------------
 def main(argv=None) -> None:
-    import datasets
-
     parser = argparse.ArgumentParser(description="Generate (cached) the training datasets of task sets and print "
                                                  "their properties beside the paper's (appendix 'Dataset Properties').")
     parser.add_argument("--task-set", nargs="+", required=True, choices=sorted(TASK_SETS))
     parser.add_argument("--quality", nargs="+", default=["medium"], choices=QUALITIES)
     parser.add_argument("--data-dir", default="data")
     parser.add_argument("--env", choices=ENVS, help="simulator (default: each task set's)")
-    parser.add_argument("--episodes", type=int, default=2000)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--episodes", type=int, default=2000, help="trajectories per task and quality (1 ... 1,000,000)")
+    parser.add_argument("--seed", type=int, default=0, help="behaviour-policy seed, in [0, 2**32 - 1] as train.py's")
     args = parser.parse_args(argv)
+    if not 1 <= args.episodes <= 10**6:                     # the bounds of train.py's --episodes
+        parser.error(f"--episodes {args.episodes}: must be an integer in [1, 1,000,000]")
+    if not 0 <= args.seed < 2**32:
+        parser.error(f"--seed {args.seed}: must be an integer in [0, 2**32 - 1]")
+    data_dir = Path(args.data_dir)
+    if data_dir.exists() and not data_dir.is_dir():
+        parser.error(f"--data-dir {data_dir}: is a file, not a folder; choose a folder")
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        probe = data_dir / f".write-test-{os.getpid()}"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        parser.error(f"--data-dir {data_dir}: cannot write there ({e.strerror}); choose a writable folder")
+    for set_name in args.task_set:                          # every task of every set in its simulator, before any work
+        env = args.env or get_task_set(set_name).env
+        try:
+            get_task(get_task_set(set_name).train[0], env)
+        except ValueError as e:
+            parser.error(f"--env {env} does not run {set_name}: {e}")
+    try:
+        generate(args, parser)
+    except KeyboardInterrupt:
+        print("\ninterrupted (Ctrl-C); dataset files are written whole or not at all, so rerun the command", file=sys.stderr)
+        raise SystemExit(130) from None
+
+
+def generate(args, parser) -> None:
+    """main's work: each dataset generated (or found) and its properties printed beside the paper's."""
+    import datasets
+
     paper_table = datasets.paper_datasets()
     rows, seen = [], set()
     for set_name in args.task_set:
@@ -459,9 +491,11 @@ def main(argv=None) -> None:
                 seen.add((name, env, quality))
                 try:
                     path = datasets.ensure_dataset(args.data_dir, task, quality, args.episodes, args.seed)
-                except ValueError as e:                              # a quality the world lacks, no MaMuJoCo data
-                    parser.error(str(e))
-                data = datasets.load_dataset(path, task)
+                    data = datasets.load_dataset(path, task)
+                except (OSError, KeyError) as e:                     # a file cut short, a key missing
+                    parser.error(datasets.unreadable(path, task, quality, args.data_dir, e))
+                except ValueError as e:                              # a quality the world lacks, no MaMuJoCo data,
+                    parser.error(str(e))                             # a file of another size or with bad values
                 wins = datasets.dataset_wins(path, task, data)
                 props = datasets.dataset_properties(data, wins)
                 paper = paper_table.get(name, {}).get(quality, (None, None, None))

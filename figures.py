@@ -26,7 +26,7 @@ import torch
 
 import attention
 import envs
-from checkpoint import RunError
+from checkpoint import RunError, save_figure
 
 
 class Episode(NamedTuple):
@@ -145,7 +145,7 @@ def plot_temporal(blocks: list[tuple[str, Episode, list[str]]], steps: list[int]
             row += 1
     fig.suptitle(title, fontsize=9)
     colour_bar(plt, fig, "attention weight", ax=axes, shrink=0.7)
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
 
 
@@ -165,7 +165,7 @@ def plot_average(blocks: list[tuple[str, dict[str, tuple[np.ndarray, list[str]]]
                 axes[r, c].set_ylabel(label, fontsize=7)
     fig.suptitle(title, fontsize=9)
     colour_bar(plt, fig, "mean weight (live keys)", ax=axes, shrink=0.8)
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
 
 

@@ -157,7 +157,7 @@ class HissdConfig(learners.TaskSizes):
         stairs.need(0.0 < self.vq_decay < 1.0, f"vq_decay must be in (0, 1), got {self.vq_decay!r}")
         stairs.need(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma!r}")
         for name in ("beta", "td_weight", "weight_max", "commit_coef", "vq_eps", "lr", "pretrain_lr", "weight_decay"):
-            stairs.need(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)!r}")
+            stairs.need(0 <= getattr(self, name) < math.inf, f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
 
     @property
     def T_H(self) -> int:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import importlib
+import math
 from dataclasses import dataclass, fields, replace
 from typing import NamedTuple
 
@@ -32,10 +33,14 @@ from checkpoint import RunError
 def parse_overrides(items: list[str], config_type: type) -> dict:
     """KEY=VALUE strings -> typed overrides of `config_type`'s fields (a model's config dataclass);
     unknown keys name the valid ones."""
-    valid = {f.name: f for f in fields(config_type)}
+    fixed = {f.name for f in fields(TaskSizes)}                         # the task set's, not the user's
+    valid = {f.name: f for f in fields(config_type) if f.name not in fixed}
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
+        if sep and key in fixed:
+            raise RunError(f"--cfg {item!r}: {key} is fixed by the task set's observations and actions, not a "
+                           f"setting; valid keys: {', '.join(valid)}")
         if not sep or key not in valid:
             raise RunError(f"--cfg {item!r}: expected KEY=VALUE with KEY one of {', '.join(valid)}")
         default = valid[key].default
@@ -50,6 +55,8 @@ def parse_overrides(items: list[str], config_type: type) -> dict:
                 out[key] = type(default)(value) if default is not None else value
         except ValueError:
             raise RunError(f"--cfg {item!r}: cannot read {value!r} as {type(default).__name__}")
+        if isinstance(out[key], float) and not math.isfinite(out[key]):
+            raise RunError(f"--cfg {item!r}: {key} must be a finite number")
     return out
 
 

@@ -26,7 +26,7 @@ import numpy as np
 
 import attention
 import figures
-from checkpoint import RunError, command_line
+from checkpoint import RunError, atomic_write_with, command_line
 from env_smax import SMAX_MAP_SIZE
 
 AGENT_COLOURS = "Dark2"                   # one per ally (8, no red: enemies are red)
@@ -152,13 +152,15 @@ def replay(agent, task, seed: int, index: int, out: Path, device="cpu", fps: flo
     side.set_xticks(range(len(labels)), labels, rotation=90, fontsize=6)
     side.set_yticks(range(N), [f"agent {i}" for i in range(N)], fontsize=6)
     last_pos = np.zeros((N + K, 2))
-    writer = PillowWriter(fps=fps)
-    with writer.saving(fig, str(out), dpi):
-        for t in range(len(ep.attn) + 1):
-            end = "" if t < len(ep.attn) else f" (end: {'won' if ep.won else 'lost'}, return {ep.returns:.1f})"
-            draw_frame(ax, side, task, ep, t, last_pos, f"{task.name}, episode {index}, step {t}{end}")
-            writer.grab_frame()
-            fig.set_layout_engine("none")                                         # the first frame's layout for all
+    def write(tmp):                                    # every frame into a temporary GIF, renamed when whole
+        writer = PillowWriter(fps=fps)
+        with writer.saving(fig, str(tmp), dpi):
+            for t in range(len(ep.attn) + 1):
+                end = "" if t < len(ep.attn) else f" (end: {'won' if ep.won else 'lost'}, return {ep.returns:.1f})"
+                draw_frame(ax, side, task, ep, t, last_pos, f"{task.name}, episode {index}, step {t}{end}")
+                writer.grab_frame()
+                fig.set_layout_engine("none")                                     # the first frame's layout for all
+    atomic_write_with(Path(out), write)
     plt.close(fig)
     return len(ep.attn) + 1
 

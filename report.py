@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import collections
 import csv
+import io
 import itertools
 import json
 from pathlib import Path
@@ -21,7 +22,7 @@ import evidence
 import learners
 import stairs
 import stairs_public
-from checkpoint import RunError, command_line
+from checkpoint import RunError, atomic_write, command_line, save_figure
 
 ROOT = Path(__file__).resolve().parent
 PAPER = ROOT / "results" / "paper.json"      # the paper's result tables, transcribed (checked against the .tex)
@@ -52,7 +53,7 @@ def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=learn
     ax2.set(xlabel="update", title="loss terms", yscale="log")
     ax2.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -93,12 +94,13 @@ def seed_sd(vals) -> float | None:
 
 def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
     run_dir.mkdir(parents=True, exist_ok=True)                              # a folder of trials without its task-set one
-    (run_dir / "results.md").write_text(md + "\n")
-    with open(run_dir / "results.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    (run_dir / "results.json").write_text(json.dumps({"rows": rows, **extra}, indent=2))
+    atomic_write(run_dir / "results.md", md + "\n")
+    table = io.StringIO()
+    w = csv.DictWriter(table, fieldnames=list(rows[0]), lineterminator="\r\n")   # csv's own line ends, as before
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(run_dir / "results.csv", table.getvalue())
+    atomic_write(run_dir / "results.json", json.dumps({"rows": rows, **extra}, indent=2))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -124,7 +126,7 @@ def plot_attention(maps: dict[str, tuple[list[np.ndarray], list[str]]], path: Pa
     fig.supxlabel("keys")
     fig.supylabel("queries")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -324,7 +326,7 @@ def plot_aggregates(ts, configs: dict, path: Path, what=learners.WIN_RATE) -> bo
         ax.set_yticklabels(labels, fontsize=8)
         ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return True
 
@@ -563,7 +565,7 @@ def plot_curves(configs: dict, ts, refs: dict, path: Path, what=learners.WIN_RAT
     axes[1].set(title=f"{ts.name}: unseen tasks (avg)", xlabel="update")
     axes[1].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
 
 

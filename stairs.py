@@ -640,6 +640,10 @@ def check_config(c: StairsConfig, entities: bool = True):
     need(c.tau > 0, f"tau (attention temperature) must be > 0, got {c.tau!r}")
     need(0.0 <= c.gamma <= 1.0, f"gamma must be in [0, 1], got {c.gamma!r}")
     need(c.regulariser in ("bc", "conservative"), f"regulariser must be 'bc' or 'conservative', got {c.regulariser!r}")
+    for name in ("mixer_heads", "mixer_dim"):
+        need(isinstance(getattr(c, name), int) and getattr(c, name) >= 1, f"{name} must be an integer >= 1, got {getattr(c, name)!r}")
+    need(0.0 <= c.lam < math.inf, f"lam (the regulariser's weight) must be a finite number >= 0, got {c.lam!r}")
+    need(0.0 < c.lr < math.inf, f"lr must be a finite number > 0, got {c.lr!r}")
 
 
 def check_paper(cfg: StairsConfig, part: str, what: str):

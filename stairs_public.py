@@ -88,6 +88,9 @@ class PublicConfig(stairs.StairsConfig):
         need(self.mixer in MIXERS, f"mixer must be one of {', '.join(MIXERS)}, got {self.mixer!r}")
         need(not (self.bc_padded and self.bc_masked), "bc_padded=True counts padded rows, which have no available "
              "action: it needs bc_masked=False (the public code masks neither)")
+        for name in ("mixer_entity_dim", "mixer_attn_dim", "hypernet_dim"):
+            need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1,
+                 f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
 
     def public_options(self, part: str) -> list[str]:
         """"key=value" of each option of `part` (PARTS) set to a value other than the paper's."""

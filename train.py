@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import random
 import resource
 import shlex
@@ -50,7 +52,7 @@ import envs
 import learners
 import report
 import stairs
-from checkpoint import RunError, StopRequest, Stopped, atomic_write, command_line, load_checkpoint, save_checkpoint
+from checkpoint import TMP_NAME, RunError, StopRequest, Stopped, atomic_write, command_line, load_checkpoint, save_checkpoint
 
 
 @dataclass
@@ -61,7 +63,7 @@ class Args:
     algo: str = field(default="stairs", metadata={"help": "stairs, a Table-4 ablation or a baseline: " + ", ".join(stairs.ALGOS)
                                                    + " (halfcheetah: updet-bc = UPDeT + TD3+BC instead of updet-m), "
                                                    + ", ".join(learners.BASELINES) + " (their own modules)"})
-    seed: list = field(default_factory=lambda: [0], metadata={"help": "one or more seeds; several give mean +- std"})
+    seed: list = field(default_factory=lambda: [0], metadata={"help": "one or more distinct seeds; several give mean +- sample std"})
     steps: int = field(default=30000, metadata={"help": "training steps; one step = one update per training task "
                                                 "(paper: 30,000; the public code's total of 30,000 updates = 10,000 here)"})
     env: str = field(default="", metadata={"help": "simulator: smax (default for StarCraft sets), smac (needs StarCraft II), grid (default for cn), mpe (cn in mpe2)"})
@@ -98,19 +100,25 @@ class Args:
                                                     "the source datasets (datasets.obs_stats)"})
 
 
-def at_least(low: int) -> tuple[Callable, str]:
-    return (lambda v: v >= low), f"an integer >= {low}"
+def at_least(low: int, high: int | None = None) -> tuple[Callable, str]:
+    """A LIMITS entry: an integer >= low (and <= high, where a larger value would exhaust the machine)."""
+    if high is None:
+        return (lambda v: v >= low), f"an integer >= {low}"
+    return (lambda v: low <= v <= high), f"an integer in [{low}, {high:,}]"
 
 
-# the valid values of every numeric Args field: (test, what the error message says)
+CORES = os.cpu_count() or 1
+# the valid values of every numeric Args field: (test, what the error message says); the upper bounds
+# keep a typo from exhausting memory, disk or threads (a dataset of 10**6 episodes, a window longer
+# than any episode, more torch threads than cores)
 LIMITS = {
     "seed": ((lambda v: 0 <= v < 2**32), "an integer in [0, 2**32 - 1]"),
-    "steps": at_least(1), "episodes": at_least(1), "batch_size": at_least(1), "target_interval": at_least(1),
-    "eval_episodes": at_least(1), "save_interval": at_least(1),
-    "window": ((lambda v: v >= 0), "0 (whole episodes) or a positive number of steps"),
+    "steps": at_least(1, 10**8), "episodes": at_least(1, 10**6), "batch_size": at_least(1, 10**5),
+    "target_interval": at_least(1), "eval_episodes": at_least(1, 10**5), "save_interval": at_least(1),
+    "window": ((lambda v: 0 <= v <= 10**5), "0 (whole episodes) or a number of steps up to 100,000"),
     "eval_interval": ((lambda v: v >= 0), "an integer >= 0 (0: evaluate at the end only)"),
-    "threads": ((lambda v: v >= 0), "an integer >= 0 (0: all cores)"),
-    "grad_clip": ((lambda v: v > 0), "a number > 0"),
+    "threads": ((lambda v: 0 <= v <= CORES), f"an integer in [0, {CORES}] (0: all cores; this machine has {CORES})"),
+    "grad_clip": ((lambda v: 0 < v < math.inf), "a finite number > 0"),
 }
 
 
@@ -122,11 +130,38 @@ def check_value(flag: str, value, limit: tuple[Callable, str]):
 
 
 def check_numbers(args: Args):
-    """Every numeric field of `args` against LIMITS (a list field, --seed, value by value)."""
+    """Every numeric field of `args` against LIMITS (a list field, --seed, value by value); a seed given
+    twice is refused (two seeds' results would share one folder and the spread would be 0)."""
     for name, limit in LIMITS.items():
         value = getattr(args, name)
         for v in value if isinstance(value, list) else [value]:
             check_value("--" + name.replace("_", "-"), v, limit)
+    if len(set(args.seed)) != len(args.seed):
+        fail(f"--seed {' '.join(map(str, args.seed))}: a seed is given twice; give each seed once")
+
+
+def check_paths(args: Args):
+    """Before any work, writing nothing: --resume and --eval-only are files, --out and --data-dir are
+    not files (train_seeds makes them and tries a write before it loads any data)."""
+    for flag, value in (("--resume", args.resume), ("--eval-only", args.eval_only)):
+        if value and not Path(value).is_file():
+            fail(f"{flag} {value}: no such checkpoint file" + (" (it is a folder)" if Path(value).is_dir() else ""))
+    for flag, value in (("--out", args.out), ("--data-dir", args.data_dir)):
+        if not args.eval_only and Path(value).exists() and not Path(value).is_dir():
+            fail(f"{flag} {value}: is a file, not a folder; choose a folder")
+
+
+def writable_folder(flag: str, path: Path):
+    """RunError unless `path` is a folder this process can write to (made if missing)."""
+    if path.exists() and not path.is_dir():
+        fail(f"{flag} {path}: is a file, not a folder; choose a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-test-{os.getpid()}"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        fail(f"{flag} {path}: cannot write there ({e.strerror}); choose a writable folder")
 
 
 def add_args(p: argparse.ArgumentParser, several=(), skip=()) -> None:
@@ -181,17 +216,11 @@ def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tupl
     """Generate (first use) and load the training datasets; returns stores and dataset properties
     (with --obs-norm every store holds normalised observations and the statistics, `store.norm`)."""
     data_dir = Path(args.data_dir)
-    try:
-        data_dir.mkdir(parents=True, exist_ok=True)
-        probe = data_dir / ".write-test"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as e:
-        fail(f"--data-dir {data_dir}: cannot write there ({e.strerror}); choose a writable folder")
+    writable_folder("--data-dir", data_dir)
     try:
         return datasets.load_stores(task_set, env, args.quality, data_dir, args.episodes, args.obs_norm, device)
-    except (ValueError, RuntimeError) as e:      # no dataset and no way to make one (MaMuJoCo, SMAC without SC2)
-        fail(str(e))
+    except (ValueError, RuntimeError) as e:      # no dataset and no way to make one (MaMuJoCo, SMAC without SC2),
+        fail(str(e))                             # or a file that is not a dataset of the task (datasets.py names it)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -226,6 +255,17 @@ def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device, no
 
 
 CHECKPOINT_KEYS = ("model", "mixer", "config", "args")      # what every checkpoint of train.py holds
+RESUME_KEYS = (*CHECKPOINT_KEYS, "update", "order", "rng", "history")   # ... and what a resume reads besides
+
+
+def checkpoint_args(ckpt: dict, path) -> Args:
+    """The Args a checkpoint was made with (fields saved before they existed at their defaults);
+    RunError naming any key that Args does not have."""
+    unknown = sorted(set(ckpt["args"]) - {f.name for f in fields(Args)})
+    if unknown:
+        fail(f"{path}: its arguments hold {', '.join(unknown)}, which this train.py does not have; "
+             "it comes from another version of the project")
+    return Args(**{**field_defaults(Args), **ckpt["args"]})
 
 
 def field_defaults(cls) -> dict:
@@ -292,12 +332,17 @@ class Run:
     def seed_args(self) -> dict:
         return asdict(self.args) | {"seed": self.seed}
 
-    def save(self):
+    def state(self, keep: bool = False) -> dict:
+        """The checkpoint's dict of this moment; `keep`: a copy that later updates leave as it is."""
         rng = {"numpy": self.np_rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate(),
                "dropout": self.gen.get_state()}
-        save_checkpoint(self.ckpt, {**self.learner.state_dict(), "args": self.seed_args(),
-                                    "config": asdict(self.learner.cfg), "update": self.update, "order": self.order,
-                                    "rng": rng, "history": self.history, "obs_norm": self.norm})
+        learner = clone_tree(self.learner.state_dict()) if keep else self.learner.state_dict()
+        return {**learner, "args": self.seed_args(), "config": asdict(self.learner.cfg), "update": self.update,
+                "order": list(self.order), "rng": rng, "history": list(self.history), "obs_norm": self.norm}
+
+    def save(self, state: dict | None = None):
+        """Write the checkpoint: this moment's state, or `state` (one kept by `state(keep=True)`)."""
+        save_checkpoint(self.ckpt, state if state is not None else self.state())
 
     def restore(self, ckpt: dict):
         """Continue from a checkpoint of the same configuration (RunError naming what differs)."""
@@ -306,11 +351,26 @@ class Run:
         diff = differing(saved, cfg) + differing(comparable(ckpt["args"]), comparable(self.seed_args()))
         if diff:
             fail(f"--resume {self.args.resume}: checkpoint was made with another configuration (differs in: {', '.join(diff)})")
-        self.learner.load_state_dict(ckpt)
+        try:
+            self.learner.load_state_dict(ckpt)
+        except KeyError as e:
+            fail(f"--resume {self.args.resume}: the checkpoint lacks the learner's entry {e}; it is incomplete")
         self.update, self.order, self.history = ckpt["update"], ckpt["order"], ckpt["history"]
         self.np_rng.bit_generator.state = ckpt["rng"]["numpy"]
         torch.set_rng_state(ckpt["rng"]["torch"]), random.setstate(ckpt["rng"]["python"])
         self.gen.set_state(ckpt["rng"]["dropout"])
+
+
+def clone_tree(x):
+    """A copy of a state dict's tree (dicts, lists, tuples of tensors and plain values) whose tensors are
+    clones: later in-place updates of the originals leave it as it is."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().clone()
+    if isinstance(x, dict):
+        return type(x)((k, clone_tree(v)) for k, v in x.items())
+    if isinstance(x, (list, tuple)):
+        return type(x)(clone_tree(v) for v in x)
+    return x
 
 
 def resume_command(args: Args, ckpt: Path) -> str:
@@ -340,8 +400,10 @@ def run_seed(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: d
 
 def start_run(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: dict, props: dict,
               resume: dict | None, device) -> Run:
-    """Seed every RNG, build the learner, restore `resume` if given, write config.json."""
+    """Seed every RNG, build the learner, restore `resume` if given (a checkpoint past this run's total
+    is refused), remove the temporary files of killed writes, write config.json."""
     run_dir.mkdir(parents=True, exist_ok=True)
+    remove_orphans(run_dir)
     random.seed(seed), np.random.seed(seed), torch.manual_seed(seed)
     first = next(iter(stores.values())).task
     cfg = learners.model_config(args, first)
@@ -350,12 +412,30 @@ def start_run(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: 
               np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed))
     if resume is not None:
         run.restore(resume)
+        if run.update > run.total:
+            fail(f"--steps {args.steps}: the checkpoint has done {run.update} updates, more than the {run.total} "
+                 f"of --steps {args.steps}; resume with --steps {resume['args']['steps']} or more")
     atomic_write(run_dir / "config.json", json.dumps(
         {"args": run.seed_args(), "model": asdict(cfg),
          "parameters": {"agent": stairs.count_parameters(learner.policy),
                         "mixer": stairs.count_parameters(learner.nets["mixer"])},
          "datasets": props}, indent=2, default=str))
     return run
+
+
+def remove_orphans(run_dir: Path):
+    """Delete the temporary files (checkpoint.atomic_write_with's `.NAME.PID.tmp.SUFFIX`) of writes whose
+    process is gone (killed mid-write): they are never results, and nothing else cleans them."""
+    for tmp in run_dir.glob(".*.tmp*"):
+        m = TMP_NAME.match(tmp.name)
+        if not m:
+            continue
+        try:
+            os.kill(int(m["pid"]), 0)                                         # alive: its write is under way
+        except ProcessLookupError:
+            tmp.unlink(missing_ok=True)
+        except PermissionError:
+            pass
 
 
 def train_step(run: Run) -> tuple[str, dict, torch.Tensor | float]:
@@ -431,14 +511,21 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
                 print(f"\n{stop.name} at update {run.update}/{run.total}: checkpoint saved to {run.ckpt}; resume with\n"
                       f"  {resume_command(run.args, run.ckpt)}")
                 raise Stopped(stop.code)
+            before = run.state(keep=True)                                     # the last finite state
             name, info, gnorm = train_step(run)
             bar.update(1)
-            if run.update % LOG_EVERY == 0 or run.update == end:
+            bad = non_finite(info, gnorm)
+            if bad or run.update % LOG_EVERY == 0 or run.update == end:
                 now = time.perf_counter()
                 ups = (run.update - u_last) / (now - t_last)
                 t_last, u_last = now, run.update
                 rec = {**training_record(run.update, stage, name, info, gnorm), "updates_per_s": ups}
                 log.write(json.dumps(rec) + "\n")
+            if bad:
+                run.save(before)
+                fail(f"update {run.update} (task {name}, {stage} stage): {bad} is not finite; training stopped. "
+                     f"{run.ckpt} holds the state before it (update {run.update - 1}); metrics.jsonl has the update's "
+                     "record. Check the dataset and the --cfg values (learning rate, loss weights)")
                 bar.set_postfix({k: f"{rec[k]:.3f}" for k in ("loss", "td") if k in rec} | {"ups": f"{ups:.2f}"})
             if stage == "train" and ((eval_every and (run.update - start) % eval_every == 0) or run.update == run.total):
                 t_last += evaluate_now(run, bar, log)                          # updates/s excludes evaluation
@@ -446,6 +533,19 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
                 run.save()
     finally:
         bar.close()
+
+
+def non_finite(info: dict, gnorm) -> str:
+    """"" when an update's loss and gradient norm are finite; else what is not: where the loss is not,
+    the first non-finite of the learner's logged terms (in their order, the total "loss" last; a term
+    an update does not compute, NaN by design, counts only when the loss itself is not finite), else
+    the gradient norm."""
+    if "loss" in info and not math.isfinite(float(info["loss"])):
+        first = next(k for k in [*(k for k in info if k != "loss"), "loss"] if not math.isfinite(float(info[k])))
+        return f"the loss term {first!r} ({float(info[first])})"
+    if not math.isfinite(float(gnorm)):
+        return f"the gradient norm ({float(gnorm)})"
+    return ""
 
 
 def training_record(update: int, stage: str, task: str, info: dict, gnorm) -> dict:
@@ -480,6 +580,8 @@ def finish_run(run: Run) -> dict:
     any_store = next(iter(run.stores.values()))
     extras = {"dormant_ratio": learners.dormant_ratio(run.learner, any_store, np.arange(min(64, len(any_store)))),
               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if hasattr(run.learner, "summary"):                 # the learner's own diagnostics of its final networks
+        extras.update(run.learner.summary(run.stores))
     report.plot_learning_curve(run.history, run.task_set, run.dir / "learning_curve.png", run.dir / "metrics.jsonl",
                         run.learner.metric)
     if run.learner.draws_attention:   # attention.json, and attention.png of the first episode of two of its tasks
@@ -546,7 +648,7 @@ def check_args(args: Args) -> tuple[envs.TaskSet, str]:
 def evaluate_checkpoint(args: Args, device):
     """--eval-only: the checkpoint's acting network on every task of its set; prints the table."""
     ckpt = load_checkpoint(args.eval_only, CHECKPOINT_KEYS)
-    saved = Args(**ckpt["args"])
+    saved = checkpoint_args(ckpt, args.eval_only)
     task_set = envs.TASK_SETS[saved.task_set]
     env = args.env or saved.env or task_set.env
     first = envs.get_task(task_set.train[0], env)
@@ -560,18 +662,45 @@ def evaluate_checkpoint(args: Args, device):
     print(md)
 
 
+def claim_run_dir(out: Path, name: str) -> Path:
+    """A new run folder out/name, created exclusively (two runs started in the same second get
+    name and name-2, never one folder)."""
+    for k in range(1, 10_000):
+        d = out / (name if k == 1 else f"{name}-{k}")
+        try:
+            d.mkdir(parents=True)
+            return d
+        except FileExistsError:
+            continue
+    fail(f"--out {out}: 10,000 run folders named {name}[-k] exist already")
+
+
+def replace_fields(saved: Args, given: Args) -> Args:
+    """The checkpoint's arguments with the command line's schedule and speed flags (what a resume may change)."""
+    keep = ("steps", "eval_interval", "save_interval", *SPEED_ONLY)
+    return Args(**{**asdict(saved), **{k: getattr(given, k) for k in keep}})
+
+
 def train_seeds(args: Args, device):
     """Train every --seed (or continue --resume's), then the results table over them."""
     task_set, env = check_args(args)
-    resume = load_checkpoint(args.resume, CHECKPOINT_KEYS) if args.resume else None
-    if resume is not None:
-        args.seed = [resume["args"]["seed"]]                                      # a checkpoint is one seed
-        run_root = Path(args.resume).resolve().parent.parent
+    resume = load_checkpoint(args.resume, RESUME_KEYS) if args.resume else None
+    if resume is not None:                       # the checkpoint's own arguments first, before any data
+        saved = checkpoint_args(resume, args.resume)
+        args.seed = [saved.seed[0] if isinstance(saved.seed, list) else saved.seed]   # a checkpoint is one seed
+        diff = differing(comparable(asdict(saved)), comparable(asdict(args)))
+        if diff:
+            fail(f"--resume {args.resume}: the checkpoint was made with other flags ({', '.join(diff)}); "
+                 f"resume it with {resume_command(replace_fields(saved, args), Path(args.resume))}")
+        seed_dir = Path(args.resume).resolve().parent
+        run_root = seed_dir.parent if seed_dir.name == f"seed{args.seed[0]}" else seed_dir   # files stay in its run folder
+        dirs = {args.seed[0]: seed_dir}
     else:
-        run_root = Path(args.out) / f"{task_set.name}-{args.quality}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
+        writable_folder("--out", Path(args.out))
+        run_root = claim_run_dir(Path(args.out), f"{task_set.name}-{args.quality}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
+        dirs = {s: run_root / f"seed{s}" for s in args.seed}
     stores, props = load_task_data(args, env, task_set, device)                  # once, shared by all seeds
-    per_seed = [run_seed(args, s, run_root / f"seed{s}", env, task_set, stores, props, resume, device)
-                for s in args.seed]
+    per_seed = [run_seed(args, s, dirs[s], env, task_set, stores, props, resume, device) for s in args.seed]
     reference = behaviour_reference(args, env, task_set, props)
     title = f"{args.algo} on {task_set.name}, {args.quality} data, {args.steps} steps, seeds {args.seed} ({env})"
     md, rows = report.results_table(per_seed, task_set, reference, title, learners.metric(envs.get_task(task_set.train[0], env)))
@@ -583,6 +712,7 @@ def main(argv=None):
     args = parse_args(argv)
     with command_line():
         check_numbers(args)
+        check_paths(args)
         if args.threads:
             torch.set_num_threads(args.threads)
         device = pick_device(args.device)

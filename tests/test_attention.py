@@ -555,13 +555,15 @@ def fake_sweep(out, entropies: dict[str, list[float]]):
 
 
 def test_report_and_claims_show_the_attention_of_the_trials(tmp_path):
-    """The report's attention table: mean ± std over the seeds of the own-query entropy and history
+    """The report's attention table: mean ± sample std over the seeds of the own-query entropy and history
     mass in %, n/a without an attacked enemy; the claim's measured values and verdict follow the
-    rule (Welch test) on those seeds, and the claim has no row while a side has fewer than 2 seeds."""
+    rule (evidence.judge on Welch's test, Holm over the table) on those seeds, and the claim has no
+    row while a side has fewer than 2 seeds."""
+    import evidence
     import pages
     import report
     results = tmp_path / "results"
-    updet, ours = [0.95, 0.97, 0.96], [0.50, 0.55]
+    updet, ours = [0.95, 0.97, 0.96], [0.50, 0.51]
     fake_sweep(results / "cn-sweep", {"stairs": ours, "updet-m": updet})
     md = report.report(results / "cn-sweep")
     fmt = lambda v: f"{100 * np.mean(v):.1f} ± {100 * np.std(v, ddof=1):.1f}"
@@ -571,9 +573,13 @@ def test_report_and_claims_show_the_attention_of_the_trials(tmp_path):
     assert "attention of the final greedy policy" in (results / "cn-sweep" / "cn-expert-stairs" / "results.md").read_text()
     claim = [c for c in pages.CLAIMS if c[6] == "attention" and c[2:4] == ("cn", "expert")]
     (row,) = pages.claim_rows(results, claim)
-    word, p = pages.verdict(100 * np.array(updet), 100 * np.array(ours))
-    assert (row["measured"], row["seeds"], row["verdict"], row["p"]) == (f"{fmt(updet)} vs {fmt(ours)}", "3 + 2", word, p)
-    assert word == "held" and row["a"] == "updet-m" and "sharper" in row["claim"]
+    a, b = 100 * np.array(updet), 100 * np.array(ours)
+    family = [r for r in pages.claim_rows(results) if "p" in r]                     # Holm's family: every tested row
+    p_holm = evidence.holm([r["p"] for r in family])[[r["claim"] for r in family].index(row["claim"])]
+    assert (row["measured"], row["seeds"], row["p"], row["p_holm"]) == (f"{fmt(updet)} vs {fmt(ours)}", "3 + 2",
+                                                                        evidence.welch(a, b)[3], p_holm)
+    assert row["verdict"] == evidence.judge(a, b, p_holm, evidence.DELTA_POINTS) == "held"
+    assert row["a"] == "updet-m" and "sharper" in row["claim"]
     fake_sweep(tmp_path / "one" / "cn-sweep", {"stairs": [0.5, None], "updet-m": updet})
     assert pages.claim_rows(tmp_path / "one", claim) == []
     assert "| stairs (expert) | 1 | 50.0 |" in report.report(tmp_path / "one" / "cn-sweep")

@@ -29,7 +29,7 @@ def test_a_saved_state_reads_back_equal_and_bad_files_are_refused(tmp_path):
     back = checkpoint.load_checkpoint(tmp_path / "ok.pt", ("model", "update"))
     assert torch.equal(back["model"]["w"], state["model"]["w"])
     assert {k: v for k, v in back.items() if k != "model"} == {k: v for k, v in state.items() if k != "model"}
-    with pytest.raises(RunError, match=r"not a stairs checkpoint \(missing args, config\)"):
+    with pytest.raises(RunError, match=r"not a complete stairs checkpoint \(missing args, config\)"):
         checkpoint.load_checkpoint(tmp_path / "ok.pt", ("model", "config", "args"))
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(RunError, match="junk.pt: not a checkpoint torch can read"):

@@ -218,13 +218,13 @@ def test_evaluation_is_deterministic_for_a_seed():
     (["--task-set", "cn", "--quality", "medium-replay"], "cn datasets come in expert, medium"),
     (["--task-set", "terran", "--quality", "expert"], "terran datasets come in medium, medium-replay"),
     (["--task-set", "cn", "--env", "smax"], "--env smax does not run cn: unknown smax task 'cn-2'; valid: 10m"),
-    (["--cfg", "T_H"], "expected KEY=VALUE with KEY one of d_own"),
+    (["--cfg", "T_H"], "expected KEY=VALUE with KEY one of embed_dim"),
     (["--cfg", "T_H=zero"], "cannot read 'zero' as int"),
     (["--task-set", "cn", "--quality", "expert", "--cfg", "p_drop=1.5"], "p_drop must be in [0, 1)"),
     (["--task-set", "cn", "--quality", "expert", "--cfg", "mixer=qmix"], "mixer must be one of qatten, mt_qattn"),
     (["--device", "cuda"], "no CUDA device is available"),
-    (["--eval-only", "/nonexistent/ckpt.pt"], "does not exist"),
-    (["--task-set", "cn", "--quality", "expert", "--window", "-1"], "--window -1: must be 0 (whole episodes) or a positive"),
+    (["--eval-only", "/nonexistent/ckpt.pt"], "--eval-only /nonexistent/ckpt.pt: no such checkpoint file"),
+    (["--task-set", "cn", "--quality", "expert", "--window", "-1"], "--window -1: must be 0 (whole episodes) or a number"),
 ])
 def test_bad_input_names_the_problem(argv, message, capfd, data_dir):
     if "--device" in argv and torch.cuda.is_available():
@@ -258,7 +258,7 @@ def test_unwritable_data_dir_and_foreign_checkpoint(tmp_path, capfd, data_dir):
     with pytest.raises(SystemExit):
         train.main([*TINY, "--steps", "2", "--data-dir", str(data_dir), "--algo", "updet-m", "--resume", str(ckpt)])
     err = capfd.readouterr().err
-    assert "another configuration" in err and "algo" in err
+    assert "made with other flags (algo)" in err and "--algo" not in err.split("resume it with")[1]
 
 
 @pytest.fixture(scope="module")
@@ -331,18 +331,18 @@ def test_a_run_resumes_under_other_speed_flags_but_not_other_training_flags():
 BAD_NUMBERS = [
     ("--seed", "-3", "--seed -3: must be an integer in [0, 2**32 - 1]"),
     ("--seed", str(2**32), f"--seed {2**32}: must be an integer in [0, 2**32 - 1]"),
-    ("--steps", "-5", "--steps -5: must be an integer >= 1"),
-    ("--steps", "0", "--steps 0: must be an integer >= 1"),
-    ("--episodes", "0", "--episodes 0: must be an integer >= 1"),
-    ("--batch-size", "0", "--batch-size 0: must be an integer >= 1"),
+    ("--steps", "-5", "--steps -5: must be an integer in [1, 100,000,000]"),
+    ("--steps", "0", "--steps 0: must be an integer in [1, 100,000,000]"),
+    ("--episodes", "0", "--episodes 0: must be an integer in [1, 1,000,000]"),
+    ("--batch-size", "0", "--batch-size 0: must be an integer in [1, 100,000]"),
     ("--target-interval", "0", "--target-interval 0: must be an integer >= 1"),
-    ("--eval-episodes", "0", "--eval-episodes 0: must be an integer >= 1"),
+    ("--eval-episodes", "0", "--eval-episodes 0: must be an integer in [1, 100,000]"),
     ("--save-interval", "0", "--save-interval 0: must be an integer >= 1"),
-    ("--window", "-1", "--window -1: must be 0 (whole episodes) or a positive number of steps"),
+    ("--window", "-1", "--window -1: must be 0 (whole episodes) or a number of steps up to 100,000"),
     ("--eval-interval", "-1", "--eval-interval -1: must be an integer >= 0 (0: evaluate at the end only)"),
-    ("--threads", "-1", "--threads -1: must be an integer >= 0 (0: all cores)"),
-    ("--grad-clip", "0", "--grad-clip 0.0: must be a number > 0"),
-    ("--grad-clip", "nan", "--grad-clip nan: must be a number > 0"),
+    ("--threads", "-1", f"--threads -1: must be an integer in [0, {train.CORES}] (0: all cores; this machine has {train.CORES})"),
+    ("--grad-clip", "0", "--grad-clip 0.0: must be a finite number > 0"),
+    ("--grad-clip", "nan", "--grad-clip nan: must be a finite number > 0"),
 ]
 
 
