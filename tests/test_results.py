@@ -473,3 +473,14 @@ def test_every_resumed_trial_is_named_with_its_updates_and_threads(tmp_path):
         "d/seed0": "from update 40"}
     (line,) = [x for x in pages.attempt_lines(out) if x.startswith("| a/seed0 |")]
     assert "(updates 0-120, 1 thread), 0000000 (updates 120-end, 2 threads); 2 attempts" in line
+
+
+def test_no_page_installs_smac3_for_the_starcraft_adapter():
+    """`smac` on the package index is SMAC3 (a hyper-parameter optimiser): every install line of the
+    StarCraft adapter is the oxwhirl repository's, as the adapter's own message (env_smac.SMAC_INSTALL)."""
+    import env_smac
+    pages_ = [ROOT / "README.md", *(ROOT / "docs").glob("*.md"), *(ROOT / "results").glob("**/*.md")]
+    lines = [cmd for p in pages_ for cmd in re.findall(r"pip install [^`\n]*", p.read_text())]
+    assert lines and all("smac" not in cmd.split() for cmd in lines), [c for c in lines if "smac" in c.split()]
+    assert "git+https://github.com/oxwhirl/smac.git" in env_smac.SMAC_INSTALL
+    assert "git+https://github.com/oxwhirl/smac.git" in (ROOT / "README.md").read_text()
