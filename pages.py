@@ -436,7 +436,7 @@ def commands(groups: dict) -> list[str]:
     import train
     defaults = {f: v for f, v in train.field_defaults(train.Args).items()}
     axes = ("task_set", "quality", "algo", "seed", "steps")
-    local = ("data_dir", "out", "resume", "eval_only", *train.SPEED_ONLY)   # where and how fast, not what
+    local = ("data_dir", "out", "resume", "eval_only", *train.SPEED_ONLY, *train.LOGGING_ONLY)   # where, how fast, what logged
     public_cfg = {f"{k}={v}" for o in stairs_public.PUBLIC_CODE.values() for k, v in o.items()}
     shared = lambda a: json.dumps({k: [c for c in v if c not in public_cfg] if k == "cfg" else v
                                    for k, v in a.items() if k not in axes + local})

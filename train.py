@@ -19,7 +19,11 @@ Ctrl-C or SIGTERM (kill, a SLURM time limit) stops after the current update with
 prints the command that resumes it exactly (exit status 128 + signal number: 130, 143). Checkpoints
 hold tensors and plain values only and are read with torch's safe loader (checkpoint.py).
 A run directory holds config.json, metrics.jsonl, ckpt.pt, results.{md,csv,json},
-learning_curve.png, attention.png and attention.json (attention.write_stats).
+learning_curve.png, attention.png, attention.json (attention.write_stats) and tensorboard/ (the
+training records and evaluations as TensorBoard events; --no-tensorboard: none). Run folders are
+claimed exclusively (a second run started in the same second gets NAME-2), every file is written
+atomically, and a non-finite loss or gradient norm stops the run after a checkpoint of the state
+before that update.
 
 `--task-set halfcheetah` (MaMuJoCo, continuous actions) trains the TD3+BC actor-critic of
 stairs_td3bc.make_td3bc_config instead (`--algo updet-bc` for the UPDeT + TD3+BC baseline): one
@@ -98,6 +102,9 @@ class Args:
                                                     "(Fujimoto & Gu 2021, sec. 5; the paper does not say): joint tokens' "
                                                     "(qpos, qvel) and the mixer's state to zero mean and unit std over "
                                                     "the source datasets (datasets.obs_stats)"})
+    no_tensorboard: bool = field(default=False, metadata={"help": "do not write the TensorBoard event file "
+                                                          "(RUN/seed<k>/tensorboard: every training record and "
+                                                          "evaluation, the configuration; tensorboard --logdir runs)"})
 
 
 def at_least(low: int, high: int | None = None) -> tuple[Callable, str]:
@@ -275,6 +282,7 @@ def field_defaults(cls) -> dict:
 
 
 SPEED_ONLY = ("threads", "overlap", "device")   # flags that change how fast a run goes, not what it computes
+LOGGING_ONLY = ("no_tensorboard",)              # flags that change what a run logs, not what it computes
 LOG_EVERY = 20                                  # a training record in metrics.jsonl every LOG_EVERY updates
 
 
@@ -282,7 +290,8 @@ def comparable(cfg: dict) -> dict:
     """The arguments that must agree to resume a run (`field_defaults` for those saved before they existed);
     those of its schedule and SPEED_ONLY (the overlapped target pass is bit-identical) may differ."""
     return {k: v for k, v in {**field_defaults(Args), **cfg}.items()
-            if k not in ("steps", "eval_only", "resume", "out", "eval_interval", "save_interval", "seed", *SPEED_ONLY)}
+            if k not in ("steps", "eval_only", "resume", "out", "eval_interval", "save_interval", "seed", *SPEED_ONLY,
+                         *LOGGING_ONLY)}
 
 
 def differing(a: dict, b: dict) -> list[str]:
@@ -311,6 +320,7 @@ class Run:
     update: int = 0
     order: list = field(default_factory=list)
     history: list = field(default_factory=list)
+    board: object = None          # the TensorBoard writer while the loop runs (None: --no-tensorboard)
 
     @property
     def names(self) -> list[str]:
@@ -465,6 +475,7 @@ def train_loop(run: Run):
     uninterrupted run does."""
     log_upto(run.dir / "metrics.jsonl", run.update)
     log = open(run.dir / "metrics.jsonl", "a", buffering=1)
+    run.board = None if run.args.no_tensorboard else open_board(run)
     pre = run.learner.pretrain_updates
     stop = StopRequest()
     try:
@@ -480,6 +491,30 @@ def train_loop(run: Run):
     finally:
         stop.restore()
         log.close()
+        if run.board is not None:
+            run.board.close()
+            run.board = None
+
+
+def open_board(run: Run):
+    """The run's TensorBoard writer (RUN/seed<k>/tensorboard), with the configuration as text; a resumed
+    run drops the events after its checkpoint (purge_step), as log_upto does with metrics.jsonl."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        fail("TensorBoard logging needs the tensorboard package (pip install tensorboard), or pass --no-tensorboard")
+    board = SummaryWriter(str(run.dir / "tensorboard"), purge_step=run.update or None)
+    board.add_text("config", "```\n" + json.dumps({"args": run.seed_args(), "model": asdict(run.learner.cfg)},
+                                                   indent=2, default=str) + "\n```", run.update)
+    return board
+
+
+def board_scalars(board, prefix: str, values: dict, step: int):
+    """Each number of `values` as the scalar PREFIX/KEY at `step` (nothing without a writer)."""
+    if board is not None:
+        for k, v in values.items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                board.add_scalar(f"{prefix}/{k}", v, step)
 
 
 def log_upto(path: Path, update: int) -> None:
@@ -521,6 +556,7 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
                 t_last, u_last = now, run.update
                 rec = {**training_record(run.update, stage, name, info, gnorm), "updates_per_s": ups}
                 log.write(json.dumps(rec) + "\n")
+                board_scalars(run.board, stage, {k: v for k, v in rec.items() if k != "update"}, run.update)
             if bad:
                 run.save(before)
                 fail(f"update {run.update} (task {name}, {stage} stage): {bad} is not finite; training stopped. "
@@ -567,6 +603,9 @@ def evaluate_now(run: Run, bar, log) -> float:
     log.write(json.dumps({"update": run.update, "eval": res, "eval_episodes_per_s": eps}) + "\n")
     src = np.mean([res[n][key] for n in ts.train])
     uns = [res[n][key] for n in ts.eval if n not in ts.train]
+    board_scalars(run.board, f"eval/{key}", {"source_avg": scale * src, **({"unseen_avg": scale * np.mean(uns)} if uns else {}),
+                                             **{n: scale * res[n][key] for n in ts.eval}}, run.update)
+    board_scalars(run.board, "eval", {"episodes_per_s": eps}, run.update)
     word, pct = ("win", "%") if key == "win_rate" else (key, "")
     bar.write(f"[eval {run.update}/{run.total}] source {word} {scale * src:.1f}{pct}  unseen {word} "
               f"{scale * np.mean(uns) if uns else float('nan'):.1f}{pct}  "

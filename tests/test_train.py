@@ -391,3 +391,30 @@ def test_a_missing_simulator_is_one_line_without_a_traceback(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-3000:]
     (line,) = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
     assert "the SMAC adapter needs the real StarCraft II" in line and "env='smax'" in line
+
+
+def test_a_run_writes_its_records_and_evaluations_as_tensorboard_events(tmp_path, data_dir):
+    """RUN/seed0/tensorboard holds every training record of metrics.jsonl (loss terms, gradient norm,
+    speed) at its update, every evaluation per task and its source / unseen averages, and the
+    configuration; --no-tensorboard writes none."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    train.main([*TINY[:-4], "--eval-interval", "1", "--threads", "1", "--steps", "2", "--data-dir", str(data_dir),
+                "--out", str(tmp_path / "on")])
+    (seed_dir,) = (tmp_path / "on").glob("*/seed0")
+    board = EventAccumulator(str(seed_dir / "tensorboard"))
+    board.Reload()
+    records = [json.loads(line) for line in (seed_dir / "metrics.jsonl").read_text().splitlines()]
+    train_recs, evals = [r for r in records if "eval" not in r], [r for r in records if "eval" in r]
+    assert train_recs and len(evals) == 2
+    for key in ("loss", "td", "grad_norm", "updates_per_s"):
+        got = [(e.step, e.value) for e in board.Scalars(f"train/{key}")]
+        assert got == [(r["update"], pytest.approx(r[key])) for r in train_recs], key
+    for name in envs.TASK_SETS["cn"].eval:
+        got = [(e.step, e.value) for e in board.Scalars(f"eval/win_rate/{name}")]
+        assert got == [(r["update"], pytest.approx(100 * r["eval"][name]["win_rate"])) for r in evals], name
+    src = [100 * np.mean([r["eval"][n]["win_rate"] for n in envs.TASK_SETS["cn"].train]) for r in evals]
+    assert [e.value for e in board.Scalars("eval/win_rate/source_avg")] == pytest.approx(src)
+    assert "config" in board.Tags()["tensors"] or "config/text_summary" in board.Tags()["tensors"]
+    train.main([*TINY, "--steps", "1", "--no-tensorboard", "--data-dir", str(data_dir), "--out", str(tmp_path / "off")])
+    (seed_dir,) = (tmp_path / "off").glob("*/seed0")
+    assert not (seed_dir / "tensorboard").exists()
