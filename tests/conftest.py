@@ -1,9 +1,9 @@
-"""Shared test set-up: hypothesis profiles (derandomized in CI), the project root on sys.path, the
-kind markers of pytest.ini given to every test from its file, and the skip mark of the tests that
-read the real data beside the repository (../shared)."""
+"""Shared test set-up: hypothesis profiles (derandomized in CI), the kind markers of pyproject.toml
+(pytest's configuration there also puts the project root on the import path) given to every test
+from its file, and the skip mark of the tests that read the real data beside the repository
+(../shared)."""
 import fnmatch
 import os
-import sys
 import warnings
 from pathlib import Path
 
@@ -11,7 +11,6 @@ import pytest
 from hypothesis import settings
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 SHARED = ROOT.parent / "shared"                 # not part of the repository: the paper and the real ODIS data
 ODIS = SHARED / "data" / "odis"
 
@@ -21,7 +20,7 @@ settings.register_profile("dev", deadline=None, max_examples=15)
 settings.register_profile("thorough", deadline=None, max_examples=100)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.get("CI") else "dev"))
 
-# The kind of each test file (file-name patterns; the kinds are pytest.ini's markers), so that
+# The kind of each test file (file-name patterns; the kinds are pyproject.toml's markers), so that
 # `python -m pytest -m spec` runs the model's specification and `-m "not ray"` skips the Ray sweeps.
 FILE_KINDS = {
     "test_stairs*.py": ("spec",), "test_td3bc*.py": ("spec",), "test_odis*.py": ("spec",), "test_hissd*.py": ("spec",),

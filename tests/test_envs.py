@@ -9,12 +9,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import datasets  # noqa: E402
-import env_grid  # noqa: E402
-import env_mpe  # noqa: E402
-import env_smax  # noqa: E402
-import envs  # noqa: E402
+import datasets
+import env_grid
+import env_mpe
+import env_smax
+import envs
 from conftest import ODIS, needs_shared  # noqa: E402
 
 ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"

@@ -11,10 +11,9 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-import env_mamujoco  # noqa: E402
-import envs  # noqa: E402
-import hc_behaviour  # noqa: E402
+import env_mamujoco
+import envs
+import hc_behaviour
 
 
 def cli(*args):

@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 from gymnasium_robotics import mamujoco_v1
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import datasets  # noqa: E402
-import env_mamujoco  # noqa: E402
-import envs  # noqa: E402
+import datasets
+import env_mamujoco
+import envs
 
 HC = envs.TASK_SETS["halfcheetah"]
 # the paper's table "Descriptions of 'HalfCheetah'": observation sizes per agent

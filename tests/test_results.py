@@ -484,3 +484,20 @@ def test_no_page_installs_smac3_for_the_starcraft_adapter():
     assert lines and all("smac" not in cmd.split() for cmd in lines), [c for c in lines if "smac" in c.split()]
     assert "git+https://github.com/oxwhirl/smac.git" in env_smac.SMAC_INSTALL
     assert "git+https://github.com/oxwhirl/smac.git" in (ROOT / "README.md").read_text()
+
+
+def test_pyproject_lists_every_module_and_its_all_extra_is_requirements_txt():
+    """pyproject.toml's modules are the top-level .py files, and the core dependencies with every extra
+    (".[all]") are requirements.txt's packages, each pin of an extra the same pin."""
+    import tomllib
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert sorted(meta["tool"]["setuptools"]["py-modules"]) == sorted(p.stem for p in ROOT.glob("*.py"))
+    name = lambda req: re.split(r"[=<>~\[ ]", req, maxsplit=1)[0].lower()
+    reqs = [line.split("#")[0].strip() for line in (ROOT / "requirements.txt").read_text().splitlines()]
+    reqs = {name(r): r for r in reqs if r}
+    extras = meta["project"]["optional-dependencies"]
+    assert extras["all"] == [f"stairs-former[{','.join(k for k in extras if k != 'all')}]"]
+    every = meta["project"]["dependencies"] + [r for k, v in extras.items() if k != "all" for r in v]
+    assert sorted(name(r) for r in every) == sorted(reqs)
+    for r in (r for k, v in extras.items() if k != "all" for r in v):
+        assert r == reqs[name(r)], r
