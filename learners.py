@@ -239,7 +239,7 @@ class TD3BCLearner:
     """The continuous model (MaMuJoCo): the TD3+BC actor-critic of stairs_td3bc.make_td3bc_config (actor,
     twin critics with a mixer each, their targets; stairs_td3bc.build_td3bc), one stairs_td3bc.td3bc_update per
     update (critics every update, actor and targets on its own schedule, no gradient clipping: the
-    gradient norm is reported as NaN); acts with the deterministic actor (ActorPolicy). Its
+    critic step's gradient norm is reported); acts with the deterministic actor (ActorPolicy). Its
     checkpoint keeps every network under "nets", the actor also as "model", the mixers as "mixer"."""
     metric = RETURN
     draws_attention = False
