@@ -61,10 +61,14 @@ class ODISLearner:
     """ODIS in the trainer: updates 0 .. pretrain_updates-1 are stage 1 (odis.skill_loss, Adam on the skill
     encoder and the decoder), later ones stage 2 (odis.policy_loss, a second Adam on the observation
     encoder, Q head and mixer; the stage-1 networks frozen; hard target copies every
-    `target_interval` updates counted from the stage's start). Each step is clipped to `grad_clip`."""
+    `target_interval` updates counted from the stage's start). Each step is clipped to `grad_clip`.
+    Every DIAGNOSE_EVERY-th update and the pre-training stage's last add odis.skill_diagnostics of the
+    networks before the step to the info (greedy_mismatch in the main stage only), and `summary` gives
+    them of the final networks, for summary.json."""
     metric = learners.WIN_RATE
     draws_attention = False
     weights = {"model": "agent", "mixer": "mixer", "target_model": "target_agent", "target_mixer": "target_mixer"}
+    DIAGNOSE_EVERY = 20     # train.LOG_EVERY: the updates whose records are logged carry odis.skill_diagnostics
 
     @staticmethod
     def config(args, task: envs.Task) -> odis.ODISConfig:
@@ -92,6 +96,9 @@ class ODISLearner:
     def update(self, batch: stairs.Batch, gen: torch.Generator, update: int) -> tuple[dict, torch.Tensor]:
         nets = self.nets
         stage = "pretrain" if update < self.pretrain_updates else "train"
+        diag = {}
+        if (update + 1) % self.DIAGNOSE_EVERY == 0 or update + 1 == self.pretrain_updates:
+            diag = odis.skill_diagnostics(nets["agent"], batch, policy=stage == "train")   # before the step, no RNG
         if stage == "pretrain":
             loss, info = odis.skill_loss(nets["agent"], batch, gen, self.args.precision)
         else:
@@ -104,7 +111,19 @@ class ODISLearner:
         if stage == "train" and (update - self.pretrain_updates + 1) % self.args.target_interval == 0:
             nets["target_agent"].load_state_dict(nets["agent"].state_dict())
             nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
-        return info, gnorm
+        return {**info, **diag}, gnorm
+
+    def summary(self, stores: dict) -> dict:
+        """summary.json's odis_diagnostics: odis.skill_diagnostics of the final networks on the first
+        `batch_size` episodes of each training task's store (no sampling), {task: {name: value}}, the
+        label shares as one list."""
+        out = {}
+        for name, store in stores.items():
+            d = {k: float(v) for k, v in odis.skill_diagnostics(
+                self.nets["agent"], store.batch(np.arange(min(self.args.batch_size, len(store))))).items()}
+            shares = [d.pop(f"label_share{k}") for k in range(self.cfg.skill_dim)]
+            out[name] = {"label_share": shares, **d}
+        return {"odis_diagnostics": out}
 
     @staticmethod
     def acting(net: odis.ODISAgent, task: envs.Task, device, norm: dict | None = None) -> SkillPolicy:

@@ -471,3 +471,88 @@ def policy_loss(agent: ODISAgent, mixer, target_agent: ODISAgent, target_mixer, 
     dist = stairs.bc_loss(agent.skill_encoder.skill_head(x[:, :-1]), z_t, None, batch.filled[:, :-1])
     loss, info = stairs.total_loss(td, cfg.coef_conservative * cons + cfg.coef_dist * dist, 1.0, terms)
     return loss, {**info, "cons": cons.detach(), "dist": dist.detach()}
+
+
+# ----------------------------------------------------------------------------------------------
+# Diagnostics: are the skills distinct, and does the choice of skill change what the agents do?
+
+
+def label_shares(labels: torch.Tensor, real: torch.Tensor, Z: int) -> torch.Tensor:
+    """labels [B, T, N] long, real [B, T] bool -> [Z] the share of the real rows labelled with each
+    skill (zeros when there is no real row)."""
+    counts = torch.bincount(labels[real].flatten(), minlength=Z)[:Z].float()
+    return counts / counts.sum().clamp(min=1.0)
+
+
+def share_entropy(shares: torch.Tensor) -> torch.Tensor:
+    """The entropy of the distribution `shares` [Z] over log(Z) (natural logs, 0 log 0 = 0): in [0, 1]."""
+    return -torch.xlogy(shares, shares).sum() / math.log(shares.shape[-1])
+
+
+def greedy_mismatch(q: torch.Tensor, labels: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
+    """q [B, T, N, Z] skill values, labels [B, T, N], real [B, T] -> the share of the real rows whose
+    argmax_z q is not the label."""
+    m = real[..., None].expand_as(labels)
+    return (q.argmax(-1) != labels)[m].float().mean() if m.any() else q.new_zeros(())
+
+
+def decoder_per_skill(agent: ODISAgent, batch: stairs.Batch) -> torch.Tensor:
+    """The decoder's action logits [Z, B, T1, N, A] with every one-hot skill in turn at every step
+    (zero for t >= the episode's length), under no_grad."""
+    Z, lens = agent.cfg.skill_dim, batch.filled.sum(1)
+    dt = agent.decoder.dtype
+    with torch.no_grad():
+        return torch.stack([agent.decode(batch, F.one_hot(torch.full(batch.actions.shape, k, device=lens.device), Z).to(dt),
+                                         lens) for k in range(Z)])
+
+
+def skill_sensitivity(logits: torch.Tensor, avail: torch.Tensor, labels: torch.Tensor, real: torch.Tensor):
+    """logits [Z, B, T, N, A] of `decoder_per_skill`, avail [B, T, N, A] bool, labels [B, T, N] long,
+    real [B, T] bool -> (dec_skill_sens, dec_skill_tv) over the real rows (`skill_diagnostics`)."""
+    _, greedy = stairs.masked_max(logits, avail.expand_as(logits))            # [Z, B, T, N]
+    changed = (greedy != greedy.gather(0, labels[None]).squeeze(0)).any(0)     # [B, T, N]
+    p = logits.masked_fill(~avail.expand_as(logits), torch.finfo(logits.dtype).min).softmax(-1)   # [Z, B, T, N, A]
+    p_label = p.gather(0, labels[None, ..., None].expand(1, *p.shape[1:]))     # [1, B, T, N, A]
+    tv = 0.5 * (p - p_label).abs().sum(-1).max(0).values                       # [B, T, N]
+    m = real[..., None].expand_as(labels)
+    if not m.any():
+        return logits.new_zeros(()), logits.new_zeros(())
+    return changed[m].float().mean(), tv[m].mean()
+
+
+def skill_diagnostics(agent: ODISAgent, batch: stairs.Batch, policy: bool = True) -> dict[str, torch.Tensor]:
+    """The diagnostics of one batch, {name: 0-d tensor}, as metrics.jsonl records and summary.json's
+    odis_diagnostics name them; `policy`: with greedy_mismatch (the coordination policy's, whose Q
+    head is untrained before the main stage).
+
+    Every one is over the real (step, agent) rows of the batch (filled[:, :-1] x the N agents), and
+    computed under torch.no_grad() from deterministic passes (no Gumbel noise, no generator), so it
+    changes nothing that training computes:
+      label_share{k}   the share of the rows whose label argmax_z q(z | s_t, a_t) (the skill
+                       encoder's, as `skill_labels`) is skill k, k = 0 .. Z-1
+      label_entropy    the entropy of those Z shares over log(Z) (natural logs): 0 when every row has
+                       one skill, 1 when the skills are used equally
+      greedy_mismatch  the share of the rows whose greedy skill argmax_z Q_i(tau^i_t, z) is not their
+                       label (ties: the lowest skill, as torch.argmax); 0 makes the conservative term 0
+      dec_skill_sens   the share of the rows where some skill k != the label, fed to the decoder as a
+                       one-hot in place of the label's one-hot (the observations, previous actions and
+                       history the same: the decoder's history does not depend on its skill), gives
+                       another greedy available action than the label's one-hot gives; equivalently,
+                       the rows where the Z one-hot skills do not all give the same greedy available
+                       action. 0: the decoder ignores its skill, and no coordination policy changes
+                       what the agents do (ODIS is then its decoder's behaviour cloning)
+      dec_skill_tv     the mean over the rows of max_k TV(p_k, p_label), the total-variation distance
+                       between the decoder's action distributions (softmax over the available
+                       actions) given one-hot skill k and given the label: the graded dec_skill_sens,
+                       in [0, 1]"""
+    Z = agent.cfg.skill_dim
+    real = batch.filled[:, :-1]                                                 # [B, T]
+    with torch.no_grad():
+        labels = skill_labels(agent, batch)[:, :-1]                             # [B, T, N]
+        shares = label_shares(labels, real, Z)
+        sens, tv = skill_sensitivity(decoder_per_skill(agent, batch)[:, :, :-1], batch.avail[:, :-1], labels, real)
+        out = {**{f"label_share{k}": shares[k] for k in range(Z)}, "label_entropy": share_entropy(shares)}
+        if policy:
+            q = agent.q_skill(agent.features(batch, batch.filled.sum(1)))[:, :-1]   # [B, T, N, Z]
+            out["greedy_mismatch"] = greedy_mismatch(q, labels, real)
+        return {**out, "dec_skill_sens": sens, "dec_skill_tv": tv}

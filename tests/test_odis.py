@@ -401,7 +401,8 @@ def run_params(run_root):
 def test_cli_trains_both_stages_and_writes_the_run(tmp_path, data_dir):
     """`python train.py --algo odis` on the tiny CN world: 3 pre-training updates, then 2 steps over the
     2 training tasks; metrics.jsonl has the pre-training stage's records (skill-discovery terms, no TD)
-    and then the main stage's (TD, conservative and consistency terms), the table has every task."""
+    and then the main stage's (TD, conservative and consistency terms), the table has every task; the
+    pre-training stage's last record and summary.json carry the skill diagnostics."""
     out = subprocess.run([sys.executable, str(ROOT / "train.py"), *TINY, "--steps", "2", "--data-dir", str(data_dir),
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -416,6 +417,12 @@ def test_cli_trains_both_stages_and_writes_the_run(tmp_path, data_dir):
         assert f"| {t} |" in out.stdout
     for f in ("config.json", "learning_curve.png", "summary.json"):
         assert (seed_dir / f).stat().st_size > 0
+    assert {"label_entropy", "dec_skill_sens", "dec_skill_tv"} <= set(pre[0]) and "greedy_mismatch" not in pre[0]
+    diag = json.loads((seed_dir / "summary.json").read_text())["odis_diagnostics"]    # the final networks, per task
+    assert set(diag) == {"cn-2", "cn-4"}
+    for d in diag.values():
+        assert len(d["label_share"]) == 3 and sum(d["label_share"]) == pytest.approx(1.0)
+        assert all(0 <= d[k] <= 1 for k in ("label_entropy", "greedy_mismatch", "dec_skill_sens", "dec_skill_tv"))
 
 
 @pytest.mark.train
@@ -471,7 +478,7 @@ def test_bf16_losses_are_the_fp32_losses_to_bf16_accuracy():
 @pytest.mark.parametrize("flags, message", [
     (dict(public_code=True), "--public-code selects STAIRS-Former's public-code variants"),
     (dict(overlap=True), "--overlap"),
-    (dict(cfg=["skill_dims=4"]), "KEY one of d_own, d_oa"),
+    (dict(cfg=["skill_dims=4"]), "KEY one of skill_dim, embed_dim"),
     (dict(cfg=["c_step=2"]), "c_step must be 1"),
 ])
 def test_bad_arguments_name_the_problem(flags, message):
@@ -541,3 +548,89 @@ def test_parameter_counts_are_the_authors_up_to_the_qkv_biases(depth):
         assert stairs.count_parameters(getattr(agent, part)) == n + bias.get(part, 0), part
     if depth == 2:
         assert sum(authors.values()) == 215_324                                       # bench.py params' reference
+
+
+# ----------------------------------------------------------------------------------------------
+# diagnostics (odis.skill_diagnostics): known answers on hand-set networks
+
+
+def first_skill_encoder(agent):
+    """Zero the skill head's weights and bias 1 on skill 0: every row is labelled skill 0."""
+    with torch.no_grad():
+        head = agent.skill_encoder.skill_head
+        head.weight.zero_(), head.bias.zero_(), head.bias[0].fill_(1.0)
+
+
+def test_label_shares_and_entropy_of_known_labels():
+    real = torch.tensor([[True, True, False]])                                  # [B=1, T=3]: 2 real steps
+    labels = torch.tensor([[[0, 1], [1, 1], [2, 2]]])                           # [1, 3, N=2]: the last step not real
+    shares = odis.label_shares(labels, real, 3)
+    assert shares.tolist() == [0.25, 0.75, 0.0]
+    assert float(odis.share_entropy(shares)) == pytest.approx(-(0.25 * math.log(0.25) + 0.75 * math.log(0.75)) / math.log(3))
+    assert float(odis.share_entropy(torch.tensor([1.0, 0.0, 0.0]))) == 0.0
+    assert float(odis.share_entropy(torch.full((4,), 0.25))) == pytest.approx(1.0)
+    q = torch.tensor([[[[1.0, 0, 0], [0, 2, 0]], [[0, 0, 3], [0, 1, 0]], [[0, 0, 0], [9, 0, 0]]]])   # argmax 0 1 / 2 1 / -
+    assert float(odis.greedy_mismatch(q, labels, real)) == 0.25                 # one real row of four (step 1, agent 0)
+
+
+def test_skill_sensitivity_of_known_logits():
+    """Two skills, one row where skill 1 moves the greedy available action, one where it moves only an
+    unavailable action's logit, one not real."""
+    logits = torch.tensor([[[[[2.0, 1, 0]], [[2.0, 1, 0]], [[0.0, 0, 0]]]],
+                           [[[[0.0, 1, 0]], [[2.0, 1, 5]], [[0.0, 9, 0]]]]])    # [Z=2, B=1, T=3, N=1, A=3]
+    avail = torch.tensor([[[[True, True, True]], [[True, True, False]], [[True, True, True]]]])
+    labels, real = torch.zeros(1, 3, 1, dtype=torch.long), torch.tensor([[True, True, False]])
+    sens, tv = odis.skill_sensitivity(logits, avail, labels, real)
+    assert float(sens) == 0.5
+    p0, p1 = torch.tensor([2.0, 1, 0]).softmax(0), torch.tensor([0.0, 1, 0]).softmax(0)
+    assert float(tv) == pytest.approx(0.5 * float(0.5 * (p0 - p1).abs().sum()))   # the second row: same over A 0, 1
+    assert odis.skill_sensitivity(logits, avail, torch.ones_like(labels), real)[0] == 0.5   # either skill as the label
+
+
+@pytest.mark.parametrize("ea", [True, False])
+def test_diagnostics_of_an_encoder_with_one_skill_and_a_decoder_that_ignores_it(ea):
+    """Skill head labelling every row skill 0: shares [1, 0, 0], entropy 0; the decoder's skill
+    embedding zeroed: no skill changes its action (sens 0, TV 0); then, with a skill embedding that
+    makes each one-hot skill raise one base action by a large margin (all available), every real row
+    changes with the skill (sens 1). Q favouring skill 1 everywhere: every row mismatches its label 0."""
+    cfg = small_config(ea)
+    agent, _ = make_agent(cfg, 0, torch.float32)
+    b = make_batch(3, 2, [4, 2, 3], ea, dtype=torch.float32)
+    first_skill_encoder(agent)
+    with torch.no_grad():
+        agent.decoder.W_z.weight.zero_(), agent.decoder.W_z.bias.zero_()
+        agent.q_skill.weight.zero_(), agent.q_skill.bias.copy_(torch.tensor([0.0, 1.0, 0.0]))
+    d = odis.skill_diagnostics(agent, b)
+    assert [float(d[f"label_share{k}"]) for k in range(3)] == [1.0, 0.0, 0.0]
+    assert float(d["label_entropy"]) == 0.0 and float(d["greedy_mismatch"]) == 1.0
+    assert float(d["dec_skill_sens"]) == 0.0 and float(d["dec_skill_tv"]) == 0.0
+    D = cfg.embed_dim
+    with torch.no_grad():                                       # s = W_z z = 100 e_k; logit of base action k gets s_k
+        agent.decoder.W_z.weight.copy_(100 * torch.eye(D, cfg.skill_dim))
+        agent.decoder.head.weight[:, D:].copy_(torch.eye(N_BASE, D))
+    b = b._replace(avail=torch.ones_like(b.avail))
+    d = odis.skill_diagnostics(agent, b, policy=False)
+    assert "greedy_mismatch" not in d and float(d["dec_skill_sens"]) == 1.0 and float(d["dec_skill_tv"]) > 0.9
+
+
+def test_diagnostics_consume_no_randomness_and_leave_the_update_unchanged():
+    """An update that logs the diagnostics (update 19, DIAGNOSE_EVERY = train.LOG_EVERY) trains the
+    same weights and loss terms from the same generator state as the same update without them, in
+    both stages, and leaves the global and the update's generators where they were."""
+    assert baselines.ODISLearner.DIAGNOSE_EVERY == train.LOG_EVERY
+    b = make_batch(3, 2, [4, 3, 2], dtype=torch.float32)
+    for pretrain in (100, 0):                                                    # stage 1, stage 2
+        runs = []
+        for diagnose in (True, False):
+            torch.manual_seed(0)
+            learner = baselines.ODISLearner(small_config(pretrain_steps=pretrain), learner_args(80), torch.device("cpu"))
+            learner.DIAGNOSE_EVERY = 20 if diagnose else 10 ** 9
+            gen = torch.Generator().manual_seed(1)
+            info, gnorm = learner.update(b, gen, 19)
+            runs.append((info, gnorm, snapshot(learner.nets), gen.get_state(), torch.get_rng_state()))
+        (info_a, g_a, w_a, s_a, r_a), (info_b, g_b, w_b, s_b, r_b) = runs
+        assert {"label_entropy", "dec_skill_sens", "dec_skill_tv"} <= set(info_a) and "dec_skill_sens" not in info_b
+        assert ("greedy_mismatch" in info_a) == (pretrain == 0)
+        assert all(torch.equal(info_a[k], info_b[k]) for k in info_b) and torch.equal(g_a, g_b)
+        assert all(torch.equal(w_a[k], w_b[k]) for k in w_b)
+        assert torch.equal(s_a, s_b) and torch.equal(r_a, r_b)

@@ -16,10 +16,11 @@ offline buffer run unchanged. Their agent always carries the agent id; ours is r
 default (off) unless --agent-id.
 
 Diagnostics (odis.skill_diagnostics's definitions) on episodes 0 .. --episodes-1 of the file, over
-their real (step, agent) rows (filled): the label shares and their entropy / log 3; dec_skill_sens,
-the share of rows where some one-hot skill other than the label gives another greedy available
-action of the decoder than the label's; dec_skill_tv, the mean of max_k TV between the decoder's
-distributions over available actions given skill k and given the label. Measured at updates 0 and at
+their real (step, agent) rows (ours: filled[:, :-1] of stairs.Batch; theirs: their learners' mask,
+filled less the slot after a terminal step: the same rows): the label shares and their entropy /
+log 3; dec_skill_sens, the share of rows where some one-hot skill other than the label gives
+another greedy available action of the decoder than the label's; dec_skill_tv, the mean of max_k TV
+between the decoder's distributions over available actions given skill k and given the label. Measured at updates 0 and at
 every --every updates. Prints one JSON object (and writes it to --out if given).
 """
 from __future__ import annotations
@@ -129,7 +130,9 @@ def authors(src: str, a) -> dict:
         avail = b["avail_actions"].bool()[None].expand_as(logits)
         greedy = logits.masked_fill(~avail, -float("inf")).argmax(-1)
         probs = logits.masked_fill(~avail, torch.finfo(logits.dtype).min).softmax(-1)
-        return diagnostics(labels, greedy, probs, b["filled"][..., 0].bool(), Z)
+        real = b["filled"][..., 0].bool()                                           # their learners' mask: filled, less
+        real[:, 1:] &= ~b["terminated"][:, :-1, 0].bool()                          #   the slot after a terminal step
+        return diagnostics(labels, greedy, probs, real, Z)
 
     rows, t0 = [], time.process_time()
     for u in range(a.updates + 1):
