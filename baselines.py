@@ -1,7 +1,8 @@
-"""The trainer side of the paper's two baselines, ODIS (odis.py) and HiSSD (hissd.py): their learners
-in learners.py's interface (the config from a run's arguments, the networks and optimisers, the stages
-and optimiser steps of `update`, the checkpoint entries) and their acting policies (envs.Policy).
-odis.py and hissd.py hold the methods themselves (networks and losses) and do no training.
+"""The trainer side of the paper's two baselines, ODIS (odis.py) and HiSSD (hissd.py), and of behaviour
+cloning (BC-T, bc.py): their learners in learners.py's interface (the config from a run's arguments, the
+networks and optimisers, the stages and optimiser steps of `update`, the checkpoint entries) and their
+acting policies (envs.Policy). odis.py, hissd.py and bc.py hold the methods themselves (networks and
+losses) and do no training.
 `args` below is a run's train.Args (only read); bad input raises checkpoint.RunError.
 """
 from __future__ import annotations
@@ -11,6 +12,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import bc
 import envs
 import hissd
 import learners
@@ -283,3 +285,57 @@ class HissdPolicy:
         _, a = stairs.masked_max(q, mask)
         self.prev = a
         return a.view(E, N).cpu().numpy()                                           # [E*N] -> [E, N]
+
+
+# ----------------------------------------------------------------------------------------------
+# BC-T: behaviour cloning with the entity transformer (bc.py), one Adam step per update
+
+
+class BCLearner:
+    """BC-T in the trainer: the policy (UPDeT-m's StairsAgent, bc.agent_config) trained by bc.bc_loss, one
+    Adam step clipped to `grad_clip` per update; no mixer (`nets["mixer"]` is an empty module, 0
+    parameters, so that config.json's count and the checkpoint's "mixer" entry exist), no target network,
+    no pre-training stage; acts greedily over available actions (learners.GreedyPolicy)."""
+    metric = learners.WIN_RATE
+    draws_attention = False
+    pretrain_updates = 0
+    weights = {"model": "agent", "mixer": "mixer"}
+
+    @staticmethod
+    def config(args, task: envs.Task) -> bc.BCConfig:
+        algo = f"--algo {args.algo}"
+        refused = {"--public-code": (args.public_code, f"selects STAIRS-Former's public-code variants, which {algo} does "
+                                                        f"not have; its authors' loss is --cfg public_ce=true (bc.py docstring)"),
+                   "--obs-norm": (args.obs_norm, f"TD3+BC's normalisation is for the continuous task sets, not {algo}"),
+                   "--overlap": (args.overlap, f"the second-thread target pass is STAIRS's (stairs.passes); {algo} has "
+                                               f"no target network")}
+        for flag, (given, why) in refused.items():
+            if given:
+                raise RunError(f"{flag}: {why}")
+        return bc.BCConfig(**learners.task_sizes(task), **learners.parse_overrides(args.cfg, bc.BCConfig))
+
+    def __init__(self, cfg: bc.BCConfig, args, device):
+        self.cfg, self.args = cfg, args
+        agent = bc.make_agent(cfg).to(device)
+        self.nets = nn.ModuleDict({"agent": agent, "mixer": nn.Module()})
+        self.policy, self.params = agent, list(agent.parameters())
+        self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
+
+    def update(self, batch: stairs.Batch, gen: torch.Generator, update: int) -> tuple[dict, torch.Tensor]:
+        loss, info = bc.bc_loss(self.policy, batch, self.cfg.public_ce, self.args.precision)
+        return info, learners.clipped_step(self.opt, loss, self.params, self.args.grad_clip)
+
+    @staticmethod
+    def acting(net: stairs.StairsAgent, task: envs.Task, device, norm: dict | None = None) -> learners.GreedyPolicy:
+        return learners.GreedyPolicy(net, task, device)
+
+    def unroll(self, batch: stairs.Batch) -> torch.Tensor:
+        return bc.policy_logits(self.policy, batch)
+
+    def state_dict(self) -> dict:
+        return {key: self.nets[name].state_dict() for key, name in self.weights.items()} | {"optimizer": self.opt.state_dict()}
+
+    def load_state_dict(self, ckpt: dict):
+        for key, name in self.weights.items():
+            self.nets[name].load_state_dict(ckpt[key])
+        self.opt.load_state_dict(ckpt["optimizer"])

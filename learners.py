@@ -280,7 +280,7 @@ class TD3BCLearner:
 
 # The baselines of the paper's tables that are methods of their own (not a StairsConfig): --algo ->
 # its learner in baselines.py. That module imports this one, so it is loaded when first asked for.
-BASELINES = {"odis": "ODISLearner", "hissd": "HissdLearner"}
+BASELINES = {"odis": "ODISLearner", "hissd": "HissdLearner", "bc-t": "BCLearner"}
 ALGOS = stairs_td3bc.ALL_ALGOS + tuple(BASELINES)        # every --algo, in the order of the report's columns
 
 

@@ -116,10 +116,15 @@ EXPERIMENTS = {
                             "the option's trials in public-options use the corrected layer, which "
                             "tests/test_stairs.py checks against an explicit masked_fill layer"),
     "hc-behaviour": "the HalfCheetah behaviour policy (TD3) and its medium datasets (hc_behaviour.py)",
+    "odis-diagnosis": ("why ODIS's coordination policy barely acts: its skill labels and its decoder's use of the skill "
+                       "after the trials' pre-training and after more, in odis.py and in the authors' code on the real "
+                       "3m file (diagnosis.md; the runs in the JSON files, their commands in diagnosis.md)"),
     "bench": "training-speed and parameter-count measurements (bench.py) and the side-by-side driver",
     "attention": "attention figures, an episode replay and attention statistics of marine_easy checkpoints "
                  "(attention.py, replay.py; the commands and checkpoints in commands.md)",
     "quick-run": "the README's quick run, from a fresh clone",
+    "faults": ("bad input and damaged files fed to train.py and envs.py in fresh processes (probe.py, its output "
+               "probes.txt): the exit status and last line of each; none may end in a traceback"),
     "test-times": "the spec tests' and the full suite's times on a fresh clone",
     "verify": ("verify.py on seed 0 of the comparisons' trials: which committed trials today's code and "
                "datasets reproduce bit for bit (and so compare like for like with new trials)"),
@@ -317,6 +322,17 @@ def status_line(results: Path) -> str:
             f"training budget: " + ", ".join(f"{n} {w}" for w, n in counts.items()) + ".")
 
 
+ODIS_MARK = " †"
+ODIS_NOTE = ("† ODIS at the committed trials' pre-training budget: its decoder's greedy action hardly depends on "
+             "its skill ([odis-diagnosis]({link}odis-diagnosis/diagnosis.md)), so its policy is near its decoder's "
+             "behaviour cloning.")
+
+
+def odis_mark(r: dict) -> str:
+    """The mark of a claim row that compares with ODIS (ODIS_NOTE says what it means)."""
+    return ODIS_MARK if "odis" in (r["a"], r["b"]) else ""
+
+
 def claims_table(results: Path, claims=CLAIMS, link: str = "results/") -> str:
     """The claims at a glance: RULE, then one row per claim (claim_rows)."""
     lines = [rule_text(results), "",
@@ -325,9 +341,11 @@ def claims_table(results: Path, claims=CLAIMS, link: str = "results/") -> str:
     for r in claim_rows(results, claims):
         va, _, vb = r["measured"].partition(" vs ")
         measured = f"{r['a']} {va} vs {r['b']} {vb}" if r["measured"] else ""
-        lines.append(f"| {r['claim']} | {where(r, results, link)} | {r['paper']} | {measured} | "
+        lines.append(f"| {r['claim']} | {where(r, results, link)}{odis_mark(r)} | {r['paper']} | {measured} | "
                      f"{r.get('seeds', '')} | {r.get('difference', '')} | {p_text(r)} | {p_text(r, 'p_holm')} | "
                      f"{r['verdict']} | {resolve_text(r)} |")
+    if any(odis_mark(r) for r in claim_rows(results, claims)):
+        lines += ["", ODIS_NOTE.format(link=link)]
     return "\n".join(lines)
 
 
@@ -355,8 +373,9 @@ def claims_brief(results: Path, claims=HEADLINE, link: str = "results/") -> str:
         claim = "" if r["claim"] == shown_claim else r["claim"]
         shown_claim = r["claim"]
         resolve = f"; resolved at {resolve_text(r)}" if r["verdict"] == "inconclusive" else ""
-        lines.append(f"| {claim} | {where(r, results, link, refs)} | {r['paper_brief']} | {r['measured']} | "
+        lines.append(f"| {claim} | {where(r, results, link, refs)}{odis_mark(r)} | {r['paper_brief']} | {r['measured']} | "
                      f"{r.get('difference', '')} | {r['verdict']} ({p_text(r)}, {p_text(r, 'p_holm')}{resolve}) |")
+    lines += ["", ODIS_NOTE.format(link=link)]
     if refs:
         lines += [""] + [f"[{name}]: {target}" for name, target in refs.items()]
     return "\n".join(lines)
@@ -377,9 +396,10 @@ def aggregates_brief(results: Path, link: str = "results/") -> str:
                    if t == ts_name and label in ("stairs", "updet-m", "odis", "hissd")}
         for i, r in enumerate(report.aggregate_rows(ts, configs, report.metric(ts))):
             first = f"[{ts_name}, {r['quality']}]({link}{exp}/README.md)" if i == 0 else ""
-            lines.append(f"| {first} | {r['algo']} | {r['seeds']} | {report.interval_text(r['iqm_source'])} | "
+            lines.append(f"| {first} | {r['algo']}{ODIS_MARK if r['algo'] == 'odis' else ''} | {r['seeds']} | "
+                         f"{report.interval_text(r['iqm_source'])} | "
                          f"{report.interval_text(r['iqm_unseen'])} | {report.interval_text(r.get('poi_unseen'), 2)} |")
-    return "\n".join(lines)
+    return "\n".join(lines + ["", ODIS_NOTE.format(link=link)])
 
 
 def p_text(r: dict, key: str = "p") -> str:

@@ -23,7 +23,7 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.ge
 # The kind of each test file (file-name patterns; the kinds are pyproject.toml's markers), so that
 # `python -m pytest -m spec` runs the model's specification and `-m "not ray"` skips the Ray sweeps.
 FILE_KINDS = {
-    "test_stairs*.py": ("spec",), "test_td3bc*.py": ("spec",), "test_odis*.py": ("spec",), "test_hissd*.py": ("spec",),
+    "test_stairs*.py": ("spec",), "test_td3bc*.py": ("spec",), "test_odis*.py": ("spec",), "test_hissd*.py": ("spec",), "test_bc*.py": ("spec",),
     "test_env*.py": ("sim",), "test_datasets*.py": ("sim",), "test_grid*.py": ("sim",), "test_smac*.py": ("sim",),
     "test_mpe*.py": ("sim",), "test_mamujoco*.py": ("sim",), "test_hc_behaviour*.py": ("sim", "train"),
     "test_train*.py": ("train",), "test_faults*.py": ("train",), "test_verify*.py": ("train",), "test_checkpoint*.py": ("train",), "test_sweep*.py": ("train",),
