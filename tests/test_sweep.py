@@ -133,7 +133,7 @@ def test_report_rebuilds_the_tables_from_the_trial_files(swept, tmp_path):
     assert rows[("stairs", "overall_avg")]["win_rate_mean"] == pytest.approx((1.75 / 4 + 1.25 / 4) / 2)
     assert rows[("updet-m", "cn-2")]["seeds"] == 1
     md = (out / "cn" / "results.md").read_text()
-    assert "| cn-2 | 50.0 ± 25.0 |" in md and "(n=1)" in md
+    assert "| cn-2 | 50.0 ± 35.4 |" in md and "(n=1)" in md                            # sample std of 25, 75
     assert "Trials without results: cn-expert-updet-m/seed1" in md
     assert by_hand(out, "stairs", [0, 1])["cn-3"] == (0.5, 0.0)
 
