@@ -96,8 +96,13 @@ EXPERIMENTS = {
                                   "are in their attempts.jsonl)"),
     "marine-easy-6000": "STAIRS and UPDeT-m on marine_easy, medium data, at five times the budget of the other "
                         "marine_easy trials (2,000 steps = 6,000 updates, an evaluation every 600)",
-    "medium-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on marine_hard, medium data, on today's datasets "
-                           "(each trial's commits are in its attempts.jsonl)"),
+    "medium-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on marine_hard, medium data (each trial's commits are in "
+                           "its attempts.jsonl). Seeds 3 and 4 trained on the datasets another CPU kind generates: "
+                           "its 9m_vs_10m file differs slightly from the one seeds 0-2 trained on (each trial's "
+                           "config.json has the properties of its datasets); the other two maps' files are the same. STAIRS seeds 3 and 4 "
+                           "record commit dacd39f with uncommitted changes: their sweep shipped dacd39f's files to its "
+                           "workers when it started, and recorded the commit minutes later, while the results pages' "
+                           "code of the checkout was being edited"),
     "stalker-zealot-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on stalker_zealot, medium data. The STAIRS and UPDeT-m "
                                    "trials ran on an earlier commit, not recorded; on a CPU kind whose generator writes "
                                    "their datasets again, verify.py replays their first records to the last digits, not bit "
