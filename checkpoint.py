@@ -5,7 +5,9 @@ runs no code), the Ctrl-C / SIGTERM handler that lets a run stop between two upd
 error type of bad input, which the command lines print as a single `error: ...` line."""
 from __future__ import annotations
 
+import argparse
 import contextlib
+import json
 import os
 import pickle
 import re
@@ -115,13 +117,58 @@ def save_checkpoint(path: Path, state: dict) -> None:
     atomic_write_with(path, lambda tmp: torch.save(state, tmp))
 
 
+WEIGHTS_FORMAT = "stairs-weights-1"     # the metadata mark of export_weights' files
+
+
+def export_weights(ckpt: dict, path) -> int:
+    """The acting weights of a train.py checkpoint as one safetensors file at `path` (atomically): the
+    acting network ("model"), the mixer ("mixer") and the state normalisation ("obs_norm", if the run
+    had one) as tensors, the run's arguments and model configuration as JSON metadata; no optimiser,
+    RNG states or target networks, and no pickle (safetensors holds tensors only). `load_checkpoint`
+    reads it back as a checkpoint that evaluates, draws the attention figures and replays, but does not
+    resume. Returns the file's size in bytes."""
+    from safetensors.torch import save_file
+    tensors = {f"{part}.{k}": v.detach().cpu().contiguous() for part in ("model", "mixer")
+               for k, v in ckpt[part].items()}
+    tensors |= {f"obs_norm.{k}": v.detach().cpu().contiguous() for k, v in (ckpt.get("obs_norm") or {}).items()}
+    meta = {"format": WEIGHTS_FORMAT, "args": json.dumps(ckpt["args"]), "config": json.dumps(ckpt["config"], default=list)}
+    atomic_write_with(Path(path), lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+    return Path(path).stat().st_size
+
+
+def load_weights(path: Path) -> dict:
+    """An export_weights file as a checkpoint dict: "model", "mixer", "obs_norm" (None without one),
+    "args", "config"; RunError if it is not one."""
+    from safetensors import SafetensorError, safe_open
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError) as e:
+        raise RunError(f"{path}: not a safetensors file ({str(e).splitlines()[0]})") from None
+    if meta.get("format") != WEIGHTS_FORMAT:
+        raise RunError(f"{path}: safetensors without the metadata of stairs weights (format {WEIGHTS_FORMAT}); "
+                       "make one with: python checkpoint.py export CKPT OUT.safetensors")
+    part = lambda name: {k.split(".", 1)[1]: v for k, v in tensors.items() if k.split(".", 1)[0] == name}
+    return {"model": part("model"), "mixer": part("mixer"), "obs_norm": part("obs_norm") or None,
+            "args": json.loads(meta["args"]), "config": json.loads(meta["config"])}
+
+
 def load_checkpoint(path, required: tuple[str, ...] = ()) -> dict:
-    """A checkpoint's dict, read with torch's safe loader onto the CPU; RunError if the file is missing,
-    is no checkpoint, holds a pickled object other than tensors and plain values (it could run code
-    when opened, so it is refused), or lacks one of the `required` keys."""
+    """A checkpoint's dict, read with torch's safe loader onto the CPU (a `.safetensors` file of
+    export_weights: load_weights); RunError if the file is missing, is no checkpoint, holds a pickled
+    object other than tensors and plain values (it could run code when opened, so it is refused), or
+    lacks one of the `required` keys (shipped weights lack what a resume needs)."""
     path = Path(path)
     if not path.is_file():
         raise RunError(f"checkpoint {str(path)!r} does not exist")
+    if path.suffix == ".safetensors":
+        ckpt = load_weights(path)
+        missing = set(required) - set(ckpt)
+        if missing:
+            raise RunError(f"{path}: shipped weights, not a training checkpoint (no {', '.join(sorted(missing))}): "
+                           "they evaluate (--eval-only), draw the attention figures and replay, but do not resume")
+        return ckpt
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:                                             # torch's message, then its advice
@@ -193,3 +240,22 @@ def git_commit() -> str:
     except (OSError, subprocess.CalledProcessError):
         return "unknown (no git checkout)"
     return head.stdout.strip() + (" (with uncommitted changes)" if dirty else "")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="Export a train.py checkpoint's acting weights as safetensors "
+                                            "(export_weights): python checkpoint.py export CKPT OUT.safetensors")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("export", help="write CKPT's acting weights, arguments and configuration to OUT")
+    e.add_argument("ckpt")
+    e.add_argument("out")
+    ns = p.parse_args(argv)
+    with command_line():
+        if not ns.out.endswith(".safetensors"):
+            raise RunError(f"{ns.out}: the weights file's name must end in .safetensors")
+        size = export_weights(load_checkpoint(ns.ckpt, ("model", "mixer", "config", "args")), ns.out)
+        print(f"{ns.out}: {size / 1e6:.2f} MB")
+
+
+if __name__ == "__main__":
+    main()

@@ -127,6 +127,10 @@ EXPERIMENTS = {
     "bench": "training-speed and parameter-count measurements (bench.py) and the side-by-side driver",
     "attention": "attention figures, an episode replay and attention statistics of marine_easy checkpoints "
                  "(attention.py, replay.py; the commands and checkpoints in commands.md)",
+    "weights": ("final acting weights of committed trials as safetensors (checkpoint.export_weights: the network, "
+                "its mixer, the run's arguments and configuration; no optimiser, no pickle), named "
+                "<algo>-<task set>-<quality>-seed<k> after the trial of the folder they come from; "
+                "`python train.py --eval-only results/weights/FILE` evaluates one, and attention.py and replay.py take one as --ckpt"),
     "quick-run": "the README's quick run, from a fresh clone",
     "faults": ("bad input and damaged files fed to train.py and envs.py in fresh processes (probe.py, its output "
                "probes.txt): the exit status and last line of each; none may end in a traceback"),

@@ -271,3 +271,37 @@ def test_episodes_other_than_a_cached_datasets_size_are_refused(tmp_path, data_d
     err = error_of([*TINY[:4], "--episodes", "100", *TINY[6:], "--steps", "1", "--data-dir", str(data_dir),
                     "--out", str(tmp_path)], capfd)
     assert "made with 12 episodes, but --episodes asks for 100; pass --episodes 12 to use it" in err
+
+
+# ----------------------------------------------------------------------------------------------
+# shipped weights (checkpoint.export_weights): tensors and JSON only, no pickle
+
+
+def test_shipped_weights_evaluate_as_the_checkpoint_does_but_do_not_resume(tmp_path, data_dir, capfd):
+    """A checkpoint's exported safetensors: --eval-only prints the same table, attention.load_agent gives
+    the same network, the file holds no optimiser, RNG or target network, and a resume from it is one
+    line naming why; a safetensors file without the weights' metadata is refused."""
+    import attention
+    import safetensors
+    train.main([*TINY, "--steps", "1", "--data-dir", str(data_dir), "--out", str(tmp_path / "r")])
+    (ckpt,) = (tmp_path / "r").glob("*/seed0/ckpt.pt")
+    weights = tmp_path / "stairs-cn.safetensors"
+    checkpoint.main(["export", str(ckpt), str(weights)])
+    with safetensors.safe_open(str(weights), framework="pt") as f:
+        assert {k.split(".", 1)[0] for k in f.keys()} == {"model", "mixer"}
+    tables = []
+    for path in (ckpt, weights):
+        capfd.readouterr()
+        train.main(["--eval-only", str(path), "--eval-episodes", "3"])
+        tables.append(capfd.readouterr().out.split("\n", 2)[2])                      # past the title naming the file
+    assert tables[0] == tables[1] and "| cn-5 |" in tables[0]
+    a, _, _ = attention.load_agent(ckpt)
+    b, args, env = attention.load_agent(weights)
+    assert env == "grid" and args["task_set"] == "cn"
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    err = error_of([*TINY, "--steps", "2", "--data-dir", str(data_dir), "--resume", str(weights)], capfd)
+    assert "shipped weights, not a training checkpoint" in err and "do not resume" in err
+    from safetensors.torch import save_file
+    save_file({"x": torch.zeros(2)}, str(tmp_path / "other.safetensors"))
+    err = error_of(["--eval-only", str(tmp_path / "other.safetensors")], capfd)
+    assert "without the metadata of stairs weights" in err
