@@ -33,6 +33,7 @@ stores the policy's choice at the final state there).
 CLI: ``python envs.py --task-set marine_easy marine_hard stalker_zealot --quality expert medium medium-replay``
 generates the missing files under ``--data-dir``, then prints the dataset table beside the paper's
 (``results/paper_datasets.json``).  SMAC-v2: ``--task-set terran protoss zerg --quality medium medium-replay``.
+A world of one's own (:func:`register_world`, docs/own-world.md): ``--world examples/tag_world.py --task-set tag``.
 """
 from __future__ import annotations
 
@@ -40,6 +41,7 @@ import argparse
 import dataclasses
 import functools
 import importlib
+import importlib.util
 import json
 import os
 import re
@@ -87,20 +89,24 @@ TASK_SETS: dict[str, TaskSet] = {
     **{race: TaskSet(race, tuple(f"{race}_{n}_vs_{n}" for n in (3, 5, 10)),
                      tuple(f"{race}_{n}_vs_{n}" for n in range(3, 13)), "smax") for race in SMACV2_SETS},
 }
+BUILTIN_SETS = tuple(TASK_SETS)
 CN_QUALITIES = ("expert", "medium")
 MAMUJOCO_QUALITIES = ("medium",)    # the paper's HalfCheetah data: 100 medium trajectories per source task
 SMACV2_QUALITIES = ("medium", "medium-replay")          # the paper's SMAC-v2 datasets (tab:smacv2_dataset_quality)
 
 
 def env_family(env: str) -> str:
-    """The kind of world a simulator is: "starcraft" (smax, smac), "cn" (grid, mpe) or "mamujoco";
-    simulators of one family run the same task names."""
-    return "cn" if env in CN_ENVS else "mamujoco" if env == "mamujoco" else "starcraft"
+    """The kind of world a simulator is: "starcraft" (smax, smac), "cn" (grid, mpe) or "mamujoco"
+    (a registered world: its own name); simulators of one family run the same task names."""
+    return "cn" if env in CN_ENVS else "mamujoco" if env == "mamujoco" else env if env in WORLDS else "starcraft"
 
 
 def env_qualities(env: str) -> tuple[str, ...]:
     """The dataset qualities of a simulator: CN worlds have expert and medium only (paper, CN table),
-    MaMuJoCo medium only (paper, HalfCheetah data table)."""
+    MaMuJoCo medium only (paper, HalfCheetah data table); a registered world its module's ``QUALITIES``
+    (default: all of :data:`QUALITIES`)."""
+    if env in WORLDS:
+        return tuple(getattr(WORLDS[env], "QUALITIES", QUALITIES))
     return {"cn": CN_QUALITIES, "mamujoco": MAMUJOCO_QUALITIES}.get(env_family(env), QUALITIES)
 
 
@@ -305,9 +311,12 @@ def concat_episodes(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]
 # Registry
 # ----------------------------------------------------------------------------------------------
 def simulator(env: str):
-    """The module of simulator ``env`` (``env_smax``, ``env_smac``, ...), imported on first use.  Each
-    gives ``TASK_CLASS`` (its :class:`Task`, built from a map name), ``behaviour_knobs(task, quality)``
-    and ``behaviour_policy(task, quality, seed)`` (quality expert or medium for the knobs)."""
+    """The module of simulator ``env`` (``env_smax``, ``env_smac``, ..., or a world given to
+    :func:`register_world`), imported on first use.  Each gives ``TASK_CLASS`` (its :class:`Task`,
+    built from a map name), ``behaviour_knobs(task, quality)`` and ``behaviour_policy(task, quality,
+    seed)`` (quality expert or medium for the knobs)."""
+    if env in WORLDS:
+        return WORLDS[env]
     return importlib.import_module(f"env_{one_of(env, ENVS, 'env')}")
 
 
@@ -324,7 +333,9 @@ def get_task_set(name: str) -> TaskSet:
 def task_names(env: str) -> tuple[str, ...]:
     """The maps simulator ``env`` offers: every StarCraft map of the task sets (smax; smac all but the
     SMAC-v2 ones), cn-2 .. cn-5 (mpe), every map of ``env_grid.GRID_TASKS`` (grid), the HalfCheetah
-    partitions (mamujoco)."""
+    partitions (mamujoco); a registered world's: the tasks of its task sets."""
+    if env in WORLDS:
+        return tuple(dict.fromkeys(t for s in TASK_SETS.values() if s.env == env for t in s.train + s.eval))
     if one_of(env, ENVS, "env") == "grid":
         return tuple(simulator("grid").GRID_TASKS)
     names = {t for s in TASK_SETS.values() if env_family(s.env) == env_family(env)
@@ -338,6 +349,143 @@ def get_task(name: str, env: str = "smax") -> Task:
     if (m := SMACV2_NAME.fullmatch(name)) and m[2] != m[3]:
         raise ValueError(simulator("smax").SMACV2_NVSM.format(name=name))
     return _make_task(one_of(name, task_names(env), f"{env} task"), env)
+
+
+# ----------------------------------------------------------------------------------------------
+# Worlds of one's own (docs/own-world.md): registered at run time, no file of the project edited
+# ----------------------------------------------------------------------------------------------
+BUILTIN_ENVS = ENVS
+WORLDS: dict[str, object] = {}               # registered world name -> its simulator module
+WORLD_FILES: dict[str, tuple[str, ...]] = {}  # load_world's specs -> the worlds each registered
+SIMULATOR_API = ("TASK_CLASS", "behaviour_knobs", "behaviour_policy")
+TOKEN_SIZES = ("d_own", "d_oa", "d_en", "n_base_actions", "entity_actions", "d_state_ally", "d_state_en")
+_WORLD_NAME, _SET_NAME = re.compile(r"[a-z][a-z0-9_]*"), re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+def register_world(env: str, module, task_sets) -> None:
+    """Add the world ``env`` (``--env env``, the datasets' folder ``<data-dir>/env/``) and its task
+    sets (``--task-set``) to the registry.  ``module`` (usually the world's own module,
+    ``sys.modules[__name__]``) gives what a built-in simulator module gives (:func:`simulator`):
+    ``TASK_CLASS``, ``behaviour_knobs``, ``behaviour_policy`` and, optionally, ``QUALITIES`` (the
+    dataset qualities it offers; default all of :data:`QUALITIES`).  ``task_sets``: TaskSets (a list,
+    or a dict by name) whose ``env`` is ``env``, their training tasks among their evaluation tasks.
+    Every task is built once here and its token maps checked; the tasks of a set must share their
+    token sizes (:data:`TOKEN_SIZES`, one network serves them all).  Nothing is registered unless all is
+    valid; ValueError naming the problem otherwise (a name taken by a built-in or registered world or
+    task set, a missing function, a task of the wrong shape).  Only discrete-action worlds."""
+    global ENVS
+    sets = list(task_sets.values()) if isinstance(task_sets, dict) else list(task_sets)
+    if not isinstance(env, str) or not _WORLD_NAME.fullmatch(env):
+        raise ValueError(f"world name {env!r}: must be lower-case letters, digits and _, starting with a letter")
+    if env in ENVS:
+        raise ValueError(f"world {env!r} exists already ({'built in' if env in BUILTIN_ENVS else 'registered'}; "
+                         f"taken: {', '.join(ENVS)}); choose another name")
+    if missing := [a for a in SIMULATOR_API if not callable(getattr(module, a, None))]:
+        raise ValueError(f"world {env!r}: its module lacks {', '.join(missing)} (docs/own-world.md)")
+    if bad := [q for q in getattr(module, "QUALITIES", QUALITIES) if q not in QUALITIES]:
+        raise ValueError(f"world {env!r}: QUALITIES holds {', '.join(map(str, bad))}; valid: {', '.join(QUALITIES)}")
+    if not sets:
+        raise ValueError(f"world {env!r}: no task set given; register at least one TaskSet")
+    for k, ts in enumerate(sets):
+        if not isinstance(ts, TaskSet):
+            raise ValueError(f"world {env!r}: task set {ts!r} is not an envs.TaskSet")
+        if ts.name in TASK_SETS or ts.name in [s.name for s in sets[:k]]:
+            raise ValueError(f"task set {ts.name!r} exists already ({'built in' if ts.name in BUILTIN_SETS else 'registered'}; "
+                             f"taken: {', '.join(TASK_SETS)}); choose another name")
+        if not _SET_NAME.fullmatch(ts.name) or ts.env != env or not ts.train or not set(ts.train) <= set(ts.eval):
+            raise ValueError(f"task set {ts.name!r}: needs a name of letters, digits, _ . -, env {env!r} (has "
+                             f"{ts.env!r}) and training tasks among its evaluation tasks")
+        sizes = {}                                         # the model's sizes: one network for every task of a set
+        for name in dict.fromkeys(ts.train + ts.eval):
+            task = module.TASK_CLASS(name)
+            _check_task(task, name, env)
+            sizes[name] = tuple(getattr(task, a) for a in TOKEN_SIZES)
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"task set {ts.name!r}: its tasks differ in {', '.join(TOKEN_SIZES)}: "
+                             + "; ".join(f"{n} {v}" for n, v in sizes.items()) + "; one network serves them all")
+    WORLDS[env], ENVS = module, (*ENVS, env)
+    TASK_SETS.update({ts.name: ts for ts in sets})
+
+
+def _check_task(task, name: str, env: str) -> None:
+    """ValueError unless ``task`` is a discrete envs.Task named ``name`` in ``env`` whose token maps
+    (own_idx [d_own], oa_idx [N-1, d_oa], en_idx [K_e, d_en]) index its observation."""
+    where = f"world {env!r}: TASK_CLASS({name!r})"
+    if not isinstance(task, Task):
+        raise ValueError(f"{where} is a {type(task).__name__}, not a subclass of envs.Task")
+    if (getattr(task, "name", None), getattr(task, "env", None)) != (name, env) or task.continuous:
+        raise ValueError(f"{where}: needs name {name!r}, env {env!r} and discrete actions; has name "
+                         f"{getattr(task, 'name', None)!r}, env {getattr(task, 'env', None)!r}, continuous={task.continuous}")
+    try:
+        N, K, D = task.n_agents, task.n_entities, task.obs_dim
+        maps = {"own_idx": (task.own_idx, 1, None), "oa_idx": (task.oa_idx, 2, N - 1), "en_idx": (task.en_idx, 2, K)}
+        limit_ok = task.episode_limit > 0 and task.n_actions > 0
+    except AttributeError as e:
+        raise ValueError(f"{where}: lacks {e.name} (the attributes of envs.Task, docs/own-world.md)") from None
+    for attr, (idx, ndim, rows) in maps.items():
+        idx = np.asarray(idx)
+        if idx.ndim != ndim or (rows is not None and idx.shape[0] != rows) or idx.dtype.kind not in "iu" \
+                or (idx.size and not (0 <= idx.min() and idx.max() < D)):
+            raise ValueError(f"{where}: {attr} has shape {idx.shape} and values in [{idx.min(initial=0)}, "
+                             f"{idx.max(initial=0)}]; needs {ndim} dims{f', {rows} rows' if rows is not None else ''} "
+                             f"of integer indices into obs_dim={D}")
+    if not limit_ok:
+        raise ValueError(f"{where}: episode_limit and n_actions must be positive")
+
+
+def load_world(spec: str) -> tuple[str, ...]:
+    """Import the world ``spec``: a file (a path ending in .py) or a module on the import path (a dotted
+    name), which calls :func:`register_world` when imported; returns the worlds it registered.  A spec
+    loaded before is not imported again.  ValueError (one line) for a missing file or module, a module
+    name taken by another module, a module that registers nothing, and register_world's own errors;
+    any other error of the world's code comes with its traceback."""
+    if spec in WORLD_FILES:
+        return WORLD_FILES[spec]
+    before = set(WORLDS)
+    if spec.endswith(".py") or Path(spec).is_dir():
+        path = Path(spec).resolve()
+        if not path.is_file():
+            raise ValueError(("a folder" if path.is_dir() else "no such file") + "; give a world's .py file")
+        name, known = path.stem, sys.modules.get(path.stem)
+        if known is not None and Path(getattr(known, "__file__", "") or ".").resolve() != path:
+            raise ValueError(f"a module named {name!r} is imported already ({getattr(known, '__file__', None) or 'built in'}); "
+                             "rename the file")
+        module = known or importlib.util.module_from_spec(importlib.util.spec_from_file_location(name, path))
+        if known is None:
+            sys.modules[name] = module
+            try:
+                module.__spec__.loader.exec_module(module)
+            except BaseException:
+                del sys.modules[name]
+                raise
+    elif re.fullmatch(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*", spec):
+        try:
+            module = importlib.import_module(spec)
+        except ModuleNotFoundError as e:
+            if e.name is None or not (spec == e.name or spec.startswith(e.name + ".")):
+                raise                                      # a module the world itself imports is missing
+            raise ValueError(f"no module named {e.name!r} on the import path (a file must end in .py)") from None
+    else:
+        raise ValueError("neither a .py file nor a module name (a.b.c)")
+    new = tuple(w for w in WORLDS if w not in before) or tuple(w for w, m in WORLDS.items() if m is module)
+    if not new:
+        if spec.endswith(".py") and known is None:
+            del sys.modules[name]                          # imported here for nothing: gone again
+        raise ValueError("imported, but it registers no world: call envs.register_world(...) in it (docs/own-world.md)")
+    WORLD_FILES[spec] = new
+    return new
+
+
+def world_specs(argv=None) -> list[str]:
+    """The values of the ``--world`` flags of a command line (default ``sys.argv[1:]``), read before its
+    parser is built: a world's task sets and name are choices of --task-set and --env."""
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    pre.add_argument("--world", action="append", default=[])
+    return pre.parse_known_args(argv)[0].world
+
+
+WORLD_HELP = ("a world of your own, imported first: a .py file or a module name that calls envs.register_world "
+              "(repeatable; docs/own-world.md)")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -436,8 +584,18 @@ def __getattr__(name: str):
 # Command line
 # ----------------------------------------------------------------------------------------------
 def main(argv=None) -> None:
+    world_error = None
+    for spec in world_specs(argv):                          # first: their task sets are --task-set choices
+        try:
+            load_world(spec)
+        except ValueError as e:
+            world_error = f"--world {spec}: {e}"
+            break
     parser = argparse.ArgumentParser(description="Generate (cached) the training datasets of task sets and print "
                                                  "their properties beside the paper's (appendix 'Dataset Properties').")
+    parser.add_argument("--world", action="append", default=[], metavar="FILE.py|MODULE", help=WORLD_HELP)
+    if world_error:
+        parser.error(world_error)
     parser.add_argument("--task-set", nargs="+", required=True, choices=sorted(TASK_SETS))
     parser.add_argument("--quality", nargs="+", default=["medium"], choices=QUALITIES)
     parser.add_argument("--data-dir", default="data")

@@ -3,6 +3,7 @@
     python train.py --task-set marine_easy                 # paper budget, SMAX, medium data
     python train.py --task-set marine_easy --quality expert --steps 100 --eval-interval 50   # quick run, ~15 min
     python train.py --eval-only runs/<run>/seed0/ckpt.pt   # evaluate a checkpoint
+    python train.py --world examples/tag_world.py --task-set tag --quality expert   # a world of your own (docs/own-world.md)
 
 The loop is the authors' public code's: every iteration shuffles the training tasks and makes one
 update per task on 32 whole episodes of that task. What an update is belongs to the learner of the
@@ -196,9 +197,23 @@ def add_args(p: argparse.ArgumentParser, several=(), skip=()) -> None:
 
 
 def parse_args(argv=None) -> Args:
+    load_worlds(envs.world_specs(argv))          # first: a world's task sets are --task-set choices
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_args(p)
-    return Args(**vars(p.parse_args(argv)))
+    p.add_argument("--world", action="append", default=[], metavar="FILE.py|MODULE", help=envs.WORLD_HELP)
+    ns = vars(p.parse_args(argv))
+    ns.pop("world")                              # loaded above; not a field of a run's Args
+    return Args(**ns)
+
+
+def load_worlds(specs: list[str]):
+    """Import the --world files and modules (envs.load_world), before the flags are parsed: their task
+    sets become --task-set choices. RunError "--world SPEC: ..." for one that cannot be loaded."""
+    for spec in specs:
+        try:
+            envs.load_world(spec)
+        except ValueError as e:
+            fail(f"--world {spec}: {e}")
 
 
 def fail(msg: str) -> NoReturn:
@@ -386,7 +401,9 @@ def clone_tree(x):
 def resume_command(args: Args, ckpt: Path) -> str:
     """The command that continues this run from `ckpt`: the flags of `args` that differ from their
     defaults (not --seed and --out: a checkpoint is one seed and knows its run directory), --resume."""
-    words = ["python", "train.py"]
+    env = envs.TASK_SETS[args.task_set].env if args.task_set in envs.TASK_SETS else ""
+    world = next((spec for spec, made in envs.WORLD_FILES.items() if env in made), None)     # a --world's task set
+    words = ["python", "train.py", *(["--world", world] if world else [])]
     for f in fields(Args):
         value, default = getattr(args, f.name), f.default_factory() if f.default is MISSING else f.default
         if f.name in ("seed", "out", "resume", "eval_only") or value == default:
@@ -688,6 +705,9 @@ def evaluate_checkpoint(args: Args, device):
     """--eval-only: the checkpoint's acting network on every task of its set; prints the table."""
     ckpt = load_checkpoint(args.eval_only, CHECKPOINT_KEYS)
     saved = checkpoint_args(ckpt, args.eval_only)
+    if saved.task_set not in envs.TASK_SETS:
+        fail(f"--eval-only {args.eval_only}: its task set {saved.task_set!r} is not known here; pass the --world "
+             "that registers it")
     task_set = envs.TASK_SETS[saved.task_set]
     env = args.env or saved.env or task_set.env
     first = envs.get_task(task_set.train[0], env)
@@ -748,8 +768,8 @@ def train_seeds(args: Args, device):
 
 
 def main(argv=None):
-    args = parse_args(argv)
     with command_line():
+        args = parse_args(argv)
         check_numbers(args)
         check_paths(args)
         if args.threads:

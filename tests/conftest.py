@@ -27,6 +27,7 @@ FILE_KINDS = {
     "test_env*.py": ("sim",), "test_datasets*.py": ("sim",), "test_grid*.py": ("sim",), "test_smac*.py": ("sim",),
     "test_mpe*.py": ("sim",), "test_mamujoco*.py": ("sim",), "test_hc_behaviour*.py": ("sim", "train"),
     "test_train*.py": ("train",), "test_faults*.py": ("train",), "test_verify*.py": ("train",), "test_checkpoint*.py": ("train",), "test_sweep*.py": ("train",),
+    "test_own_world*.py": ("train",),
     "test_attention*.py": ("sim",), "test_results*.py": ("results",), "test_report*.py": ("results",), "test_evidence*.py": ("results",), "test_bench*.py": ("train",),
 }
 # Tests of a simulator file that run the trainer's command line (test-name prefixes) ...
