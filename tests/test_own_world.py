@@ -3,6 +3,7 @@
 source and unseen tasks, --eval-only of the checkpoint; the bad --world inputs, each one error line;
 register_world's checks; the example's tokens under a permutation of the hunters."""
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -63,7 +64,9 @@ def test_own_world_generates_trains_and_evaluates(tag, tmp_path, capsys):
     train.main(["--world", EXAMPLE, "--eval-only", str(run / "seed0" / "ckpt.pt"), "--eval-episodes", "3"])
     again = capsys.readouterr().out
     assert all(f"| {n} |" in again for n in ts.eval)
-    assert train.resume_command(train.Args(task_set="tag"), Path("c.pt")) == f"python train.py --world {EXAMPLE} --task-set tag --resume c.pt"
+    words = shlex.split(train.resume_command(train.Args(task_set="tag"), Path("c.pt")))   # the world as first loaded:
+    assert words[:3] == ["python", "train.py", "--world"] and Path(words[3]).resolve() == Path(EXAMPLE).resolve()  # a path
+    assert words[4:] == ["--task-set", "tag", "--resume", "c.pt"]                         # relative or absolute
     assert not set(envs.task_names("smax")) & set(ts.eval) and envs.task_names("tag") == ("tag-2v1", "tag-4v2", "tag-3v2", "tag-5v3")
 
 

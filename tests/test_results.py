@@ -366,9 +366,9 @@ def test_report_has_the_late_averages_of_the_committed_marine_hard_trials():
     ts = envs.TASK_SETS["marine_hard"]
     md = report.late_table(ts, {("medium", "stairs"): groups[("marine_hard", "medium", "stairs")]})
     per, updates = report.late_average(groups[("marine_hard", "medium", "stairs")], ts.eval, "win_rate")
-    assert len(updates) == report.LATE and len(per) == 3
+    assert len(updates) == report.LATE and len(per) == len(groups[("marine_hard", "medium", "stairs")]) >= 3
     row = next(x for x in md.splitlines() if x.startswith("| stairs (medium) |")).split(" | ")
-    assert row[1:3] == ["3", ", ".join(map(str, updates))]
+    assert row[1:3] == [str(len(per)), ", ".join(map(str, updates))]
     assert row[-1] == f"{100 * per.mean():.1f} ± {100 * per.std(ddof=1):.1f} |"
 
 
