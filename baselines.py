@@ -333,9 +333,7 @@ class BCLearner:
         return bc.policy_logits(self.policy, batch)
 
     def state_dict(self) -> dict:
-        return {key: self.nets[name].state_dict() for key, name in self.weights.items()} | {"optimizer": self.opt.state_dict()}
+        return learners.weights_state(self)
 
     def load_state_dict(self, ckpt: dict):
-        for key, name in self.weights.items():
-            self.nets[name].load_state_dict(ckpt[key])
-        self.opt.load_state_dict(ckpt["optimizer"])
+        learners.load_weights_state(self, ckpt)

@@ -102,6 +102,21 @@ def atomic_write_with(path: Path, write: Callable[[Path], None]) -> None:
         raise
 
 
+def writable_folder(flag: str, path: Path) -> None:
+    """RunError unless `path` is a folder this process can write to (made if missing): `flag` names
+    the command-line flag that gave it."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise RunError(f"{flag} {path}: is a file, not a folder; choose a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".write-test-{os.getpid()}"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as e:
+        raise RunError(f"{flag} {path}: cannot write there ({e.strerror}); choose a writable folder") from None
+
+
 def save_figure(fig, path: Path, **kw) -> None:
     """A matplotlib figure into `path` (its format from the suffix), atomically (atomic_write_with)."""
     atomic_write_with(Path(path), lambda tmp: fig.savefig(tmp, **kw))

@@ -43,7 +43,6 @@ import functools
 import importlib
 import importlib.util
 import json
-import os
 import re
 import sys
 from pathlib import Path
@@ -607,16 +606,11 @@ def main(argv=None) -> None:
         parser.error(f"--episodes {args.episodes}: must be an integer in [1, 1,000,000]")
     if not 0 <= args.seed < 2**32:
         parser.error(f"--seed {args.seed}: must be an integer in [0, 2**32 - 1]")
-    data_dir = Path(args.data_dir)
-    if data_dir.exists() and not data_dir.is_dir():
-        parser.error(f"--data-dir {data_dir}: is a file, not a folder; choose a folder")
+    from checkpoint import RunError, writable_folder
     try:
-        data_dir.mkdir(parents=True, exist_ok=True)
-        probe = data_dir / f".write-test-{os.getpid()}"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as e:
-        parser.error(f"--data-dir {data_dir}: cannot write there ({e.strerror}); choose a writable folder")
+        writable_folder("--data-dir", Path(args.data_dir))
+    except RunError as e:
+        parser.error(str(e))
     for set_name in args.task_set:                          # every task of every set in its simulator, before any work
         env = args.env or get_task_set(set_name).env
         try:

@@ -182,6 +182,19 @@ def clipped_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, grad_cl
     return gnorm
 
 
+def weights_state(learner) -> dict:
+    """A learner's checkpoint entries: each network of `learner.weights` ({entry: name in learner.nets})
+    and the one optimiser ("optimizer")."""
+    return {key: learner.nets[name].state_dict() for key, name in learner.weights.items()} | {"optimizer": learner.opt.state_dict()}
+
+
+def load_weights_state(learner, ckpt: dict):
+    """weights_state's entries back into `learner`."""
+    for key, name in learner.weights.items():
+        learner.nets[name].load_state_dict(ckpt[key])
+    learner.opt.load_state_dict(ckpt["optimizer"])
+
+
 class QLearner:
     """The discrete model (StarCraft, CN): the Q-network StairsAgent and the mixer trained on the
     loss of §4.4 (TD + regulariser), one Adam step clipped to `grad_clip` per update, a hard copy of
@@ -227,12 +240,10 @@ class QLearner:
         return stairs.unroll(self.policy, batch.own, batch.oa, batch.en, batch.filled.sum(1))
 
     def state_dict(self) -> dict:
-        return {key: self.nets[name].state_dict() for key, name in self.weights.items()} | {"optimizer": self.opt.state_dict()}
+        return weights_state(self)
 
     def load_state_dict(self, ckpt: dict):
-        for key, name in self.weights.items():
-            self.nets[name].load_state_dict(ckpt[key])
-        self.opt.load_state_dict(ckpt["optimizer"])
+        load_weights_state(self, ckpt)
 
 
 class TD3BCLearner:

@@ -57,7 +57,8 @@ import envs
 import learners
 import report
 import stairs
-from checkpoint import TMP_NAME, RunError, StopRequest, Stopped, atomic_write, command_line, load_checkpoint, save_checkpoint
+from checkpoint import (TMP_NAME, RunError, StopRequest, Stopped, atomic_write, command_line, load_checkpoint,
+                        save_checkpoint, writable_folder)
 
 
 @dataclass
@@ -157,19 +158,6 @@ def check_paths(args: Args):
     for flag, value in (("--out", args.out), ("--data-dir", args.data_dir)):
         if not args.eval_only and Path(value).exists() and not Path(value).is_dir():
             fail(f"{flag} {value}: is a file, not a folder; choose a folder")
-
-
-def writable_folder(flag: str, path: Path):
-    """RunError unless `path` is a folder this process can write to (made if missing)."""
-    if path.exists() and not path.is_dir():
-        fail(f"{flag} {path}: is a file, not a folder; choose a folder")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".write-test-{os.getpid()}"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as e:
-        fail(f"{flag} {path}: cannot write there ({e.strerror}); choose a writable folder")
 
 
 def add_args(p: argparse.ArgumentParser, several=(), skip=()) -> None:
