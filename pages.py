@@ -236,7 +236,8 @@ def claim_rows(results: Path, claims=CLAIMS) -> list[dict]:
     from the result files under `results`. Holm's correction runs over every row of CLAIMS that has a
     test, whichever rows are asked for. An attention claim has a row only where both sides have an
     attention.json for MIN_ATTENTION_SEEDS seeds or more."""
-    rows = [r for r in all_claim_rows(results) if r["key"] in set(claims)]
+    wanted = set(claims)
+    rows = [r for r in all_claim_rows(results) if r["key"] in wanted]
     return [{k: v for k, v in r.items() if k != "key"} for r in rows]
 
 
@@ -313,6 +314,11 @@ def resolve_text(r: dict) -> str:
 VERDICTS = ("held", "reversed", "equivalent", "inconclusive", "not shown")
 
 
+def verdict_counts(rows: list[dict]) -> str:
+    """"n held, n reversed, ..." over claim rows, in VERDICTS' order."""
+    return ", ".join(f"{sum(r['verdict'] == w for r in rows)} {w}" for w in VERDICTS)
+
+
 def rule_text(results: Path) -> str:
     """RULE with its numbers: the seeds averaged, the family's size, alpha and delta."""
     m = sum("p" in r for r in all_claim_rows(results))
@@ -324,11 +330,10 @@ def status_line(results: Path) -> str:
     """One sentence: how many of CLAIMS each verdict got, and the largest share of the paper's
     budget that a StarCraft trial behind them used."""
     rows = claim_rows(results)
-    counts = {w: sum(r["verdict"] == w for r in rows) for w in VERDICTS}
     share = max(r["steps"] for exp in dict.fromkeys(r["experiment"] for r in rows if r["experiment"] and r["verdict"] != "not shown")
                 for k, runs in report.finished(results / exp).items() if k[0] != "halfcheetah" for r in runs) / PAPER_STEPS
     return (f"Of the paper's {len(rows)} claims checked here, on this CPU at up to {100 * share:.1f}% of its "
-            f"training budget: " + ", ".join(f"{n} {w}" for w, n in counts.items()) + ".")
+            f"training budget: {verdict_counts(rows)}.")
 
 
 ODIS_MARK = " †"
@@ -347,13 +352,14 @@ def claims_table(results: Path, claims=CLAIMS, link: str = "results/") -> str:
     lines = [rule_text(results), "",
              "| claim | ours: task set, data | paper | measured here | seeds | difference [95% CI] | p | p (Holm) | "
              "verdict | seeds to resolve |", "|---" * 10 + "|"]
-    for r in claim_rows(results, claims):
+    rows = claim_rows(results, claims)
+    for r in rows:
         va, _, vb = r["measured"].partition(" vs ")
         measured = f"{r['a']} {va} vs {r['b']} {vb}" if r["measured"] else ""
         lines.append(f"| {r['claim']} | {where(r, results, link)}{odis_mark(r)} | {r['paper']} | {measured} | "
                      f"{r.get('seeds', '')} | {r.get('difference', '')} | {p_text(r)} | {p_text(r, 'p_holm')} | "
                      f"{r['verdict']} | {resolve_text(r)} |")
-    if any(odis_mark(r) for r in claim_rows(results, claims)):
+    if any(odis_mark(r) for r in rows):
         lines += ["", ODIS_NOTE.format(link=link)]
     return "\n".join(lines)
 
@@ -370,8 +376,7 @@ def claims_brief(results: Path, claims=HEADLINE, link: str = "results/") -> str:
     consecutive rows; the rule, the other rows, the paper's sources and the seeds are in claims_table
     (results/README.md)."""
     every = claim_rows(results)
-    counts = ", ".join(f"{sum(r['verdict'] == w for r in every)} {w}" for w in VERDICTS)
-    lines = [f"All {len(every)} claim rows: {counts}. Below, the headline rows (STAIRS against each baseline on the "
+    lines = [f"All {len(every)} claim rows: {verdict_counts(every)}. Below, the headline rows (STAIRS against each baseline on the "
              f"unseen tasks of the three SMAC-like comparisons); figures are A vs B as each claim names them (win "
              f"rate %, mean ± sample std over seeds); the rule, every row, the paper's sources and the seeds: "
              f"[results/README.md]({link}README.md#claims).",

@@ -286,9 +286,8 @@ def interval_text(v: tuple | None, digits: int = 1) -> str:
     return "" if v is None else f"{v[0]:.{digits}f} [{v[1]:.{digits}f}, {v[2]:.{digits}f}]"
 
 
-def aggregate_table(ts, configs: dict, what=learners.WIN_RATE) -> str:
-    """The aggregate_rows as a Markdown table ("" where no configuration has two seeds)."""
-    rows = aggregate_rows(ts, configs, what)
+def aggregate_table(ts, rows: list[dict], what=learners.WIN_RATE) -> str:
+    """aggregate_rows' `rows` as a Markdown table ("" where no configuration has two seeds)."""
     if not rows:
         return ""
     lines = [f"### {ts.name}: aggregates over (seed x task) scores, last {LATE} evaluations", "",
@@ -306,10 +305,9 @@ def aggregate_table(ts, configs: dict, what=learners.WIN_RATE) -> str:
     return "\n".join(lines)
 
 
-def plot_aggregates(ts, configs: dict, path: Path, what=learners.WIN_RATE) -> bool:
-    """The IQM with its 95% interval of each configuration (rows), source and unseen tasks side by
-    side (aggregate_rows); returns whether there was anything to draw."""
-    rows = aggregate_rows(ts, configs, what)
+def plot_aggregates(ts, rows: list[dict], path: Path, what=learners.WIN_RATE) -> bool:
+    """The IQM with its 95% interval of each configuration (aggregate_rows' `rows`), source and unseen
+    tasks side by side; returns whether there was anything to draw."""
     parts = [p for p in ("source", "unseen") if rows and f"iqm_{p}" in rows[0]]
     if not rows:
         return False
@@ -507,8 +505,9 @@ def report(out: Path) -> str:
                                              table, ["stairs", *options], what=what)]
         configs = {c: groups[(ts_name, *c)] for c in columns}
         lines += ["", late_table(ts, configs, what)]
-        agg = aggregate_table(ts, configs, what)
-        if agg and plot_aggregates(ts, configs, ts_dir / "aggregates.png", what):
+        agg_rows = aggregate_rows(ts, configs, what)                   # the bootstrap once, for table and plot
+        agg = aggregate_table(ts, agg_rows, what)
+        if agg and plot_aggregates(ts, agg_rows, ts_dir / "aggregates.png", what):
             lines += ["", agg]
         att = attention_table(ts_name, configs)
         lines += ["", att, "", attention_layers_table(ts_name, configs)] if att else []

@@ -286,6 +286,7 @@ def field_defaults(cls) -> dict:
 
 SPEED_ONLY = ("threads", "overlap", "device")   # flags that change how fast a run goes, not what it computes
 LOGGING_ONLY = ("no_tensorboard",)              # flags that change what a run logs, not what it computes
+RESUME_MAY_CHANGE = ("steps", "eval_interval", "save_interval", *SPEED_ONLY, *LOGGING_ONLY)   # a resume's schedule, speed, logs
 LOG_EVERY = 20                                  # a training record in metrics.jsonl every LOG_EVERY updates
 
 
@@ -293,8 +294,7 @@ def comparable(cfg: dict) -> dict:
     """The arguments that must agree to resume a run (`field_defaults` for those saved before they existed);
     those of its schedule and SPEED_ONLY (the overlapped target pass is bit-identical) may differ."""
     return {k: v for k, v in {**field_defaults(Args), **cfg}.items()
-            if k not in ("steps", "eval_only", "resume", "out", "eval_interval", "save_interval", "seed", *SPEED_ONLY,
-                         *LOGGING_ONLY)}
+            if k not in ("eval_only", "resume", "out", "seed", *RESUME_MAY_CHANGE)}
 
 
 def differing(a: dict, b: dict) -> list[str]:
@@ -724,8 +724,7 @@ def claim_run_dir(out: Path, name: str) -> Path:
 
 def replace_fields(saved: Args, given: Args) -> Args:
     """The checkpoint's arguments with the command line's schedule and speed flags (what a resume may change)."""
-    keep = ("steps", "eval_interval", "save_interval", *SPEED_ONLY)
-    return Args(**{**asdict(saved), **{k: getattr(given, k) for k in keep}})
+    return Args(**{**asdict(saved), **{k: getattr(given, k) for k in RESUME_MAY_CHANGE}})
 
 
 def train_seeds(args: Args, device):
