@@ -7,8 +7,8 @@ the ablations of the table "Ablation results on Seen and Unseen tasks", UPDeT-m)
 layer with the dual FFN of eq. (5), token dropout (§4.3), the local Q-network (eq. (2) embeddings,
 eq. (3) recursion, eq. (4) history, the Q head f_O), the per-step unroll of whole episodes, the
 Qatten mixer and the objective of §4.4 (TD target eq. (6), loss eq. (7)). torch and the standard
-library only, no I/O. The authors' public code's variants are in `stairs_public.py`, the
-continuous-control model (MaMuJoCo, TD3+BC) in `stairs_td3bc.py`.
+library only, no I/O. The authors' public code's variants are in `models/stairs_public.py`, the
+continuous-control model (MaMuJoCo, TD3+BC) in `models/stairs_td3bc.py`.
 
 Legend of tensor dimensions (used in every shape comment)
     B   episodes in a batch               T1  time steps stored per episode (T real + 1 bootstrap)
@@ -32,7 +32,7 @@ from __future__ import annotations
 import concurrent.futures
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import torch
@@ -56,11 +56,9 @@ MASKED = torch.finfo(torch.bfloat16).min   # attention-bias fill of a masked pai
 
 
 @dataclass(frozen=True)
-class StairsConfig:
-    """Everything that defines the paper's model and its loss (what checkpoints store). Defaults are the
-    paper's; `check_config` validates every field. The public code's options and the continuous model's
-    TD3+BC fields are in subclasses: `stairs_public.PublicConfig`, `stairs_td3bc.TD3BCConfig`."""
-    # -- task-set sizes (feature sizes of tokens and state entities; identical across a task set)
+class TaskSizes:
+    """What a task set fixes of a model (feature sizes of tokens and state entities, the action layout;
+    identical across the tasks of a set): the first fields of StairsConfig and of every other model's config."""
     d_own: int
     d_oa: int
     d_en: int
@@ -68,6 +66,17 @@ class StairsConfig:
     entity_actions: bool = True    # action n_base + j acts on entity token j (UPDeT head)
     d_state_ally: int = 0          # mixer inputs; 0 = no mixer needed (model-only use)
     d_state_en: int = 0
+
+    @staticmethod
+    def of(source) -> dict:
+        """These fields read from anything that has them (a task, another model's config)."""
+        return {f.name: getattr(source, f.name) for f in fields(TaskSizes)}
+
+
+@dataclass(frozen=True)
+class StairsConfig(TaskSizes):
+    """Everything that defines the paper's model and its loss (what checkpoints store), after the task
+    set's sizes (TaskSizes). Defaults are the paper's; `check_config` validates every field."""
     # -- Spatial-Former (eq. 3, 5)
     embed_dim: int = 64
     n_heads: int = 1

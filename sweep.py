@@ -3,9 +3,7 @@ seed as a Ray task.
 
     python sweep.py --task-set cn --quality expert medium --algo stairs updet-m --seed 0 1 2 --steps 500
     python sweep.py --task-set marine_easy --algo stairs updet-m --address auto      # join a running cluster
-    python sweep.py --report sweeps/cn                 # rebuild the tables from finished trials, run nothing
     python sweep.py --task-set marine_easy --quality medium --algo stairs --public-option none a b c d e f double_q
-    python sweep.py --readme README.md                 # rebuild README's result tables from results/
 
 A trial (one algorithm, quality, task set and seed) is train.py's own `run_seed` on train.py's
 `load_task_data`, so a trial directory is exactly a train.py seed directory; every other train.py
@@ -62,11 +60,11 @@ import torch
 from tqdm import tqdm
 
 import envs
-import pages
-import report
-import stairs_public
 import train
-from checkpoint import RunError, Stopped, atomic_write, command_line, descriptors_to, git_commit, load_checkpoint
+from models import stairs_public
+from training import report
+from training.checkpoint import git_commit, load_checkpoint
+from worlds.files import RunError, Stopped, atomic_write, command_line, descriptors_to
 
 ROOT = Path(__file__).resolve().parent
 SHIPPED_EXCLUDES = ["data", "runs", "sweeps", "**/__pycache__", ".pytest_cache", ".hypothesis"]
@@ -97,9 +95,6 @@ def parse_args(argv=None):
                    help="an axis of the grid: the public code's options (stairs_public.PUBLIC_CODE, (a)-(f) "
                         "and double_q) switched on one at a time, 'none' = the paper (default); a trial with "
                         "option x runs in <task_set>-<quality>-<algo>+public_x")
-    p.add_argument("--report", metavar="DIR", default="", help="only rebuild DIR's tables from its finished trials")
-    p.add_argument("--readme", metavar="FILE", default="", help="only rebuild the '<!-- report: DIR -->' blocks "
-                                                                "of FILE (README.md) from the DIRs' trials")
     p.set_defaults(threads=0)                                  # 0: a trial's torch threads = its CPU share
     return p.parse_args(argv)
 
@@ -301,13 +296,7 @@ def main(argv=None):
 
 
 def run(ns):
-    """The command line's work: --report (report.py's) or --readme (pages.py's), or run the grid's pending trials."""
-    if ns.report:
-        print(report.report(Path(ns.report)))
-        return
-    if ns.readme:
-        print(f"{ns.readme}: {pages.readme(Path(ns.readme))} result blocks rebuilt")
-        return
+    """The command line's work: run the grid's pending trials, then print the sweep folder's tables."""
     t0 = time.perf_counter()
     check_sweep_args(ns)
     trials = make_trials(ns)

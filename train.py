@@ -1,24 +1,24 @@
 """Multi-task offline training and evaluation of STAIRS-Former (and its ablations / UPDeT-m).
 
     python train.py --task-set marine_easy                 # paper budget, SMAX, medium data
-    python train.py --task-set marine_easy --quality expert --steps 100 --eval-interval 50   # quick run, ~15 min
+    python train.py --task-set marine_easy --quality medium --steps 30 --eval-interval 30 --eval-episodes 16  # quick run (README)
     python train.py --eval-only runs/<run>/seed0/ckpt.pt   # evaluate a checkpoint
     python train.py --world examples/tag_world.py --task-set tag --quality expert   # a world of your own (docs/own-world.md)
 
 The loop is the authors' public code's: every iteration shuffles the training tasks and makes one
 update per task on 32 whole episodes of that task. What an update is belongs to the learner of the
-task set's action space (learners.py): `QLearner` for the discrete Q-network (one Adam step on
+task set's action space (training/learners.py): `QLearner` for the discrete Q-network (one Adam step on
 the loss of §4.4, gradient-norm clip 10, hard target copy every `target_interval` updates),
 `TD3BCLearner` for the continuous actor-critic; the loop, evaluation and checkpoints never ask which.
 Missing datasets are generated through `envs.py`.
 Evaluation is greedy with unavailable actions masked, on every seen and unseen task of the set.
-One torch thread by default (`--threads`; see bench.py for why), fp32 by default (`--precision bf16`
+One torch thread by default (`--threads`; see tools/bench.py for why), fp32 by default (`--precision bf16`
 runs the agents under bf16 autocast; mixers and losses stay fp32).
 Every numeric flag is checked against its range (`LIMITS`) before any work; bad input ends with one
 `error: ...` line and exit status 2 (library functions raise checkpoint.RunError; `main` prints it).
 Ctrl-C or SIGTERM (kill, a SLURM time limit) stops after the current update with a checkpoint and
 prints the command that resumes it exactly (exit status 128 + signal number: 130, 143). Checkpoints
-hold tensors and plain values only and are read with torch's safe loader (checkpoint.py).
+hold tensors and plain values only and are read with torch's safe loader (training/checkpoint.py).
 A run directory holds config.json, metrics.jsonl, ckpt.pt, results.{md,csv,json},
 learning_curve.png, attention.png, attention.json (attention.write_stats) and tensorboard/ (the
 training records and evaluations as TensorBoard events; --no-tensorboard: none). Run folders are
@@ -30,7 +30,7 @@ before that update.
 stairs_td3bc.make_td3bc_config instead (`--algo updet-bc` for the UPDeT + TD3+BC baseline): one
 `stairs_td3bc.td3bc_update` per task per step (critics every update, actor and Polyak targets every second;
 --grad-clip and --target-interval do not apply), evaluation of the deterministic actor
-(`learners.ActorPolicy`), results as episode returns; its datasets come from hc_behaviour.py, no attention.png.
+(`learners.ActorPolicy`), results as episode returns; its datasets come from tools/hc_behaviour.py, no attention.png.
 `--obs-norm` adds TD3+BC's state normalisation (`datasets.obs_stats`; off by default: the paper does not say).
 """
 from __future__ import annotations
@@ -51,14 +51,19 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-import attention
-import datasets
 import envs
-import learners
-import report
 import stairs
-from checkpoint import (TMP_NAME, RunError, StopRequest, Stopped, atomic_write, command_line, load_checkpoint,
-                        save_checkpoint, writable_folder)
+from training import algorithms, attention, learners, report
+from training.checkpoint import StopRequest, load_checkpoint, save_checkpoint
+from worlds import datasets
+from worlds.files import (
+    TMP_NAME,
+    RunError,
+    Stopped,
+    atomic_write,
+    command_line,
+    writable_folder,
+)
 
 
 @dataclass
@@ -66,9 +71,9 @@ class Args:
     """Command-line arguments (each field is a flag: `task_set` -> `--task-set`)."""
     task_set: str = field(default="marine_easy", metadata={"help": "task set: " + ", ".join(envs.TASK_SETS)})
     quality: str = field(default="medium", metadata={"help": "dataset quality: " + ", ".join(envs.QUALITIES)})
-    algo: str = field(default="stairs", metadata={"help": "stairs, a Table-4 ablation or a baseline: " + ", ".join(stairs.ALGOS)
+    algo: str = field(default="stairs", metadata={"help": "stairs, an ablation (stairs.ABLATIONS) or a baseline: " + ", ".join(stairs.ALGOS)
                                                    + " (halfcheetah: updet-bc = UPDeT + TD3+BC instead of updet-m), "
-                                                   + ", ".join(learners.BASELINES) + " (their own modules)"})
+                                                   + ", ".join(algorithms.BASELINES) + " (their own modules)"})
     seed: list = field(default_factory=lambda: [0], metadata={"help": "one or more distinct seeds; several give mean +- sample std"})
     steps: int = field(default=30000, metadata={"help": "training steps; one step = one update per training task "
                                                 "(paper: 30,000; the public code's total of 30,000 updates = 10,000 here)"})
@@ -89,12 +94,12 @@ class Args:
     grad_clip: float = field(default=10.0, metadata={"help": "gradient-norm clip"})
     eval_interval: int = field(default=500, metadata={"help": "training steps between evaluations (0: only at the end)"})
     eval_episodes: int = field(default=32, metadata={"help": "greedy episodes per task per evaluation"})
-    public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(f), see stairs_public.py"})
+    public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(f), see models/stairs_public.py"})
     cfg: list = field(default_factory=list, metadata={"help": "override a field of the model's config (stairs_public.PublicConfig, stairs_td3bc.TD3BCConfig or a baseline's), KEY=VALUE (repeatable), e.g. T_H=5"})
     attention_task: str = field(default="", metadata={"help": "task of attention.png (default: first training task and first unseen task)"})
     threads: int = field(default=1, metadata={"help": "torch threads (0: all cores). 1 is robust: beside one other busy process "
                                                   "2 threads made a 3m update 12x slower; idle, 2 threads gain 1.25-1.4x "
-                                                  "(bench.py, README Speed)"})
+                                                  "(tools/bench.py, README Speed)"})
     overlap: bool = field(default=False, metadata={"help": "run the target pass on a second thread during the online pass "
                                                      "(1.27x on 10m-sized batches at --threads 1; slower on 3m-sized ones)"})
     precision: str = field(default="fp32", metadata={"help": "compute precision of the agents: fp32 (paper) or bf16 "
@@ -164,9 +169,9 @@ def add_args(p: argparse.ArgumentParser, several=(), skip=()) -> None:
     """One flag per Args field (`task_set` -> `--task-set`); the fields named in `several` take one
     or more values (sweep.py's grid), those in `skip` get no flag."""
     choices = {"task_set": list(envs.TASK_SETS), "quality": list(envs.QUALITIES),
-               "algo": list(learners.ALGOS),
+               "algo": list(algorithms.ALGOS),
                "precision": list(stairs.PRECISIONS),
-               "env": ["", *envs.ENVS], "device": ["auto", "cpu", "cuda"]}
+               "env": ["", *envs.env_names()], "device": ["auto", "cpu", "cuda"]}
     for f in fields(Args):
         if f.name in skip:
             continue
@@ -230,7 +235,7 @@ def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tupl
     try:
         return datasets.load_stores(task_set, env, args.quality, data_dir, args.episodes, args.obs_norm, device)
     except (ValueError, RuntimeError) as e:      # no dataset and no way to make one (MaMuJoCo, SMAC without SC2),
-        fail(str(e))                             # or a file that is not a dataset of the task (datasets.py names it)
+        fail(str(e))                             # or a file that is not a dataset of the task (worlds/datasets.py names it)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -250,7 +255,7 @@ def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device, no
         for k, name in enumerate(task_names):
             task = envs.get_task(name, env)
             torch.manual_seed(seed + k)
-            policy = learners.learner_type(task, algo).acting(agent, task, device, norm)
+            policy = algorithms.learner_type(task, algo).acting(agent, task, device, norm)
             _, stats = task.rollout(policy, n_episodes, seed=seed * 1000 + k, progress=False)
             out[name] = {"win_rate": float(stats["win_rate"]), "return": float(stats["return"]),
                          "length": float(stats["length"])}
@@ -317,7 +322,7 @@ class Run:
     stores: dict
     props: dict
     device: torch.device
-    learner: learners.QLearner    # or any learner (learners.py: the interface)
+    learner: learners.QLearner    # or any learner (training/learners.py: the interface)
     np_rng: np.random.Generator
     gen: torch.Generator
     update: int = 0
@@ -421,8 +426,8 @@ def start_run(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: 
     remove_orphans(run_dir)
     random.seed(seed), np.random.seed(seed), torch.manual_seed(seed)
     first = next(iter(stores.values())).task
-    cfg = learners.model_config(args, first)
-    learner = learners.learner_type(first, args.algo)(cfg, args, device)
+    cfg = algorithms.model_config(args, first)
+    learner = algorithms.learner_type(first, args.algo)(cfg, args, device)
     run = Run(args, seed, run_dir, env, task_set, stores, props, device, learner,
               np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed))
     if resume is not None:
@@ -684,7 +689,7 @@ def check_args(args: Args) -> tuple[envs.TaskSet, str]:
     qualities = envs.task_qualities(first)
     if args.quality not in qualities:
         fail(f"--quality {args.quality}: {task_set.name} datasets come in {', '.join(qualities)}")
-    learners.model_config(args, first)
+    algorithms.model_config(args, first)
     attention_tasks(args, task_set)
     return task_set, env
 
@@ -699,8 +704,8 @@ def evaluate_checkpoint(args: Args, device):
     task_set = envs.TASK_SETS[saved.task_set]
     env = args.env or saved.env or task_set.env
     first = envs.get_task(task_set.train[0], env)
-    kind = learners.learner_type(first, saved.algo)
-    learner = kind(learners.saved_config(saved, first, ckpt["config"]), saved, device)
+    kind = algorithms.learner_type(first, saved.algo)
+    learner = kind(algorithms.saved_config(saved, first, ckpt["config"]), saved, device)
     learner.policy.load_state_dict(ckpt["model"])
     res = evaluate(learner.policy, env, task_set.eval, args.eval_episodes, args.seed[0], device, ckpt.get("obs_norm"),
                    saved.algo)
@@ -749,7 +754,7 @@ def train_seeds(args: Args, device):
     per_seed = [run_seed(args, s, dirs[s], env, task_set, stores, props, resume, device) for s in args.seed]
     reference = behaviour_reference(args, env, task_set, props)
     title = f"{args.algo} on {task_set.name}, {args.quality} data, {args.steps} steps, seeds {args.seed} ({env})"
-    md, rows = report.results_table(per_seed, task_set, reference, title, learners.metric(envs.get_task(task_set.train[0], env)))
+    md, rows = report.results_table(per_seed, task_set, reference, title, algorithms.metric(envs.get_task(task_set.train[0], env)))
     report.write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
     print("\n" + md + f"\n\nrun directory: {run_root}")
 

@@ -9,7 +9,7 @@ move that step), tagged by two or more it is caught.  Task ``tag-NvM``; the task
 
 Nothing of the project is edited: importing this file registers the world ``tag`` and its task set
 (``envs.register_world`` at the end); ``--world`` on train.py's and envs.py's command lines imports
-it before their flags are read.  The structure follows ``env_grid.py``: the Task (sizes, token maps,
+it before their flags are read.  The structure follows ``worlds/grid.py``: the Task (sizes, token maps,
 ``split_state``), a batched simulator, the scripted behaviour policy and its knobs, ``TASK_CLASS``.
 """
 from __future__ import annotations

@@ -23,12 +23,14 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci" if os.environ.ge
 # The kind of each test file (file-name patterns; the kinds are pyproject.toml's markers), so that
 # `python -m pytest -m spec` runs the model's specification and `-m "not ray"` skips the Ray sweeps.
 FILE_KINDS = {
-    "test_stairs*.py": ("spec",), "test_td3bc*.py": ("spec",), "test_odis*.py": ("spec",), "test_hissd*.py": ("spec",), "test_bc*.py": ("spec",),
-    "test_env*.py": ("sim",), "test_datasets*.py": ("sim",), "test_grid*.py": ("sim",), "test_smac*.py": ("sim",),
-    "test_mpe*.py": ("sim",), "test_mamujoco*.py": ("sim",), "test_hc_behaviour*.py": ("sim", "train"),
-    "test_train*.py": ("train",), "test_faults*.py": ("train",), "test_verify*.py": ("train",), "test_checkpoint*.py": ("train",), "test_sweep*.py": ("train",),
-    "test_own_world*.py": ("train",),
-    "test_attention*.py": ("sim",), "test_results*.py": ("results",), "test_report*.py": ("results",), "test_evidence*.py": ("results",), "test_bench*.py": ("train",),
+    "test_stairs*.py": ("spec",), "test_td3bc.py": ("spec",), "test_odis.py": ("spec",), "test_hissd.py": ("spec",),
+    "test_bc.py": ("spec",),
+    "test_envs.py": ("sim",), "test_grid.py": ("sim",), "test_smacv2.py": ("sim",), "test_mamujoco.py": ("sim",),
+    "test_hc_behaviour.py": ("sim", "train"), "test_attention.py": ("sim",),
+    "test_train.py": ("train",), "test_faults.py": ("train",), "test_verify.py": ("train",), "test_checkpoint.py": ("train",),
+    "test_sweep.py": ("train",), "test_own_world.py": ("train",), "test_bench.py": ("train",),
+    "test_results.py": ("results",), "test_evidence.py": ("results",),
+    "test_layers.py": ("code",), "test_style.py": ("code",),
 }
 # Tests of a simulator file that run the trainer's command line (test-name prefixes) ...
 TRAIN_TESTS = ("test_train_cli_", "test_obs_norm_checkpoint_", "test_obs_norm_is_for_", "test_trainer_runs_on_")

@@ -1,4 +1,4 @@
-"""attention.py: the statistics on hand-built weights (uniform over live keys gives entropy 1, one-hot
+"""training/attention.py: the statistics on hand-built weights (uniform over live keys gives entropy 1, one-hot
 gives 0, dead / absent keys are excluded, history mass, mass on the attacked enemy), an oracle of the
 entropy, the recording of learners.GreedyPolicy against the weights the model computes, and
 attention_stats end to end on the grid world, the attacked enemy on SMAX."""
@@ -9,12 +9,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
-import attention
 import envs
-import learners
 import stairs
+from tools import figures
+from training import algorithms, attention, learners
+from worlds.files import RunError
 
 torch.set_num_threads(1)
 close = torch.testing.assert_close
@@ -151,7 +153,7 @@ def test_bad_shapes_are_named():
 
 def small_agent(task: envs.Task, seed: int = 0, algo: str = "stairs") -> stairs.StairsAgent:
     torch.manual_seed(seed)
-    cfg = stairs.make_config(algo, **learners.task_sizes(task), embed_dim=16, ffn_mult=2, n_heads=2)
+    cfg = stairs.make_config(algo, **stairs.TaskSizes.of(task), embed_dim=16, ffn_mult=2, n_heads=2)
     return stairs.StairsAgent(cfg).double()
 
 
@@ -297,7 +299,8 @@ def cn_run(tmp_path_factory):
 def save_checkpoint_of(path, agent: stairs.StairsAgent, args: dict):
     """A checkpoint with what attention.load_agent reads (train.py's keys "model", "config", "args")."""
     import dataclasses
-    import checkpoint
+
+    from training import checkpoint
     checkpoint.save_checkpoint(path, {"model": agent.state_dict(), "mixer": {}, "config": dataclasses.asdict(agent.cfg),
                                       "args": args})
     return path
@@ -318,21 +321,21 @@ def test_every_trial_writes_attention_json_as_attention_stats_computes_it(cn_run
         assert (res["win_rate"], res["return"], res["length"]) == tuple(final[name][m] for m in ("win_rate", "return", "length"))
     assert {k: written[k] for k in ("per_task", "all")} == json.loads(json.dumps(again))
     before = (cn_run / "attention.json").read_bytes()
-    attention.main(["stats", str(cn_run)])
+    figures.main(["stats", str(cn_run)])
     assert (cn_run / "attention.json").read_bytes() == before
     out = capsys.readouterr().out
     assert f"entropy {written['all']['layer2.rec1']['own']['entropy']:.3f}" in out and "attacked_mass n/a" in out
 
 
 def test_load_agent_names_a_model_without_the_token_layout(tmp_path):
-    import checkpoint
+    from training import checkpoint
     path = tmp_path / "hc.pt"
     checkpoint.save_checkpoint(path, {"model": {}, "config": {"action_space": "continuous"},
                                       "args": {"algo": "stairs", "task_set": "halfcheetah"}})
-    with pytest.raises(checkpoint.RunError, match="joint tokens, not STAIRS's token layout"):
+    with pytest.raises(RunError, match="joint tokens, not STAIRS's token layout"):
         attention.load_agent(path)
     checkpoint.save_checkpoint(path, {"model": {}, "config": {"odis_codebook": 8}, "args": {"algo": "odis", "task_set": "cn"}})
-    with pytest.raises(checkpoint.RunError, match="not a Q-network with STAIRS's token layout"):
+    with pytest.raises(RunError, match="not a Q-network with STAIRS's token layout"):
         attention.load_agent(path)
 
 
@@ -361,7 +364,6 @@ class AttendSpy:
 def test_the_figures_episode_holds_the_weights_of_the_forward_pass(algo):
     """figures.record_episode's attention of episode e, agent i, step t is the head mean of the weights
     that the last layer application computed in the forward pass of that step (hooked)."""
-    import figures
     task = envs.get_task("cn-3", "grid")
     agent = small_agent(task, algo=algo).float().eval()
     spy = AttendSpy(agent)
@@ -379,7 +381,6 @@ def test_the_figures_episode_holds_the_weights_of_the_forward_pass(algo):
 def test_average_map_is_a_loop_over_live_rows():
     """Oracle: each query's mean, over the rows where it is live, of its weights renormalised over
     the live keys (0 on the others), by explicit loops over the recorded steps."""
-    import figures
     task = envs.get_task("cn-2", "grid")
     agent = small_agent(task).float().eval()
     got = figures.average_map(agent, task, n_episodes=2, seed=1, k=0, device="cpu")
@@ -410,16 +411,14 @@ def test_figure_commands_on_two_checkpoints(cn_run, tmp_path, capsys):
     """temporal and average from the trial's STAIRS checkpoint above a UPDeT-m one: images of the
     size their layout gives (one row per agent per checkpoint x steps; one row per checkpoint x
     tasks), and a step past the episode is an error naming its steps."""
-    import figures
-    from checkpoint import RunError
     _, args, _ = attention.load_agent(cn_run / "ckpt.pt")
     updet = save_checkpoint_of(tmp_path / "updet.pt", small_agent(envs.get_task("cn-3", "grid"), algo="updet-m").float(),
                                {**args, "algo": "updet-m"})
     ckpts = ["--ckpt", str(cn_run / "ckpt.pt"), "--ckpt", str(updet)]
-    attention.main(["temporal", *ckpts, "--task", "cn-3", "--steps", "0", "3", "6", "--out", str(tmp_path / "t.png")])
+    figures.main(["temporal", *ckpts, "--task", "cn-3", "--steps", "0", "3", "6", "--out", str(tmp_path / "t.png")])
     size = figures.cell_size(1 + 2 + 3 + 2)
     assert png_size(tmp_path / "t.png") == (round(100 * (3 * size + 1.2)), round(100 * (2 * 3 * size + 0.6)))
-    attention.main(["average", *ckpts, "--task-set", "cn", "--tasks", "cn-2", "cn-5", "--episodes", "2",
+    figures.main(["average", *ckpts, "--task-set", "cn", "--tasks", "cn-2", "cn-5", "--episodes", "2",
                     "--out", str(tmp_path / "a.png")])
     size = figures.cell_size(1 + 4 + 5 + 2)
     assert png_size(tmp_path / "a.png") == (round(100 * (2 * size + 1.4)), round(100 * (2 * size + 0.8)))
@@ -427,13 +426,12 @@ def test_figure_commands_on_two_checkpoints(cn_run, tmp_path, capsys):
     with pytest.raises(RunError, match=r"has steps 0 \.\. "):
         figures.temporal_command(attention_args(["temporal", *ckpts, "--task", "cn-3", "--steps", "500", "--out", "x.png"]))
     with pytest.raises(SystemExit):
-        attention.main(["temporal", *ckpts, "--task", "cn-3", "--layer", "3", "--out", str(tmp_path / "x.png")])
+        figures.main(["temporal", *ckpts, "--task", "cn-3", "--layer", "3", "--out", str(tmp_path / "x.png")])
     assert "--layer 3: the model has 3 layer applications" in capsys.readouterr().err
 
 
 def attention_args(argv):
-    """attention.py's parsed arguments (as main parses them)."""
-    import figures
+    """tools/figures.py's parsed arguments (as its main parses them)."""
     p = __import__("argparse").ArgumentParser()
     sub = p.add_subparsers(dest="command")
     figures.add_commands(sub)
@@ -447,11 +445,12 @@ def smax_ckpt(tmp_path_factory):
     """A small untrained marine_easy Q-network in train.py's checkpoint format, made to walk towards
     the enemies (+x) and to attack whenever it can, so that its episodes have fights."""
     import dataclasses
+
     import train
     args = train.Args(task_set="marine_easy", cfg=["embed_dim=16", "ffn_mult=2"])
     task = envs.get_task("3m", "smax")
     torch.manual_seed(0)
-    learner = learners.QLearner(learners.model_config(args, task), args, "cpu")
+    learner = learners.QLearner(algorithms.model_config(args, task), args, "cpu")
     with torch.no_grad():
         learner.policy.q_entity.bias += 100.0
         learner.policy.q_base.bias[1] += 50.0
@@ -460,11 +459,11 @@ def smax_ckpt(tmp_path_factory):
 
 
 def test_replay_gif_of_an_unseen_map(smax_ckpt, tmp_path, capfd):
-    """replay.py on 4m (unseen by marine_easy): one frame per step and one for the end, of the figure's
+    """tools/replay.py on 4m (unseen by marine_easy): one frame per step and one for the end, of the figure's
     size, and its time printed."""
-    import figures
-    import replay
     from PIL import Image
+
+    from tools import replay
     out = tmp_path / "replay.gif"
     replay.main(["--ckpt", str(smax_ckpt), "--task", "4m", "--out", str(out), "--episode", "1"])
     agent, _, _ = attention.load_agent(smax_ckpt)
@@ -480,8 +479,7 @@ def test_replay_reads_who_attacks_whom_and_the_attention_rows(smax_ckpt):
     (feature 5 x (n_enemies + 4): the encoding enemy_targets reads for the enemies, whose actions count
     n_allies + 5); decoded enemy attacks hit allies alive before the step; the attention rows and lines
     are the own token's query row of the recorded map, placed by unit index (explicit loops)."""
-    import figures
-    import replay
+    from tools import replay
     agent, _, _ = attention.load_agent(smax_ckpt)
     task = envs.get_task("3m", "smax")
     ep = figures.record_episode(agent, task, 0, 0, "cpu")
@@ -516,9 +514,9 @@ def test_replay_reads_who_attacks_whom_and_the_attention_rows(smax_ckpt):
 def test_replay_of_the_grid_world(cn_run, tmp_path):
     """A CN checkpoint's replay: one frame per step and one for the end; the units are the state's
     cells, x = column and y = size - 1 - row (explicit loop)."""
-    import figures
-    import replay
     from PIL import Image
+
+    from tools import replay
     replay.main(["--ckpt", str(cn_run / "ckpt.pt"), "--task", "cn-2", "--out", str(tmp_path / "cn.gif"), "--dpi", "40"])
     agent, _, _ = attention.load_agent(cn_run / "ckpt.pt")
     task = envs.get_task("cn-2", "grid")
@@ -559,9 +557,8 @@ def test_report_and_claims_show_the_attention_of_the_trials(tmp_path):
     mass in %, n/a without an attacked enemy; the claim's measured values and verdict follow the
     rule (evidence.judge on Welch's test, Holm over the table) on those seeds, and the claim has no
     row while a side has fewer than 2 seeds."""
-    import evidence
-    import pages
-    import report
+    from tools import pages
+    from training import evidence, report
     results = tmp_path / "results"
     updet, ours = [0.95, 0.97, 0.96], [0.50, 0.51]
     fake_sweep(results / "cn-sweep", {"stairs": ours, "updet-m": updet})
@@ -595,12 +592,11 @@ def test_bad_input_names_the_problem(cn_run, capsys):
                            "--episode 32: valid 0 .. 31"),
                           (["stats", str(cn_run.parent)], "ckpt.pt' does not exist")):
         with pytest.raises(SystemExit) as e:
-            attention.main(argv)
+            figures.main(argv)
         assert e.value.code == 2 and message in capsys.readouterr().err, argv
 
 
 def test_a_task_of_another_kind_is_named():
-    from checkpoint import RunError
     agent = small_agent(envs.get_task("cn-3", "grid"))
     with pytest.raises(RunError, match=r"--task 3m \(smax\) does not fit the checkpoint's model: d_own 10 \(the model's 2\)"):
         attention.checked_task(agent, "3m", "smax")

@@ -1,4 +1,4 @@
-"""The specification of BC-T (bc.py, baselines.BCLearner): its loss against a slow per-row
+"""The specification of BC-T (models/bc.py, baselines.BCLearner): its loss against a slow per-row
 cross-entropy over the available actions (and the authors' form against a slow loop over every slot
 and all actions), the policy's symmetries (agents, other agents, entities) and one set of weights on
 any entity counts, gradients into every parameter, updates that lower the loss, greedy acting over
@@ -13,15 +13,15 @@ import types
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-import baselines
-import bc
-import learners
 import stairs
 import train
-from checkpoint import RunError
 from conftest import ROOT
+from models import bc
+from training import algorithms, baselines
+from worlds.files import RunError
 
 torch.set_num_threads(1)
 N_BASE, D_OWN, D_OA, D_EN = 3, 3, 2, 3
@@ -250,7 +250,7 @@ def test_acting_picks_available_actions_as_the_batch_pass_does():
 
 
 def stub_task(continuous: bool = False):
-    """What BCLearner.config and learners.learner_type read of an envs.Task."""
+    """What BCLearner.config and algorithms.learner_type read of an envs.Task."""
     return types.SimpleNamespace(env="grid", continuous=continuous, d_own=D_OWN, d_oa=D_OA, d_en=D_EN,
                                  n_base_actions=N_BASE, entity_actions=False, d_state_ally=2, d_state_en=2)
 
@@ -259,22 +259,22 @@ def stub_task(continuous: bool = False):
                                           (dict(obs_norm=True), "--obs-norm")])
 def test_flags_it_has_no_use_for_are_refused_by_name(flags, named):
     with pytest.raises(RunError, match=f"^{named}: .*--algo bc-t"):
-        learners.model_config(train.Args(algo="bc-t", **flags), stub_task())
+        algorithms.model_config(train.Args(algo="bc-t", **flags), stub_task())
 
 
 def test_cfg_overrides_reach_the_config_and_bad_ones_are_refused():
-    cfg = learners.model_config(train.Args(algo="bc-t", cfg=["embed_dim=16", "public_ce=true", "depth=2"]), stub_task())
+    cfg = algorithms.model_config(train.Args(algo="bc-t", cfg=["embed_dim=16", "public_ce=true", "depth=2"]), stub_task())
     assert isinstance(cfg, bc.BCConfig) and (cfg.embed_dim, cfg.public_ce, cfg.depth) == (16, True, 2)
     assert bc.agent_config(cfg).nu == (1, 1) and not bc.agent_config(cfg).temporal
-    assert learners.model_config(train.Args(algo="bc-t", precision="bf16"), stub_task()).public_ce is False
+    assert algorithms.model_config(train.Args(algo="bc-t", precision="bf16"), stub_task()).public_ce is False
     with pytest.raises(RunError, match="KEY one of embed_dim, n_heads, depth"):
-        learners.model_config(train.Args(algo="bc-t", cfg=["lam=1"]), stub_task())
+        algorithms.model_config(train.Args(algo="bc-t", cfg=["lam=1"]), stub_task())
     with pytest.raises(RunError, match="d_own is fixed by the task set"):
-        learners.model_config(train.Args(algo="bc-t", cfg=["d_own=4"]), stub_task())
+        algorithms.model_config(train.Args(algo="bc-t", cfg=["d_own=4"]), stub_task())
     with pytest.raises(RunError, match="divisible by n_heads"):
-        learners.model_config(train.Args(algo="bc-t", cfg=["n_heads=3"]), stub_task())
+        algorithms.model_config(train.Args(algo="bc-t", cfg=["n_heads=3"]), stub_task())
     with pytest.raises(RunError, match="--algo bc-t: a discrete-action method"):
-        learners.learner_type(stub_task(continuous=True), "bc-t")
+        algorithms.learner_type(stub_task(continuous=True), "bc-t")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""bench.py gpu, the prepared device run, in its small mode on the CPU: the whole command end to end
+"""tools/bench.py gpu, the prepared device run, in its small mode on the CPU: the whole command end to end
 on the grid world's tiny datasets (and the real 3m file where ../shared has it), asserting on the
 values of the JSON file it writes; and which rows `speed` makes for each method (the trainer's own
 flag checks as the oracle)."""
@@ -11,15 +11,16 @@ import sys
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
-import bench
 import envs
-import learners
 import stairs
 import train
-from checkpoint import RunError
 from conftest import ODIS, ROOT
+from tools import bench
+from training import algorithms
+from worlds.files import RunError
 
 ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"
 SMALL = ["--device", "cpu", "--threads", "1", "--task-set", "cn", "--quality", "expert", "--episodes", "6",
@@ -30,7 +31,7 @@ TASK_3M = envs.get_task("3m", "smax")
 
 def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
     out = tmp_path / "res" / "gpu.json"
-    run = subprocess.run([sys.executable, str(ROOT / "bench.py"), "gpu", *SMALL, "--data-dir", str(tmp_path / "data"),
+    run = subprocess.run([sys.executable, "-m", "tools.bench", "gpu", *SMALL, "--data-dir", str(tmp_path / "data"),
                           "--odis-3m", str(ODIS_3M), "--authors-code", str(tmp_path / "no-such-checkout"),
                           "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-3000:]
@@ -92,7 +93,7 @@ def test_speed_leaves_out_exactly_the_rows_the_trainer_refuses(algo, config, pre
     precision and --overlap if and only if train.py takes those flags for that method."""
     args = train.Args(algo=algo, public_code=config == "public", precision=precision, overlap=overlap)
     try:
-        learners.model_config(args, TASK_3M)
+        algorithms.model_config(args, TASK_3M)
         refused = False
     except RunError:
         refused = True
@@ -101,8 +102,8 @@ def test_speed_leaves_out_exactly_the_rows_the_trainer_refuses(algo, config, pre
 
 def test_a_method_with_a_pretraining_stage_is_timed_in_both_stages():
     """`speed`'s stages are the trainer's: odis pre-trains by default (pretrain_steps > 0), the others not."""
-    for algo in (*stairs.ALGOS, *learners.BASELINES):
-        cfg = learners.model_config(train.Args(algo=algo), TASK_3M)
+    for algo in (*stairs.ALGOS, *algorithms.BASELINES):
+        cfg = algorithms.model_config(train.Args(algo=algo), TASK_3M)
         has_stage = getattr(cfg, "pretrain_steps", 0) > 0
         assert bench.stages(algo) == (["pretrain", "train"] if has_stage else ["train"]), algo
 

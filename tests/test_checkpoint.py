@@ -1,24 +1,25 @@
-"""checkpoint.py: atomic writes leave the old file or the whole new one, never a part; the safe
+"""training/checkpoint.py: atomic writes leave the old file or the whole new one, never a part; the safe
 loader reads what a run saves and refuses what is not a checkpoint, each with its reason."""
 import pytest
 import torch
 
-import checkpoint
-from checkpoint import RunError
+from training import checkpoint
+from worlds import files
+from worlds.files import RunError
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
     path = tmp_path / "sub" / "f.json"
-    checkpoint.atomic_write(path, "old")
+    files.atomic_write(path, "old")
 
     def half_then_fail(tmp):
         tmp.write_text("ne")
         raise KeyboardInterrupt                                                   # e.g. a second Ctrl-C
 
     with pytest.raises(KeyboardInterrupt):
-        checkpoint.atomic_write_with(path, half_then_fail)
+        files.atomic_write_with(path, half_then_fail)
     assert path.read_text() == "old" and [p.name for p in path.parent.iterdir()] == ["f.json"]
-    checkpoint.atomic_write(path, "new")
+    files.atomic_write(path, "new")
     assert path.read_text() == "new" and [p.name for p in path.parent.iterdir()] == ["f.json"]
 
 

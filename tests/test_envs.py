@@ -7,14 +7,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-import datasets
-import env_grid
-import env_mpe
-import env_smax
 import envs
 from conftest import ODIS, needs_shared  # noqa: E402
+from worlds import core, datasets, grid, mpe, smax
 
 ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"
 ODIS_CN2 = ODIS / "cn-2" / "expert" / "part_0.h5"
@@ -22,7 +20,7 @@ STARCRAFT = sorted({t for s in ("marine_easy", "marine_hard", "stalker_zealot")
                     for t in envs.TASK_SETS[s].train + envs.TASK_SETS[s].eval})
 STARCRAFT_TRAIN = sorted({t for s in ("marine_easy", "marine_hard", "stalker_zealot") for t in envs.TASK_SETS[s].train})
 ALL_TASKS = ([(t, e) for t in STARCRAFT for e in ("smax", "smac")] + [(t, "mpe") for t in envs.TASK_SETS["cn"].eval]
-             + [(t, "grid") for t in env_grid.GRID_TASKS])
+             + [(t, "grid") for t in grid.GRID_TASKS])
 
 
 # ---- registry and decomposition ----------------------------------------------------------------
@@ -38,10 +36,10 @@ def test_task_sets_match_the_paper_tables():
     assert envs.get_task("3m", "smac").obs_dim == 30 and envs.get_task("3m", "smac").state_dim == 48
 
 
-@pytest.mark.parametrize("env", envs.ENVS)
+@pytest.mark.parametrize("env", envs.BUILTIN_ENVS)
 def test_token_sizes_identical_within_a_task_set(env):
     for ts in envs.TASK_SETS.values():
-        if envs.env_family(ts.env) != envs.env_family(env) or (ts.name in env_smax.SMACV2_RACES and env != "smax"):
+        if envs.env_family(ts.env) != envs.env_family(env) or (ts.name in smax.SMACV2_RACES and env != "smax"):
             continue
         tasks = [envs.get_task(n, env) for n in ts.eval]
         sizes = {(t.d_own, t.d_oa, t.d_en, t.d_state_ally, t.d_state_en, t.n_base_actions) for t in tasks}
@@ -115,14 +113,14 @@ def smax3m():
 
 
 def test_smax_constants_match_jaxmarl():
-    env_smax._jax()
+    smax._jax()
     from jaxmarl.environments.smax.smax_env import SMAX
     env = SMAX()
     for key, attr in [("attack", "unit_type_attacks"), ("range", "unit_type_attack_ranges"),
                       ("sight", "unit_type_sight_ranges"), ("health", "unit_type_health"),
                       ("cooldown", "unit_type_weapon_cooldowns"), ("speed", "unit_type_velocities")]:
-        np.testing.assert_allclose(env_smax.SMAX_UNITS[key], np.asarray(getattr(env, attr)), rtol=1e-6)
-    assert list(env.unit_type_names) == list(env_smax.SMAX_TYPES)
+        np.testing.assert_allclose(smax.SMAX_UNITS[key], np.asarray(getattr(env, attr)), rtol=1e-6)
+    assert list(env.unit_type_names) == list(smax.SMAX_TYPES)
 
 
 def test_smax_tokens_agree_with_the_state(smax3m):
@@ -138,7 +136,7 @@ def test_smax_tokens_agree_with_the_state(smax3m):
     seen = (np.abs(en).sum(-1) > 0) & real[..., None, None]
     assert seen.any()
     np.testing.assert_allclose(en[..., 0][seen], np.broadcast_to(enemy[:, :, None, :, 0], seen.shape)[seen], atol=1e-5)
-    rel = (enemy[:, :, None, :, 1:3] - ally[:, :, :, None, 1:3]) * env_smax.SMAX_MAP_SIZE / env_smax.SMAX_UNITS["sight"][0]
+    rel = (enemy[:, :, None, :, 1:3] - ally[:, :, :, None, 1:3]) * smax.SMAX_MAP_SIZE / smax.SMAX_UNITS["sight"][0]
     np.testing.assert_allclose(en[..., 1:3][seen], rel[seen], atol=1e-4)
     # other-agent tokens are the other allies in index order, skipping self
     others = np.array([[k for k in range(N) if k != i] for i in range(N)])
@@ -174,7 +172,7 @@ def test_rollout_layout(smax3m):
     assert (chosen[real] == 1).all()                                              # every action available
     assert np.array_equal(ep["actions_onehot"].argmax(-1)[real], ep["actions"][..., 0][real])
     won = stats["wins"].astype(bool)
-    assert won.any() and (ep["reward"][np.arange(E), lengths - 1, 0][won] > env_smax.SMAX_REWARD_SCALE).all()
+    assert won.any() and (ep["reward"][np.arange(E), lengths - 1, 0][won] > smax.SMAX_REWARD_SCALE).all()
     assert {k: v.dtype.str for k, v in ep.items()} == {
         "obs": "<f4", "state": "<f4", "actions": "<i8", "actions_onehot": "<f4", "avail_actions": "<i4",
         "reward": "<f4", "terminated": "|u1", "filled": "<i8"}
@@ -234,7 +232,7 @@ def test_smax_medium_is_a_coherent_tactic_not_the_expert(smax3m):
 def test_smax_medium_replay_rises_to_medium(monkeypatch):
     """The medium-replay stream (shortened to 256 episodes) starts random and ends near medium: win
     rate and return of its last quarter above its first's; the base policy is the medium tactic."""
-    monkeypatch.setattr(envs, "REPLAY_EPISODES", 256)
+    monkeypatch.setattr(core, "REPLAY_EPISODES", 256)                     # where with_exploration reads it
     task = envs.get_task("3m")
     replay = envs.behaviour_policy(task, "medium-replay", 5)
     medium = envs.behaviour_policy(task, "medium", 5)
@@ -253,10 +251,10 @@ def test_smax_policy_table_is_complete_and_valid():
         for q in ("expert", "medium"):
             knobs = envs.behaviour_knobs(task, q)
             knobs.pop("eps", None)
-            env_smax.SmaxTactics(task, **knobs)
+            smax.SmaxTactics(task, **knobs)
         assert "eps" not in envs.behaviour_knobs(task, "expert")
     with pytest.raises(ValueError, match="valid: focus, weakest, nearest"):
-        env_smax.SmaxTactics(envs.get_task("3m"), target="best")
+        smax.SmaxTactics(envs.get_task("3m"), target="best")
 
 
 # ---- MPE ---------------------------------------------------------------------------------------
@@ -277,7 +275,7 @@ def test_mpe_tokens_agree_with_the_world():
     others = np.array([[k for k in range(3) if k != i] for i in range(3)])
     np.testing.assert_allclose(oa[..., :2] + own[..., None, 2:4], own[:, :, others, 2:4], atol=1e-5)
     assert (oa[..., 2:] == 0).all()                                               # silent communication
-    assert (env_mpe.cn_success(task, ep["obs"][:, 25]) == stats["wins"]).all()
+    assert (mpe.cn_success(task, ep["obs"][:, 25]) == stats["wins"]).all()
 
 
 def test_mpe_quality_order():

@@ -1,4 +1,4 @@
-"""The statistics of the results pages (evidence.py) against slow, obvious references: Welch's
+"""The statistics of the results pages (training/evidence.py) against slow, obvious references: Welch's
 interval and p (scipy's t-test), Holm's correction (its definition and a known list), the verdict
 rule on synthetic seeds with a known truth, the power search (a linear scan, and a Monte-Carlo
 rejection rate), the interquartile mean, the probability of improvement and their stratified
@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-import evidence
+from training import evidence
 
 seeds = st.lists(st.floats(0, 100), min_size=2, max_size=7)
 

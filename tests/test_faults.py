@@ -13,12 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-import checkpoint
-import datasets
 import envs
-import learners
 import train
-from checkpoint import RunError
+from training import checkpoint, learners
+from worlds import datasets, files
+from worlds.files import RunError
 
 TINY = ["--task-set", "cn", "--quality", "expert", "--episodes", "12", "--eval-episodes", "3",
         "--batch-size", "4", "--eval-interval", "0", "--threads", "1"]
@@ -79,12 +78,12 @@ def test_a_failed_write_names_the_path_and_keeps_the_earlier_file(tmp_path):
     """A write the file system refuses half way (disk full) is one RunError naming the file; the file
     before is intact and no temporary file is left."""
     path = tmp_path / "results.md"
-    checkpoint.atomic_write(path, "the earlier results\n")
+    files.atomic_write(path, "the earlier results\n")
     def half_then_full(tmp):
         tmp.write_text("half of the new")
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
     with pytest.raises(RunError, match=r"results\.md: cannot write it \(No space left on device\); the file there before"):
-        checkpoint.atomic_write_with(path, half_then_full)
+        files.atomic_write_with(path, half_then_full)
     assert path.read_text() == "the earlier results\n" and sorted(p.name for p in tmp_path.iterdir()) == ["results.md"]
 
 
@@ -93,11 +92,11 @@ def test_pictures_are_written_whole_or_not_at_all(tmp_path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig = plt.figure()
-    checkpoint.save_figure(fig, tmp_path / "a.png")
+    files.save_figure(fig, tmp_path / "a.png")
     assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"                # the format from the name
     fig.savefig = lambda tmp, **kw: (open(tmp, "wb").write(b"\x89PNG"), (_ for _ in ()).throw(OSError(errno.ENOSPC, "full")))
     with pytest.raises(RunError, match="b.png: cannot write it"):
-        checkpoint.save_figure(fig, tmp_path / "b.png")
+        files.save_figure(fig, tmp_path / "b.png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png"]
     plt.close(fig)
 
@@ -281,8 +280,9 @@ def test_shipped_weights_evaluate_as_the_checkpoint_does_but_do_not_resume(tmp_p
     """A checkpoint's exported safetensors: --eval-only prints the same table, attention.load_agent gives
     the same network, the file holds no optimiser, RNG or target network, and a resume from it is one
     line naming why; a safetensors file without the weights' metadata is refused."""
-    import attention
     import safetensors
+
+    from training import attention
     train.main([*TINY, "--steps", "1", "--data-dir", str(data_dir), "--out", str(tmp_path / "r")])
     (ckpt,) = (tmp_path / "r").glob("*/seed0/ckpt.pt")
     weights = tmp_path / "stairs-cn.safetensors"

@@ -1,4 +1,4 @@
-"""Tests of the grid cooperative-navigation world (env_grid.GridTask: the public code's world): the rules as
+"""Tests of the grid cooperative-navigation world (grid.GridTask: the public code's world): the rules as
 properties and against slow literal oracles, the replay of the real ODIS cn-2 expert file step by
 step, the behaviour policies, the PettingZoo face, bad files, and the trainer on the real file."""
 import itertools
@@ -8,11 +8,12 @@ from collections import defaultdict
 import h5py
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
-import env_grid
 import envs
 from conftest import ODIS, needs_shared
+from worlds import grid
 
 ODIS_CN2 = ODIS / "cn-2" / "expert" / "part_0.h5"
 STEP = {0: (0, 0), 1: (-1, 0), 2: (1, 0), 3: (0, -1), 4: (0, 1)}
@@ -71,7 +72,7 @@ def worlds(draw, max_agents=5, size=None):
 # ---- the rules -----------------------------------------------------------------------------------
 def test_task_table_matches_spec_notes():
     assert envs.TASK_SETS["cn"].env == "grid"
-    rows = {n: (t.size, t.sight, t.episode_limit) for n, t in ((n, envs.get_task(n, "grid")) for n in env_grid.GRID_TASKS)}
+    rows = {n: (t.size, t.sight, t.episode_limit) for n, t in ((n, envs.get_task(n, "grid")) for n in grid.GRID_TASKS)}
     assert rows["cn-2"] == (6, 5, 50) and rows["cn-4"] == (10, 9, 50) and rows["cn-6"] == (15, 14, 50)
     assert rows["cn-7"] == rows["cn-10"] == (15, 14, 70) and rows["cn-12"] == (18, 17, 70) and rows["cn-15"] == (20, 19, 80)
     t = envs.get_task("cn-4", "grid")
@@ -128,7 +129,7 @@ def test_availability_is_staying_on_the_grid(world):
 @given(worlds(max_agents=4), st.integers(0, 9))
 def test_sight_hides_far_entities(world, sight):
     task, agents, landmarks, _ = world
-    narrow = env_grid.GridTask(task.name)
+    narrow = grid.GridTask(task.name)
     narrow.sight = sight
     _, (obs, state, _) = sim_at(narrow, agents[None], landmarks[None])
     own, oa, en = narrow.split_obs(obs[0])
@@ -159,7 +160,7 @@ def test_permuting_agents_and_landmarks_permutes_everything(world, rnd):
         assert sorted(map(tuple, oa_a[k])) == sorted(map(tuple, oa_b[i]))
 
 
-@given(st.sampled_from(list(env_grid.GRID_TASKS)), st.integers(0, 2**31 - 1))
+@given(st.sampled_from(list(grid.GRID_TASKS)), st.integers(0, 2**31 - 1))
 def test_reset_layout_rules(name, seed):
     task = envs.get_task(name, "grid")
     state = task.random_layout(np.random.default_rng(seed))
@@ -167,7 +168,7 @@ def test_reset_layout_rules(name, seed):
     agents, landmarks = task.positions(state)
     assert ((state >= 1) & (state <= task.size)).all()
     assert len({tuple(a) for a in agents}) == len({tuple(lm) for lm in landmarks}) == task.n_agents
-    assert (np.abs(agents[:, None] - landmarks[None]).max(-1) > env_grid.GRID_REACH).all()  # no landmark within reach
+    assert (np.abs(agents[:, None] - landmarks[None]).max(-1) > grid.GRID_REACH).all()  # no landmark within reach
 
 
 def test_rollout_records_success_and_timeouts():
@@ -194,7 +195,7 @@ def test_replay_of_the_odis_cn2_expert_file_is_exact():
     E, T1 = d["filled"].shape[:2]
     lengths = envs.episode_lengths(d)
     agents, landmarks = task.positions(d["state"][:, 0])
-    assert (np.abs(agents[:, :, None] - landmarks[:, None]).max(-1) > env_grid.GRID_REACH).all()   # the reset rule
+    assert (np.abs(agents[:, :, None] - landmarks[:, None]).max(-1) > grid.GRID_REACH).all()   # the reset rule
     sim = task._simulator(E)
     obs, state, avail = sim.reset_to(d["state"][:, 0])
     checked = 0
@@ -244,9 +245,9 @@ def test_medium_miscoordinates_and_hesitates():
     ep, stats = task.rollout(envs.behaviour_policy(task, "medium", 0), 128, seed=0, progress=False)
     failed = ~stats["wins"]
     agents, landmarks = task.positions(ep["state"][failed, 50])                       # the final states
-    near = np.abs(agents[:, :, None] - landmarks[:, None]).max(-1) <= env_grid.GRID_REACH  # [F, agent, landmark]
+    near = np.abs(agents[:, :, None] - landmarks[:, None]).max(-1) <= grid.GRID_REACH  # [F, agent, landmark]
     assert failed.sum() > 20 and (near.all(1).sum(1) == 1).all()     # both agents wait at one landmark
-    first = [env_grid.GridAssignment(task, hesitate=h, seed=0) for h in (0.0, 0.2, 1.0)]
+    first = [grid.GridAssignment(task, hesitate=h, seed=0) for h in (0.0, 0.2, 1.0)]
     obs, state, avail = task._simulator(1000).reset(0, np.arange(1000))
     waits = []
     for policy in first:

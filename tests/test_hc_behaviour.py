@@ -1,4 +1,4 @@
-"""Smoke test of the HalfCheetah behaviour pipeline (hc_behaviour.py) through its real
+"""Smoke test of the HalfCheetah behaviour pipeline (tools/hc_behaviour.py) through its real
 CLI in subprocesses: a few hundred TD3 steps, the medium checkpoint, trajectories recorded through
 every source partition into dataset files. The real training (1M steps) is not run in tests."""
 import json
@@ -11,13 +11,13 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-import env_mamujoco
 import envs
-import hc_behaviour
+from tools import hc_behaviour
+from worlds import mamujoco
 
 
 def cli(*args):
-    r = subprocess.run([sys.executable, "hc_behaviour.py", *map(str, args)], cwd=ROOT, capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "tools.hc_behaviour", *map(str, args)], cwd=ROOT, capture_output=True,
                        text=True, timeout=600)
     return r
 
@@ -49,9 +49,9 @@ def test_train_then_record_every_source_partition(tmp_path):
         robot = np.zeros((2, 51, 6), np.float32)                              # the joints' actions back in robot order
         for i, g in enumerate(task.groups):
             for k, j in enumerate(g):
-                robot[..., env_mamujoco.HC_CHAIN.index(j)] = d["actions"][:, :, i, k]
+                robot[..., mamujoco.HC_CHAIN.index(j)] = d["actions"][:, :, i, k]
         np.testing.assert_array_equal(task.local_actions(robot), d["actions"])
-        assert envs.read_attrs(files[n])["partition"] == env_mamujoco.partition_tag(task)
+        assert envs.read_attrs(files[n])["partition"] == mamujoco.partition_tag(task)
         assert f"mean return {envs.dataset_properties(d)['return']:.1f}" in r.stdout
     assert "td3 ckpt_" in envs.read_attrs(files["hc-3-3"])["behaviour"]
     table = subprocess.run([sys.executable, "envs.py", "--task-set", "halfcheetah", "--data-dir", tmp_path / "data"],
@@ -62,7 +62,7 @@ def test_train_then_record_every_source_partition(tmp_path):
     assert row.split()[:4] == ["hc-3-3", "medium", "2", f"{ret:.2f}"] and "5043.32" in row   # the paper's beside
     missing = subprocess.run([sys.executable, "envs.py", "--task-set", "halfcheetah", "--data-dir", tmp_path / "none"],
                              cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert missing.returncode == 2 and "hc_behaviour.py train" in missing.stderr
+    assert missing.returncode == 2 and "tools.hc_behaviour train" in missing.stderr
 
 
 def test_medium_is_the_checkpoint_nearest_half_the_best(tmp_path):
@@ -77,5 +77,5 @@ def test_record_without_a_trained_policy_is_a_clear_error(tmp_path):
 
 
 def test_ensure_dataset_points_at_the_behaviour_pipeline(tmp_path):
-    with pytest.raises(ValueError, match=r"hc_behaviour.py"):
+    with pytest.raises(ValueError, match=r"tools\.hc_behaviour"):
         envs.ensure_dataset(tmp_path, envs.get_task("hc-3-3", "mamujoco"), "medium")

@@ -1,4 +1,4 @@
-"""Executable specification of hissd.py (HiSSD, as its authors' code specifies it: the module docstring).
+"""Executable specification of models/hissd.py (HiSSD, as its authors' code specifies it: the module docstring).
 
 Properties over hypothesis-drawn sizes and oracles (fast == an obvious per-sample loop), in float64:
 the networks are equivariant over agents, other-agent tokens and entities and run on any N, Ke with
@@ -16,13 +16,14 @@ import types
 
 import pytest
 import torch
-from hypothesis import assume, given, settings, strategies as st
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from test_stairs import SIZES, close, episodes_st, make_batch, randn, seeds
 
-import baselines
-import hissd
 import stairs
 import train
-from test_stairs import SIZES, close, episodes_st, make_batch, randn, seeds
+from models import hissd
+from training import algorithms, baselines
 
 torch.set_num_threads(1)
 
@@ -584,11 +585,11 @@ def test_bad_config_names_the_problem():
 def test_flags_hissd_does_not_take_are_refused_by_name(flags, message):
     """No flag is silently ignored: the trainer's flags that HiSSD has no use for stop the run."""
     import envs
-    import learners
+    from training import learners
     task = envs.get_task("3m", "smax")
-    assert isinstance(learners.model_config(train.Args(algo="hissd"), task), hissd.HissdConfig)
+    assert isinstance(algorithms.model_config(train.Args(algo="hissd"), task), hissd.HissdConfig)
     with pytest.raises(learners.RunError, match=message):
-        learners.model_config(train.Args(algo="hissd", **flags), task)
+        algorithms.model_config(train.Args(algo="hissd", **flags), task)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 from gymnasium_robotics import mamujoco_v1
 
-import datasets
-import env_mamujoco
 import envs
+from worlds import datasets, mamujoco
 
 HC = envs.TASK_SETS["halfcheetah"]
 # the paper's table "Descriptions of 'HalfCheetah'": observation sizes per agent
@@ -49,12 +48,12 @@ def test_task_set_and_graph_match_the_paper_and_gymnasium_robotics():
     hard-coded graph, joint order and actuator order are gymnasium_robotics' HalfCheetah."""
     assert HC.train == ("hc-3-3", "hc-2-2-2", "hc-1-1-1-1-1-1") and set(HC.eval) == set(PAPER_OBS) and HC.env == "mamujoco"
     parts, edges, globals_ = mamujoco_v1.get_parts_and_edges("HalfCheetah", None)
-    assert tuple(n.label for n in parts[0]) == env_mamujoco.HC_CHAIN and [n.act_ids for n in parts[0]] == list(range(6))
-    assert {frozenset(n.label for n in e.nodes) for e in edges} == {frozenset(e) for e in env_mamujoco.HC_EDGES}
-    assert env_mamujoco.HC_JOINTS == tuple(sorted(env_mamujoco.HC_CHAIN))               # the paper's order is MaMuJoCo's label order
-    assert [g.label for g in globals_] == [r for r, _, _ in env_mamujoco.HC_ROOT]
+    assert tuple(n.label for n in parts[0]) == mamujoco.HC_CHAIN and [n.act_ids for n in parts[0]] == list(range(6))
+    assert {frozenset(n.label for n in e.nodes) for e in edges} == {frozenset(e) for e in mamujoco.HC_EDGES}
+    assert mamujoco.HC_JOINTS == tuple(sorted(mamujoco.HC_CHAIN))               # the paper's order is MaMuJoCo's label order
+    assert [g.label for g in globals_] == [r for r, _, _ in mamujoco.HC_ROOT]
     assert envs.env_qualities("mamujoco") == ("medium",)
-    chain = lambda sizes: env_mamujoco.MamujocoTask("chain", [env_mamujoco.HC_CHAIN[e - n:e] for n, e in zip(sizes, np.cumsum(sizes))])
+    chain = lambda sizes: mamujoco.MamujocoTask("chain", [mamujoco.HC_CHAIN[e - n:e] for n, e in zip(sizes, np.cumsum(sizes))])
     assert chain([2, 4]).obs_sizes == (8, 12) and chain([1, 2, 3]).obs_sizes == (6, 6, 8)   # not the paper's table
 
 
@@ -92,7 +91,7 @@ def test_tokens_are_the_named_joints_of_the_raw_observation(name):
                 for k, j in enumerate(joints):
                     np.testing.assert_allclose(tokens[k], joint_values(env, j), rtol=1e-6, atol=1e-6)
                 assert not tokens[len(joints):].any()
-            edge = {a for e in env_mamujoco.HC_EDGES if set(e) & set(g) for a in e} - set(g)
+            edge = {a for e in mamujoco.HC_EDGES if set(e) & set(g) for a in e} - set(g)
             assert set(nb) == edge
     env.close()
 
@@ -127,7 +126,7 @@ def test_state_entities_and_ally_features():
     state = env.state()
     ally, ent = t.split_state(state)
     inner = env.single_agent_env.unwrapped
-    for k, j in enumerate(env_mamujoco.HC_JOINTS):
+    for k, j in enumerate(mamujoco.HC_JOINTS):
         np.testing.assert_allclose(ent[k], joint_values(env, j), rtol=1e-6)
     np.testing.assert_allclose(ent[6:], [[0.0, inner.data.qvel[0]], [inner.data.qpos[1], inner.data.qvel[1]],
                                          [inner.data.qpos[2], inner.data.qvel[2]]], rtol=1e-6)
@@ -175,7 +174,7 @@ def test_recorded_partitions_see_the_same_robot(tmp_path):
         env.close()
         assert ep["filled"][0, :, 0].tolist() == [1] * 9 and not ep["terminated"].any()
         path = tmp_path / f"{name}.h5"
-        envs.save_dataset(path, ep, {"task": name, "env": "mamujoco", "partition": env_mamujoco.partition_tag(t)}, keys=t.data_keys)
+        envs.save_dataset(path, ep, {"task": name, "env": "mamujoco", "partition": mamujoco.partition_tag(t)}, keys=t.data_keys)
         back = envs.load_dataset(path, t)
         assert set(back) == set(envs.CONTINUOUS_KEYS) and back["actions"].dtype == np.float32
         for k in envs.CONTINUOUS_KEYS:
@@ -191,14 +190,14 @@ def _episodes(name):
 @pytest.mark.parametrize("case", ["unknown joint", "joint twice", "joint missing", "empty agent", "bad name", "unknown task"])
 def test_bad_partitions_name_the_problem(case):
     fn, match = {
-        "unknown joint": (lambda: env_mamujoco.hc_partition([("bfoot", "bknee"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
+        "unknown joint": (lambda: mamujoco.hc_partition([("bfoot", "bknee"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
                           r"unknown HalfCheetah joint 'bknee'; valid: bfoot, bshin, bthigh, ffoot, fshin, fthigh"),
-        "joint twice": (lambda: env_mamujoco.hc_partition([("bfoot", "bshin"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
+        "joint twice": (lambda: mamujoco.hc_partition([("bfoot", "bshin"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
                         r"joint 'bshin' is in the partition twice \(agents 0 and 1\)"),
-        "joint missing": (lambda: env_mamujoco.hc_partition([("bfoot", "bshin"), ("bthigh", "ffoot")]),
+        "joint missing": (lambda: mamujoco.hc_partition([("bfoot", "bshin"), ("bthigh", "ffoot")]),
                           r"joints fshin, fthigh belong to no agent"),
-        "empty agent": (lambda: env_mamujoco.hc_partition([(), env_mamujoco.HC_JOINTS]), r"agent 0 of the partition has no joint"),
-        "bad name": (lambda: env_mamujoco.hc_groups("hc-3-4"), r"'hc-3-4' is not a HalfCheetah partition name"),
+        "empty agent": (lambda: mamujoco.hc_partition([(), mamujoco.HC_JOINTS]), r"agent 0 of the partition has no joint"),
+        "bad name": (lambda: mamujoco.hc_groups("hc-3-4"), r"'hc-3-4' is not a HalfCheetah partition name"),
         "unknown task": (lambda: envs.get_task("hc-4-2", "mamujoco"), r"unknown mamujoco task 'hc-4-2'; valid: .*hc-1-1-1-3"),
     }[case]
     with pytest.raises(ValueError, match=match):
@@ -208,7 +207,7 @@ def test_bad_partitions_name_the_problem(case):
 def test_custom_partition_sorts_each_agents_joints():
     """A partition given by names, in any order within an agent: the joints come back in the order
     MaMuJoCo's observation lists them, so own token k still carries action k."""
-    t = env_mamujoco.MamujocoTask("custom", [("fthigh", "bfoot"), ("ffoot", "bshin", "bthigh", "fshin")])
+    t = mamujoco.MamujocoTask("custom", [("fthigh", "bfoot"), ("ffoot", "bshin", "bthigh", "fshin")])
     assert t.groups == (("bfoot", "fthigh"), ("bshin", "bthigh", "ffoot", "fshin"))
     env = t.make_env()
     obs, _ = env.reset(seed=0)
@@ -224,7 +223,7 @@ def test_bad_datasets_name_the_problem(tmp_path, case):
     """A file whose action dims do not match the partition is refused with the reason."""
     t = task("hc-3-3")
     ep = _episodes("hc-3-3")
-    path, attrs = tmp_path / "x.h5", {"task": "hc-3-3", "env": "mamujoco", "partition": env_mamujoco.partition_tag(t)}
+    path, attrs = tmp_path / "x.h5", {"task": "hc-3-3", "env": "mamujoco", "partition": mamujoco.partition_tag(t)}
     loader_task, match = t, None
     if case == "other partition's shapes":
         ep, attrs = _episodes("hc-2-4"), {}
@@ -270,7 +269,7 @@ def small_data(tmp_path_factory):
         t = task(name)
         datas.append(t.record(S, A, R, lens))
         envs.save_dataset(envs.dataset_path(data_dir, name, "medium", "mamujoco"), datas[-1],
-                          {"task": name, "env": "mamujoco", "quality": "medium", "partition": env_mamujoco.partition_tag(t)},
+                          {"task": name, "env": "mamujoco", "quality": "medium", "partition": mamujoco.partition_tag(t)},
                           keys=t.data_keys)
     return data_dir, R, datas
 
@@ -279,7 +278,7 @@ def small_data(tmp_path_factory):
 def small_halfcheetah(monkeypatch):
     """train.main in this process sees SMALL as --task-set halfcheetah and episodes of EPISODE steps."""
     monkeypatch.setitem(envs.TASK_SETS, "halfcheetah", SMALL)
-    monkeypatch.setattr(env_mamujoco.MamujocoTask, "episode_limit", EPISODE)
+    monkeypatch.setattr(mamujoco.MamujocoTask, "episode_limit", EPISODE)
 
 
 def test_train_cli_end_to_end(tmp_path, small_data, small_halfcheetah, capsys):
@@ -288,6 +287,7 @@ def test_train_cli_end_to_end(tmp_path, small_data, small_halfcheetah, capsys):
     returns table with the datasets' returns beside, a checkpoint that --eval-only reads and
     evaluates to the run's own final numbers, and an exact --resume."""
     import torch
+
     import train
     data_dir, R, _ = small_data
     common = ["--task-set", "halfcheetah", "--batch-size", "2", "--eval-episodes", "1", "--data-dir", str(data_dir),
@@ -326,7 +326,7 @@ def test_train_cli_names_a_missing_dataset(tmp_path):
     import subprocess
     r = subprocess.run([sys.executable, "train.py", "--task-set", "halfcheetah", "--data-dir", str(tmp_path)],
                        cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 2 and "error: " in r.stderr and "hc_behaviour.py train" in r.stderr, r.stderr[-2000:]
+    assert r.returncode == 2 and "error: " in r.stderr and "tools.hc_behaviour train" in r.stderr, r.stderr[-2000:]
 
 
 class Replay:
@@ -346,7 +346,7 @@ def test_multi_agent_rollout_equals_the_recorded_single_agent_episodes(name):
     """Task.rollout in the MaMuJoCo env (lock-step envs, float actions one per own joint) playing the
     actions of single-agent episodes gives exactly those episodes recorded through the partition
     (`record`): the two paths to a dataset agree."""
-    t = env_mamujoco.MamujocoTask(name)
+    t = mamujoco.MamujocoTask(name)
     t.episode_limit = 8                                      # short episodes: the rollout stops there
     seed = 4
     S, A, R, lens = single_agent_episodes(2, 8, seed=1, reset_seeds=[(seed * 1_000_003 + i) % 2**31 for i in range(2)])
@@ -359,7 +359,7 @@ def test_multi_agent_rollout_equals_the_recorded_single_agent_episodes(name):
 
 
 def test_rollout_refuses_an_action_on_a_padded_slot():
-    t = env_mamujoco.MamujocoTask("hc-1-2-3")
+    t = mamujoco.MamujocoTask("hc-1-2-3")
     t.episode_limit = 3
     bad = np.zeros((1, 4, 6))
 
@@ -379,10 +379,11 @@ def test_actor_policy_online_equals_the_offline_unroll(name, obs_norm):
     batches) give the same actions at every step: the online and offline paths agree, also with
     --obs-norm's statistics (the policy normalises raw observations, the store its dataset); the batch
     is a valid JointBatch that the TD3+BC losses take."""
-    import learners
-    import stairs_td3bc
     import torch
-    t = env_mamujoco.MamujocoTask(name)
+
+    from models import stairs_td3bc
+    from training import learners
+    t = mamujoco.MamujocoTask(name)
     t.episode_limit = 6
     torch.manual_seed(0)
     cfg = stairs_td3bc.make_td3bc_config(d_state_ally=t.d_state_ally, d_state_en=t.d_state_en, embed_dim=16, ffn_mult=2,
@@ -407,8 +408,8 @@ def test_obs_norm_scales_every_joint_token_and_the_state_by_the_pooled_statistic
     raw tokens scaled by them on real slots and zero on padded ones, its state scaled per feature."""
     import torch
     S, A, R, lens = single_agent_episodes(2, 6, seed=3)
-    qpos = [S[e, :7, env_mamujoco.HC_QPOS[j]] for e in range(2) for j in env_mamujoco.HC_JOINTS]      # state: qpos[1:] (8), qvel (9)
-    qvel = [S[e, :7, env_mamujoco.HC_QPOS[j] + 9] for e in range(2) for j in env_mamujoco.HC_JOINTS]
+    qpos = [S[e, :7, mamujoco.HC_QPOS[j]] for e in range(2) for j in mamujoco.HC_JOINTS]      # state: qpos[1:] (8), qvel (9)
+    qvel = [S[e, :7, mamujoco.HC_QPOS[j] + 9] for e in range(2) for j in mamujoco.HC_JOINTS]
     want = np.array([[np.mean(qpos), np.mean(qvel)], [np.std(qpos) + 1e-3, np.std(qvel) + 1e-3]])
     stats = {}
     for name in ("hc-1-2-3", "hc-6", "hc-1-1-1-1-1-1"):
@@ -440,6 +441,7 @@ def test_obs_norm_checkpoint_carries_the_statistics_that_eval_only_uses(tmp_path
     """train.main --obs-norm on SMALL: the checkpoint holds obs_stats of the source datasets, and
     --eval-only (which reads no dataset) reproduces the run's own final evaluation with them."""
     import torch
+
     import train
     data_dir, _, datas = small_data
     train.main(["--task-set", "halfcheetah", "--obs-norm", "--steps", "1", "--batch-size", "2", "--eval-episodes", "1",

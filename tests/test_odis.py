@@ -1,4 +1,4 @@
-"""The specification of ODIS (odis.py): its networks' symmetries (agents, entities, any entity
+"""The specification of ODIS (models/odis.py): its networks' symmetries (agents, entities, any entity
 counts with one set of weights), each loss term against a slow per-sample loop, which parameters
 each stage trains, the acting policy (available actions only, the same actions as the batch pass),
 the parameter counts against the authors' layer shapes, and bad input; small configurations, no
@@ -15,16 +15,16 @@ import types
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-import baselines
-import datasets
 import envs
-import learners
-import odis
 import stairs
 import train
 from conftest import ODIS, ROOT, needs_shared
+from models import odis
+from training import algorithms, baselines, learners
+from worlds import datasets
 
 torch.set_num_threads(1)
 ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"
@@ -483,7 +483,7 @@ def test_bf16_losses_are_the_fp32_losses_to_bf16_accuracy():
 ])
 def test_bad_arguments_name_the_problem(flags, message):
     with pytest.raises(learners.RunError, match=message):
-        learners.model_config(run_args(**flags), stub_sizes("smax"))
+        algorithms.model_config(run_args(**flags), stub_sizes("smax"))
 
 
 def stub_sizes(env: str):
@@ -501,10 +501,10 @@ def run_args(**flags):
 def test_the_skill_encoder_reads_the_previous_joint_action_on_starcraft():
     """As the authors' worlds: their StarCraft state carries the last actions (added to SMAX's state;
     the real SMAC's has them already), their CN state not."""
-    assert learners.model_config(run_args(), stub_sizes("smax")).state_last_action
+    assert algorithms.model_config(run_args(), stub_sizes("smax")).state_last_action
     for env in ("smac", "grid"):
-        assert not learners.model_config(run_args(), stub_sizes(env)).state_last_action
-    assert learners.model_config(run_args(cfg=["state_last_action=true"]), stub_sizes("grid")).state_last_action
+        assert not algorithms.model_config(run_args(), stub_sizes(env)).state_last_action
+    assert algorithms.model_config(run_args(cfg=["state_last_action=true"]), stub_sizes("grid")).state_last_action
 
 
 @needs_shared(ODIS_3M, "the authors' ODIS SMAC 3m medium dataset")
@@ -547,7 +547,7 @@ def test_parameter_counts_are_the_authors_up_to_the_qkv_biases(depth):
     for part, n in authors.items():
         assert stairs.count_parameters(getattr(agent, part)) == n + bias.get(part, 0), part
     if depth == 2:
-        assert sum(authors.values()) == 215_324                                       # bench.py params' reference
+        assert sum(authors.values()) == 215_324                                       # tools/bench.py params' reference
 
 
 # ----------------------------------------------------------------------------------------------

@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
-import datasets
 import envs
 import train
+from worlds import datasets
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = str(ROOT / "examples" / "tag_world.py")
@@ -24,11 +25,10 @@ TINY = ["--quality", "expert", "--steps", "2", "--eval-interval", "2", "--eval-e
 @pytest.fixture(scope="module")
 def tag():
     """The example world registered for this file's tests; the registry as it was afterwards."""
-    saved = envs.ENVS, dict(envs.WORLDS), dict(envs.WORLD_FILES), dict(envs.TASK_SETS)
+    saved = dict(envs.WORLDS), dict(envs.WORLD_FILES), dict(envs.TASK_SETS)
     assert envs.load_world(EXAMPLE) == ("tag",)
     yield sys.modules["tag_world"]
-    envs.ENVS = saved[0]
-    for registry, before in zip((envs.WORLDS, envs.WORLD_FILES, envs.TASK_SETS), saved[1:]):
+    for registry, before in zip((envs.WORLDS, envs.WORLD_FILES, envs.TASK_SETS), saved):
         registry.clear()
         registry.update(before)
     sys.modules.pop("tag_world", None)
@@ -93,7 +93,7 @@ def test_bad_world_inputs_are_one_error_line(tag, tmp_path, capsys):
         line = error_line(capsys, ["--world", spec, "--task-set", "cn"])
         assert line.startswith(f"error: --world {spec}: ") and why in line, line
     assert [k for k in envs.TASK_SETS if k not in envs.BUILTIN_SETS] == ["tag"] and list(envs.WORLDS) == ["tag"]
-    assert envs.ENVS == (*envs.BUILTIN_ENVS, "tag")                                # clash_set's tag2: not half registered
+    assert envs.env_names() == (*envs.BUILTIN_ENVS, "tag")                                # clash_set's tag2: not half registered
     assert not {"nothing", "clash_env", "clash_set", "tag_again"} & set(sys.modules)
 
 
@@ -120,7 +120,7 @@ def test_register_world_checks_tasks(tag):
     del module.behaviour_policy
     with pytest.raises(ValueError, match="lacks behaviour_policy"):
         envs.register_world("flat", module, [])
-    assert "flat" not in envs.ENVS and "flat" not in envs.TASK_SETS
+    assert "flat" not in envs.env_names() and "flat" not in envs.TASK_SETS
 
 
 @given(n=st.integers(2, 5), m=st.integers(1, 5), seed=st.integers(0, 2**16))

@@ -12,14 +12,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import envs
-import evidence
-import learners
-import pages
-import report
-import stairs_public
 import sweep
 import train
 from conftest import ROOT, SHARED, needs_shared
+from models import stairs_public
+from tools import pages
+from training import evidence, learners, report
 
 TEX = SHARED / "paper" / "stairs-former.tex"
 PAPER = json.loads(report.PAPER.read_text())
@@ -29,7 +27,7 @@ GENERATED = ["README.md", *sorted(p.relative_to(ROOT).as_posix() for p in (ROOT 
 
 
 def test_generated_blocks_and_results_pages_are_what_the_committed_results_give(tmp_path):
-    """README.md's and docs/'s generated blocks and every results page are exactly what pages.py
+    """README.md's and docs/'s generated blocks and every results page are exactly what tools/pages.py
     writes from the files under results/ (one report per sweep folder, shared by all of them)."""
     shutil.copytree(ROOT / "results", tmp_path / "results", ignore=shutil.ignore_patterns("README.md"))
     for name in GENERATED:
@@ -41,13 +39,13 @@ def test_generated_blocks_and_results_pages_are_what_the_committed_results_give(
     assert {p.relative_to(tmp_path).as_posix() for p in texts} == committed, "a results page is missing or extra"
     for path, text in texts.items():
         assert text == (ROOT / path.relative_to(tmp_path)).read_text(), \
-            f"{path.relative_to(tmp_path)} differs from its generator: run `python pages.py --pages`"
+            f"{path.relative_to(tmp_path)} differs from its generator: run `python -m tools.pages`"
     blocks = sum(pages.readme(tmp_path / name, reports) for name in GENERATED if pages.README_BLOCK.search(
         (tmp_path / name).read_text()))
     assert blocks >= 8
     for name in GENERATED:
         assert (tmp_path / name).read_text() == (ROOT / name).read_text(), \
-            f"{name}'s generated blocks differ from the committed results: run `python pages.py --readme {name}`"
+            f"{name}'s generated blocks differ from the committed results: run `python -m tools.pages`"
 
 
 def test_readme_is_short_and_tells_no_work_history():
@@ -416,7 +414,7 @@ def test_attention_layers_table_is_every_seeds_attention_json_averaged():
 
 def test_report_writes_a_folder_of_trials_that_has_no_task_set_folder(tmp_path):
     """A folder of finished trials alone (no `<task set>/` beside them, as a hand-copied record) gets its
-    tables: report.py makes the task-set folder instead of failing halfway with its per-configuration files written."""
+    tables: training/report.py makes the task-set folder instead of failing halfway with its per-configuration files written."""
     src = ROOT / "results" / "option-d-before-fix"
     shutil.copytree(src, tmp_path / "exp")
     assert not (tmp_path / "exp" / "marine_easy").exists()
@@ -477,21 +475,23 @@ def test_every_resumed_trial_is_named_with_its_updates_and_threads(tmp_path):
 
 def test_no_page_installs_smac3_for_the_starcraft_adapter():
     """`smac` on the package index is SMAC3 (a hyper-parameter optimiser): every install line of the
-    StarCraft adapter is the oxwhirl repository's, as the adapter's own message (env_smac.SMAC_INSTALL)."""
-    import env_smac
+    StarCraft adapter is the oxwhirl repository's, as the adapter's own message (smac.SMAC_INSTALL)."""
+    from worlds import smac
     pages_ = [ROOT / "README.md", *(ROOT / "docs").glob("*.md"), *(ROOT / "results").glob("**/*.md")]
     lines = [cmd for p in pages_ for cmd in re.findall(r"pip install [^`\n]*", p.read_text())]
     assert lines and all("smac" not in cmd.split() for cmd in lines), [c for c in lines if "smac" in c.split()]
-    assert "git+https://github.com/oxwhirl/smac.git" in env_smac.SMAC_INSTALL
+    assert "git+https://github.com/oxwhirl/smac.git" in smac.SMAC_INSTALL
     assert "git+https://github.com/oxwhirl/smac.git" in (ROOT / "README.md").read_text()
 
 
 def test_pyproject_lists_every_module_and_its_all_extra_is_requirements_txt():
-    """pyproject.toml's modules are the top-level .py files, and the core dependencies with every extra
+    """pyproject.toml's modules are the top-level .py files and its packages the folders with an __init__.py,
+    and the core dependencies with every extra
     (".[all]") are requirements.txt's packages, each pin of an extra the same pin."""
     import tomllib
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
     assert sorted(meta["tool"]["setuptools"]["py-modules"]) == sorted(p.stem for p in ROOT.glob("*.py"))
+    assert sorted(meta["tool"]["setuptools"]["packages"]) == sorted(p.parent.name for p in ROOT.glob("*/__init__.py"))
     name = lambda req: re.split(r"[=<>~\[ ]", req, maxsplit=1)[0].lower()
     reqs = [line.split("#")[0].strip() for line in (ROOT / "requirements.txt").read_text().splitlines()]
     reqs = {name(r): r for r in reqs if r}

@@ -9,17 +9,16 @@ import sys
 import numpy as np
 import pytest
 
-import datasets
-import env_smax
 import envs
 from conftest import ROOT
+from worlds import core, datasets, smax
 
 RACES = ("terran", "protoss", "zerg")
 ALL_MAPS = [name for race in RACES for name in envs.TASK_SETS[race].eval]
 
 
 def _ids(race: str) -> list[int]:
-    return [env_smax.SMAX_TYPES.index(u) for u in env_smax.SMACV2_RACES[race]]
+    return [smax.SMAX_TYPES.index(u) for u in smax.SMACV2_RACES[race]]
 
 
 @pytest.fixture(scope="module")
@@ -59,21 +58,21 @@ def test_every_map_builds_with_the_marine_layout_and_valid_knobs():
             assert np.array_equal(getattr(task, attr), getattr(marines, attr)), (name, attr)
         knobs = envs.behaviour_knobs(task, "medium")
         assert 0.0 < knobs.pop("eps") < 0.2 and not knobs.get("pull", False)
-        env_smax.SmaxTactics(task, **knobs)
+        smax.SmaxTactics(task, **knobs)
         assert isinstance(envs.behaviour_policy(task, "medium-replay", 0), envs.EpsilonPolicy)
 
 
 def test_bad_names_and_qualities_say_what_is_valid(tmp_path):
     with pytest.raises(ValueError, match="valid: .*terran_10_vs_10"):
         envs.get_task("terran_13_vs_13")
-    for call in (lambda: envs.get_task("terran_5_vs_6"), lambda: env_smax.SmaxTask("zerg_3_vs_4"),
-                 lambda: env_smax.race_unit_types("protoss", 5, 6)):
+    for call in (lambda: envs.get_task("terran_5_vs_6"), lambda: smax.SmaxTask("zerg_3_vs_4"),
+                 lambda: smax.race_unit_types("protoss", 5, 6)):
         with pytest.raises(ValueError, match="n_vs_n.*extra enemy a marine"):
             call()
     with pytest.raises(ValueError, match="unknown smac task 'terran_3_vs_3'"):
         envs.get_task("terran_3_vs_3", "smac")                                  # SMAC-v2 runs on SMAX only
     with pytest.raises(ValueError, match="valid: terran, protoss, zerg"):
-        env_smax.race_unit_types("elves", 3, 3)
+        smax.race_unit_types("elves", 3, 3)
     task = envs.get_task("zerg_5_vs_5")
     with pytest.raises(ValueError, match="valid: medium, medium-replay, random$"):
         envs.behaviour_policy(task, "expert", 0)
@@ -86,10 +85,10 @@ def test_bad_names_and_qualities_say_what_is_valid(tmp_path):
 
 # ---- unit types --------------------------------------------------------------------------------
 def test_race_distribution_draws_the_weights_and_copies_them_to_the_enemies():
-    jax = env_smax._jax()[0]
+    jax = smax._jax()[0]
     keys = jax.random.split(jax.random.PRNGKey(0), 200)
-    for race, weights in env_smax.SMACV2_RACES.items():
-        types = np.asarray(jax.vmap(env_smax.race_unit_types(race, 10, 10).generate)(keys))   # [200 episodes, 20]
+    for race, weights in smax.SMACV2_RACES.items():
+        types = np.asarray(jax.vmap(smax.race_unit_types(race, 10, 10).generate)(keys))   # [200 episodes, 20]
         assert types.shape == (200, 20) and (types[:, :10] == types[:, 10:]).all()
         for idx, w in zip(_ids(race), weights.values()):
             assert abs((types[:, :10] == idx).mean() - w) < 0.05                # 2,000 draws: sd 0.011
@@ -139,8 +138,8 @@ def test_tokens_and_state_agree_with_the_raw_data_for_mixed_types(rollouts, race
     # enemy j in ally i's token: health, (enemy j - ally i) / sight of ally i's own type, enemy j's type bits
     seen = (np.abs(en).sum(-1) > 0) & filled[..., None, None]                    # [E, T+1, N, K]
     assert seen.any()
-    sight = env_smax.SMAX_UNITS["sight"][kinds[..., :N]][..., None, None]            # [E, T+1, N, 1, 1]
-    rel = (enemy[..., None, :, 1:3] - ally[..., :, None, 1:3]) * env_smax.SMAX_MAP_SIZE / sight
+    sight = smax.SMAX_UNITS["sight"][kinds[..., :N]][..., None, None]            # [E, T+1, N, 1, 1]
+    rel = (enemy[..., None, :, 1:3] - ally[..., :, None, 1:3]) * smax.SMAX_MAP_SIZE / sight
     np.testing.assert_allclose(en[..., 1:3][seen], rel[seen], atol=1e-4)
     np.testing.assert_allclose(en[..., 0][seen], np.broadcast_to(enemy[..., None, :, 0], seen.shape)[seen], atol=1e-6)
     np.testing.assert_array_equal(en[..., 7:13][seen], np.broadcast_to(onehot[..., None, N:, :], en[..., 7:13].shape)[seen])
@@ -152,8 +151,8 @@ def test_tokens_and_state_agree_with_the_raw_data_for_mixed_types(rollouts, race
     np.testing.assert_array_equal(oa[..., 7:13][seen_a], onehot[:, :, others][seen_a])
     # attack j available only on a live enemy j within ally i's own range
     attack = (ep["avail_actions"][..., 5:] > 0) & filled[..., None, None]        # [E, T+1, N, K]
-    dist = np.linalg.norm(enemy[..., None, :, 1:3] - ally[..., :, None, 1:3], axis=-1) * env_smax.SMAX_MAP_SIZE
-    reach = np.broadcast_to(env_smax.SMAX_UNITS["range"][kinds[..., :N]][..., None], dist.shape)
+    dist = np.linalg.norm(enemy[..., None, :, 1:3] - ally[..., :, None, 1:3], axis=-1) * smax.SMAX_MAP_SIZE
+    reach = np.broadcast_to(smax.SMAX_UNITS["range"][kinds[..., :N]][..., None], dist.shape)
     assert attack.any() and (dist[attack] < reach[attack] + 1e-3).all() and (units[..., N:, 0][..., None, :].repeat(N, -2)[attack] > 0).all()
     assert len(np.unique(reach[attack])) == 2                                    # both ranges of the race in use
 
@@ -177,7 +176,7 @@ def test_kiting_moves_only_stalkers_away_from_zealots(rollouts):
         knobs.pop("eps")
         acts = []
         for kite in (True, False):
-            policy = env_smax.SmaxTactics(task, **{**knobs, "kite": kite})
+            policy = smax.SmaxTactics(task, **{**knobs, "kite": kite})
             policy.reset(len(e))
             acts.append(policy.act(ep["obs"][e, t], ep["state"][e, t], ep["avail_actions"][e, t], 0, np.ones(len(e), bool)))
         differ = acts[0] != acts[1]
@@ -187,20 +186,20 @@ def test_kiting_moves_only_stalkers_away_from_zealots(rollouts):
         assert knobs["kite"] and differ.mean() > 0.01
         N = task.n_agents
         kinds = task.unit_kinds(ep["state"][e, t])
-        assert (kinds[:, :N][differ] == env_smax.SMAX_TYPES.index("stalker")).all() and (acts[0][differ] < 4).all()
+        assert (kinds[:, :N][differ] == smax.SMAX_TYPES.index("stalker")).all() and (acts[0][differ] < 4).all()
         pos = ep["state"][e, t][:, : 10 * 2 * N].reshape(len(e), 2 * N, 10)[..., 1:3]
         alive = ep["state"][e, t][:, : 10 * 2 * N].reshape(len(e), 2 * N, 10)[..., 0] > 0
-        zealot = (kinds[:, N:] == env_smax.SMAX_TYPES.index("zealot")) & alive[:, N:]
+        zealot = (kinds[:, N:] == smax.SMAX_TYPES.index("zealot")) & alive[:, N:]
         d = np.where(zealot[:, None], np.linalg.norm(pos[:, N:, None].swapaxes(1, 2) - pos[:, :N, None], axis=-1), np.inf)
         rows, cols = np.nonzero(differ)
         nearest = pos[rows, N + d[rows, cols].argmin(-1)] - pos[rows, cols]      # to the nearest zealot
-        assert ((env_smax.MOVES[acts[0][rows, cols]] * nearest).sum(-1) < 0).mean() > 0.9
+        assert ((smax.MOVES[acts[0][rows, cols]] * nearest).sum(-1) < 0).mean() > 0.9
 
 
 def test_medium_replay_rises_from_random_to_medium(monkeypatch):
     """The medium-replay stream is the medium tactic under an epsilon falling from 1 to the medium's
     (shortened to 256 episodes): its last quarter wins more than its first."""
-    monkeypatch.setattr(envs, "REPLAY_EPISODES", 256)
+    monkeypatch.setattr(core, "REPLAY_EPISODES", 256)                     # where with_exploration reads it
     task = envs.get_task("terran_3_vs_3")
     replay, medium = envs.behaviour_policy(task, "medium-replay", 5), envs.behaviour_policy(task, "medium", 5)
     assert vars(replay.expert) == vars(medium.expert)

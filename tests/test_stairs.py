@@ -15,10 +15,11 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 import stairs
-import stairs_public
+from models import stairs_public
 
 torch.set_num_threads(1)
 

@@ -12,11 +12,28 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
+from test_stairs import (
+    SMALL,
+    build_agent,
+    build_mixer,
+    close,
+    episodes_st,
+    make_agent,
+    make_batch,
+    make_config,
+    make_mixer,
+    networks,
+    option,
+    randn,
+    recording_unroll,
+    seeds,
+    stairs_loss,
+    step_loop,
+)
 
 import stairs
-from test_stairs import (SMALL, build_agent, build_mixer, close, episodes_st, make_agent, make_batch, make_config,
-                         make_mixer, networks, option, randn, recording_unroll, seeds, stairs_loss, step_loop)
 
 torch.set_num_threads(1)
 

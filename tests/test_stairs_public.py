@@ -1,4 +1,4 @@
-"""Executable specification of stairs_public.py: the public code's variants (a)-(f) and double Q.
+"""Executable specification of models/stairs_public.py: the public code's variants (a)-(f) and double Q.
 
 The properties of test_stairs.py and test_stairs_loss.py run again here on the public code's
 configurations (`variant` swaps the configuration under test of both: stairs_public's make_config,
@@ -10,14 +10,24 @@ import contextlib
 import math
 
 import pytest
-import torch
-from hypothesis import given, strategies as st
-
-import stairs
-import stairs_public
 import test_stairs as paper
 import test_stairs_loss as paper_loss
-from test_stairs import SIZES, SMALL, close, episodes_st, make_batch, networks, randn, seeds
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+from test_stairs import (
+    SIZES,
+    SMALL,
+    close,
+    episodes_st,
+    make_batch,
+    networks,
+    randn,
+    seeds,
+)
+
+import stairs
+from models import stairs_public
 
 torch.set_num_threads(1)
 

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 import torch
 
-import checkpoint
 import envs
 import sweep
 from conftest import ROOT
 from test_train import BAD_NUMBERS
+from training import checkpoint, report
 
 TINY = ["--task-set", "cn", "--quality", "expert", "--episodes", "12", "--eval-episodes", "3",
         "--batch-size", "4", "--eval-interval", "0", "--threads", "1"]
@@ -126,7 +126,7 @@ def test_report_rebuilds_the_tables_from_the_trial_files(swept, tmp_path):
             summary["results"][n]["win_rate"] = w
         path.write_text(json.dumps(summary))
     (out / "cn-expert-updet-m" / "seed1" / "summary.json").unlink()
-    sweep.main(["--report", str(out)])
+    report.report(out)                                  # what a finished sweep prints (training/report.py)
     rows = table(out)
     assert (rows[("stairs", "cn-2")]["win_rate_mean"], rows[("stairs", "cn-2")]["win_rate_std"]) == pytest.approx((0.5, np.std([0.25, 0.75], ddof=1)))
     assert rows[("stairs", "source_avg")]["win_rate_mean"] == pytest.approx(np.mean([(0.25 + 1.0) / 2, 0.75 / 2]))

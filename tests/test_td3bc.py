@@ -1,4 +1,4 @@
-"""Executable specification of the continuous-control model of stairs_td3bc.py (appendix "MaMuJoCo" with
+"""Executable specification of the continuous-control model of models/stairs_td3bc.py (appendix "MaMuJoCo" with
 TD3+BC, Fujimoto & Gu 2021): JointNet actor and critics on the discrete model's trunk, joint tokens
 (qpos, qvel), token dropout, the twin critics with the Qatten mixer and the TD3+BC losses.
 
@@ -7,13 +7,14 @@ equal a slow per-sample loop), comparisons in float64.
 """
 
 import copy
+
 import pytest
 import torch
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 import stairs
-import stairs_public
-import stairs_td3bc
+from models import stairs_public, stairs_td3bc
 
 torch.set_num_threads(1)
 

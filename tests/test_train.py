@@ -15,17 +15,17 @@ import time
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
-import datasets
 import envs
-import learners
 import stairs
-import stairs_public
-import stairs_td3bc
 import train
-from checkpoint import RunError
 from conftest import ROOT
+from models import stairs_public, stairs_td3bc
+from training import algorithms, learners
+from worlds import datasets
+from worlds.files import RunError
 
 TINY = ["--task-set", "cn", "--quality", "expert", "--episodes", "12", "--eval-episodes", "3",
         "--batch-size", "4", "--eval-interval", "0", "--threads", "1"]
@@ -197,13 +197,13 @@ def test_public_code_builds_mt_qattn_and_cfg_switches_back():
     task = envs.get_task("cn-2", "mpe")
     for extra, cls in (([], stairs_public.MTQattnMixer), (["--cfg", "mixer=qatten"], stairs.QattenMixer)):
         args = train.parse_args(["--task-set", "cn", "--public-code", *extra])
-        nets = learners.QLearner(learners.model_config(args, task), args, torch.device("cpu")).nets
+        nets = learners.QLearner(algorithms.model_config(args, task), args, torch.device("cpu")).nets
         assert type(nets["mixer"]) is cls and type(nets["target_mixer"]) is cls
 
 
 def test_evaluation_is_deterministic_for_a_seed():
     task = envs.get_task("cn-2", "mpe")
-    cfg = stairs_public.make_config("stairs", **learners.task_sizes(task))
+    cfg = stairs_public.make_config("stairs", **stairs.TaskSizes.of(task))
     torch.manual_seed(0)
     agent = stairs.StairsAgent(cfg)
     runs = [train.evaluate(agent, "mpe", ["cn-2", "cn-3"], 4, seed=s, device=torch.device("cpu")) for s in (3, 3, 4)]

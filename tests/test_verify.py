@@ -1,4 +1,4 @@
-"""verify.py, the reproduction check of a trial: a trial replayed by the code that trained it, on its
+"""tools/verify.py, the reproduction check of a trial: a trial replayed by the code that trained it, on its
 data, is identical record by record; a logged value one ulp off, or datasets with other properties,
 are found and named (exit status 1); a folder that is not a trial, or arguments this checkout does not
 know, are refused with one line (exit status 2)."""
@@ -7,11 +7,12 @@ import math
 import shutil
 
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import train
-import verify
 from test_train import TINY
+from tools import verify
 
 
 @pytest.fixture(scope="module")

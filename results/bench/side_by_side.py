@@ -15,10 +15,10 @@ import time
 
 root, threads, kind = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 sys.path.insert(0, os.path.abspath(root))
+import importlib  # noqa: E402
+
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-
-import importlib  # noqa: E402
 
 import envs  # noqa: E402
 import stairs  # noqa: E402
@@ -26,7 +26,8 @@ import stairs  # noqa: E402
 
 def found(name: str, *modules: str):
     """`name` from the first of `modules` that has it: the checkouts compared lay the project out
-    differently (the episode store and dataset loader moved from train / envs to datasets)."""
+    differently (the episode store and dataset loader moved from train / envs to datasets, then into
+    worlds/; the tools into tools/)."""
     for m in modules:
         try:
             return getattr(importlib.import_module(m), name)
@@ -41,15 +42,14 @@ g = np.random.default_rng(0)
 if kind == "3m":
     task = envs.get_task("3m", env="smac")
     path = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "odis", "3m", "medium", "part_0.h5")
-    store = found("EpisodeStore", "datasets", "train")(task, found("load_dataset", "datasets", "envs")(path, task),
-                                                       torch.device("cpu"))
+    store = found("EpisodeStore", "worlds.datasets", "datasets", "train")(
+        task, found("load_dataset", "worlds.datasets", "datasets", "envs")(path, task), torch.device("cpu"))
     batches = [store.batch(g.choice(len(store), 32, replace=False)) for _ in range(6)]
-    sizes = found("task_sizes", "learners", "train")(task)
+    sizes = stairs.TaskSizes.of(task) if hasattr(stairs, "TaskSizes") else found("task_sizes", "learners", "train")(task)
 else:                                            # 10 agents, 9 + 10 entity tokens, SMAC marine features
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-    import bench  # noqa: E402
-    batches = [bench.synthetic(10, 10, g.integers(20, 45, 32), seed=i) for i in range(3)]
-    sizes = bench.MARINE
+    synthetic, sizes = found("synthetic", "tools.bench", "bench"), found("MARINE", "tools.bench", "bench")
+    batches = [synthetic(10, 10, g.integers(20, 45, 32), seed=i) for i in range(3)]
 cfg = stairs.make_config("stairs", **sizes)
 torch.manual_seed(0)
 agent = stairs.StairsAgent(cfg)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import sys
 import tempfile
@@ -28,8 +27,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-import odis  # noqa: E402
 import train  # noqa: E402
+from models import odis  # noqa: E402
 
 
 def by_action(agent, b, n_base: int) -> dict:

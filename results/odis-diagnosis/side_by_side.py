@@ -1,5 +1,5 @@
 """ODIS's skill discovery side by side: the authors' code (LAMDA-RL/ODIS, run from an unpacked copy
-outside this project) and this project's odis.py, each pre-trained for the same number of updates on
+outside this project) and this project's models/odis.py, each pre-trained for the same number of updates on
 the real SMAC 3m medium file (../shared/data/odis/3m/medium/part_0.h5), then the same diagnostics of
 the skill encoder's labels and the decoder's use of its skill on the same fixed episodes.
 
@@ -155,10 +155,10 @@ def ours(root: str, a) -> dict:
     sys.path.insert(0, os.path.abspath(root))
     import dataclasses
 
-    import baselines
-    import datasets
     import envs
-    import odis
+    from models import odis
+    from training import baselines
+    from worlds import datasets
 
     task = envs.get_task("3m", "smac")
     store = datasets.EpisodeStore(task, datasets.load_dataset(a.data, task), torch.device("cpu"))
@@ -186,7 +186,7 @@ def ours(root: str, a) -> dict:
         if u == a.updates:
             break
         learner.update(store.batch(rng.choice(len(store), a.batch_size, replace=False)), gen, u)
-    return {"code": "this project's odis.py", "depth": a.depth, "agent_id": a.agent_id, "rows": rows,
+    return {"code": "this project's models/odis.py", "depth": a.depth, "agent_id": a.agent_id, "rows": rows,
             "config": {k: v for k, v in dataclasses.asdict(cfg).items() if k in ("skill_dim", "beta", "gumbel_tau", "lr",
                                                                              "state_last_action", "embed_dim")},
             "cpu_s_incl_measure": round(time.process_time() - t0, 1)}

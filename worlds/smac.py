@@ -1,17 +1,17 @@
 """The real SMAC (StarCraft II) adapter: its maps with the observation and state layout of the ODIS
 files, so the ODIS datasets load and decompose here without anything installed; only running
 episodes needs ``smac`` and StarCraft II (a clear RuntimeError, ``SMAC_INSTALL``, says what to
-install).  Behaviour policies: the StarCraft tactics of ``env_smax``.
+install).  Behaviour policies: the StarCraft tactics of ``smax``.
 """
 from __future__ import annotations
 
 import numpy as np
 
-import env_smax
-from envs import Task, gather
+from worlds import smax
+from worlds.core import Task, gather
 
-# the StarCraft behaviour policies: SMAX's scripted tactics and their tuning (env_smax.SMAX_POLICY)
-behaviour_knobs, behaviour_policy = env_smax.behaviour_knobs, env_smax.behaviour_policy
+# the StarCraft behaviour policies: SMAX's scripted tactics and their tuning (smax.SMAX_POLICY)
+behaviour_knobs, behaviour_policy = smax.behaviour_knobs, smax.behaviour_policy
 
 # SMAC episode limits of the maps shipped with smac (smac_maps.py); other maps (the ODIS extra
 # maps) take theirs from the simulator once StarCraft II runs.
@@ -42,7 +42,7 @@ class SmacTask(Task):
     entity_actions = True
 
     def __init__(self, name: str):
-        allies, enemies = env_smax.starcraft_units(name)
+        allies, enemies = smax.starcraft_units(name)
         self.name, self.n_agents, self.n_entities = name, len(allies), len(enemies)
         N, K = self.n_agents, self.n_entities
         extra = 0 if set(allies + enemies) == {"marine"} else 3      # shield + 2 unit-type bits

@@ -1,12 +1,9 @@
 """Result tables and learning curves: a run's table and plots (train.py) and a sweep folder's
-report in the paper's layout (sweep.py --report). The generated Markdown built from these (README
-and docs/ blocks, claims, results pages) is pages.py's.
-
-    python report.py --report results/cn-sweep        # rebuild one sweep folder's tables and curves
+report in the paper's layout (printed by sweep.py after its trials). The generated Markdown built from
+these (README and docs/ blocks, claims, results pages) is tools/pages.py's: `python -m tools.pages`.
 """
 from __future__ import annotations
 
-import argparse
 import collections
 import csv
 import io
@@ -16,15 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-import attention
 import envs
-import evidence
-import learners
 import stairs
-import stairs_public
-from checkpoint import RunError, atomic_write, command_line, save_figure
+from models import stairs_public
+from training import algorithms, attention, evidence, learners
+from worlds.files import RunError, atomic_write, save_figure
 
-ROOT = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parents[1]   # the checkout
 PAPER = ROOT / "results" / "paper.json"      # the paper's result tables, transcribed (checked against the .tex)
 PAPER_ALGOS = ("stairs", "updet-m", "updet-bc", "odis", "hissd")  # its methods that this project also runs
 
@@ -33,7 +28,7 @@ PAPER_ALGOS = ("stairs", "updet-m", "updet-bc", "odis", "hissd")  # its methods 
 
 
 def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=learners.WIN_RATE):
-    """Evaluation (`what` = learners.metric) and the main stage's loss terms over updates (the records
+    """Evaluation (`what` = algorithms.metric) and the main stage's loss terms over updates (the records
     of a pre-training stage carry no TD term)."""
     import matplotlib
     matplotlib.use("Agg")
@@ -61,7 +56,7 @@ def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=learn
 def results_table(per_seed: list[dict], task_set, reference: dict, title: str,
                   what=learners.WIN_RATE) -> tuple[str, list[dict]]:
     """Markdown table in the paper's layout: source tasks, unseen tasks, averages; mean +- sample std over seeds.
-    `what` (learners.metric): the win rate in %, or the return of a MaMuJoCo task set."""
+    `what` (algorithms.metric): the win rate in %, or the return of a MaMuJoCo task set."""
     key, label_, scale = what
     rows = []
     fmt = lambda vals: evidence.spread(scale * np.asarray(vals))
@@ -158,8 +153,8 @@ def finished(out: Path) -> dict:
 
 
 def metric(ts: envs.TaskSet) -> tuple[str, str, float]:
-    """What a task set's tables show (learners.metric): win rate % (StarCraft, CN) or return (MaMuJoCo)."""
-    return learners.metric(envs.get_task(ts.train[0], ts.env))
+    """What a task set's tables show (algorithms.metric): win rate % (StarCraft, CN) or return (MaMuJoCo)."""
+    return algorithms.metric(envs.get_task(ts.train[0], ts.env))
 
 
 def cell(row: dict, what=learners.WIN_RATE) -> str:
@@ -295,7 +290,7 @@ def aggregate_table(ts, rows: list[dict], what=learners.WIN_RATE) -> str:
              f"score is the seed's average over its last {LATE} evaluations); P(STAIRS > it): the probability that a "
              "random STAIRS seed scores above a random seed of the configuration on a task, averaged over tasks. "
              f"Intervals: stratified percentile bootstrap, 95%, {evidence.N_RESAMPLES:,} resamples (the seeds of "
-             "each task resampled apart; evidence.py).", "",
+             "each task resampled apart; training/evidence.py).", "",
              "| configuration | seeds | source IQM [95% CI] | unseen IQM [95% CI] | P(STAIRS > it), source | "
              "P(STAIRS > it), unseen |", "|---" * 6 + "|"]
     for r in rows:
@@ -411,7 +406,7 @@ def attention_table(ts_name: str, configs: dict) -> str:
 
 
 def attention_layers_table(ts_name: str, configs: dict) -> str:
-    """Every layer application and query token type of each configuration's attention.json (attention.py:
+    """Every layer application and query token type of each configuration's attention.json (training/attention.py:
     `all`, over every task of the set), mean ± std over the seeds that have it, in a folded block; ""
     where no trial has one. The headline table's figures are this table's `own` row of the last layer."""
     lines = []
@@ -531,14 +526,14 @@ def report(out: Path) -> str:
 
 
 def column_order(label: str) -> tuple[int, int]:
-    """Sort key of a report column: the algorithm's place in learners.ALGOS, then its public-code
+    """Sort key of a report column: the algorithm's place in algorithms.ALGOS, then its public-code
     option ("stairs" before "stairs+public_a" ... "stairs+public_double_q", in stairs_public.PUBLIC_CODE's order)."""
     algo, _, option = label.partition("+public_")
-    return learners.ALGOS.index(algo), (list(stairs_public.PUBLIC_CODE).index(option) + 1 if option else 0)
+    return algorithms.ALGOS.index(algo), (list(stairs_public.PUBLIC_CODE).index(option) + 1 if option else 0)
 
 
 def plot_curves(configs: dict, ts, refs: dict, path: Path, what=learners.WIN_RATE):
-    """Source and unseen average win rate (or return: `what`, learners.metric) vs update, mean over seeds
+    """Source and unseen average win rate (or return: `what`, algorithms.metric) vs update, mean over seeds
     (line) with its 95% t interval (band, evidence.mean_band); the behaviour policy's average of each
     quality as a dashed line."""
     key, label, scale = what
@@ -566,18 +561,3 @@ def plot_curves(configs: dict, ts, refs: dict, path: Path, what=learners.WIN_RAT
     fig.tight_layout()
     save_figure(fig, path, dpi=110)
     plt.close(fig)
-
-
-# ----------------------------------------------------------------------------------------------
-
-
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--report", metavar="DIR", required=True, help="rebuild DIR's tables and curves from its finished trials")
-    ns = p.parse_args(argv)
-    with command_line():
-        print(report(Path(ns.report)))
-
-
-if __name__ == "__main__":
-    main()

@@ -2,7 +2,7 @@
 the tasks, the batched simulator and the scripted StarCraft behaviour policies with their tuning.
 
 The StarCraft task sets (marine_easy, marine_hard, stalker_zealot) run on SMAX by default; the real
-StarCraft II is ``env_smac``.  jax and jaxmarl are imported on first use (:func:`_jax`).
+StarCraft II is ``smac``.  jax and jaxmarl are imported on first use (:func:`_jax`).
 
 SMAC-v2 (paper appendix "SMAC-V2"; task sets ``terran``, ``protoss``, ``zerg``: train on 3, 5 and 10
 per side, evaluate on 3-12) runs on SMAX's SMAC-v2 scenario, with these deviations from the paper's
@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-import envs
-from checkpoint import descriptors_to
-from envs import Task, gather, one_of
+from worlds import core
+from worlds.core import Task, gather, one_of
+from worlds.files import descriptors_to
 
 # SMAC-v2 on SMAX (paper appendix "SMAC-V2", tables tab:smacv2_race_configs and tab:smacv2): a race's
 # unit types drawn per episode with these weights, the same types for the enemies, SMAX's
@@ -91,7 +91,7 @@ class SmaxTask(Task):
     d_state_ally = d_state_en = 12
 
     def __init__(self, name: str):
-        if m := envs.SMACV2_NAME.fullmatch(name):
+        if m := core.SMACV2_NAME.fullmatch(name):
             if m[2] != m[3]:
                 raise ValueError(SMACV2_NVSM.format(name=name))
             self.race, self.unit_types = m[1], None
@@ -177,7 +177,7 @@ def _smax_functions(name: str):
     import jax.numpy as jnp
     from jaxmarl.environments.smax import Scenario
 
-    task = envs.get_task(name, "smax")
+    task = SmaxTask(name)
     N, M, smacv2 = task.n_agents, task.n_agents + task.n_entities, task.race is not None
     types = jnp.zeros(M, jnp.uint8) if smacv2 else jnp.asarray(task.unit_types)
     env = jaxmarl.make("HeuristicEnemySMAX", scenario=Scenario(types, N, task.n_entities, smacv2, smacv2))
@@ -429,14 +429,14 @@ def behaviour_knobs(task: Task, quality: str) -> dict:
     return dict(SMAX_POLICY.get((task.name, quality), SMAX_POLICY[(_family(task), quality)]))
 
 
-def behaviour_policy(task: Task, quality: str, seed: int) -> envs.Policy:
+def behaviour_policy(task: Task, quality: str, seed: int) -> core.Policy:
     """:class:`SmaxTactics` with the knobs of ``SMAX_POLICY`` -- expert: focus fire, retreat and
     (marine maps) pulling; medium: a coherent, simpler tactic (worse target choice, no retreat,
     walking alone or pulling impatiently) with its ``eps`` of random actions; medium-replay and random
     as ``envs.behaviour_policy`` says."""
-    knobs = envs.behaviour_knobs(task, quality)
+    knobs = behaviour_knobs(task, core.knobs_quality(quality))
     eps = knobs.pop("eps", 0.0)
-    return envs.with_exploration(SmaxTactics(task, **knobs), quality, eps, seed)
+    return core.with_exploration(SmaxTactics(task, **knobs), quality, eps, seed)
 
 
 TASK_CLASS = SmaxTask

@@ -1,10 +1,9 @@
 """The generated Markdown of the project, built from the files under results/: the generated
 blocks of README.md and docs/, the paper's claims with their verdicts, and the results pages
 (results/README.md and one page per experiment folder). A sweep folder's own tables and curves are
-report.py's.
+training/report.py's.
 
-    python pages.py --readme README.md docs/*.md     # rebuild the '<!-- report: ... -->' blocks of files
-    python pages.py --pages                          # rebuild results/README.md and every results/<exp>/README.md
+    python -m tools.pages      # rebuild every results page and the '<!-- report: ... -->' blocks of README.md and docs/
 
 A block `<!-- report: NAME -->` ... `<!-- /report -->` holds what `block` makes of NAME: a sweep
 folder's report, `claims:results` (the paper's claims and their verdicts, in brief; the full table is
@@ -22,10 +21,10 @@ from pathlib import Path
 import numpy as np
 
 import envs
-import evidence
-import report
-import stairs_public
-from checkpoint import RunError, atomic_write, command_line, short_commit
+from models import stairs_public
+from training import evidence, report
+from training.checkpoint import short_commit
+from worlds.files import RunError, atomic_write, command_line
 
 README_BLOCK = re.compile(r"(<!-- report: (\S+) -->\n)(.*?)(<!-- /report -->)", re.S)   # a block may be empty
 
@@ -59,10 +58,11 @@ def block(base: Path, name: str, reports: dict) -> str:
         return commands_table(base / arg, link=arg.rstrip("/") + "/")
     if kind == "paper-budget" and arg:
         return paper_budget(base / arg, link=arg.rstrip("/") + "/")
-    if kind == "bench" and arg:                                # bench.py's own table of its saved rows
+    if kind == "bench" and arg:                                # tools/bench.py's own table of its saved rows
         import contextlib
         import io
-        import bench
+
+        from tools import bench
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
             bench.markdown([str(f) for f in sorted((base / arg).glob("*.json"))])
@@ -105,7 +105,7 @@ EXPERIMENTS = {
                            "code of the checkout was being edited"),
     "stalker-zealot-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on stalker_zealot, medium data. The STAIRS and UPDeT-m "
                                    "trials ran on an earlier commit, not recorded; on a CPU kind whose generator writes "
-                                   "their datasets again, verify.py replays their first records to the last digits, not bit "
+                                   "their datasets again, tools/verify.py replays their first records to the last digits, not bit "
                                    "for bit (results/verify/verify-stalker-zealot.txt). ODIS seed 0 trained on the slightly "
                                    "different datasets another CPU kind generates (its config.json); the other trials' "
                                    "commits are in their attempts.jsonl. ODIS seed 1 and HiSSD seed 2 ran their last attempt "
@@ -120,22 +120,22 @@ EXPERIMENTS = {
                             "masked query rows (large `grad_norm` in its metrics.jsonl, a high `dormant_ratio`); "
                             "the option's trials in public-options use the corrected layer, which "
                             "tests/test_stairs.py checks against an explicit masked_fill layer"),
-    "hc-behaviour": "the HalfCheetah behaviour policy (TD3) and its medium datasets (hc_behaviour.py)",
+    "hc-behaviour": "the HalfCheetah behaviour policy (TD3) and its medium datasets (tools/hc_behaviour.py)",
     "odis-diagnosis": ("why ODIS's coordination policy barely acts: its skill labels and its decoder's use of the skill "
-                       "after the trials' pre-training and after more, in odis.py and in the authors' code on the real "
+                       "after the trials' pre-training and after more, in models/odis.py and in the authors' code on the real "
                        "3m file (diagnosis.md; the runs in the JSON files, their commands in diagnosis.md)"),
-    "bench": "training-speed and parameter-count measurements (bench.py) and the side-by-side driver",
+    "bench": "training-speed and parameter-count measurements (tools/bench.py) and the side-by-side driver",
     "attention": "attention figures, an episode replay and attention statistics of marine_easy checkpoints "
-                 "(attention.py, replay.py; the commands and checkpoints in commands.md)",
+                 "(training/attention.py, tools/replay.py; the commands and checkpoints in commands.md)",
     "weights": ("final acting weights of committed trials as safetensors (checkpoint.export_weights: the network, "
                 "its mixer, the run's arguments and configuration; no optimiser, no pickle), named "
                 "<algo>-<task set>-<quality>-seed<k> after the trial of the folder they come from; "
-                "`python train.py --eval-only results/weights/FILE` evaluates one, and attention.py and replay.py take one as --ckpt"),
+                "`python train.py --eval-only results/weights/FILE` evaluates one, and training/attention.py and tools/replay.py take one as --ckpt"),
     "quick-run": "the README's quick run, from a fresh clone",
     "faults": ("bad input and damaged files fed to train.py and envs.py in fresh processes (probe.py, its output "
                "probes.txt): the exit status and last line of each; none may end in a traceback"),
     "test-times": "the spec tests' and the full suite's times on a fresh clone",
-    "verify": ("verify.py on seed 0 of the comparisons' trials: which committed trials today's code and "
+    "verify": ("tools/verify.py on seed 0 of the comparisons' trials: which committed trials today's code and "
                "datasets reproduce bit for bit (and so compare like for like with new trials)"),
 }
 RULE = ("Rule: per seed, the average over its last {late} evaluations of the tasks named (win rate %; "
@@ -148,7 +148,7 @@ RULE = ("Rule: per seed, the average over its last {late} evaluations of the tas
         "{ret:g}% of the behaviour policy's return for a return); **inconclusive** otherwise, with the seeds a side "
         "at which the observed difference and spreads would give the test 80% power at the Bonferroni level "
         "{alpha} / {m} (or, inside ±δ, the two one-sided tests 80% power); **not shown** where no result "
-        "files hold the comparison with at least two seeds a side. evidence.py implements the rule.")
+        "files hold the comparison with at least two seeds a side. training/evidence.py implements the rule.")
 ATTENTION_CLAIM = ("STAIRS's attention is sharper than UPDeT-m's (UPDeT-m's own-token query entropy, % of uniform, "
                    "is above)")
 MIN_ATTENTION_SEEDS = 2    # an attention claim is a row only where both sides have attention.json for this many seeds
@@ -629,7 +629,7 @@ def page(out: Path, md: str, results: Path) -> str:
     groups = experiment(out)
     sets = list(dict.fromkeys(k[0] for k in groups if k != "_dirs"))
     mine = [c for c in CLAIMS if c[1] == out.name]
-    lines = [f"# {out.name}", "", EXPERIMENTS[out.name] + ".", "", "Generated by `python pages.py --pages` from the "
+    lines = [f"# {out.name}", "", EXPERIMENTS[out.name] + ".", "", "Generated by `python -m tools.pages` from the "
              "files of this folder; do not edit.", "", "## Command", "", *["    " + c for c in commands(groups)], "",
              "## Provenance", "", *provenance(out, groups), "", "## Tables", "", md, ""]
     lines += [f"![{ts} learning curves]({ts}/learning_curve.png)" for ts in sets]
@@ -642,7 +642,7 @@ def page(out: Path, md: str, results: Path) -> str:
 def folder_page(out: Path) -> str:
     """results/<folder>/README.md of a folder that is not a sweep report: what it is and its files."""
     files = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file() and p.name != "README.md")
-    return "\n".join([f"# {out.name}", "", EXPERIMENTS[out.name] + ".", "", "Generated by `python pages.py --pages`; "
+    return "\n".join([f"# {out.name}", "", EXPERIMENTS[out.name] + ".", "", "Generated by `python -m tools.pages`; "
                       "do not edit.", "", "## Files", "", *[f"- [{f}]({f})" for f in files]]) + "\n"
 
 
@@ -653,11 +653,11 @@ def is_sweep(out: Path) -> bool:
 
 def index(results: Path) -> str:
     """results/README.md: one row per experiment folder (task set, data, budget, seeds, headline, link)."""
-    lines = ["# Results", "", "Every experiment folder of this directory, generated by `python pages.py --pages` "
+    lines = ["# Results", "", "Every experiment folder of this directory, generated by `python -m tools.pages` "
              "from its files (do not edit). Headline: the overall average of each configuration at its last "
              "evaluation, mean ± std over seeds; the claims these results test are [below](#claims). Every ± of these "
              "pages and of the README is the sample standard deviation over seeds (ddof = 1); intervals are 95% "
-             "unless a table says otherwise (evidence.py).", "",
+             "unless a table says otherwise (training/evidence.py).", "",
              "| experiment | task set | data | budget | seeds | headline | page |", "|---|---|---|---|---|---|---|"]
     for name in EXPERIMENTS:
         out = results / name
@@ -701,30 +701,29 @@ def pages(results: Path, reports: dict | None = None) -> dict[Path, str]:
     return out
 
 
-def write_pages(results: Path) -> int:
-    """Write every results page (pages); returns their number."""
-    texts = pages(results)
-    for path, text in texts.items():
-        atomic_write(path, text)
-    return len(texts)
-
-
 # ----------------------------------------------------------------------------------------------
+
+
+GENERATED = ("README.md", "docs")     # the files (or folders of .md files) whose blocks `main` rebuilds
+
+
+def generated_files(root: Path) -> list[Path]:
+    """README.md and every page of docs/ that holds a `<!-- report: ... -->` block."""
+    files = [f for g in GENERATED for f in ([root / g] if (root / g).is_file() else sorted((root / g).glob("*.md")))]
+    return [f for f in files if README_BLOCK.search(f.read_text())]
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    what = p.add_mutually_exclusive_group(required=True)
-    what.add_argument("--readme", metavar="FILE", nargs="+", help="rebuild the '<!-- report: ... -->' blocks of each FILE")
-    what.add_argument("--pages", metavar="RESULTS", nargs="?", const=str(report.ROOT / "results"),
-                      help="rebuild RESULTS/README.md and the page of every experiment folder (default results/)")
-    ns = p.parse_args(argv)
+    p.parse_args(argv)
     with command_line():
-        if ns.pages:
-            print(f"{ns.pages}: {write_pages(Path(ns.pages))} pages rebuilt")
-        else:
-            for f in ns.readme:
-                print(f"{f}: {readme(Path(f))} result blocks rebuilt")
+        results = report.ROOT / "results"
+        reports = {}
+        texts = pages(results, reports)
+        for path, text in texts.items():
+            atomic_write(path, text)
+        blocks = {f: readme(f, reports) for f in generated_files(report.ROOT)}
+        print(f"{results}: {len(texts)} pages, " + ", ".join(f"{f.relative_to(report.ROOT)} {n} blocks" for f, n in blocks.items()) + " rebuilt")
 
 
 if __name__ == "__main__":

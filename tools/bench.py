@@ -1,22 +1,22 @@
 """Benchmarks that print numbers (not tests).
 
-    python bench.py params                       # parameter counts, Marine-Hard-sized (SMAC marine)
-    python bench.py speed                        # the speed table (each row a fresh process)
-    python bench.py speed --batches 3m --config paper --precision fp32 bf16 --threads 1 2 --busy
-    python bench.py scaling                      # cost per update against T and against N = Ke
-    python bench.py speed --device cuda          # s/update and peak GPU memory
-    python bench.py speed --batches halfcheetah --config paper --window 0 50 --batch-size 1 8 32
-    python bench.py speed --batches stalker_zealot --algo stairs updet-m odis hissd --config paper --precision fp32
-    python bench.py markdown results/bench/*.json  # the README's table from saved rows (speed --json)
-    python bench.py gpu --threads 4              # the prepared GPU run (about 8 minutes): results/bench/gpu.json
+    python -m tools.bench params                       # parameter counts, Marine-Hard-sized (SMAC marine)
+    python -m tools.bench speed                        # the speed table (each row a fresh process)
+    python -m tools.bench speed --batches 3m --config paper --precision fp32 bf16 --threads 1 2 --busy
+    python -m tools.bench scaling                      # cost per update against T and against N = Ke
+    python -m tools.bench speed --device cuda          # s/update and peak GPU memory
+    python -m tools.bench speed --batches halfcheetah --config paper --window 0 50 --batch-size 1 8 32
+    python -m tools.bench speed --batches stalker_zealot --algo stairs updet-m odis hissd --config paper --precision fp32
+    python -m tools.bench markdown results/bench/*.json  # the README's table from saved rows (speed --json)
+    python -m tools.bench gpu --threads 4              # the prepared GPU run (about 8 minutes): results/bench/gpu.json
 
 `speed` times the trainer's own update of `--algo` (stairs by default; its learner as train.py
-builds it, `learners.learner_type`: `learner.update(store.batch(ep), ..)`) on
+builds it, `algorithms.learner_type`: `learner.update(store.batch(ep), ..)`) on
   * `3m`: the real ODIS file ../shared/data/odis/3m/medium/part_0.h5 (SMAC layout), batch 32;
   * `marine_easy` (or another discrete task set): the trainer's medium datasets of the task set
     (SMAX; generated into --data-dir on first use), its source tasks' batches in turn as the trainer
     draws them (marine_easy: 3m / 5m / 10m);
-  * `halfcheetah`: the MaMuJoCo medium datasets in --data-dir (made by hc_behaviour.py; 1000-step
+  * `halfcheetah`: the MaMuJoCo medium datasets in --data-dir (made by tools/hc_behaviour.py; 1000-step
     episodes), the three source partitions in turn, TD3+BC updates (critics every update, the actor
     every second); `--window W` cuts each sampled episode to a window of W steps as train.py --window.
 `--batch-size` sets the episodes per update (the trainer's 32 by default). A method with a
@@ -59,7 +59,7 @@ The marine_easy medium datasets must be in --data-dir (generating them takes far
 `python envs.py --task-set marine_easy --quality medium` once, then copy or carry data/), the 3m file
 at --odis-3m.
 Small mode, CPU, about 20 s of CPU time (tests/test_bench.py):
-    python bench.py gpu --device cpu --threads 1 --task-set cn --quality expert --episodes 6 --batch-size 2 \
+    python -m tools.bench gpu --device cpu --threads 1 --task-set cn --quality expert --episodes 6 --batch-size 2 \
         --warmup 0 --updates 1 --reps 2 --check-updates 2 --train-updates 2 --eval-episodes 1 --out /tmp/gpu.json
 """
 from __future__ import annotations
@@ -81,20 +81,17 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-import baselines
-import datasets
 import envs
-import hissd
-import learners
-import odis
 import stairs
-import stairs_public
-import stairs_td3bc
 import train
-from checkpoint import atomic_write, git_commit
+from models import hissd, odis, stairs_public, stairs_td3bc
+from training import algorithms, baselines, learners
+from training.checkpoint import git_commit
+from worlds import datasets
+from worlds.files import atomic_write
 
-ODIS_3M = Path(__file__).resolve().parent.parent / "shared" / "data" / "odis" / "3m" / "medium" / "part_0.h5"
-AUTHORS_CODE = Path(__file__).resolve().parent.parent / "Stairs-Former"    # github.com/Jiwonjeon9603/Stairs-Former
+ODIS_3M = Path(__file__).resolve().parents[2] / "shared" / "data" / "odis" / "3m" / "medium" / "part_0.h5"
+AUTHORS_CODE = Path(__file__).resolve().parents[2] / "Stairs-Former"    # github.com/Jiwonjeon9603/Stairs-Former
 # SMAC marine sizes (docs/environments.md, the SMAC observation layout): own = 4 move feats + health,
 # ally/enemy blocks of 5, 6 base actions; state entities: ally (health, cooldown, x, y), enemy (health, x, y)
 MARINE = dict(d_own=5, d_oa=5, d_en=5, n_base_actions=6, d_state_ally=4, d_state_en=3)
@@ -114,7 +111,7 @@ def params():
         label = algo + (f" (public-code options, {cfg.mixer})" if public else "")
         ref = ("agent 197,190 + mixer 22,833" if public else paper.get(algo, ""))
         print(f"{label:<42}{a:>10,}{m:>10,}{a + m:>10,}   {ref}")
-    # ODIS (odis.py) with the authors' inputs (agent id on; odis.py appends the action features itself).
+    # ODIS (models/odis.py) with the authors' inputs (agent id on; models/odis.py appends the action features itself).
     # The reference: the authors' odis_agent.py counted by hand (its transformer layers' q/k/v have no
     # bias: 4 x 192 fewer) and their mixer, whose ally state entities also hold the last action (7 x 64 more)
     cfg = odis.ODISConfig(**MARINE, agent_id=True)
@@ -124,7 +121,7 @@ def params():
     learner = baselines.HissdLearner(hissd.HissdConfig(**MARINE), SimpleNamespace(), torch.device("cpu"))
     a, v, m = (stairs.count_parameters(learner.nets[k]) for k in ("agent", "value", "mixer"))
     print(f"{'hissd (agent + value net ' + f'{v:,})':<42}{a + v:>10,}{m:>10,}{a + v + m:>10,}   679,335 "
-          "(209,356 of them in modules the authors' code builds and never uses: hissd.py)")
+          "(209,356 of them in modules the authors' code builds and never uses: models/hissd.py)")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -194,16 +191,16 @@ def load_batches(kind: str, data_dir: str, device, batch_size: int = 32, window:
 
 
 # ----------------------------------------------------------------------------------------------
-# the trainer's own pieces this file drives: learners.model_config and the learners (QLearner,
+# the trainer's own pieces this file drives: algorithms.model_config and the learners (QLearner,
 # TD3BCLearner) here; datasets.EpisodeStore and train.load_task_data in load_batches; train.main in
 # short_training
 
 
 def make_learner(cfg, args: train.Args, device, task: envs.Task | None = None):
-    """The trainer's learner for `cfg` on `task` (`learners.learner_type`: the Q-network and mixer with
+    """The trainer's learner for `cfg` on `task` (`algorithms.learner_type`: the Q-network and mixer with
     Adam, the TD3+BC actor-critic with its two optimisers, or a baseline's own; without a task, the
     Q-learner), its weights drawn from the current torch seed."""
-    kind = learners.QLearner if task is None else learners.learner_type(task, args.algo)
+    kind = learners.QLearner if task is None else algorithms.learner_type(task, args.algo)
     return kind(cfg, args, device)
 
 
@@ -232,7 +229,7 @@ def make_case(kind: str, args: train.Args, data_dir: str, device, seed: int = 0,
     T_H = stairs.StairsConfig.T_H                                            # the paper's (no --cfg here)
     task, batch = load_batches(kind, data_dir, device, args.batch_size, args.window, T_H, args.quality,
                                args.episodes, odis, n_draws)
-    cfg = learners.model_config(args, task)
+    cfg = algorithms.model_config(args, task)
     torch.manual_seed(seed)
     return Case(args, task, make_learner(cfg, args, device, task), torch.Generator(device=device).manual_seed(seed), batch)
 
@@ -292,8 +289,8 @@ def run_row(spec: dict, busy: bool) -> dict:
     """Run one row in a fresh process (and, if `busy`, one CPU-bound process beside it)."""
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
     try:
-        cmd = [sys.executable, __file__, "row", json.dumps(spec)]
-        res = subprocess.run(cmd, capture_output=True, text=True)
+        cmd = [sys.executable, "-m", "tools.bench", "row", json.dumps(spec)]
+        res = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
     finally:
         if hog is not None:
             hog.kill()
@@ -336,7 +333,7 @@ def markdown(paths: list[str]):
 
 def baseline_skips(algo: str, config: str, precision: str, overlap: bool) -> str:
     """Why a baseline has no row of this configuration ("" if it has one): the flags its trainer refuses."""
-    if algo not in learners.BASELINES:
+    if algo not in algorithms.BASELINES:
         return ""
     return ("no public-code configuration" if config == "public" else "no --overlap" if overlap else
             "fp32 only" if algo == "hissd" and precision != "fp32" else "")
@@ -346,8 +343,8 @@ def speed(a):
     rows = []
     if "halfcheetah" in a.batches and "public" in a.config:
         raise SystemExit("--batches halfcheetah: the continuous model has no public-code configuration; use --config paper")
-    if "halfcheetah" in a.batches and set(a.algo) & set(learners.BASELINES):
-        raise SystemExit(f"--batches halfcheetah: {', '.join(learners.BASELINES)} are discrete-action methods; "
+    if "halfcheetah" in a.batches and set(a.algo) & set(algorithms.BASELINES):
+        raise SystemExit(f"--batches halfcheetah: {', '.join(algorithms.BASELINES)} are discrete-action methods; "
                          f"halfcheetah takes {', '.join(stairs_td3bc.TD3BC_ALGOS)}")
     grid = itertools.product(a.batches, a.algo, a.config, a.precision, a.threads, [False, True] if a.overlap else [False],
                              a.batch_size, a.window, [False, True] if a.busy else [False])
@@ -702,7 +699,7 @@ if __name__ == "__main__":
     p.add_argument("files", nargs="*", help="markdown: JSON files written by speed --json")
     p.add_argument("--batches", nargs="+", default=["3m", "marine_easy"], choices=["3m", *envs.TASK_SETS],
                    help="3m (the real ODIS file) or a task set's datasets")
-    p.add_argument("--algo", nargs="+", default=["stairs"], choices=list(learners.ALGOS), help="the methods timed")
+    p.add_argument("--algo", nargs="+", default=["stairs"], choices=list(algorithms.ALGOS), help="the methods timed")
     p.add_argument("--config", nargs="+", default=["paper", "public"], choices=["paper", "public"])
     p.add_argument("--precision", nargs="+", default=list(stairs.PRECISIONS), choices=list(stairs.PRECISIONS))
     p.add_argument("--threads", nargs="+", type=int, default=[2])

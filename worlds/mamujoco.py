@@ -2,7 +2,7 @@
 actions, one per own joint; joints as tokens), the lock-step simulator, and the single-agent robot's
 episodes cut into any partition's dataset layout (:meth:`MamujocoTask.record`).  gymnasium_robotics is
 imported on first use.  There is no scripted behaviour policy: the data come from a trained one
-(``hc_behaviour.py``).
+(``tools/hc_behaviour.py``).
 """
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import re
 
 import numpy as np
 
-import envs
-from envs import Task, gather, one_of
+from worlds import core
+from worlds.core import Task, gather, one_of
 
 # The six joints in the paper's order ('bfoot', 'bshin', 'bthigh', 'ffoot', 'fshin', 'fthigh'), which is
 # also the order of assignment: a task (a, b, ...) gives agent 0 the first a joints, agent 1 the next b,
@@ -78,7 +78,7 @@ class MamujocoTask(Task):
 
     env = "mamujoco"
     continuous = True
-    data_keys = envs.CONTINUOUS_KEYS
+    data_keys = core.CONTINUOUS_KEYS
     n_base_actions = 0
     entity_actions = False
     episode_limit = 1000
@@ -261,10 +261,10 @@ def partition_tag(task: Task) -> str:
 def behaviour_knobs(task: Task, quality: str) -> dict:
     """MaMuJoCo has no scripted behaviour policy (ValueError saying where its data come from)."""
     raise ValueError(f"{task.name} ({task.env}): no scripted behaviour policy; its data come from a trained one: "
-                     f"python hc_behaviour.py train, then python hc_behaviour.py record")
+                     f"python -m tools.hc_behaviour train, then python -m tools.hc_behaviour record")
 
 
-def behaviour_policy(task: Task, quality: str, seed: int) -> envs.Policy:
+def behaviour_policy(task: Task, quality: str, seed: int) -> core.Policy:
     """MaMuJoCo has no scripted behaviour policy (the ValueError of :func:`behaviour_knobs`)."""
     return behaviour_knobs(task, quality)
 

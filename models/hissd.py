@@ -94,7 +94,7 @@ BYOL (ssl_type byol, not the shipped moco), the adaptation mode (online fine-tun
 modules the code builds but never uses (the decoder's cls/skill_enc/q_skill/cross_attn, Qnet,
 Encoder, StateEncoder, ObsEncoder, the planner's obs decoder, own/enemy/ally fc heads and dec_*_forward
 MLPs): 209,356 of the 679,335 parameters the STAIRS paper counts for HiSSD at SMAC marine sizes, which
-the authors' modules add up to exactly; the rest of the difference to the 468,358 here (`bench.py
+the authors' modules add up to exactly; the rest of the difference to the 468,358 here (`tools/bench.py
 params`) is the agent id and the state's last actions in their inputs and the q/k/v biases above. The
 value feed-forward MLPs that turn skill tokens into the target value's inputs are kept although
 no loss trains them (their output is only read by the target network under no_grad), as in the code.
@@ -109,13 +109,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import learners
 import stairs
-import stairs_public
+from models import stairs_public
 
 
 @dataclass(frozen=True)
-class HissdConfig(learners.TaskSizes):
+class HissdConfig(stairs.TaskSizes):
     """HiSSD's networks and losses after the task-set sizes; defaults are the authors' (module
     docstring: where each comes from)."""
     # -- networks
@@ -169,7 +168,7 @@ def layer_config(cfg: HissdConfig) -> stairs_public.PublicConfig:
     """The config of the shared parts: UPDeT's transformer layer (one FFN, no history split) and
     ODIS's mt_qattn mixer, at HiSSD's sizes."""
     return stairs_public.PublicConfig(
-        **learners.task_sizes(cfg),
+        **stairs.TaskSizes.of(cfg),
         embed_dim=cfg.embed_dim, n_heads=cfg.n_heads, nu=(1,) * cfg.depth, dual_ffn=False, temporal=False,
         p_drop=0.0, mixer="mt_qattn", mixer_dim=cfg.mixer_dim, mixer_entity_dim=cfg.mixer_entity_dim,
         mixer_attn_dim=cfg.mixer_attn_dim, hypernet_dim=cfg.hypernet_dim, gamma=cfg.gamma)

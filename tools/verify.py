@@ -2,7 +2,7 @@
 arguments and the properties of the datasets it trained on) with today's code and the datasets in
 --data-dir (generated there on first use), and compare them with its metrics.jsonl, record by record.
 
-    python verify.py results/marine-easy-medium-curves/marine_easy-medium-stairs/seed0 --updates 40
+    python -m tools.verify results/marine-easy-medium-curves/marine_easy-medium-stairs/seed0 --updates 40
 
 Prints the commits the trial trained at (its attempts.jsonl, written by sweep.py) and this checkout's,
 whether today's datasets have the properties the trial recorded and, for every training record
@@ -30,7 +30,8 @@ from pathlib import Path
 import torch
 
 import train
-from checkpoint import RunError, command_line, git_commit, short_commit
+from training.checkpoint import git_commit, short_commit
+from worlds.files import RunError, command_line
 
 SPEED_KEYS = ("updates_per_s",)           # a record's measurements of time, not of training
 

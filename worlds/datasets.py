@@ -23,20 +23,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import envs
 import stairs
-import stairs_td3bc
-from checkpoint import atomic_write_with
-from env_mamujoco import HC_JOINTS
-from envs import Task
+from models import stairs_td3bc
+from worlds import core, registry
+from worlds.core import Task
+from worlds.files import atomic_write_with
+from worlds.mamujoco import HC_JOINTS
 
-PAPER_DATASETS_FILE = Path(__file__).resolve().parent / "results" / "paper_datasets.json"
+PAPER_DATASETS_FILE = Path(__file__).resolve().parents[1] / "results" / "paper_datasets.json"
 
 
 # ----------------------------------------------------------------------------------------------
 # files (ODIS / PyMARL HDF5 layout)
 # ----------------------------------------------------------------------------------------------
-def save_dataset(path, episodes: dict, attrs: dict | None = None, keys: tuple[str, ...] = envs.DATA_KEYS) -> None:
+def save_dataset(path, episodes: dict, attrs: dict | None = None, keys: tuple[str, ...] = core.DATA_KEYS) -> None:
     """Write ``episodes`` (the ``keys``: ``envs.DATA_KEYS``, or a continuous task's
     ``envs.CONTINUOUS_KEYS``) as gzip HDF5, atomically (``checkpoint.atomic_write_with``: a failure
     leaves no partial file behind). ``attrs`` (metadata such as per-episode wins) go to the file's
@@ -73,7 +73,7 @@ def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
 
     with h5py.File(path, "r") as f:
         float_actions = "actions" in f and f["actions"].dtype.kind == "f"     # without a task: the actions tell
-        keys = task.data_keys if task is not None else envs.CONTINUOUS_KEYS if float_actions else envs.DATA_KEYS
+        keys = task.data_keys if task is not None else core.CONTINUOUS_KEYS if float_actions else core.DATA_KEYS
         for k in keys:
             if k not in f:
                 raise KeyError(f"{path}: dataset has no key {k!r} (needs {', '.join(keys)})")
@@ -88,8 +88,8 @@ def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
     N, D, A = task.n_agents, task.obs_dim, task.n_actions
     for k, shape in _data_shapes(task, E, T1).items():
         if data[k].shape != shape:
-            fits = [f"{name} ({env})" for env in envs.ENVS for name in envs.task_names(env)
-                    if all(j in data and data[j].shape == s for j, s in _data_shapes(envs.get_task(name, env), E, T1).items())]
+            fits = [f"{name} ({env})" for env in registry.env_names() for name in registry.task_names(env)
+                    if all(j in data and data[j].shape == s for j, s in _data_shapes(registry.get_task(name, env), E, T1).items())]
             dims = f", per-agent action dims {', '.join(str(len(g)) for g in task.groups)}" if task.continuous else ""
             raise ValueError(f"{path}: {k} has shape {data[k].shape} but task {task.name} ({task.env}) needs "
                              f"{shape} (n_agents={N}, obs_dim={D}, n_actions={A}{dims}, state_dim={task.state_dim}); "
@@ -144,14 +144,14 @@ def readable_attrs(path: Path, task: Task, quality: str, data_dir) -> dict:
 def unreadable(path: Path, task: Task, quality: str, data_dir, e: Exception) -> str:
     """The message of a dataset file that cannot be read: the file, why, and how to make it again."""
     why = "a folder, not a file" if Path(path).is_dir() else str(e).splitlines()[0] if str(e) else type(e).__name__
-    again = (f"python hc_behaviour.py record ... --data-dir {data_dir}" if task.continuous else
+    again = (f"python -m tools.hc_behaviour record ... --data-dir {data_dir}" if task.continuous else
              f"python envs.py --task-set <its task set> --quality {quality} --data-dir {data_dir}")
     return f"{path}: not a readable dataset ({why}); delete it and make it again ({again}, or any run that needs it)"
 
 
 def dataset_path(data_dir, task_name: str, quality: str, env: str) -> Path:
     """``<data_dir>/<env>/<task>/<quality>/part_0.h5`` (the ODIS layout under an env folder)."""
-    env, quality = envs.one_of(env, envs.ENVS, "env"), envs.one_of(quality, envs.QUALITIES, "quality")
+    env, quality = core.one_of(env, registry.env_names(), "env"), core.one_of(quality, core.QUALITIES, "quality")
     return Path(data_dir) / env / task_name / quality / "part_0.h5"
 
 
@@ -162,17 +162,17 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
     generated again; a file without our attributes, an ODIS file, is always reused).
 
     expert / medium / medium-replay: ``n_episodes`` episodes of ``envs.behaviour_policy``, seed
-    ``seed + 1000 * envs.QUALITIES.index(quality)`` (distinct episodes per quality).  medium-expert:
+    ``seed + 1000 * core.QUALITIES.index(quality)`` (distinct episodes per quality).  medium-expert:
     the union of the expert and medium files (2 x n_episodes), as in the paper.
     """
-    path = dataset_path(data_dir, task.name, envs.one_of(quality, envs.task_qualities(task), f"quality for {task.name} ({task.env})"), task.env)
+    path = dataset_path(data_dir, task.name, core.one_of(quality, registry.task_qualities(task), f"quality for {task.name} ({task.env})"), task.env)
     if task.continuous and not path.exists():
         raise ValueError(f"{path}: no dataset; {task.env} data come from a trained behaviour policy, not a scripted "
-                         f"one: python hc_behaviour.py train --out runs/hc-td3, then python hc_behaviour.py record "
+                         f"one: python -m tools.hc_behaviour train --out runs/hc-td3, then python -m tools.hc_behaviour record "
                          f"--policy runs/hc-td3 --data-dir {data_dir}")
     if task.continuous:
         return path
-    tag = envs.behaviour_tag(task, quality)
+    tag = registry.behaviour_tag(task, quality)
     if path.exists():
         made = readable_attrs(path, task, quality, data_dir)
         wanted = 2 * n_episodes if quality == "medium-expert" else n_episodes
@@ -189,12 +189,12 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
     start = time.perf_counter()
     if quality == "medium-expert":
         parts = [ensure_dataset(data_dir, task, q, n_episodes, seed, progress) for q in ("expert", "medium")]
-        episodes = envs.concat_episodes([load_dataset(p, task) for p in parts])
+        episodes = core.concat_episodes([load_dataset(p, task) for p in parts])
         wins = np.concatenate([read_attrs(p)["wins"] for p in parts])
         seconds = sum(float(read_attrs(p)["generation_seconds"]) for p in parts)
     else:
-        q_seed = seed + 1000 * envs.QUALITIES.index(quality)
-        policy = envs.behaviour_policy(task, quality, q_seed)
+        q_seed = seed + 1000 * core.QUALITIES.index(quality)
+        policy = registry.behaviour_policy(task, quality, q_seed)
         episodes, stats = task.rollout(policy, n_episodes, q_seed, progress=progress,
                                        n_envs=256 if task.env in ("smax", "grid") else 32)
         wins, seconds = stats["wins"], time.perf_counter() - start
@@ -260,7 +260,7 @@ class EpisodeStore:
     ``other`` [S, N, Kx, 2] with their masks, float actions, no available actions, and gives
     stairs_td3bc.JointBatch batches.  ``norm`` (obs_stats): observations and states are normalised first."""
 
-    def __init__(self, task: envs.Task, data: dict, device, norm: dict | None = None):
+    def __init__(self, task: core.Task, data: dict, device, norm: dict | None = None):
         self.task, self.device, self.norm = task, device, norm
         self.continuous = task.continuous
         self.len = episode_lengths(data)                                          # [E] transitions
@@ -320,7 +320,7 @@ class EpisodeStore:
                             self.reward[flat] * filled, self.terminated[flat] & filled, filled)
 
 
-def obs_stats(task: envs.Task, datas: list[dict]) -> dict:
+def obs_stats(task: core.Task, datas: list[dict]) -> dict:
     """TD3+BC's normalisation statistics of a continuous task set over its source datasets' real
     steps: "token" [2, 2] = mean and std of a joint's (qpos, qvel), pooled over the six joints (one
     pair for every joint, so a normalised token is still the same function of its joint whatever the
@@ -335,7 +335,7 @@ def obs_stats(task: envs.Task, datas: list[dict]) -> dict:
 
 
 def normalise_obs(obs: torch.Tensor, norm: dict) -> torch.Tensor:
-    """obs [..., obs_dim] of a MaMuJoCo agent, (qpos, qvel) pairs token after token (env_mamujoco's layout),
+    """obs [..., obs_dim] of a MaMuJoCo agent, (qpos, qvel) pairs token after token (mamujoco's layout),
     each pair scaled by norm["token"]. Padded slots become non-zero; split_obs zeroes them again."""
     mean, std = norm["token"].to(obs.device)                                    # [2], [2]
     pairs = obs.unflatten(-1, (-1, 2))                                         # [..., obs_dim] -> [..., obs_dim / 2, 2]
@@ -346,7 +346,7 @@ def normalise_state(state: torch.Tensor, norm: dict) -> torch.Tensor:
     mean, std = norm["state"].to(state.device)                                  # [state_dim] each
     return (state - mean) / std
 
-def load_stores(task_set: envs.TaskSet, env: str, quality: str, data_dir, episodes: int, obs_norm: bool,
+def load_stores(task_set: core.TaskSet, env: str, quality: str, data_dir, episodes: int, obs_norm: bool,
                 device) -> tuple[dict, dict]:
     """The training data of a task set in simulator ``env``: each source task's dataset of ``quality``,
     generated on first use (``episodes`` episodes, seed 0), as an :class:`EpisodeStore` on ``device``,
@@ -354,13 +354,13 @@ def load_stores(task_set: envs.TaskSet, env: str, quality: str, data_dir, episod
     and the statistics of all the source datasets (:func:`obs_stats`, ``store.norm``)."""
     datas, props = {}, {}
     for name in task_set.train:
-        task = envs.get_task(name, env)
+        task = registry.get_task(name, env)
         path = ensure_dataset(data_dir, task, quality, n_episodes=episodes, seed=0)
         try:
             datas[name] = load_dataset(path, task)
         except (OSError, KeyError) as e:                                   # cut short, empty, a key missing
             raise ValueError(unreadable(path, task, quality, data_dir, e)) from None
         props[name] = dataset_properties(datas[name], dataset_wins(path, task, datas[name]))
-    norm = obs_stats(envs.get_task(task_set.train[0], env), list(datas.values())) if obs_norm else None
-    stores = {name: EpisodeStore(envs.get_task(name, env), data, device, norm) for name, data in datas.items()}
+    norm = obs_stats(registry.get_task(task_set.train[0], env), list(datas.values())) if obs_norm else None
+    stores = {name: EpisodeStore(registry.get_task(name, env), data, device, norm) for name, data in datas.items()}
     return stores, props

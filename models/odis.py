@@ -56,7 +56,7 @@ Sources of the facts.
   Here as in the rest of the project: the entity tokens of `stairs.Batch` (any numbers of agents and
   entities), `stairs.SpatialLayer` as the transformer layer (its q/k/v projections carry biases,
   which the authors' layer has not: 3 x 64 parameters per layer), every mean over the real
-  (step, agent) rows of the batch. `python bench.py params` compares the parameter count with the
+  (step, agent) rows of the batch. `python -m tools.bench params` compares the parameter count with the
   authors' on the SMAC marine sizes.
 
 Options and what is left out:
@@ -65,7 +65,7 @@ Options and what is left out:
     carry none); `--cfg agent_id=true` gives the authors' input;
   - left out, the previous joint action in the mixer's state entities (the authors' mixer reads
     their StarCraft state, which holds it): the mixer here reads the state entities of stairs.Batch,
-    as STAIRS's mixer does (on SMAX without the last actions; bench.py params: 7 x 64 fewer);
+    as STAIRS's mixer does (on SMAX without the last actions; tools/bench.py params: 7 x 64 fewer);
   - left out, c_step > 1 (a skill held for c steps with c-step returns): the authors' config has 1;
   - left out, the code's normalisations that count the padding of the batch: its KL mean and its
     cross-entropy sums run over every padded slot, and its decoder cross-entropy is normalised per
@@ -96,14 +96,13 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import learners
 import stairs
-import stairs_public
+from models import stairs_public
 from stairs import need
 
 
 @dataclass(frozen=True)
-class ODISConfig(learners.TaskSizes):
+class ODISConfig(stairs.TaskSizes):
     """ODIS's model and loss after the task-set sizes; defaults from the authors' `odis.yaml` /
     `default.yaml` (module docstring)."""
     # -- networks
@@ -177,7 +176,7 @@ def stairs_config(cfg: ODISConfig) -> stairs_public.PublicConfig:
     """The config of the shared parts: the batch checks, stairs.SpatialLayer (depth layers, no
     dual FFN, one history token), the mixer."""
     return stairs_public.PublicConfig(
-        **learners.task_sizes(cfg),
+        **stairs.TaskSizes.of(cfg),
         embed_dim=cfg.embed_dim, n_heads=cfg.n_heads, ffn_mult=cfg.ffn_mult, nu=(1,) * cfg.depth, dual_ffn=False,
         temporal=False, p_drop=0.0, mixer=cfg.mixer, mixer_heads=cfg.mixer_heads, mixer_dim=cfg.mixer_dim,
         mixer_entity_dim=cfg.mixer_entity_dim, mixer_attn_dim=cfg.mixer_attn_dim, hypernet_dim=cfg.hypernet_dim,

@@ -5,18 +5,18 @@ through every partition's local observations.
 The paper (appendix "MaMuJoCo", table "Properties of offline datasets on 'HalfCheetah'") collects 100
 medium trajectories per source task with HAPPO, one policy per partition (returns 5043 / 5074 / 4077).
 Here one single-agent policy drives the robot and its trajectories are cut into each partition's
-observations (`env_mamujoco.MamujocoTask.record`), so every partition sees the same robot behaviour; the
+observations (`mamujoco.MamujocoTask.record`), so every partition sees the same robot behaviour; the
 policy is the same multi-agent policy for any partition (each agent applies its joints' entries).
 "Medium": the checkpoint whose evaluation return is closest to half of the best evaluation return
 of the run; its actions get Gaussian exploration noise (std `--noise`, 0.1) while recording, so the
 100 episodes differ (seed per episode).
 
-    python hc_behaviour.py train --steps 1000000 --out runs/hc-td3        # hours on a CPU: not run here
-    python hc_behaviour.py record --policy runs/hc-td3 --data-dir data      # 100 trajectories per source task
+    python -m tools.hc_behaviour train --steps 1000000 --out runs/hc-td3        # hours on a CPU: not run here
+    python -m tools.hc_behaviour record --policy runs/hc-td3 --data-dir data      # 100 trajectories per source task
 
 TD3's published settings: MLPs 256-256, Adam 3e-4, batch 256, gamma 0.99, Polyak 0.005, target
 smoothing 0.2 clipped at 0.5 (`stairs_td3bc.smoothing_noise`), actor every 2 updates, exploration noise
-0.1, the first 25,000 steps random. Checkpoints and datasets are written atomically (checkpoint.py).
+0.1, the first 25,000 steps random. Checkpoints and datasets are written atomically (training/checkpoint.py).
 """
 from __future__ import annotations
 
@@ -31,11 +31,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
-import datasets
-import env_mamujoco
 import envs
-import stairs_td3bc
-from checkpoint import RunError, atomic_write, command_line, load_checkpoint, save_checkpoint
+from models import stairs_td3bc
+from training.checkpoint import load_checkpoint, save_checkpoint
+from worlds import datasets, mamujoco
+from worlds.files import RunError, atomic_write, command_line
 
 OBS, ACT = 17, 6                       # HalfCheetah-v5 observation and action sizes
 TD3 = types.SimpleNamespace(policy_noise=0.2, noise_clip=0.5)   # what stairs_td3bc.smoothing_noise reads
@@ -144,7 +144,7 @@ def medium_checkpoint(policy_dir: Path) -> tuple[Path, float, float]:
     """The checkpoint whose evaluation return is closest to half of the run's best: (file, its return, best)."""
     path = policy_dir / "evals.json"
     if not path.is_file():
-        raise RunError(f"{path} does not exist: --policy takes the folder that `hc_behaviour.py train --out` wrote")
+        raise RunError(f"{path} does not exist: --policy takes the folder that `python -m tools.hc_behaviour train --out` wrote")
     evals = json.loads(path.read_text())
     if not evals:
         raise RunError(f"{path} lists no checkpoint")
@@ -188,7 +188,7 @@ def record(policy_dir: Path, data_dir: Path, n_episodes: int = 100, seed: int = 
         path = datasets.dataset_path(data_dir, name, "medium", "mamujoco")
         datasets.save_dataset(path, task.record(S, A, R, lens), {
             "task": name, "env": "mamujoco", "quality": "medium", "seed": seed, "behaviour": tag,
-            "partition": env_mamujoco.partition_tag(task)}, keys=task.data_keys)
+            "partition": mamujoco.partition_tag(task)}, keys=task.data_keys)
         paths.append(path)
     return paths
 

@@ -21,7 +21,7 @@ The method, top to bottom:
                 --grad-clip (10); no target network, no mixer, no pre-training stage
                 (`baselines.BCLearner`).
     acting      greedy over the available actions of the logits, the history token carried from step to
-                step (`learners.GreedyPolicy`, the same policy as UPDeT-m's and STAIRS's).
+                step (`training.learners.GreedyPolicy`, the same policy as UPDeT-m's and STAIRS's).
 
 Sources of the facts. The STAIRS-Former authors' repository (Jiwonjeon9603/Stairs-Former) ships two BC
 configurations, read for facts and written anew here: `src/config/algs/bc-t.yaml` (agent mt_bc, mac
@@ -52,7 +52,7 @@ Where this differs from the authors' code, and why:
   - the tokens: the authors' own token carries a 4-bit agent id and the previous action's features and
     each enemy token an "I attacked it last step" bit (obs_agent_id, obs_last_action). Here the tokens are
     those every model of this project reads (`stairs.Batch`, the same for STAIRS and UPDeT-m): the agent
-    id would break the permutation equivariance over agents; on the real SMAC `env_smac` builds the
+    id would break the permutation equivariance over agents; on the real SMAC `smac` builds the
     previous-action features into the tokens already, on SMAX and CN there are none;
   - the attack head: the authors' logit of attacking enemy j is mean_k W_k . o_j + mean_k b_k with (W, b)
     the base-action head, so the entity head is tied to it; here it is UPDeT-m's own Linear(D, 1)
@@ -85,13 +85,12 @@ from dataclasses import dataclass
 
 import torch
 
-import learners
 import stairs
 from stairs import need
 
 
 @dataclass(frozen=True)
-class BCConfig(learners.TaskSizes):
+class BCConfig(stairs.TaskSizes):
     """BC-T's policy and loss after the task-set sizes; defaults from the authors' `bc-t.yaml` and
     `default.yaml` (module docstring). The policy is `agent_config(cfg)`, UPDeT-m at these sizes."""
     embed_dim: int = 64            # entity_embed_dim
@@ -115,7 +114,7 @@ class BCConfig(learners.TaskSizes):
 
 def agent_config(cfg: BCConfig) -> stairs.StairsConfig:
     """The policy's config: the UPDeT-m configuration of `stairs.py` at BC-T's sizes."""
-    return stairs.make_config("updet-m", **learners.task_sizes(cfg), embed_dim=cfg.embed_dim, n_heads=cfg.n_heads,
+    return stairs.make_config("updet-m", **stairs.TaskSizes.of(cfg), embed_dim=cfg.embed_dim, n_heads=cfg.n_heads,
                               nu=(1,) * cfg.depth, ffn_mult=cfg.ffn_mult, tau=cfg.tau, lr=cfg.lr)
 
 

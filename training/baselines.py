@@ -1,7 +1,7 @@
-"""The trainer side of the paper's two baselines, ODIS (odis.py) and HiSSD (hissd.py), and of behaviour
-cloning (BC-T, bc.py): their learners in learners.py's interface (the config from a run's arguments, the
+"""The trainer side of the paper's two baselines, ODIS (models/odis.py) and HiSSD (models/hissd.py), and of behaviour
+cloning (BC-T, models/bc.py): their learners in training/learners.py's interface (the config from a run's arguments, the
 networks and optimisers, the stages and optimiser steps of `update`, the checkpoint entries) and their
-acting policies (envs.Policy). odis.py, hissd.py and bc.py hold the methods themselves (networks and
+acting policies (envs.Policy). models/odis.py, models/hissd.py and models/bc.py hold the methods themselves (networks and
 losses) and do no training.
 `args` below is a run's train.Args (only read); bad input raises checkpoint.RunError.
 """
@@ -12,15 +12,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import bc
 import envs
-import hissd
-import learners
-import odis
 import stairs
-import stairs_public
-from checkpoint import RunError
-
+from models import bc, hissd, odis, stairs_public
+from training import learners
+from worlds.files import RunError
 
 # ----------------------------------------------------------------------------------------------
 # ODIS: the skill discovery stage, then the coordination policy over skills
@@ -75,15 +71,15 @@ class ODISLearner:
     @staticmethod
     def config(args, task: envs.Task) -> odis.ODISConfig:
         if args.public_code:
-            raise RunError("--public-code selects STAIRS-Former's public-code variants; ODIS has none (odis.py docstring)")
+            raise RunError("--public-code selects STAIRS-Former's public-code variants; ODIS has none (models/odis.py docstring)")
         if args.obs_norm:
             raise RunError("--obs-norm: TD3+BC's normalisation is for the continuous task sets, not --algo odis")
         if args.overlap:
             raise RunError("--overlap: the second-thread target pass is STAIRS's (stairs.passes), not --algo odis's")
         # the authors' StarCraft state holds the previous joint action: SMAX's lacks it (added here), the real
-        # SMAC's has it (env_smac folds it into the state entities); their CN world's state has none
+        # SMAC's has it (smac folds it into the state entities); their CN world's state has none
         world = {"state_last_action": task.env == "smax"}
-        return odis.ODISConfig(**learners.task_sizes(task), **{**world, **learners.parse_overrides(args.cfg, odis.ODISConfig)})
+        return odis.ODISConfig(**stairs.TaskSizes.of(task), **{**world, **learners.parse_overrides(args.cfg, odis.ODISConfig)})
 
     def __init__(self, cfg: odis.ODISConfig, args, device):
         self.cfg, self.args = cfg, args
@@ -155,7 +151,7 @@ def task_key(batch: stairs.Batch) -> str:
 
 
 class HissdLearner:
-    """HiSSD in the trainer: `update` on one task's batch (hissd.py's docstring: stages and steps; it returns
+    """HiSSD in the trainer: `update` on one task's batch (models/hissd.py's docstring: stages and steps; it returns
     the skill step's gradient norm, the value and planner steps' are in its diagnostics), greedy acting
     (`HissdPolicy`), checkpoint entries of plain tensors (the contrastive negatives: one stored agent's
     tokens of each task's last batch)."""
@@ -177,7 +173,7 @@ class HissdLearner:
         if task.continuous:
             raise RunError(f"--algo hissd: HiSSD is a discrete-action method (StarCraft, CN); {task.name} "
                            f"({task.env}) has continuous actions")
-        return hissd.HissdConfig(**learners.task_sizes(task), **learners.parse_overrides(args.cfg, hissd.HissdConfig))
+        return hissd.HissdConfig(**stairs.TaskSizes.of(task), **learners.parse_overrides(args.cfg, hissd.HissdConfig))
 
     def __init__(self, cfg: hissd.HissdConfig, args, device):
         self.cfg, self.args = cfg, args
@@ -288,7 +284,7 @@ class HissdPolicy:
 
 
 # ----------------------------------------------------------------------------------------------
-# BC-T: behaviour cloning with the entity transformer (bc.py), one Adam step per update
+# BC-T: behaviour cloning with the entity transformer (models/bc.py), one Adam step per update
 
 
 class BCLearner:
@@ -305,14 +301,14 @@ class BCLearner:
     def config(args, task: envs.Task) -> bc.BCConfig:
         algo = f"--algo {args.algo}"
         refused = {"--public-code": (args.public_code, f"selects STAIRS-Former's public-code variants, which {algo} does "
-                                                        f"not have; its authors' loss is --cfg public_ce=true (bc.py docstring)"),
+                                                        f"not have; its authors' loss is --cfg public_ce=true (models/bc.py docstring)"),
                    "--obs-norm": (args.obs_norm, f"TD3+BC's normalisation is for the continuous task sets, not {algo}"),
                    "--overlap": (args.overlap, f"the second-thread target pass is STAIRS's (stairs.passes); {algo} has "
                                                f"no target network")}
         for flag, (given, why) in refused.items():
             if given:
                 raise RunError(f"{flag}: {why}")
-        return bc.BCConfig(**learners.task_sizes(task), **learners.parse_overrides(args.cfg, bc.BCConfig))
+        return bc.BCConfig(**stairs.TaskSizes.of(task), **learners.parse_overrides(args.cfg, bc.BCConfig))
 
     def __init__(self, cfg: bc.BCConfig, args, device):
         self.cfg, self.args = cfg, args

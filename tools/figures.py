@@ -1,8 +1,8 @@
 """The paper's attention figures from checkpoints (section "Attention Dynamics over Time" and the
-appendix "Visualization of attention map"), commands of attention.py:
+appendix "Visualization of attention map"), commands of training/attention.py:
 
-    python attention.py temporal --ckpt A.pt [--ckpt B.pt] --task 3m --steps 0 4 8 --out temporal.png
-    python attention.py average --ckpt A.pt [--ckpt B.pt] --task-set marine_easy --out average.png
+    python -m tools.figures temporal --ckpt A.pt [--ckpt B.pt] --task 3m --steps 0 4 8 --out temporal.png
+    python -m tools.figures average --ckpt A.pt [--ckpt B.pt] --task-set marine_easy --out average.png
 
 `temporal`: one greedy episode of each checkpoint; for every agent (one row) and each chosen step
 (one column) the agent's attention map, queries (rows) x keys (columns) over the tokens own, A0..
@@ -18,15 +18,16 @@ one the Q head reads).
 """
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
-import attention
 import envs
-from checkpoint import RunError, save_figure
+from training import attention
+from worlds.files import RunError, command_line, save_figure
 
 
 class Episode(NamedTuple):
@@ -170,7 +171,7 @@ def plot_average(blocks: list[tuple[str, dict[str, tuple[np.ndarray, list[str]]]
 
 
 # ----------------------------------------------------------------------------------------------
-# the commands (attention.py's subcommands)
+# the commands (training/attention.py's subcommands)
 
 
 def checkpoint_label(args: dict, agent, layer: int) -> str:
@@ -218,7 +219,7 @@ COMMANDS = {"temporal": temporal_command, "average": average_command}
 
 
 def add_commands(sub):
-    """The `temporal` and `average` subcommands on attention.py's argument parser."""
+    """The `temporal` and `average` subcommands."""
     t = sub.add_parser("temporal", help="the temporal attention map of one episode (the paper's 3m figure)")
     a = sub.add_parser("average", help="the attention map averaged over whole episodes, per task of a set")
     for c in (t, a):
@@ -232,3 +233,38 @@ def add_commands(sub):
     a.add_argument("--task-set", required=True, help="task set: " + ", ".join(envs.TASK_SETS))
     a.add_argument("--tasks", nargs="+", help="only these tasks (default: every task of the set)")
     a.add_argument("--episodes", type=int, default=attention.EVAL_BATCH, help="greedy episodes per task (default 32)")
+
+
+def stats_command(ns):
+    for d in map(Path, ns.run_dir):
+        agent, args, env = attention.load_agent(d / "ckpt.pt", ns.device)
+        episodes = args["eval_episodes"] if ns.episodes is None else ns.episodes
+        seed = args["seed"] if ns.seed is None else ns.seed
+        out = attention.write_stats(d, agent, env, envs.TASK_SETS[args["task_set"]].eval, episodes, seed, ns.device)
+        print(f"{d / 'attention.json'}: {args['algo']}, {episodes} episodes per task, seed {seed}; own-token query of "
+              f"{out['last_layer']}: " + ", ".join(f"{k} {v:.3f}" if v is not None else f"{k} n/a"
+                                                   for k, v in attention.headline(out).items()))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    st = sub.add_parser("stats", help="attention.json of each run directory's ckpt.pt (every task of its set)")
+    st.add_argument("run_dir", nargs="+", help="run directories (train.py's <run>/seed<k>) with a ckpt.pt")
+    st.add_argument("--episodes", type=int, default=None, help="greedy episodes per task (default: the run's --eval-episodes)")
+    st.add_argument("--seed", type=int, default=None, help="attention_stats' seed (default: the run's seed)")
+    add_commands(sub)
+    for c in sub.choices.values():
+        c.add_argument("--device", default="cpu")
+        c.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as train.py)")
+    ns = p.parse_args(argv)
+    with command_line():
+        for flag in ("threads", "episodes"):
+            if getattr(ns, flag, None) is not None and getattr(ns, flag) < 1:
+                raise RunError(f"--{flag} {getattr(ns, flag)}: must be 1 or more")
+        torch.set_num_threads(ns.threads)
+        (stats_command if ns.command == "stats" else COMMANDS[ns.command])(ns)
+
+
+if __name__ == "__main__":
+    main()

@@ -14,8 +14,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-import envs
-from envs import Task, gather
+from worlds import core
+from worlds.core import Task, gather
 
 # The public code's map table: task -> (grid side, sight, episode limit).
 GRID_TASKS = {"cn-2": (6, 5, 50), "cn-3": (8, 7, 50), "cn-4": (10, 9, 50), "cn-5": (12, 11, 50),
@@ -279,12 +279,12 @@ def behaviour_knobs(task: Task, quality: str) -> dict:
     return dict(zip(("noise", "greedy", "hesitate"), GRID_POLICY.get((task.name, quality), GRID_POLICY[quality])))
 
 
-def behaviour_policy(task: Task, quality: str, seed: int) -> envs.Policy:
+def behaviour_policy(task: Task, quality: str, seed: int) -> core.Policy:
     """:class:`GridAssignment` with the knobs of ``GRID_POLICY``: expert and medium as they are (the
     medium's weakness is in its knobs), medium-replay and random with random actions on top as
     ``envs.behaviour_policy`` says (falling to none: the medium itself)."""
-    base = GridAssignment(task, **envs.behaviour_knobs(task, quality), seed=seed)
-    return base if quality in ("expert", "medium") else envs.with_exploration(base, quality, 0.0, seed)
+    base = GridAssignment(task, **behaviour_knobs(task, core.knobs_quality(quality)), seed=seed)
+    return base if quality in ("expert", "medium") else core.with_exploration(base, quality, 0.0, seed)
 
 
 TASK_CLASS = GridTask

@@ -1,6 +1,6 @@
 """An episode replay: one greedy SMAX (or grid-world CN) episode of a checkpoint, step by step, as a GIF.
 
-    python replay.py --ckpt runs/<run>/seed0/ckpt.pt --task 4m --out replay.gif
+    python -m tools.replay --ckpt runs/<run>/seed0/ckpt.pt --task 4m --out replay.gif
 
 Left, the map around the units at each step (the world state): allies (one colour each) and
 enemies (red), a health bar over each unit, an eliminated unit as a grey cross where it fell; the
@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-import attention
-import figures
-from checkpoint import RunError, atomic_write_with, command_line
-from env_smax import SMAX_MAP_SIZE
+from tools import figures
+from training import attention
+from worlds.files import RunError, atomic_write_with, command_line
+from worlds.smax import SMAX_MAP_SIZE
 
 AGENT_COLOURS = "Dark2"                   # one per ally (8, no red: enemies are red)
 

@@ -1,7 +1,7 @@
 """The learners: one interface for the discrete and the continuous model and the baselines, so that
 train.py's loop, evaluation and checkpoints never ask which. `learner_type` picks the learner of a
 task and --algo (`QLearner`: the Q-network and mixer on the loss of §4.4; `TD3BCLearner`: the TD3+BC
-actor-critic of stairs_td3bc.py; a baseline's learner in baselines.py, BASELINES), `model_config`
+actor-critic of models/stairs_td3bc.py; a baseline's learner in training/baselines.py, BASELINES), `model_config`
 builds its config from --algo and --cfg, `GreedyPolicy` / `ActorPolicy` act with
 the trained network in an environment, `dormant_ratio` measures §5.6's dormant-neuron ratio.
 `args` below is a run's train.Args (only read: train.py imports this module, not the reverse); bad
@@ -10,21 +10,18 @@ input raises checkpoint.RunError.
 from __future__ import annotations
 
 import copy
-import importlib
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import fields
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
-import datasets
 import envs
 import stairs
-import stairs_public
-import stairs_td3bc
-from checkpoint import RunError
-
+from models import stairs_public, stairs_td3bc
+from worlds import datasets
+from worlds.files import RunError
 
 # ----------------------------------------------------------------------------------------------
 # configuration
@@ -33,7 +30,7 @@ from checkpoint import RunError
 def parse_overrides(items: list[str], config_type: type) -> dict:
     """KEY=VALUE strings -> typed overrides of `config_type`'s fields (a model's config dataclass);
     unknown keys name the valid ones."""
-    fixed = {f.name for f in fields(TaskSizes)}                         # the task set's, not the user's
+    fixed = {f.name for f in fields(stairs.TaskSizes)}                         # the task set's, not the user's
     valid = {f.name: f for f in fields(config_type) if f.name not in fixed}
     out = {}
     for item in items:
@@ -60,33 +57,7 @@ def parse_overrides(items: list[str], config_type: type) -> dict:
     return out
 
 
-@dataclass(frozen=True)
-class TaskSizes:
-    """The fields a task set fixes in a discrete model's config (a baseline's config dataclass inherits
-    them; StairsConfig has the same): token and state-entity feature sizes, action layout."""
-    d_own: int
-    d_oa: int
-    d_en: int
-    n_base_actions: int            # actions read from the own token (moves, stop, no-op)
-    entity_actions: bool = True    # action n_base + j acts on entity token j
-    d_state_ally: int = 0          # mixer inputs; 0 = no mixer needed (model-only use)
-    d_state_en: int = 0
-
-
-def task_sizes(task) -> dict:
-    """The TaskSizes fields of a task set (the StairsConfig fields it fixes), read from an envs.Task or
-    from a config that has them."""
-    return {f.name: getattr(task, f.name) for f in fields(TaskSizes)}
-
-
 WIN_RATE, RETURN = ("win_rate", "win rate %", 100.0), ("return", "return", 1.0)   # (results key, label, display scale)
-
-
-def metric(task: envs.Task) -> tuple[str, str, float]:
-    """What evaluation reports for a task set: (key of evaluate's results, label, display scale):
-    the win rate in % (StarCraft, CN), the episode return (MaMuJoCo, as the paper's table); the same
-    for every --algo of the task."""
-    return learner_type(task).metric
 
 
 # ----------------------------------------------------------------------------------------------
@@ -209,7 +180,7 @@ class QLearner:
         if args.obs_norm:
             raise RunError(f"--obs-norm: TD3+BC's normalisation is for the continuous task sets "
                            f"({', '.join(n for n, ts in envs.TASK_SETS.items() if ts.env == 'mamujoco')}), not {args.task_set}")
-        return stairs_public.make_config(args.algo, args.public_code, **task_sizes(task),
+        return stairs_public.make_config(args.algo, args.public_code, **stairs.TaskSizes.of(task),
                                          **parse_overrides(args.cfg, stairs_public.PublicConfig))
 
     def __init__(self, cfg: stairs_public.PublicConfig, args, device):
@@ -222,7 +193,7 @@ class QLearner:
     def update(self, batch: stairs.Batch, gen: torch.Generator, update: int) -> tuple[dict, torch.Tensor]:
         """The loss (§4.4), one clipped Adam step, and the hard target copy every `target_interval`
         updates: with `datasets.EpisodeStore.batch` the whole per-update work of the training loop (what
-        bench.py times)."""
+        tools/bench.py times)."""
         nets = self.nets
         loss, info = stairs_public.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
                                         batch, gen, precision=self.args.precision, overlap=self.args.overlap)
@@ -259,7 +230,7 @@ class TD3BCLearner:
     @staticmethod
     def config(args, task: envs.Task) -> stairs_td3bc.TD3BCConfig:
         if args.public_code:
-            raise RunError("--public-code: the authors' public code has no MaMuJoCo model (stairs_td3bc.py docstring)")
+            raise RunError("--public-code: the authors' public code has no MaMuJoCo model (models/stairs_td3bc.py docstring)")
         return stairs_td3bc.make_td3bc_config(args.algo, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en,
                                         **parse_overrides(args.cfg, stairs_td3bc.TD3BCConfig))
 
@@ -290,33 +261,7 @@ class TD3BCLearner:
 
 
 # The baselines of the paper's tables that are methods of their own (not a StairsConfig): --algo ->
-# its learner in baselines.py. That module imports this one, so it is loaded when first asked for.
-BASELINES = {"odis": "ODISLearner", "hissd": "HissdLearner", "bc-t": "BCLearner"}
-ALGOS = stairs_td3bc.ALL_ALGOS + tuple(BASELINES)        # every --algo, in the order of the report's columns
-
-
-def learner_type(task: envs.Task, algo: str = "stairs") -> type:
-    """The learner of --algo on a task: a baseline's own, else that of the task's action space (the
-    one place that asks whether it is continuous)."""
-    if algo in BASELINES:
-        if task.continuous:
-            raise RunError(f"--algo {algo}: a discrete-action method; the continuous task sets take "
-                           f"{', '.join(stairs_td3bc.TD3BC_ALGOS)}")
-        return getattr(importlib.import_module("baselines"), BASELINES[algo])
-    return TD3BCLearner if task.continuous else QLearner
-
-
-def model_config(args, task: envs.Task):
-    """The model of --algo for the task set (its learner's config: a PublicConfig for the Q-network, a
-    TD3BCConfig for the TD3+BC actor-critic, a baseline's own dataclass); a bad --cfg value raises RunError."""
-    try:
-        return learner_type(task, args.algo).config(args, task)
-    except RunError:
-        raise
-    except ValueError as e:
-        raise RunError(str(e))
-
-
+# its learner in training/baselines.py. That module imports this one, so it is loaded when first asked for.
 # The fields a config record held before the public code's options and TD3+BC's moved out of StairsConfig
 # (into stairs_public.PublicConfig and stairs_td3bc.TD3BCConfig), each with the value every record of the
 # other model had: a record that holds one at that value reads as today's config (`config_record`).
@@ -334,14 +279,6 @@ def config_record(saved: dict, config_type: type) -> dict:
         raise RunError(f"the checkpoint's config has {', '.join(extra)}, which {config_type.__name__} does not have "
                        f"(its fields: {', '.join(names)})")
     return {k: v for k, v in saved.items() if k in names}
-
-
-def saved_config(args, task: envs.Task, saved: dict):
-    """The config a checkpoint saved (a dict, as config.json holds it) as its learner's dataclass: the
-    config of the saved `args` with the saved values over it (lists back to tuples)."""
-    cfg = model_config(args, task)
-    saved = config_record(saved, type(cfg))
-    return replace(cfg, **{k: tuple(v) if isinstance(getattr(cfg, k), tuple) else v for k, v in saved.items()})
 
 
 def dormant_ratio(learner: QLearner | TD3BCLearner, store: datasets.EpisodeStore, ep, tau: float = 0.05) -> float:

@@ -17,16 +17,15 @@ much); as queries, their rows are left out. The pure functions below return NaN 
 
 From a checkpoint (train.py's ckpt.pt of a StarCraft or CN run; `--threads 1` and `--device cpu` by default):
 
-    python attention.py stats RUN_DIR...        # RUN_DIR/attention.json (write_stats), as every trial writes it
-    python attention.py temporal --ckpt A.pt [--ckpt B.pt] --task 3m --steps 0 4 8 --out temporal.png
-    python attention.py average --ckpt A.pt [--ckpt B.pt] --task-set marine_easy --out average.png
+    python -m tools.figures stats RUN_DIR...        # RUN_DIR/attention.json (write_stats), as every trial writes it
+    python -m tools.figures temporal --ckpt A.pt [--ckpt B.pt] --task 3m --steps 0 4 8 --out temporal.png
+    python -m tools.figures average --ckpt A.pt [--ckpt B.pt] --task-set marine_easy --out average.png
 
 `stats` uses the run's --eval-episodes and seed unless --episodes / --seed say otherwise (the same
-greedy episodes as its final evaluation, for up to 32 episodes); the figures are figures.py's.
+greedy episodes as its final evaluation, for up to 32 episodes); the figures are tools/figures.py's.
 """
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -34,10 +33,11 @@ import numpy as np
 import torch
 
 import envs
-import learners
 import stairs
-import stairs_public
-from checkpoint import RunError, atomic_write, command_line, load_checkpoint
+from models import stairs_public
+from training import learners
+from training.checkpoint import load_checkpoint
+from worlds.files import RunError, atomic_write
 
 TOKEN_TYPES = ("own", "ally", "enemy", "LH", "HH")
 STATISTICS = ("entropy", "history_mass", "attacked_mass", "masked_mass")
@@ -293,7 +293,7 @@ def checked_task(agent: stairs.StairsAgent, name: str, env: str) -> envs.Task:
         task = envs.get_task(name, env)
     except ValueError as e:
         raise RunError(f"--task {name}: {e}") from None
-    sizes = learners.task_sizes(task)
+    sizes = stairs.TaskSizes.of(task)
     bad = [f"{k} {sizes[k]} (the model's {getattr(agent.cfg, k)})" for k in TASK_FIELDS if sizes[k] != getattr(agent.cfg, k)]
     if bad:
         raise RunError(f"--task {name} ({env}) does not fit the checkpoint's model: {', '.join(bad)}; choose a map "
@@ -322,39 +322,3 @@ def headline(stats: dict) -> dict:
     layer application, over all tasks: {statistic of HEADLINE: value or None}."""
     own = stats["all"][stats["last_layer"]]["own"]
     return {k: own[k] for k in HEADLINE}
-
-
-def stats_command(ns):
-    for d in map(Path, ns.run_dir):
-        agent, args, env = load_agent(d / "ckpt.pt", ns.device)
-        episodes = args["eval_episodes"] if ns.episodes is None else ns.episodes
-        seed = args["seed"] if ns.seed is None else ns.seed
-        out = write_stats(d, agent, env, envs.TASK_SETS[args["task_set"]].eval, episodes, seed, ns.device)
-        print(f"{d / 'attention.json'}: {args['algo']}, {episodes} episodes per task, seed {seed}; own-token query of "
-              f"{out['last_layer']}: " + ", ".join(f"{k} {v:.3f}" if v is not None else f"{k} n/a"
-                                                   for k, v in headline(out).items()))
-
-
-def main(argv=None):
-    import figures
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="command", required=True)
-    st = sub.add_parser("stats", help="attention.json of each run directory's ckpt.pt (every task of its set)")
-    st.add_argument("run_dir", nargs="+", help="run directories (train.py's <run>/seed<k>) with a ckpt.pt")
-    st.add_argument("--episodes", type=int, default=None, help="greedy episodes per task (default: the run's --eval-episodes)")
-    st.add_argument("--seed", type=int, default=None, help="attention_stats' seed (default: the run's seed)")
-    figures.add_commands(sub)
-    for c in sub.choices.values():
-        c.add_argument("--device", default="cpu")
-        c.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as train.py)")
-    ns = p.parse_args(argv)
-    with command_line():
-        for flag in ("threads", "episodes"):
-            if getattr(ns, flag, None) is not None and getattr(ns, flag) < 1:
-                raise RunError(f"--{flag} {getattr(ns, flag)}: must be 1 or more")
-        torch.set_num_threads(ns.threads)
-        (stats_command if ns.command == "stats" else figures.COMMANDS[ns.command])(ns)
-
-
-if __name__ == "__main__":
-    main()

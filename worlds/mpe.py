@@ -1,13 +1,14 @@
 """Cooperative navigation (CN) in mpe2's ``simple_spread`` (continuous physics, discrete actions):
 the tasks, the lock-step simulator and the behaviour policies.  Not the paper's CN world (that is the
-grid world, ``env_grid``, the default for ``cn``); mpe2 is imported on first use.
+grid world, ``grid``, the default for ``cn``); mpe2 is imported on first use.
 """
 from __future__ import annotations
 
 import numpy as np
 
-import envs
-from envs import Task, gather
+from worlds import core
+from worlds.core import Task, gather
+
 
 class MpeTask(Task):
     """cn-N: ``mpe2.simple_spread_v3`` with N agents and N landmarks, 25 steps, discrete actions
@@ -126,10 +127,10 @@ def behaviour_knobs(task: Task, quality: str) -> dict:
     return {} if quality == "expert" else {"eps": MEDIUM_EPS.get(task.name, MEDIUM_EPS["cn"])}
 
 
-def behaviour_policy(task: Task, quality: str, seed: int) -> envs.Policy:
+def behaviour_policy(task: Task, quality: str, seed: int) -> core.Policy:
     """:class:`CnExpert`; medium = with ``MEDIUM_EPS`` random actions, medium-replay and random as
     ``envs.behaviour_policy`` says."""
-    return envs.with_exploration(CnExpert(task), quality, envs.behaviour_knobs(task, quality).get("eps", 0.0), seed)
+    return core.with_exploration(CnExpert(task), quality, behaviour_knobs(task, core.knobs_quality(quality)).get("eps", 0.0), seed)
 
 
 TASK_CLASS = MpeTask
