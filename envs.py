@@ -121,7 +121,8 @@ def main(argv=None) -> None:
     parser.add_argument("--quality", nargs="+", default=["medium"], choices=QUALITIES)
     parser.add_argument("--data-dir", default="data")
     parser.add_argument("--env", choices=env_names(), help="simulator (default: each task set's)")
-    parser.add_argument("--episodes", type=int, default=2000, help="trajectories per task and quality (1 ... 1,000,000)")
+    parser.add_argument("--episodes", type=int, default=2000,
+                        help="trajectories per task and quality (1 ... 1,000,000)")
     parser.add_argument("--seed", type=int, default=0, help="behaviour-policy seed, in [0, 2**32 - 1] as train.py's")
     args = parser.parse_args(argv)
     if not 1 <= args.episodes <= 10**6:                     # the bounds of train.py's --episodes
@@ -141,7 +142,8 @@ def main(argv=None) -> None:
     try:
         generate(args, parser)
     except KeyboardInterrupt:
-        print("\ninterrupted (Ctrl-C); dataset files are written whole or not at all, so rerun the command", file=sys.stderr)
+        print("\ninterrupted (Ctrl-C); dataset files are written whole or not at all, so rerun the command",
+              file=sys.stderr)
         raise SystemExit(130) from None
 
 
@@ -155,7 +157,8 @@ def generate(args, parser) -> None:
         for name in task_set.train:
             task = get_task(name, env)
             if bad := [q for q in args.quality if q not in task_qualities(task)]:
-                parser.error(f"--quality {' '.join(bad)}: {set_name} datasets come in {', '.join(task_qualities(task))}")
+                parser.error(f"--quality {' '.join(bad)}: {set_name} datasets come in "
+                             f"{', '.join(task_qualities(task))}")
             for quality in args.quality:
                 if (name, env, quality) in seen:                     # 3m is in two task sets
                     continue
@@ -170,8 +173,9 @@ def generate(args, parser) -> None:
                 wins = datasets.dataset_wins(path, task, data)
                 props = datasets.dataset_properties(data, wins)
                 paper = paper_table.get(name, {}).get(quality, (None, None, None))
-                rows.append((name, quality, props, datasets.stream_quarters(wins) if quality == "medium-replay" else "-",
-                             paper, float(datasets.read_attrs(path).get("generation_seconds", float("nan")))))
+                rows.append((name, quality, props,
+                             datasets.stream_quarters(wins) if quality == "medium-replay" else "-", paper,
+                             float(datasets.read_attrs(path).get("generation_seconds", float("nan")))))
     fmt = lambda x, spec: "N/A" if x is None or x != x else format(x, spec)     # none, or NaN (MaMuJoCo: no wins)
     print(f"\n{'Task':<17}{'Quality':<15}{'# Traj.':>8}{'Return':>8}{'Win rate':>10}{'Length':>8}"
           f"{'Win rate by quarter':>22}{'Paper # traj.':>15}{'Paper return':>14}{'Paper win rate':>16}{'Gen. s':>8}")

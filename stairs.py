@@ -101,6 +101,12 @@ class StairsConfig(TaskSizes):
     def __post_init__(self):
         check_config(self)
 
+    def changes(self, part: str) -> tuple[str, ...]:
+        """"field=value" of each field of a config subclass that changes `part` ("agent", "mixer",
+        "loss") away from the paper: none here. The paper's StairsAgent, make_mixer and stairs_loss
+        refuse a config that names any (check_paper), so an option is never silently ignored."""
+        return ()
+
     @property
     def n_his(self) -> int:
         """Number of history tokens: 2 (h_L, h_H) or 1 (h_L only, w/o Temporal / UPDeT)."""
@@ -145,7 +151,8 @@ class SpatialLayer(nn.Module):
         """z [R, L, D]; bias [R, 1, 1, L] additive attention bias (or None). Returns (out [R, L, D],
         attention weights [R, H, L, L] if want_attn else None)."""
         R, L, D = z.shape
-        q, k, v = self.qkv(z).view(R, L, 3, self.H, D // self.H).transpose(1, 3).unbind(2)  # [R, H, 3, L, Dh] -> 3 x [R, H, L, Dh]
+        q, k, v = (self.qkv(z).view(R, L, 3, self.H, D // self.H)
+                   .transpose(1, 3).unbind(2))  # [R, H, 3, L, Dh] -> 3 x [R, H, L, Dh]
         y, attn = self.attend(q, k, v, None if bias is None else bias.to(q.dtype), want_attn)
         y = y.transpose(1, 2).reshape(R, L, D)                                          # [R, H, L, Dh] -> [R, L, D]
         x = self.ln1(z + self.proj(y))
@@ -181,7 +188,8 @@ def token_keep_mask(shape: tuple[int, ...], n_oa: int, n_en: int, p: float,
     """
     need(0.0 <= p < 1.0, f"p must be in [0, 1), got {p!r}")
     need(target_entity is None or target_entity.shape == tuple(shape),
-         f"target_entity must have shape {tuple(shape)}, got {None if target_entity is None else tuple(target_entity.shape)}")
+         f"target_entity must have shape {tuple(shape)}, got "
+         f"{None if target_entity is None else tuple(target_entity.shape)}")
     K = n_own + n_oa + n_en
     keep = torch.rand(*shape, K, generator=generator, device=device) >= p     # [*shape, K]
     keep[..., :n_own] = True                                                    # (1) own token(s)
@@ -220,13 +228,10 @@ class SpatioTemporal(nn.Module):
     """The trunk every STAIRS network shares: Spatial-Former layers theta_1..theta_M with recursions
     (eq. 3) and dual FFN (eq. 5), and the temporal module g(.; psi) (eq. 4). Subclasses give the token
     embeddings of eq. (2) (`embed`, created first) and the head (`step`): StairsAgent, JointNet."""
-    layer_type = SpatialLayer
-    paper_part = "agent"           # check_paper: this class implements the paper's agent only
+    layer_type = SpatialLayer      # the class of theta_l
 
     def __init__(self, cfg: StairsConfig, embeddings: dict[str, nn.Module]):
         super().__init__()
-        if self.paper_part:
-            check_paper(cfg, self.paper_part, type(self).__name__)
         self.cfg, D = cfg, cfg.embed_dim
         for name, module in embeddings.items():                           # eq. (2)
             setattr(self, name, module)
@@ -246,7 +251,8 @@ class SpatioTemporal(nn.Module):
         return attention_bias(keep, self.cfg.n_his)
 
     def f(self, l: int, j: int, x: torch.Tensor, bias, want_attn: bool):
-        """f(x; theta_l) at recursion j of layer l (eq. 3): (z^l_{j+1} [R, L, D], attention or None)."""
+        """z^l_{j+1} = f(x; theta_l) with x = z^l_j + z^{l-1} (eq. 3, its indices l and j):
+        (z^l_{j+1} [R, L, D], attention or None)."""
         return self.layers[l](x, bias, want_attn)
 
     def spatial(self, e: torch.Tensor, h_L, h_H, bias=None, want_attn: bool = False):
@@ -257,9 +263,9 @@ class SpatioTemporal(nn.Module):
         z = torch.cat([e, torch.stack(his, 1)], 1)                             # z^0: [R, L, D]
         attns = [] if want_attn else None
         for l, nu_l in enumerate(self.cfg.nu):
-            z_prev = z                                                         # z^{l-1}
-            for j in range(nu_l):                                              # z^l_0 = 0: z^l_0 + z^{l-1} = z^{l-1}
-                z_l, a = self.f(l, j, z_prev if j == 0 else z_l + z_prev, bias, want_attn)
+            z_prev, z_l = z, None                                              # z^{l-1}; z^l_0 = 0
+            for j in range(nu_l):                                              # z^l_0 + z^{l-1} = z^{l-1}
+                z_l, a = self.f(l, j, z_prev if z_l is None else z_l + z_prev, bias, want_attn)
                 if want_attn:
                     attns.append(a)
             z = z_l                                                            # z^l = z^l_{nu_l}
@@ -279,6 +285,8 @@ class StairsAgent(SpatioTemporal):
     """Local Q-network Q(o^i_{0:t}, .): entity embeddings, Spatial-Former, temporal module, Q head."""
 
     def __init__(self, cfg: StairsConfig):
+        if type(self) is StairsAgent:                                          # a subclass answers for its own
+            check_paper(cfg, "agent", "StairsAgent")
         D = cfg.embed_dim
         super().__init__(cfg, dict(W_own=nn.Linear(cfg.d_own, D), W_oa=nn.Linear(cfg.d_oa, D),
                                    W_en=nn.Linear(cfg.d_en, D)))  # eq. (2): one linear map per entity type
@@ -361,12 +369,13 @@ def unroll(agent: StairsAgent, own, oa, en, n_steps: torch.Tensor, keep: torch.T
     return unroll_tokens(agent, (own, oa, en), Ke, agent.n_actions(Ke), n_steps, keep, precision)[0]
 
 
-def unroll_tokens(net: SpatioTemporal, tokens: tuple, n_head: int, n_out: int, n_steps: torch.Tensor,
+def unroll_tokens(net: SpatioTemporal, tokens: tuple, n_head_tokens: int, n_out: int, n_steps: torch.Tensor,
                   keep: torch.Tensor | None = None, precision: str = "fp32", alt: tuple | None = None):
     """The outputs of `net.step` over whole episodes, for any STAIRS network (`unroll`, `joint_unroll`).
 
-    tokens: the raw token tensors of `net.embed`, each [B, T1, N, ...]; n_head goes to `net.step` (the
-    entity count of the discrete head, the own-joint count of JointNet), n_out is its output size;
+    tokens: the raw token tensors of `net.embed`, each [B, T1, N, ...]; n_head_tokens goes to `net.step`
+    (how many tokens its head reads: the entities of the discrete head, the own joints of the continuous
+    one), n_out is its output size;
     keep as in `unroll_plain`. `alt`: other tokens of the same shapes, stepped with the histories of
     `tokens` (net(tau_t, x_alt): the critic's value of another action after the dataset's history).
     Returns (out [B, T1, N, n_out], out of alt or None) in the model's dtype (also under "bf16"
@@ -398,7 +407,7 @@ def unroll_tokens(net: SpatioTemporal, tokens: tuple, n_head: int, n_out: int, n
                 break
             R = n_t * N
             rep = lambda x: x if x is None or V == 1 else x.repeat(V, *[1] * (x.dim() - 1))  # [R, ...] -> [V*R, ...]
-            out = net.step(torch.cat([x[t].reshape(R, K, D) for x in e_steps]), n_head,  # [V*R, K, D]
+            out = net.step(torch.cat([x[t].reshape(R, K, D) for x in e_steps]), n_head_tokens,  # [V*R, K, D]
                            rep(h_L[:R]), rep(None if h_H is None else h_H[:R]), t,
                            None if bias_steps is None else rep(bias_steps[t]))
             h_L, h_H = out.h_L[:R], None if out.h_H is None else out.h_H[:R]     # histories of `tokens` only
@@ -459,7 +468,7 @@ class QattenMixer(nn.Module):
 
 
 def make_mixer(cfg: StairsConfig) -> nn.Module:
-    """The paper's mixer, Qatten (`stairs_public.make_mixer` also builds the public code's)."""
+    """The paper's mixer, Qatten."""
     check_paper(cfg, "mixer", "make_mixer")
     return QattenMixer(cfg)
 
@@ -650,17 +659,18 @@ def check_config(c: StairsConfig, entities: bool = True):
     need(0.0 <= c.gamma <= 1.0, f"gamma must be in [0, 1], got {c.gamma!r}")
     need(c.regulariser in ("bc", "conservative"), f"regulariser must be 'bc' or 'conservative', got {c.regulariser!r}")
     for name in ("mixer_heads", "mixer_dim"):
-        need(isinstance(getattr(c, name), int) and getattr(c, name) >= 1, f"{name} must be an integer >= 1, got {getattr(c, name)!r}")
+        need(isinstance(getattr(c, name), int) and getattr(c, name) >= 1,
+             f"{name} must be an integer >= 1, got {getattr(c, name)!r}")
     need(0.0 <= c.lam < math.inf, f"lam (the regulariser's weight) must be a finite number >= 0, got {c.lam!r}")
     need(0.0 < c.lr < math.inf, f"lr must be a finite number > 0, got {c.lr!r}")
 
 
 def check_paper(cfg: StairsConfig, part: str, what: str):
-    """`what` implements the paper's `part` ("agent", "mixer", "loss") only: a config that selects the
-    public code's options for it (`stairs_public.PublicConfig.public_options`) is refused, not ignored."""
-    other = cfg.public_options(part) if hasattr(cfg, "public_options") else []
-    need(not other, f"{what} is the paper's; {', '.join(other)} selects the authors' public code, which "
-         "stairs_public implements for the discrete model (stairs_public.make_agent, make_mixer, stairs_loss)")
+    """`what` implements the paper's `part` ("agent", "mixer", "loss") only: a config whose fields
+    change that part (`StairsConfig.changes`) is refused, not ignored."""
+    other = cfg.changes(part)
+    need(not other, f"{what} is the paper's {part}; {', '.join(other)} changes it: build it with "
+         f"{type(cfg).__module__}'s own classes")
 
 
 def check_tokens(c: StairsConfig, own, oa, en):
@@ -683,7 +693,8 @@ def check_steps(n_steps: torch.Tensor, B: int, T1: int):
 
 
 def check_state_sizes(cfg: StairsConfig, mixer: str):
-    need(cfg.d_state_ally >= 1 and cfg.d_state_en >= 1, f"{mixer} needs d_state_ally >= 1 and d_state_en >= 1 in the config")
+    need(cfg.d_state_ally >= 1 and cfg.d_state_en >= 1,
+         f"{mixer} needs d_state_ally >= 1 and d_state_en >= 1 in the config")
 
 
 # field -> (dims, dtype kind) of a Batch; B, T1, N, Ka, Ke are fixed by the first field that has them
@@ -723,7 +734,8 @@ def check_batch(batch: Batch, cfg: StairsConfig):
     [+ Ke]), and every action in [0, A) on real steps. Shapes and dtypes only (it runs at every update)."""
     sizes = {"d_own": cfg.d_own, "d_oa": cfg.d_oa, "d_en": cfg.d_en}
     sizes.update({k: d for k, d in (("d_sa", cfg.d_state_ally), ("d_se", cfg.d_state_en)) if d >= 1})
-    Ke = batch.en.shape[-2] if isinstance(batch.en, torch.Tensor) and batch.en.dim() >= 2 else 0  # (en is checked before avail)
+    # (en is checked before avail)
+    Ke = batch.en.shape[-2] if isinstance(batch.en, torch.Tensor) and batch.en.dim() >= 2 else 0
     A = sizes["A"] = cfg.n_base_actions + (Ke if cfg.entity_actions else 0)
     check_fields(batch, BATCH_LAYOUT, sizes,
                  {"A": f" (A = n_base_actions + Ke = {cfg.n_base_actions} + {Ke})" if cfg.entity_actions else ""})

@@ -90,7 +90,8 @@ def parse_args(argv=None):
                                                  "(default: a local Ray on this machine)")
     p.add_argument("--num-cpus", type=int, default=os.cpu_count(), help="CPUs of the local Ray")
     p.add_argument("--cpus-per-trial", type=int, default=1, help="CPUs Ray reserves per trial (= its torch threads)")
-    p.add_argument("--gpus-per-trial", type=float, default=1.0, help="GPUs per trial when it runs on cuda (0.5: two per GPU)")
+    p.add_argument("--gpus-per-trial", type=float, default=1.0,
+                   help="GPUs per trial when it runs on cuda (0.5: two per GPU)")
     p.add_argument("--public-option", nargs="+", default=["none"], choices=["none", *stairs_public.PUBLIC_CODE],
                    help="an axis of the grid: the public code's options (stairs_public.PUBLIC_CODE, (a)-(f) "
                         "and double_q) switched on one at a time, 'none' = the paper (default); a trial with "
@@ -106,9 +107,11 @@ def check_sweep_args(ns):
     train.check_value("--cpus-per-trial", ns.cpus_per_trial, train.at_least(1))
     if not ns.address and ns.cpus_per_trial > ns.num_cpus:                      # a cluster's CPUs are its own
         train.fail(f"--cpus-per-trial {ns.cpus_per_trial}: must be between 1 and --num-cpus ({ns.num_cpus})")
-    train.check_value("--gpus-per-trial", ns.gpus_per_trial, ((lambda v: v > 0), "a number > 0 (0.5: two trials per GPU)"))
+    train.check_value("--gpus-per-trial", ns.gpus_per_trial,
+                      ((lambda v: v > 0), "a number > 0 (0.5: two trials per GPU)"))
     if ns.threads > ns.cpus_per_trial:
-        train.fail(f"--threads {ns.threads} exceeds --cpus-per-trial {ns.cpus_per_trial}: trials would oversubscribe cores")
+        train.fail(f"--threads {ns.threads} exceeds --cpus-per-trial {ns.cpus_per_trial}: "
+                   "trials would oversubscribe cores")
 
 
 def make_trials(ns) -> list[Trial]:
@@ -217,7 +220,8 @@ def start_ray(ns, out: Path):
             ray.init(address=ns.address, runtime_env={"working_dir": str(ROOT), "excludes": excludes},
                      log_to_driver=False, logging_level=logging.WARNING)
         except ConnectionError as e:
-            train.fail(f"--address {ns.address}: {e}: {str(e.__cause__).strip().splitlines()[-1] if e.__cause__ else ''}")
+            train.fail(f"--address {ns.address}: {e}: "
+                       f"{str(e.__cause__).strip().splitlines()[-1] if e.__cause__ else ''}")
     else:
         ray.init(address="local", num_cpus=ns.num_cpus, include_dashboard=False, log_to_driver=False,
                  logging_level=logging.WARNING, object_store_memory=200 * 2**20)
@@ -252,7 +256,7 @@ def execute(pending: list[Trial], ns, out: Path) -> tuple[dict, dict]:
             t, attempt = refs.pop(ref)
             try:
                 res = ray.get(ref)
-            except Exception as e:                                                 # the task's error, or a lost worker/node
+            except Exception as e:                                   # the task's error, or a lost worker/node
                 err = describe(e)
                 if attempt == 1:
                     bar.write(f"{t.name}: failed ({err}); retrying once")
@@ -281,7 +285,7 @@ def execute(pending: list[Trial], ns, out: Path) -> tuple[dict, dict]:
 
 
 def describe(e: Exception) -> str:
-    cause = getattr(e, "cause", None) or e                                         # RayTaskError wraps the task's exception
+    cause = getattr(e, "cause", None) or e                           # RayTaskError wraps the task's exception
     return f"{type(cause).__name__}: {str(cause).strip().splitlines()[-1] if str(cause).strip() else ''}"
 
 

@@ -1,9 +1,9 @@
 """Multi-task offline training and evaluation of STAIRS-Former (and its ablations / UPDeT-m).
 
     python train.py --task-set marine_easy                 # paper budget, SMAX, medium data
-    python train.py --task-set marine_easy --quality medium --steps 30 --eval-interval 30 --eval-episodes 16  # quick run (README)
+    python train.py --task-set marine_easy --steps 30 --eval-interval 30 --eval-episodes 16   # the README's quick run
     python train.py --eval-only runs/<run>/seed0/ckpt.pt   # evaluate a checkpoint
-    python train.py --world examples/tag_world.py --task-set tag --quality expert   # a world of your own (docs/own-world.md)
+    python train.py --world examples/tag_world.py --task-set tag --quality expert   # docs/own-world.md
 
 The loop is the authors' public code's: every iteration shuffles the training tasks and makes one
 update per task on 32 whole episodes of that task. What an update is belongs to the learner of the
@@ -54,7 +54,7 @@ from tqdm import tqdm
 import envs
 import stairs
 from training import algorithms, attention, learners, report
-from training.checkpoint import StopRequest, load_checkpoint, save_checkpoint
+from training.checkpoint import FORMAT, StopRequest, load_checkpoint, migrate, save_checkpoint
 from worlds import datasets
 from worlds.files import (
     TMP_NAME,
@@ -71,15 +71,20 @@ class Args:
     """Command-line arguments (each field is a flag: `task_set` -> `--task-set`)."""
     task_set: str = field(default="marine_easy", metadata={"help": "task set: " + ", ".join(envs.TASK_SETS)})
     quality: str = field(default="medium", metadata={"help": "dataset quality: " + ", ".join(envs.QUALITIES)})
-    algo: str = field(default="stairs", metadata={"help": "stairs, an ablation (stairs.ABLATIONS) or a baseline: " + ", ".join(stairs.ALGOS)
+    algo: str = field(default="stairs", metadata={"help": "stairs, an ablation (stairs.ABLATIONS) or a baseline: "
+                                                   + ", ".join(stairs.ALGOS)
                                                    + " (halfcheetah: updet-bc = UPDeT + TD3+BC instead of updet-m), "
                                                    + ", ".join(algorithms.BASELINES) + " (their own modules)"})
-    seed: list = field(default_factory=lambda: [0], metadata={"help": "one or more distinct seeds; several give mean +- sample std"})
+    seed: list = field(default_factory=lambda: [0],
+                       metadata={"help": "one or more distinct seeds; several give mean +- sample std"})
     steps: int = field(default=30000, metadata={"help": "training steps; one step = one update per training task "
-                                                "(paper: 30,000; the public code's total of 30,000 updates = 10,000 here)"})
-    env: str = field(default="", metadata={"help": "simulator: smax (default for StarCraft sets), smac (needs StarCraft II), grid (default for cn), mpe (cn in mpe2)"})
+                                                "(paper: 30,000; the public code's total of 30,000 updates "
+                                                "= 10,000 here)"})
+    env: str = field(default="", metadata={"help": "simulator: smax (default for StarCraft sets), smac (needs "
+                                           "StarCraft II), grid (default for cn), mpe (cn in mpe2)"})
     data_dir: str = field(default="data", metadata={"help": "where datasets are cached (generated on first use)"})
-    episodes: int = field(default=2000, metadata={"help": "trajectories per task and quality when generating a dataset"})
+    episodes: int = field(default=2000,
+                          metadata={"help": "trajectories per task and quality when generating a dataset"})
     out: str = field(default="runs", metadata={"help": "parent folder of run directories"})
     device: str = field(default="auto", metadata={"help": "auto (cuda when available), cpu or cuda"})
     resume: str = field(default="", metadata={"help": "continue a run from its ckpt.pt (exact: same RNG streams)"})
@@ -92,23 +97,29 @@ class Args:
                                              "on a CPU (README)"})
     target_interval: int = field(default=80, metadata={"help": "updates between hard target-network copies"})
     grad_clip: float = field(default=10.0, metadata={"help": "gradient-norm clip"})
-    eval_interval: int = field(default=500, metadata={"help": "training steps between evaluations (0: only at the end)"})
+    eval_interval: int = field(default=500,
+                               metadata={"help": "training steps between evaluations (0: only at the end)"})
     eval_episodes: int = field(default=32, metadata={"help": "greedy episodes per task per evaluation"})
-    public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(f), see models/stairs_public.py"})
-    cfg: list = field(default_factory=list, metadata={"help": "override a field of the model's config (stairs_public.PublicConfig, stairs_td3bc.TD3BCConfig or a baseline's), KEY=VALUE (repeatable), e.g. T_H=5"})
-    attention_task: str = field(default="", metadata={"help": "task of attention.png (default: first training task and first unseen task)"})
-    threads: int = field(default=1, metadata={"help": "torch threads (0: all cores). 1 is robust: beside one other busy process "
-                                                  "2 threads made a 3m update 12x slower; idle, 2 threads gain 1.25-1.4x "
-                                                  "(tools/bench.py, README Speed)"})
-    overlap: bool = field(default=False, metadata={"help": "run the target pass on a second thread during the online pass "
-                                                     "(1.27x on 10m-sized batches at --threads 1; slower on 3m-sized ones)"})
+    public_code: bool = field(default=False, metadata={"help": "the authors' public-code options (a)-(f), see "
+                                                       "models/stairs_public.py"})
+    cfg: list = field(default_factory=list, metadata={"help": "override a field of the model's config "
+                                                      "(stairs_public.PublicConfig, stairs_td3bc.TD3BCConfig or a "
+                                                      "baseline's), KEY=VALUE (repeatable), e.g. T_H=5"})
+    attention_task: str = field(default="", metadata={"help": "task of attention.png (default: first training task "
+                                                      "and first unseen task)"})
+    threads: int = field(default=1, metadata={"help": "torch threads (0: all cores). 1 is robust: beside one other "
+                                              "busy process 2 threads made a 3m update 12x slower; idle, 2 threads "
+                                              "gain 1.25-1.4x (tools/bench.py, README Speed)"})
+    overlap: bool = field(default=False, metadata={"help": "run the target pass on a second thread during the online "
+                                                   "pass (1.27x on 10m-sized batches at --threads 1; slower on "
+                                                   "3m-sized ones)"})
     precision: str = field(default="fp32", metadata={"help": "compute precision of the agents: fp32 (paper) or bf16 "
                                                        "(autocast: AMX on recent x86 CPUs, tensor cores on CUDA)"})
     save_interval: int = field(default=250, metadata={"help": "training steps between checkpoints"})
     obs_norm: bool = field(default=False, metadata={"help": "continuous task sets: TD3+BC's state normalisation "
-                                                    "(Fujimoto & Gu 2021, sec. 5; the paper does not say): joint tokens' "
-                                                    "(qpos, qvel) and the mixer's state to zero mean and unit std over "
-                                                    "the source datasets (datasets.obs_stats)"})
+                                                    "(Fujimoto & Gu 2021, sec. 5; the paper does not say): joint "
+                                                    "tokens' (qpos, qvel) and the mixer's state to zero mean and unit "
+                                                    "std over the source datasets (datasets.obs_stats)"})
     no_tensorboard: bool = field(default=False, metadata={"help": "do not write the TensorBoard event file "
                                                           "(RUN/seed<k>/tensorboard: every training record and "
                                                           "evaluation, the configuration; tensorboard --logdir runs)"})
@@ -234,8 +245,8 @@ def load_task_data(args: Args, env: str, task_set: envs.TaskSet, device) -> tupl
     writable_folder("--data-dir", data_dir)
     try:
         return datasets.load_stores(task_set, env, args.quality, data_dir, args.episodes, args.obs_norm, device)
-    except (ValueError, RuntimeError) as e:      # no dataset and no way to make one (MaMuJoCo, SMAC without SC2),
-        fail(str(e))                             # or a file that is not a dataset of the task (worlds/datasets.py names it)
+    except (ValueError, RuntimeError) as e:  # no dataset and no way to make one (MaMuJoCo, SMAC without SC2),
+        fail(str(e))                         # or a file that is not a dataset of the task (worlds/datasets.py names it)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -256,7 +267,7 @@ def evaluate(agent, env: str, task_names, n_episodes: int, seed: int, device, no
             task = envs.get_task(name, env)
             torch.manual_seed(seed + k)
             policy = algorithms.learner_type(task, algo).acting(agent, task, device, norm)
-            _, stats = task.rollout(policy, n_episodes, seed=seed * 1000 + k, progress=False)
+            _, stats = task.rollout(policy, n_episodes, seed=learners.evaluation_seed(seed, k), progress=False)
             out[name] = {"win_rate": float(stats["win_rate"]), "return": float(stats["return"]),
                          "length": float(stats["length"])}
     finally:
@@ -291,7 +302,8 @@ def field_defaults(cls) -> dict:
 
 SPEED_ONLY = ("threads", "overlap", "device")   # flags that change how fast a run goes, not what it computes
 LOGGING_ONLY = ("no_tensorboard",)              # flags that change what a run logs, not what it computes
-RESUME_MAY_CHANGE = ("steps", "eval_interval", "save_interval", *SPEED_ONLY, *LOGGING_ONLY)   # a resume's schedule, speed, logs
+RESUME_MAY_CHANGE = ("steps", "eval_interval", "save_interval",
+                     *SPEED_ONLY, *LOGGING_ONLY)  # a resume's schedule, speed, logs
 LOG_EVERY = 20                                  # a training record in metrics.jsonl every LOG_EVERY updates
 
 
@@ -355,8 +367,9 @@ class Run:
         rng = {"numpy": self.np_rng.bit_generator.state, "torch": torch.get_rng_state(), "python": random.getstate(),
                "dropout": self.gen.get_state()}
         learner = clone_tree(self.learner.state_dict()) if keep else self.learner.state_dict()
-        return {**learner, "args": self.seed_args(), "config": asdict(self.learner.cfg), "update": self.update,
-                "order": list(self.order), "rng": rng, "history": list(self.history), "obs_norm": self.norm}
+        return {**learner, "format": FORMAT, "args": self.seed_args(), "config": asdict(self.learner.cfg),
+                "update": self.update, "order": list(self.order), "rng": rng, "history": list(self.history),
+                "obs_norm": self.norm}
 
     def save(self, state: dict | None = None):
         """Write the checkpoint: this moment's state, or `state` (one kept by `state(keep=True)`)."""
@@ -365,10 +378,11 @@ class Run:
     def restore(self, ckpt: dict):
         """Continue from a checkpoint of the same configuration (RunError naming what differs)."""
         kind = type(self.learner.cfg)
-        saved, cfg = {**field_defaults(kind), **learners.config_record(ckpt["config"], kind)}, asdict(self.learner.cfg)
+        saved, cfg = migrate(ckpt, kind)["config"], asdict(self.learner.cfg)
         diff = differing(saved, cfg) + differing(comparable(ckpt["args"]), comparable(self.seed_args()))
         if diff:
-            fail(f"--resume {self.args.resume}: checkpoint was made with another configuration (differs in: {', '.join(diff)})")
+            fail(f"--resume {self.args.resume}: checkpoint was made with another configuration "
+                 f"(differs in: {', '.join(diff)})")
         try:
             self.learner.load_state_dict(ckpt)
         except KeyError as e:
@@ -437,8 +451,7 @@ def start_run(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: 
                  f"of --steps {args.steps}; resume with --steps {resume['args']['steps']} or more")
     atomic_write(run_dir / "config.json", json.dumps(
         {"args": run.seed_args(), "model": asdict(cfg),
-         "parameters": {"agent": stairs.count_parameters(learner.policy),
-                        "mixer": stairs.count_parameters(learner.nets["mixer"])},
+         "parameters": learner.parameter_counts(),
          "datasets": props}, indent=2, default=str))
     return run
 
@@ -467,7 +480,7 @@ def train_step(run: Run) -> tuple[str, dict, torch.Tensor | float]:
     name = run.order[run.update % len(names)]
     store = run.stores[name]
     ep = run.np_rng.choice(len(store), size=min(args.batch_size, len(store)), replace=False)
-    batch = store.batch(ep, store.windows(ep, args.window, run.learner.cfg.T_H, run.np_rng), args.window) \
+    batch = store.batch(ep, store.windows(ep, args.window, run.learner.window_period, run.np_rng), args.window) \
         if args.window else store.batch(ep)
     info, gnorm = run.learner.update(batch, run.gen, run.update)
     run.update += 1
@@ -573,7 +586,8 @@ def train_stage(run: Run, stage: str, start: int, end: int, log, stop: StopReque
                      f"{run.ckpt} holds the state before it (update {run.update - 1}); metrics.jsonl has the update's "
                      "record. Check the dataset and the --cfg values (learning rate, loss weights)")
                 bar.set_postfix({k: f"{rec[k]:.3f}" for k in ("loss", "td") if k in rec} | {"ups": f"{ups:.2f}"})
-            if stage == "train" and ((eval_every and (run.update - start) % eval_every == 0) or run.update == run.total):
+            if stage == "train" and ((eval_every and (run.update - start) % eval_every == 0)
+                                     or run.update == run.total):
                 t_last += evaluate_now(run, bar, log)                          # updates/s excludes evaluation
             if run.update % save_every == 0:
                 run.save()
@@ -613,7 +627,8 @@ def evaluate_now(run: Run, bar, log) -> float:
     log.write(json.dumps({"update": run.update, "eval": res, "eval_episodes_per_s": eps}) + "\n")
     src = np.mean([res[n][key] for n in ts.train])
     uns = [res[n][key] for n in ts.eval if n not in ts.train]
-    board_scalars(run.board, f"eval/{key}", {"source_avg": scale * src, **({"unseen_avg": scale * np.mean(uns)} if uns else {}),
+    board_scalars(run.board, f"eval/{key}", {"source_avg": scale * src,
+                                             **({"unseen_avg": scale * np.mean(uns)} if uns else {}),
                                              **{n: scale * res[n][key] for n in ts.eval}}, run.update)
     board_scalars(run.board, "eval", {"episodes_per_s": eps}, run.update)
     word, pct = ("win", "%") if key == "win_rate" else (key, "")
@@ -627,10 +642,10 @@ def finish_run(run: Run) -> dict:
     """The seed's summary (final evaluation, dormant ratio, peak memory) and pictures."""
     final = run.history[-1]["results"]
     any_store = next(iter(run.stores.values()))
-    extras = {"dormant_ratio": learners.dormant_ratio(run.learner, any_store, np.arange(min(64, len(any_store)))),
+    extras = {"dormant_ratio": learners.dormant_ratio(run.learner, any_store,
+                                                      np.arange(min(learners.DORMANT_EPISODES, len(any_store)))),
               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    if hasattr(run.learner, "summary"):                 # the learner's own diagnostics of its final networks
-        extras.update(run.learner.summary(run.stores))
+    extras.update(run.learner.summary(run.stores))      # the learner's own diagnostics of its final networks
     report.plot_learning_curve(run.history, run.task_set, run.dir / "learning_curve.png", run.dir / "metrics.jsonl",
                         run.learner.metric)
     if run.learner.draws_attention:   # attention.json, and attention.png of the first episode of two of its tasks
@@ -667,7 +682,7 @@ def behaviour_reference(args: Args, env: str, task_set, props: dict) -> dict:
         for k, name in enumerate(n for n in task_set.eval if n not in ref):
             task = envs.get_task(name, env)
             _, stats = task.rollout(envs.behaviour_policy(task, args.quality, seed=k), args.eval_episodes,
-                                    seed=10_000 + k, progress=False)
+                                    seed=learners.REFERENCE_SEED + k, progress=False)
             ref[name] = float(stats["win_rate"])
     return ref
 
@@ -744,18 +759,22 @@ def train_seeds(args: Args, device):
             fail(f"--resume {args.resume}: the checkpoint was made with other flags ({', '.join(diff)}); "
                  f"resume it with {resume_command(replace_fields(saved, args), Path(args.resume))}")
         seed_dir = Path(args.resume).resolve().parent
-        run_root = seed_dir.parent if seed_dir.name == f"seed{args.seed[0]}" else seed_dir   # files stay in its run folder
+        # files stay in its run folder
+        run_root = seed_dir.parent if seed_dir.name == f"seed{args.seed[0]}" else seed_dir
         dirs = {args.seed[0]: seed_dir}
     else:
         writable_folder("--out", Path(args.out))
-        run_root = claim_run_dir(Path(args.out), f"{task_set.name}-{args.quality}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
+        run_root = claim_run_dir(Path(args.out),
+                                 f"{task_set.name}-{args.quality}-{args.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
         dirs = {s: run_root / f"seed{s}" for s in args.seed}
     stores, props = load_task_data(args, env, task_set, device)                  # once, shared by all seeds
     per_seed = [run_seed(args, s, dirs[s], env, task_set, stores, props, resume, device) for s in args.seed]
     reference = behaviour_reference(args, env, task_set, props)
     title = f"{args.algo} on {task_set.name}, {args.quality} data, {args.steps} steps, seeds {args.seed} ({env})"
-    md, rows = report.results_table(per_seed, task_set, reference, title, algorithms.metric(envs.get_task(task_set.train[0], env)))
-    report.write_results(run_root, md, rows, {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
+    md, rows = report.results_table(per_seed, task_set, reference, title,
+                                    algorithms.metric(envs.get_task(task_set.train[0], env)))
+    report.write_results(run_root, md, rows,
+                         {"args": asdict(args), "dormant_ratio": [r["dormant_ratio"] for r in per_seed]})
     print("\n" + md + f"\n\nrun directory: {run_root}")
 
 

@@ -73,7 +73,8 @@ class TagTask(Task):
         return gather(state, np.arange(2 * N).reshape(N, 2)), gather(state, 2 * N + np.arange(3 * M).reshape(M, 3))
 
     def positions(self, state: np.ndarray):
-        """state [..., 2N + 3M] -> hunters' cells int [..., N, 2], prey's cells int [..., M, 2], prey free bool [..., M]."""
+        """state [..., 2N + 3M] -> hunters' cells int [..., N, 2], prey's cells int [..., M, 2],
+        prey free bool [..., M]."""
         N, M, G = self.n_agents, self.n_entities, self.size
         hunters = np.rint(state[..., : 2 * N] * G).astype(np.int64).reshape(*state.shape[:-1], N, 2)
         prey = state[..., 2 * N:].reshape(*state.shape[:-1], M, 3)
@@ -137,7 +138,8 @@ class TagSimulator:
         ahead = self.hunters + MOVES[move]
         self.hunters = np.where(((ahead >= 0) & (ahead < G)).all(-1, keepdims=True), ahead, self.hunters)
         prey_ahead = self.prey[:, :, None] + MOVES                                      # [E, M, 5, 2]
-        gap = np.abs(prey_ahead[:, :, :, None] - self.hunters[:, None, None]).sum(-1).min(-1)   # [E, M, 5] to the nearest hunter
+        # [E, M, 5] to the nearest hunter
+        gap = np.abs(prey_ahead[:, :, :, None] - self.hunters[:, None, None]).sum(-1).min(-1)
         gap = np.where(((prey_ahead >= 0) & (prey_ahead < G)).all(-1), gap, -1)          # off the grid: never
         for e, rng in enumerate(self.rngs):                                              # one generator per episode
             go, pick = rng.random(M) < PREY_MOVES, (gap[e] + 0.5 * rng.random((M, 5))).argmax(-1)

@@ -105,12 +105,6 @@ class BCConfig(stairs.TaskSizes):
         need(isinstance(self.depth, int) and self.depth >= 1, f"depth must be an integer >= 1, got {self.depth!r}")
         agent_config(self)                                                      # StairsConfig's checks of the rest
 
-    @property
-    def T_H(self) -> int:
-        """The period of --window starts (EpisodeStore.windows): any step, as the policy's history
-        (UPDeT-m's one history token) is updated at every step."""
-        return 1
-
 
 def agent_config(cfg: BCConfig) -> stairs.StairsConfig:
     """The policy's config: the UPDeT-m configuration of `stairs.py` at BC-T's sizes."""
@@ -118,13 +112,14 @@ def agent_config(cfg: BCConfig) -> stairs.StairsConfig:
                               nu=(1,) * cfg.depth, ffn_mult=cfg.ffn_mult, tau=cfg.tau, lr=cfg.lr)
 
 
-def make_agent(cfg: BCConfig) -> stairs.StairsAgent:
+def build_agent(cfg: BCConfig) -> stairs.StairsAgent:
     return stairs.StairsAgent(agent_config(cfg))
 
 
 def check_data_actions(batch: stairs.Batch):
     """ValueError naming the first real (episode, step, agent) row whose dataset action is not available."""
-    ok = batch.avail.gather(-1, batch.actions.clamp(min=0)[..., None]).squeeze(-1) | ~batch.filled[..., None]  # [B, T1, N]
+    ok = (batch.avail.gather(-1, batch.actions.clamp(min=0)[..., None]).squeeze(-1)
+          | ~batch.filled[..., None])                                            # [B, T1, N]
     if not bool(ok.all()):
         b, t, i = (int(v) for v in (~ok).nonzero()[0])
         raise ValueError(f"bc_loss: the dataset's action {int(batch.actions[b, t, i])} of agent {i} at step {t} of "
@@ -146,7 +141,8 @@ def bc_loss(agent: stairs.StairsAgent, batch: stairs.Batch, public_ce: bool = Fa
     actions = batch.actions.masked_fill(~batch.filled[..., None], 0)             # [B, T1, N]
     if public_ce:  # every slot: the bootstrap one with its observation, zeros after it (as ODIS files store)
         after = torch.arange(T1, device=lens.device)[None] > lens[:, None]       # [B, T1]
-        own, oa, en = (x.masked_fill(after.view(B, T1, *[1] * (x.dim() - 2)), 0.0) for x in (batch.own, batch.oa, batch.en))
+        own, oa, en = (x.masked_fill(after.view(B, T1, *[1] * (x.dim() - 2)), 0.0)
+                       for x in (batch.own, batch.oa, batch.en))
         logits = stairs.unroll(agent, own, oa, en, torch.full_like(lens, T1), None, precision)   # [B, T1, N, A]
         counted = ~after
         counted[:, 1:] &= ~batch.terminated[:, :-1]                              # the authors' mask

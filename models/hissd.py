@@ -156,12 +156,8 @@ class HissdConfig(stairs.TaskSizes):
         stairs.need(0.0 < self.vq_decay < 1.0, f"vq_decay must be in (0, 1), got {self.vq_decay!r}")
         stairs.need(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma!r}")
         for name in ("beta", "td_weight", "weight_max", "commit_coef", "vq_eps", "lr", "pretrain_lr", "weight_decay"):
-            stairs.need(0 <= getattr(self, name) < math.inf, f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
-
-    @property
-    def T_H(self) -> int:
-        """No periodic history update (the trainer's --window starts a window at any step)."""
-        return 1
+            stairs.need(0 <= getattr(self, name) < math.inf,
+                        f"{name} must be a finite number >= 0, got {getattr(self, name)!r}")
 
 
 def layer_config(cfg: HissdConfig) -> stairs_public.PublicConfig:
@@ -508,7 +504,8 @@ def unroll_policy(agent: HissdAgent, tok: Tokens) -> PolicyUnroll:
     out = {k: [] for k in ("logits", "skill", "z_e", "code", "idx", "emb")}
     for t in range(T1):
         n, R = n_live(tok, t), n_live(tok, t) * N
-        q, plan, h_d, emb = agent.step(rows(tok.own, t, n), rows(tok.oa, t, n), rows(tok.en, t, n), h_plan[:R], h_dec[:R])
+        q, plan, h_d, emb = agent.step(rows(tok.own, t, n), rows(tok.oa, t, n), rows(tok.en, t, n),
+                                       h_plan[:R], h_dec[:R])
         h_plan, h_dec = carry(plan.h, h_plan), carry(h_d, h_dec)
         for k, v in (("logits", q), ("skill", plan.skill), ("z_e", plan.z_e), ("code", plan.code),
                      ("idx", plan.idx), ("emb", emb)):

@@ -116,7 +116,8 @@ class ODISConfig(stairs.TaskSizes):
     agent_id: bool = False         # obs_agent_id: agent i's id (i + 1 in id_length bits) in its own token (code: True)
     id_length: int = 4             #   (at most 2^id_length - 1 agents)
     state_last_action: bool = True  # the previous joint action in the skill encoder's ally entities (the
-                                    #   authors' StarCraft state; baselines.ODISLearner.config: on SMAX only, whose state lacks it)
+                                    #   authors' StarCraft state; baselines.ODISLearner.config: on SMAX only,
+                                    #   whose state lacks it)
     c_step: int = 1                # steps a skill is held (only 1 here)
     # -- stage 1: skill discovery
     pretrain_steps: int = 15000
@@ -136,22 +137,19 @@ class ODISConfig(stairs.TaskSizes):
     hypernet_dim: int = 64
 
     def __post_init__(self):
-        need(self.c_step == 1, f"c_step must be 1 (skills held for several steps are not implemented), got {self.c_step!r}")
-        need(isinstance(self.skill_dim, int) and self.skill_dim >= 2, f"skill_dim must be an integer >= 2, got {self.skill_dim!r}")
+        need(self.c_step == 1,
+             f"c_step must be 1 (skills held for several steps are not implemented), got {self.c_step!r}")
+        need(isinstance(self.skill_dim, int) and self.skill_dim >= 2,
+             f"skill_dim must be an integer >= 2, got {self.skill_dim!r}")
         need(isinstance(self.depth, int) and self.depth >= 1, f"depth must be an integer >= 1, got {self.depth!r}")
-        need(isinstance(self.id_length, int) and self.id_length >= 1, f"id_length must be an integer >= 1, got {self.id_length!r}")
+        need(isinstance(self.id_length, int) and self.id_length >= 1,
+             f"id_length must be an integer >= 1, got {self.id_length!r}")
         need(isinstance(self.pretrain_steps, int) and self.pretrain_steps >= 0,
              f"pretrain_steps must be an integer >= 0, got {self.pretrain_steps!r}")
         for name in ("beta", "coef_conservative", "coef_dist"):
             need(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)!r}")
         need(self.gumbel_tau > 0, f"gumbel_tau must be > 0, got {self.gumbel_tau!r}")
         stairs_config(self)                                                   # the shared fields' checks
-
-    @property
-    def T_H(self) -> int:
-        """The period of --window starts (EpisodeStore.windows): any step, as no history update of
-        ODIS is periodic."""
-        return 1
 
     @property
     def action_dims(self) -> tuple[int, int]:
@@ -294,7 +292,8 @@ class EntityTransformer(nn.Module):
 
     def check_inputs(self, own, oa, en, *extra):
         for name, x, d in (("own", own, self.d_own), ("oa", oa, self.odis.d_oa), ("en", en, self.d_en)):
-            need(x.shape[-1] == d, f"{name} tokens must have {d} features (odis.observation_tokens), got {tuple(x.shape)}")
+            need(x.shape[-1] == d,
+                 f"{name} tokens must have {d} features (odis.observation_tokens), got {tuple(x.shape)}")
         need(own.shape[:-1] == oa.shape[:-2] == en.shape[:-2],
              f"leading dims differ: own {tuple(own.shape)}, oa {tuple(oa.shape)}, en {tuple(en.shape)}")
 
@@ -370,7 +369,8 @@ class ODISAgent(nn.Module):
         """q(z | s_t, a_t) logits [B, T1, N, Z]."""
         return self.skill_encoder(*state_tokens(batch, self.cfg))
 
-    def decode(self, batch: stairs.Batch, z: torch.Tensor, n_steps: torch.Tensor, precision: str = "fp32") -> torch.Tensor:
+    def decode(self, batch: stairs.Batch, z: torch.Tensor, n_steps: torch.Tensor,
+               precision: str = "fp32") -> torch.Tensor:
         """Action logits [B, T1, N, A] of p(a | tau_t, z_t), z [B, T1, N, Z]; zero for t >= n_steps
         (`precision`: the compute precision of stairs.unroll_tokens)."""
         Ke = batch.en.shape[-2]
@@ -389,9 +389,9 @@ class ODISAgent(nn.Module):
         return self.decode(batch, F.one_hot(z, self.cfg.skill_dim).to(self.q_skill.weight.dtype), lens)
 
 
-def make_mixer(cfg: ODISConfig) -> nn.Module:
+def build_mixer(cfg: ODISConfig) -> nn.Module:
     """The multi-task mixer (`stairs_public.MTQattnMixer`) or STAIRS-Former's Qatten (`mixer="qatten"`)."""
-    return stairs_public.make_mixer(stairs_config(cfg))
+    return stairs_public.build_mixer(stairs_config(cfg))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -501,7 +501,8 @@ def decoder_per_skill(agent: ODISAgent, batch: stairs.Batch) -> torch.Tensor:
     Z, lens = agent.cfg.skill_dim, batch.filled.sum(1)
     dt = agent.decoder.dtype
     with torch.no_grad():
-        return torch.stack([agent.decode(batch, F.one_hot(torch.full(batch.actions.shape, k, device=lens.device), Z).to(dt),
+        return torch.stack([agent.decode(batch,
+                                         F.one_hot(torch.full(batch.actions.shape, k, device=lens.device), Z).to(dt),
                                          lens) for k in range(Z)])
 
 

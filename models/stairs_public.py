@@ -2,9 +2,9 @@
 
 The released code of the paper differs from the paper's text in a few places. Each difference is a
 named config option (a field of `PublicConfig`, grouped in `PUBLIC_CODE` by letter, so that each can
-be switched on alone); `make_config(algo, public_code=True)` switches on all of them. The entry points here accept every
-configuration and fall back to the paper's code when no option of the public code is set:
-`make_agent`, `make_mixer`, `stairs_loss` (the trainer builds and trains through them).
+be switched on alone); `build_config(algo, public_code=True)` switches on all of them. The entry points
+here accept every configuration and fall back to the paper's code when no option of the public code is
+set: `build_agent`, `build_mixer`, `objective` (the trainer builds and trains through them).
 
     (a) `one_step_grad`: the first recursion of layer 1 runs under no_grad (a one-step gradient in
         the manner of hierarchical reasoning models: no gradient flows through z^1_1 into eq. (3)'s
@@ -58,7 +58,7 @@ PUBLIC_CODE = {
     "f": dict(mixer="mt_qattn"),
     "double_q": dict(double_q=True),
 }
-# the paper's values of PublicConfig's options, by the part of the model each changes (check_paper)
+# the paper's values of PublicConfig's options, by the part of the model each changes (`changes`)
 PAPER_VALUES = dict(one_step_grad=False, out_proj=False, gru_before_spatial=False, dropout_mode="remove",
                     mixer="qatten", bc_masked=True, bc_padded=False, double_q=False)
 PARTS = {"agent": ("one_step_grad", "out_proj", "gru_before_spatial", "dropout_mode"), "mixer": ("mixer",),
@@ -84,7 +84,8 @@ class PublicConfig(stairs.StairsConfig):
     def __post_init__(self):
         super().__post_init__()
         need = stairs.need
-        need(self.dropout_mode in ("remove", "attn_mask"), f"dropout_mode must be 'remove' or 'attn_mask', got {self.dropout_mode!r}")
+        need(self.dropout_mode in ("remove", "attn_mask"),
+             f"dropout_mode must be 'remove' or 'attn_mask', got {self.dropout_mode!r}")
         need(self.mixer in MIXERS, f"mixer must be one of {', '.join(MIXERS)}, got {self.mixer!r}")
         need(not (self.bc_padded and self.bc_masked), "bc_padded=True counts padded rows, which have no available "
              "action: it needs bc_masked=False (the public code masks neither)")
@@ -92,12 +93,12 @@ class PublicConfig(stairs.StairsConfig):
             need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1,
                  f"{name} must be an integer >= 1, got {getattr(self, name)!r}")
 
-    def public_options(self, part: str) -> list[str]:
+    def changes(self, part: str) -> tuple[str, ...]:
         """"key=value" of each option of `part` (PARTS) set to a value other than the paper's."""
-        return [f"{k}={getattr(self, k)!r}" for k in PARTS[part] if getattr(self, k) != PAPER_VALUES[k]]
+        return tuple(f"{k}={getattr(self, k)!r}" for k in PARTS[part] if getattr(self, k) != PAPER_VALUES[k])
 
 
-def make_config(algo: str = "stairs", public_code: bool = False, **kw) -> PublicConfig:
+def build_config(algo: str = "stairs", public_code: bool = False, **kw) -> PublicConfig:
     """`stairs.make_config` as a PublicConfig with, if `public_code`, every option of PUBLIC_CODE
     ((a)-(f), double Q); `kw` (the task-set sizes, single options, overrides) takes precedence."""
     public = {k: v for option in PUBLIC_CODE.values() for k, v in option.items()} if public_code else {}
@@ -106,7 +107,7 @@ def make_config(algo: str = "stairs", public_code: bool = False, **kw) -> Public
 
 def uses(cfg: stairs.StairsConfig, part: str) -> bool:
     """Whether cfg sets any option of `part` to a value other than the paper's (never for a plain StairsConfig)."""
-    return isinstance(cfg, PublicConfig) and bool(cfg.public_options(part))
+    return bool(cfg.changes(part))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -146,7 +147,6 @@ class PublicAgent(stairs.StairsAgent):
     (c) GRU before the spatial pass, (d) attention masked as key and query. The parameters (names,
     order of creation) are the paper agent's, plus `out_proj` before the Q head."""
     layer_type = PublicSpatialLayer
-    paper_part = None
 
     def build_head(self, cfg: stairs.StairsConfig):
         self.out_proj = nn.Linear(cfg.embed_dim, cfg.embed_dim) if cfg.out_proj else None   # (a)
@@ -172,7 +172,7 @@ class PublicAgent(stairs.StairsAgent):
         return (out if self.out_proj is None else self.out_proj(out)), h_L, h_H, attns  # (a)
 
 
-def make_agent(cfg: stairs.StairsConfig) -> stairs.StairsAgent:
+def build_agent(cfg: stairs.StairsConfig) -> stairs.StairsAgent:
     """The local Q-network of cfg: the paper's StairsAgent, or PublicAgent with (a), (c) or (d)."""
     return (PublicAgent if uses(cfg, "agent") else stairs.StairsAgent)(cfg)
 
@@ -201,7 +201,8 @@ class MTQattnMixer(nn.Module):
         E, Dm, Hd = cfg.mixer_entity_dim, cfg.mixer_dim, cfg.hypernet_dim
         self.W_sa, self.W_se = nn.Linear(cfg.d_state_ally, E), nn.Linear(cfg.d_state_en, E)
         self.W_q, self.W_k = nn.Linear(E, cfg.mixer_attn_dim), nn.Linear(E, cfg.mixer_attn_dim)
-        two_layer = lambda d_in, d_hid, d_out: nn.Sequential(nn.Linear(d_in, d_hid), nn.ReLU(inplace=True), nn.Linear(d_hid, d_out))
+        two_layer = lambda d_in, d_hid, d_out: nn.Sequential(nn.Linear(d_in, d_hid), nn.ReLU(inplace=True),
+                                                             nn.Linear(d_hid, d_out))
         self.hyper_w1 = two_layer(2 * E, Hd, Dm)                              # |.| -> W1_i >= 0
         self.hyper_w2 = two_layer(E, Hd, Dm)                                  # |.| -> w2 >= 0
         self.hyper_b1 = nn.Linear(E, Dm)
@@ -227,7 +228,7 @@ class MTQattnMixer(nn.Module):
         return (self.hyper_w2(e_s).abs() * h).sum(-1) + self.V(e_s).squeeze(-1)   # [M]
 
 
-def make_mixer(cfg: stairs.StairsConfig) -> nn.Module:
+def build_mixer(cfg: stairs.StairsConfig) -> nn.Module:
     """The mixer `cfg.mixer` names: the paper's Qatten (`stairs.make_mixer`) or (f) MTQattnMixer."""
     return MTQattnMixer(cfg) if uses(cfg, "mixer") else stairs.make_mixer(cfg)
 
@@ -288,7 +289,7 @@ def public_loss(agent, mixer, target_agent, target_mixer, batch: stairs.Batch,
     return stairs.total_loss(td, reg, cfg.lam, terms)
 
 
-def stairs_loss(agent, mixer, target_agent, target_mixer, batch: stairs.Batch,
+def objective(agent, mixer, target_agent, target_mixer, batch: stairs.Batch,
                 generator: torch.Generator | None = None, train: bool = True, precision: str = "fp32",
                 overlap: bool = False):
     """The objective of cfg: the paper's (`stairs.stairs_loss`) unless cfg sets a loss option of the

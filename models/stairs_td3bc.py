@@ -99,6 +99,7 @@ class JointNet(stairs.SpatioTemporal):
              own joints (`agent_q`), i.e. Linear(D, 1) of the mean of the own-joint outputs."""
 
     def __init__(self, cfg: StairsConfig, critic: bool = False):
+        stairs.check_paper(cfg, "agent", "JointNet")                  # the paper's trunk, no other option
         D = cfg.embed_dim
         super().__init__(cfg, dict(W_own=nn.Linear(cfg.d_own + int(critic), D), W_oa=nn.Linear(cfg.d_oa, D)))
         self.critic = critic
@@ -185,7 +186,8 @@ def smoothing_noise(shape, cfg: TD3BCConfig, generator=None, device=None, dtype=
 def build_td3bc(cfg: TD3BCConfig) -> nn.ModuleDict:
     """The TD3+BC networks: actor, twin critics with one mixer each, and a target copy of each
     (`target_actor`, `target_critic`, `target_mixer`; no autograd). cfg was validated when it was made."""
-    stairs.need(isinstance(cfg, TD3BCConfig), f"the continuous model needs a TD3BCConfig (make_td3bc_config), got {type(cfg).__name__}")
+    stairs.need(isinstance(cfg, TD3BCConfig),
+                f"the continuous model needs a TD3BCConfig (make_td3bc_config), got {type(cfg).__name__}")
     nets = nn.ModuleDict(dict(actor=JointNet(cfg), critic=nn.ModuleList(JointNet(cfg, critic=True) for _ in range(2)),
                               mixer=nn.ModuleList(stairs.make_mixer(cfg) for _ in range(2))))
     for name in ("actor", "critic", "mixer"):
@@ -337,7 +339,8 @@ def check_td3bc_config(c: TD3BCConfig):
     """The config fields of TD3+BC (the trunk's: `stairs.check_config`, run when a config is made)."""
     need = stairs.need
     need(c.action_space == "continuous", f"the TD3+BC model needs action_space='continuous', got {c.action_space!r}")
-    need(isinstance(c.policy_delay, int) and c.policy_delay >= 1, f"policy_delay must be an integer >= 1, got {c.policy_delay!r}")
+    need(isinstance(c.policy_delay, int) and c.policy_delay >= 1,
+         f"policy_delay must be an integer >= 1, got {c.policy_delay!r}")
     need(c.target_update in ("polyak", "hard"), f"target_update must be 'polyak' or 'hard', got {c.target_update!r}")
     need(0.0 < c.polyak <= 1.0, f"polyak must be in (0, 1], got {c.polyak!r}")
     need(c.policy_noise >= 0 and c.noise_clip >= 0,

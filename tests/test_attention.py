@@ -230,8 +230,9 @@ def test_tally_equals_a_loop_over_rows(w, seed):
     assert tally.sum == pytest.approx(want_sum, rel=1e-12, abs=1e-12)
 
 
-@pytest.mark.parametrize("algo, layers, types", [("stairs", ["layer1.rec1", "layer1.rec2", "layer2.rec1"], attention.TOKEN_TYPES),
-                                                  ("updet-m", ["layer1.rec1"], attention.TOKEN_TYPES[:4])])
+@pytest.mark.parametrize("algo, layers, types", [
+    ("stairs", ["layer1.rec1", "layer1.rec2", "layer2.rec1"], attention.TOKEN_TYPES),
+    ("updet-m", ["layer1.rec1"], attention.TOKEN_TYPES[:4])])
 def test_attention_stats_on_the_grid_world(algo, layers, types):
     task = envs.get_task("cn-2", "grid")
     agent = small_agent(task, algo=algo).float()
@@ -318,7 +319,8 @@ def test_every_trial_writes_attention_json_as_attention_stats_computes_it(cn_run
     final = json.loads((cn_run / "summary.json").read_text())["results"]
     for k, name in enumerate(ts.eval):                                        # the final evaluation's episodes
         _, _, res = attention.greedy_steps(agent, envs.get_task(name, env), 3, 0, k, "cpu")
-        assert (res["win_rate"], res["return"], res["length"]) == tuple(final[name][m] for m in ("win_rate", "return", "length"))
+        assert (res["win_rate"], res["return"], res["length"]) == tuple(final[name][m]
+                                                                        for m in ("win_rate", "return", "length"))
     assert {k: written[k] for k in ("per_task", "all")} == json.loads(json.dumps(again))
     before = (cn_run / "attention.json").read_bytes()
     figures.main(["stats", str(cn_run)])
@@ -334,7 +336,8 @@ def test_load_agent_names_a_model_without_the_token_layout(tmp_path):
                                       "args": {"algo": "stairs", "task_set": "halfcheetah"}})
     with pytest.raises(RunError, match="joint tokens, not STAIRS's token layout"):
         attention.load_agent(path)
-    checkpoint.save_checkpoint(path, {"model": {}, "config": {"odis_codebook": 8}, "args": {"algo": "odis", "task_set": "cn"}})
+    checkpoint.save_checkpoint(path, {"model": {}, "config": {"odis_codebook": 8},
+                                      "args": {"algo": "odis", "task_set": "cn"}})
     with pytest.raises(RunError, match="not a Q-network with STAIRS's token layout"):
         attention.load_agent(path)
 
@@ -412,7 +415,8 @@ def test_figure_commands_on_two_checkpoints(cn_run, tmp_path, capsys):
     size their layout gives (one row per agent per checkpoint x steps; one row per checkpoint x
     tasks), and a step past the episode is an error naming its steps."""
     _, args, _ = attention.load_agent(cn_run / "ckpt.pt")
-    updet = save_checkpoint_of(tmp_path / "updet.pt", small_agent(envs.get_task("cn-3", "grid"), algo="updet-m").float(),
+    updet = save_checkpoint_of(tmp_path / "updet.pt",
+                               small_agent(envs.get_task("cn-3", "grid"), algo="updet-m").float(),
                                {**args, "algo": "updet-m"})
     ckpts = ["--ckpt", str(cn_run / "ckpt.pt"), "--ckpt", str(updet)]
     figures.main(["temporal", *ckpts, "--task", "cn-3", "--steps", "0", "3", "6", "--out", str(tmp_path / "t.png")])
@@ -424,7 +428,8 @@ def test_figure_commands_on_two_checkpoints(cn_run, tmp_path, capsys):
     assert png_size(tmp_path / "a.png") == (round(100 * (2 * size + 1.4)), round(100 * (2 * size + 0.8)))
     assert "2 checkpoint(s) x 2 tasks" in capsys.readouterr().out
     with pytest.raises(RunError, match=r"has steps 0 \.\. "):
-        figures.temporal_command(attention_args(["temporal", *ckpts, "--task", "cn-3", "--steps", "500", "--out", "x.png"]))
+        figures.temporal_command(attention_args(["temporal", *ckpts, "--task", "cn-3", "--steps", "500",
+                                                 "--out", "x.png"]))
     with pytest.raises(SystemExit):
         figures.main(["temporal", *ckpts, "--task", "cn-3", "--layer", "3", "--out", str(tmp_path / "x.png")])
     assert "--layer 3: the model has 3 layer applications" in capsys.readouterr().err
@@ -503,7 +508,8 @@ def test_replay_reads_who_attacks_whom_and_the_attention_rows(smax_ckpt):
             if not ep.live[t, i, 0]:
                 assert np.isnan(rows[i]).all() and not [x for x in lines if x[0] == i]
                 continue
-            want = [ep.attn[t, i, 0, 0]] + [ep.attn[t, i, 0, 1 + others.index(j)] if j != i else np.nan for j in range(N)]
+            want = [ep.attn[t, i, 0, 0]] + [ep.attn[t, i, 0, 1 + others.index(j)] if j != i else np.nan
+                                            for j in range(N)]
             np.testing.assert_array_equal(rows[i], np.array(want + list(ep.attn[t, i, 0, N:])))
             mine = {u: w for a, u, w in lines if a == i}
             units = others + list(range(N, N + K))
@@ -543,13 +549,15 @@ def fake_sweep(out, entropies: dict[str, list[float]]):
             d = out / f"cn-expert-{algo}" / f"seed{seed}"
             d.mkdir(parents=True)
             r = {n: {"win_rate": 0.5, "return": 1.0, "length": 10.0} for n in ts.eval}
-            (d / "config.json").write_text(json.dumps({"args": {"task_set": "cn", "quality": "expert", "seed": seed, "steps": 4}}))
+            (d / "config.json").write_text(json.dumps({"args": {"task_set": "cn", "quality": "expert", "seed": seed,
+                                                                "steps": 4}}))
             (d / "metrics.jsonl").write_text("".join(json.dumps({"update": u, "eval": r}) + "\n" for u in (4, 8, 12))
                                              + json.dumps({"update": 12, "updates_per_s": 0.5}) + "\n")
             (d / "summary.json").write_text(json.dumps({"results": r, "dormant_ratio": 0.1}))
             if h is not None:
                 own = {"entropy": h, "history_mass": h / 2, "attacked_mass": None}
-                (d / "attention.json").write_text(json.dumps({"last_layer": "layer1.rec1", "all": {"layer1.rec1": {"own": own}}}))
+                (d / "attention.json").write_text(json.dumps({"last_layer": "layer1.rec1",
+                                                              "all": {"layer1.rec1": {"own": own}}}))
 
 
 def test_report_and_claims_show_the_attention_of_the_trials(tmp_path):
@@ -566,8 +574,10 @@ def test_report_and_claims_show_the_attention_of_the_trials(tmp_path):
     fmt = lambda v: f"{100 * np.mean(v):.1f} ± {100 * np.std(v, ddof=1):.1f}"
     assert f"| stairs (expert) | 2 | {fmt(ours)} | {fmt(np.array(ours) / 2)} | n/a |" in md
     assert f"| updet-m (expert) | 3 | {fmt(updet)} |" in md
-    assert f"| stairs (expert) | layer1.rec1 | own | 2 | {fmt(ours)} | {fmt(np.array(ours) / 2)} | n/a |" in md  # folded table
-    assert "attention of the final greedy policy" in (results / "cn-sweep" / "cn-expert-stairs" / "results.md").read_text()
+    # folded table
+    assert f"| stairs (expert) | layer1.rec1 | own | 2 | {fmt(ours)} | {fmt(np.array(ours) / 2)} | n/a |" in md
+    assert "attention of the final greedy policy" in (results / "cn-sweep" / "cn-expert-stairs"
+                                                      / "results.md").read_text()
     claim = [c for c in pages.CLAIMS if c[6] == "attention" and c[2:4] == ("cn", "expert")]
     (row,) = pages.claim_rows(results, claim)
     a, b = 100 * np.array(updet), 100 * np.array(ours)
@@ -586,8 +596,10 @@ def test_bad_input_names_the_problem(cn_run, capsys):
     ckpt = str(cn_run / "ckpt.pt")
     for argv, message in ((["average", "--ckpt", ckpt, "--task-set", "cn", "--episodes", "0", "--out", "x.png"],
                            "--episodes 0: must be 1 or more"),
-                          (["average", "--ckpt", ckpt, "--task-set", "nope", "--out", "x.png"], "--task-set 'nope': valid: "),
-                          (["temporal", "--ckpt", ckpt, "--task", "3m", "--out", "x.png"], "unknown grid task '3m'; valid: "),
+                          (["average", "--ckpt", ckpt, "--task-set", "nope", "--out", "x.png"],
+                           "--task-set 'nope': valid: "),
+                          (["temporal", "--ckpt", ckpt, "--task", "3m", "--out", "x.png"],
+                           "unknown grid task '3m'; valid: "),
                           (["temporal", "--ckpt", ckpt, "--task", "cn-3", "--episode", "32", "--out", "x.png"],
                            "--episode 32: valid 0 .. 31"),
                           (["stats", str(cn_run.parent)], "ckpt.pt' does not exist")):
@@ -598,5 +610,6 @@ def test_bad_input_names_the_problem(cn_run, capsys):
 
 def test_a_task_of_another_kind_is_named():
     agent = small_agent(envs.get_task("cn-3", "grid"))
-    with pytest.raises(RunError, match=r"--task 3m \(smax\) does not fit the checkpoint's model: d_own 10 \(the model's 2\)"):
+    with pytest.raises(RunError, match=r"--task 3m \(smax\) does not fit the checkpoint's model: "
+                                       r"d_own 10 \(the model's 2\)"):
         attention.checked_task(agent, "3m", "smax")

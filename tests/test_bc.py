@@ -28,13 +28,13 @@ N_BASE, D_OWN, D_OA, D_EN = 3, 3, 2, 3
 
 
 def small_config(entity_actions: bool = True, **kw) -> bc.BCConfig:
-    return bc.BCConfig(**{**dict(d_own=D_OWN, d_oa=D_OA, d_en=D_EN, n_base_actions=N_BASE, entity_actions=entity_actions,
-                                 embed_dim=8, ffn_mult=2), **kw})
+    return bc.BCConfig(**{**dict(d_own=D_OWN, d_oa=D_OA, d_en=D_EN, n_base_actions=N_BASE,
+                                 entity_actions=entity_actions, embed_dim=8, ffn_mult=2), **kw})
 
 
 def make_agent(cfg: bc.BCConfig, seed: int = 0, dtype=torch.float64) -> stairs.StairsAgent:
     torch.manual_seed(seed)
-    return bc.make_agent(cfg).to(dtype)
+    return bc.build_agent(cfg).to(dtype)
 
 
 def make_batch(N: int, Ke: int, lens, entity_actions: bool = True, seed: int = 0, dtype=torch.float64) -> stairs.Batch:
@@ -107,7 +107,8 @@ def test_public_ce_is_the_authors_sum_over_every_slot_and_all_actions(nk, lens, 
     after = torch.arange(T1)[None] > lens_t[:, None]
     zero = lambda x: torch.where(after.view(B, T1, *[1] * (x.dim() - 2)), torch.zeros_like(x), x)
     with torch.no_grad():
-        logits = stairs.unroll_plain(agent, zero(batch.own), zero(batch.oa), zero(batch.en), torch.full_like(lens_t, T1))
+        logits = stairs.unroll_plain(agent, zero(batch.own), zero(batch.oa), zero(batch.en),
+                                     torch.full_like(lens_t, T1))
     total, counted = 0.0, 0
     for b in range(B):
         for t in range(T1):
@@ -124,7 +125,8 @@ def test_public_ce_differs_from_the_masked_mean():
     """The two forms are different losses (the test above is not the one above it twice)."""
     cfg, batch = small_config(), make_batch(3, 2, [2, 5], seed=3)
     agent = make_agent(cfg).requires_grad_(False)
-    assert float(bc.bc_loss(agent, batch)[0]) != pytest.approx(float(bc.bc_loss(agent, batch, public_ce=True)[0]), rel=1e-3)
+    assert float(bc.bc_loss(agent, batch)[0]) != pytest.approx(float(bc.bc_loss(agent, batch, public_ce=True)[0]),
+                                                               rel=1e-3)
 
 
 def test_a_real_row_whose_dataset_action_is_unavailable_is_refused_by_name():
@@ -157,7 +159,8 @@ def test_the_policy_is_permutation_equivariant(nk, lens, ea, seed, rnd):
         logits = bc.policy_logits(agent, batch)
         p = torch.as_tensor(rnd.sample(range(N), N))
         moved = batch._replace(own=batch.own[:, :, p], oa=batch.oa[:, :, p], en=batch.en[:, :, p],
-                               state_ally=batch.state_ally[:, :, p], actions=batch.actions[:, :, p], avail=batch.avail[:, :, p])
+                               state_ally=batch.state_ally[:, :, p], actions=batch.actions[:, :, p],
+                               avail=batch.avail[:, :, p])
         torch.testing.assert_close(bc.policy_logits(agent, moved), logits[:, :, p], rtol=1e-9, atol=1e-10)
         torch.testing.assert_close(bc.bc_loss(agent, moved)[0], bc.bc_loss(agent, batch)[0], rtol=1e-9, atol=1e-12)
         if N > 2:
@@ -233,13 +236,14 @@ def test_acting_picks_available_actions_as_the_batch_pass_does():
     avail[..., 0] |= ~avail.any(-1)
     policy = baselines.BCLearner.acting(agent, task, torch.device("cpu"))
     policy.reset(E)
-    acts = [torch.as_tensor(policy.act(obs[:, t].numpy(), None, avail[:, t].numpy(), t, np.ones(E, bool))) for t in range(T)]
+    acts = [torch.as_tensor(policy.act(obs[:, t].numpy(), None, avail[:, t].numpy(), t, np.ones(E, bool)))
+            for t in range(T)]
     actions = torch.stack(acts, 1)                                               # [E, T, N]
     assert avail.gather(-1, actions[..., None]).all()
     own, oa, en = split_obs(obs)
     pad = lambda x: torch.cat([x, torch.zeros_like(x[:, :1])], 1)               # + a bootstrap slot
-    b = stairs.Batch(pad(own), pad(oa), pad(en), torch.zeros(E, T + 1, N, 1), torch.zeros(E, T + 1, Ke, 1), pad(actions),
-                     pad(avail), torch.zeros(E, T + 1), torch.zeros(E, T + 1, dtype=torch.bool),
+    b = stairs.Batch(pad(own), pad(oa), pad(en), torch.zeros(E, T + 1, N, 1), torch.zeros(E, T + 1, Ke, 1),
+                     pad(actions), pad(avail), torch.zeros(E, T + 1), torch.zeros(E, T + 1, dtype=torch.bool),
                      torch.arange(T + 1)[None].expand(E, -1) < T)
     _, greedy = stairs.masked_max(bc.policy_logits(agent, b)[:, :T], avail)
     assert torch.equal(greedy, actions)
@@ -263,7 +267,8 @@ def test_flags_it_has_no_use_for_are_refused_by_name(flags, named):
 
 
 def test_cfg_overrides_reach_the_config_and_bad_ones_are_refused():
-    cfg = algorithms.model_config(train.Args(algo="bc-t", cfg=["embed_dim=16", "public_ce=true", "depth=2"]), stub_task())
+    cfg = algorithms.model_config(train.Args(algo="bc-t", cfg=["embed_dim=16", "public_ce=true", "depth=2"]),
+                                  stub_task())
     assert isinstance(cfg, bc.BCConfig) and (cfg.embed_dim, cfg.public_ce, cfg.depth) == (16, True, 2)
     assert bc.agent_config(cfg).nu == (1, 1) and not bc.agent_config(cfg).temporal
     assert algorithms.model_config(train.Args(algo="bc-t", precision="bf16"), stub_task()).public_ce is False
@@ -304,5 +309,6 @@ def test_cli_trains_evaluates_and_writes_the_run(tmp_path):
     ckpt = torch.load(seed_dir / "ckpt.pt", weights_only=True)
     assert ckpt["update"] == 6 and ckpt["mixer"] == {} and "q_base.weight" in ckpt["model"]
     ev = subprocess.run([sys.executable, str(ROOT / "train.py"), "--eval-only", str(seed_dir / "ckpt.pt"),
-                         "--eval-episodes", "2", "--threads", "1"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+                         "--eval-episodes", "2", "--threads", "1"],
+                        capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert ev.returncode == 0 and "| cn-5 |" in ev.stdout, ev.stderr[-3000:]

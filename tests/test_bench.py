@@ -10,7 +10,6 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -20,7 +19,6 @@ import train
 from conftest import ODIS, ROOT
 from tools import bench
 from training import algorithms
-from worlds.files import RunError
 
 ODIS_3M = ODIS / "3m" / "medium" / "part_0.h5"
 SMALL = ["--device", "cpu", "--threads", "1", "--task-set", "cn", "--quality", "expert", "--episodes", "6",
@@ -37,11 +35,13 @@ def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     assert [p.name for p in out.parent.iterdir()] == ["gpu.json"]               # no temporary file left
     res = json.loads(out.read_text())
-    assert res["complete"] is True and res["device_type"] == "cpu" and res["cuda"] is None and res["torch"] and res["git_commit"]
+    assert (res["complete"] is True and res["device_type"] == "cpu" and res["cuda"] is None and res["torch"]
+            and res["git_commit"])
     assert (res["task_set"], res["batch_size"], res["reps"], res["updates"]) == ("cn", 2, 2, 1)
 
     cases = res["cases"]
-    assert [(c["batches"], c["config"], c["precision"]) for c in cases] == [*bench.gpu_cases("cn"), ("3m", "authors", "fp32")]
+    assert ([(c["batches"], c["config"], c["precision"]) for c in cases]
+            == [*bench.gpu_cases("cn"), ("3m", "authors", "fp32")])
     for c in cases:
         if c["batches"] == "3m" and not ODIS_3M.is_file():
             assert str(ODIS_3M) in c["skipped"]
@@ -52,7 +52,8 @@ def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
         reps = c["s_per_update_reps"]
         assert len(reps) == 2 and all(math.isfinite(t) and t > 0 for t in reps)
         assert c["s_per_update"] == np.median(reps)
-        assert math.isclose(c["updates_per_s"], 1 / c["s_per_update"]) and math.isclose(c["ms_per_update"], 1e3 * c["s_per_update"])
+        assert (math.isclose(c["updates_per_s"], 1 / c["s_per_update"])
+                and math.isclose(c["ms_per_update"], 1e3 * c["s_per_update"]))
         assert c["peak_gpu_gib"] is None and c["resident_gpu_gib"] is None and c["gpu_busy"] is None   # CPU: none
     assert res["authors_code"] == {"checkout": str(tmp_path / "no-such-checkout"), "timed": False}
 
@@ -70,7 +71,8 @@ def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
 
     ms, gib = res["goals"]
     paper = cases[0]
-    assert ms["value"] == paper["ms_per_update"] and ms["met"] == (paper["ms_per_update"] <= 40.0) and ms["limit"] == 40.0
+    assert (ms["value"] == paper["ms_per_update"] and ms["met"] == (paper["ms_per_update"] <= 40.0)
+            and ms["limit"] == 40.0)
     assert gib["value"] is None and gib["met"] is None and gib["limit"] == 2.0    # no GPU memory on the CPU
     assert ms["applies"] is False and gib["applies"] is False    # cn on a CPU is no evidence for the goals
     assert "ms/update" in run.stdout and "match" in run.stdout
@@ -84,31 +86,27 @@ def test_union_length_counts_overlaps_once(pairs):
     assert bench.union_length(spans) == len(cells)
 
 
-@pytest.mark.parametrize("algo", ["stairs", "updet-m", "odis", "hissd"])
-@pytest.mark.parametrize("config", ["paper", "public"])
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-@pytest.mark.parametrize("overlap", [False, True])
-def test_speed_leaves_out_exactly_the_rows_the_trainer_refuses(algo, config, precision, overlap):
-    """Oracle: the trainer's own configuration check. `speed` makes a row of a method, configuration,
-    precision and --overlap if and only if train.py takes those flags for that method."""
-    args = train.Args(algo=algo, public_code=config == "public", precision=precision, overlap=overlap)
-    try:
-        algorithms.model_config(args, TASK_3M)
-        refused = False
-    except RunError:
-        refused = True
-    assert bool(bench.baseline_skips(algo, config, precision, overlap)) == refused
+def test_speed_leaves_out_the_rows_the_trainer_refuses_with_its_reason():
+    """`speed`'s rows are the runs train.py takes: a baseline with the public code's options, --overlap
+    or (HiSSD) bf16 has none, named by the trainer's own message; STAIRS takes all of them."""
+    assert bench.refusal("stairs", "public", "bf16", True, TASK_3M) == ""
+    assert bench.refusal("hissd", "paper", "fp32", False, TASK_3M) == ""
+    assert "--public-code" in bench.refusal("odis", "public", "fp32", False, TASK_3M)
+    assert "--overlap" in bench.refusal("bc-t", "paper", "fp32", True, TASK_3M)
+    assert "--precision bf16" in bench.refusal("hissd", "paper", "bf16", False, TASK_3M)
 
 
 def test_a_method_with_a_pretraining_stage_is_timed_in_both_stages():
-    """`speed`'s stages are the trainer's: odis pre-trains by default (pretrain_steps > 0), the others not."""
+    """`speed`'s stages are the learner's: odis pre-trains by default (pretrain_steps > 0), the others not."""
     for algo in (*stairs.ALGOS, *algorithms.BASELINES):
         cfg = algorithms.model_config(train.Args(algo=algo), TASK_3M)
         has_stage = getattr(cfg, "pretrain_steps", 0) > 0
-        assert bench.stages(algo) == (["pretrain", "train"] if has_stage else ["train"]), algo
+        assert bench.stages(algo, TASK_3M) == (["pretrain", "train"] if has_stage else ["train"]), algo
+    assert bench.stages("odis", TASK_3M) == ["pretrain", "train"]
 
 
-@given(cpus=st.lists(st.one_of(st.none(), st.sampled_from(["AMD EPYC", "Intel(R) Xeon(R) Platinum"])), min_size=1, max_size=5))
+@given(cpus=st.lists(st.one_of(st.none(), st.sampled_from(["AMD EPYC", "Intel(R) Xeon(R) Platinum"])),
+                     min_size=1, max_size=5))
 def test_the_speed_table_names_each_rows_cpu_and_says_where_it_was_not_recorded(cpus, tmp_path_factory):
     """Speeds of different CPU kinds are not comparable: each row of the table shows its own CPU, and
     a row saved before rows recorded it says "not recorded" (no guess from the other rows)."""

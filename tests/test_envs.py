@@ -350,7 +350,8 @@ def test_ensure_dataset_caches_and_unions(tmp_path):
     with pytest.raises(ValueError, match="medium-expert"):
         envs.ensure_dataset(tmp_path, task, "medium-expert")                       # CN: expert, medium only
     smax = envs.get_task("3m")
-    union = envs.ensure_dataset(tmp_path, smax, "medium-expert", n_episodes=32, progress=False)  # batch 32: compiled above
+    # batch 32: compiled above
+    union = envs.ensure_dataset(tmp_path, smax, "medium-expert", n_episodes=32, progress=False)
     data, attrs = envs.load_dataset(union, smax), envs.read_attrs(union)
     parts = [envs.load_dataset(envs.dataset_path(tmp_path, "3m", q, "smax")) for q in ("expert", "medium")]
     assert data["obs"].shape[0] == 64 and len(attrs["wins"]) == 64

@@ -103,7 +103,8 @@ def test_power_is_the_rejection_rate_of_simulated_trials():
     x = rng.normal(a.mean(), a.std(ddof=1), (4000, n))
     y = rng.normal(b.mean(), b.std(ddof=1), (4000, n))
     rate = np.mean(stats.ttest_ind(x, y, axis=1, equal_var=False).pvalue < 0.01)
-    assert word == "held" and abs(rate - evidence._power_test(a.mean() - b.mean(), a.std(ddof=1), b.std(ddof=1), n, 0.01, False)) < 0.03
+    assert word == "held" and abs(rate - evidence._power_test(a.mean() - b.mean(), a.std(ddof=1), b.std(ddof=1), n,
+                                                              0.01, False)) < 0.03
     assert rate >= evidence.POWER - 0.03
 
 

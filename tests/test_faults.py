@@ -64,7 +64,8 @@ def test_two_runs_started_in_the_same_second_get_two_run_folders(tmp_path, data_
 
 def test_a_resume_writes_into_its_checkpoints_own_folder(tmp_path, data_dir):
     """A checkpoint moved to X/Y/ckpt.pt resumes into X/Y (its run's files beside it), never into X."""
-    train.main([*TINY, "--steps", "1", "--save-interval", "1", "--data-dir", str(data_dir), "--out", str(tmp_path / "r")])
+    train.main([*TINY, "--steps", "1", "--save-interval", "1", "--data-dir", str(data_dir),
+                "--out", str(tmp_path / "r")])
     (seed_dir,) = (tmp_path / "r").glob("*/seed0")
     moved = tmp_path / "X" / "Y"
     shutil.copytree(seed_dir, moved)
@@ -82,7 +83,8 @@ def test_a_failed_write_names_the_path_and_keeps_the_earlier_file(tmp_path):
     def half_then_full(tmp):
         tmp.write_text("half of the new")
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-    with pytest.raises(RunError, match=r"results\.md: cannot write it \(No space left on device\); the file there before"):
+    with pytest.raises(RunError, match=r"results\.md: cannot write it \(No space left on device\); "
+                                       r"the file there before"):
         files.atomic_write_with(path, half_then_full)
     assert path.read_text() == "the earlier results\n" and sorted(p.name for p in tmp_path.iterdir()) == ["results.md"]
 
@@ -94,7 +96,8 @@ def test_pictures_are_written_whole_or_not_at_all(tmp_path):
     fig = plt.figure()
     files.save_figure(fig, tmp_path / "a.png")
     assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"                # the format from the name
-    fig.savefig = lambda tmp, **kw: (open(tmp, "wb").write(b"\x89PNG"), (_ for _ in ()).throw(OSError(errno.ENOSPC, "full")))
+    fig.savefig = lambda tmp, **kw: (open(tmp, "wb").write(b"\x89PNG"),
+                                     (_ for _ in ()).throw(OSError(errno.ENOSPC, "full")))
     with pytest.raises(RunError, match="b.png: cannot write it"):
         files.save_figure(fig, tmp_path / "b.png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png"]
@@ -120,7 +123,8 @@ def test_a_killed_writes_temporary_file_is_removed_when_the_run_starts_again(tmp
 # training on garbage
 
 
-def test_a_non_finite_loss_stops_the_run_after_a_checkpoint_of_the_last_finite_state(tmp_path, data_dir, capfd, monkeypatch):
+def test_a_non_finite_loss_stops_the_run_after_a_checkpoint_of_the_last_finite_state(tmp_path, data_dir, capfd,
+                                                                                      monkeypatch):
     """Update 3 trains on a batch whose observations are NaN: the run stops with one line naming the
     update, its task and the loss term; ckpt.pt holds the state after update 2 (finite); no results."""
     real = learners.QLearner.update
@@ -129,7 +133,8 @@ def test_a_non_finite_loss_stops_the_run_after_a_checkpoint_of_the_last_finite_s
             batch = batch._replace(own=batch.own * float("nan"))
         return real(self, batch, gen, k)
     monkeypatch.setattr(learners.QLearner, "update", update)
-    err = error_of([*TINY, "--steps", "3", "--save-interval", "100", "--data-dir", str(data_dir), "--out", str(tmp_path)], capfd)
+    err = error_of([*TINY, "--steps", "3", "--save-interval", "100", "--data-dir", str(data_dir),
+                    "--out", str(tmp_path)], capfd)
     (seed_dir,) = tmp_path.glob("*/seed0")
     ckpt = torch.load(seed_dir / "ckpt.pt", weights_only=True)
     assert "update 3 (task cn-" in err and "the loss term 'td' (nan) is not finite" in err and "update 2" in err
@@ -168,7 +173,8 @@ def test_a_dataset_with_non_finite_values_or_foreign_actions_is_refused_by_file_
     ("entity_actions=false", "entity_actions is fixed by the task set"),
 ])
 def test_a_config_value_that_cannot_train_is_refused_before_any_work(cfg, message, tmp_path, capfd):
-    err = error_of([*TINY, "--steps", "1", "--cfg", cfg, "--data-dir", str(tmp_path / "d"), "--out", str(tmp_path / "r")], capfd)
+    err = error_of([*TINY, "--steps", "1", "--cfg", cfg, "--data-dir", str(tmp_path / "d"),
+                    "--out", str(tmp_path / "r")], capfd)
     assert message in err and not (tmp_path / "d").exists()
 
 
@@ -184,7 +190,8 @@ def test_a_config_value_that_cannot_train_is_refused_before_any_work(cfg, messag
     (["--seed", "0", "0"], "--seed 0 0: a seed is given twice"),
 ])
 def test_values_that_exhaust_the_machine_or_repeat_are_refused(flags, message, tmp_path, capfd):
-    err = error_of([*TINY, "--steps", "1", *flags, "--data-dir", str(tmp_path / "d"), "--out", str(tmp_path / "r")], capfd)
+    err = error_of([*TINY, "--steps", "1", *flags, "--data-dir", str(tmp_path / "d"),
+                    "--out", str(tmp_path / "r")], capfd)
     assert message in err and not list(tmp_path.iterdir())
 
 
@@ -192,22 +199,27 @@ def test_paths_are_checked_before_any_data_is_made(tmp_path, capfd):
     a_file = tmp_path / "file"
     a_file.write_text("x")
     for flags, message in ((["--out", str(a_file)], f"--out {a_file}: is a file, not a folder"),
-                           (["--data-dir", str(a_file), "--out", str(tmp_path / "r")], f"--data-dir {a_file}: is a file"),
-                           (["--resume", str(tmp_path)], f"--resume {tmp_path}: no such checkpoint file (it is a folder)")):
-        err = error_of([*TINY, "--steps", "1", *([] if "--data-dir" in flags else ["--data-dir", str(tmp_path / "d")]), *flags], capfd)
+                           (["--data-dir", str(a_file), "--out", str(tmp_path / "r")],
+                            f"--data-dir {a_file}: is a file"),
+                           (["--resume", str(tmp_path)],
+                            f"--resume {tmp_path}: no such checkpoint file (it is a folder)")):
+        err = error_of([*TINY, "--steps", "1", *([] if "--data-dir" in flags else ["--data-dir", str(tmp_path / "d")]),
+                        *flags], capfd)
         assert message in err and not (tmp_path / "d").exists(), err
 
 
 def test_a_resume_reads_its_checkpoint_first(tmp_path, data_dir, capfd):
     """The checkpoint's own flags are compared before any dataset is made (the default task set's
     would be generated otherwise), and a --steps below what the checkpoint has done is refused."""
-    train.main([*TINY, "--steps", "2", "--save-interval", "1", "--data-dir", str(data_dir), "--out", str(tmp_path / "r")])
+    train.main([*TINY, "--steps", "2", "--save-interval", "1", "--data-dir", str(data_dir),
+                "--out", str(tmp_path / "r")])
     (ckpt,) = (tmp_path / "r").glob("*/seed0/ckpt.pt")
     err = error_of(["--steps", "3", "--data-dir", str(tmp_path / "fresh"), "--resume", str(ckpt)], capfd)
     assert "the checkpoint was made with other flags (" in err and "task_set" in err and "--task-set cn" in err
     assert not (tmp_path / "fresh").exists()                                          # nothing generated
     err = error_of([*TINY, "--steps", "1", "--data-dir", str(data_dir), "--resume", str(ckpt)], capfd)
-    assert "--steps 1: the checkpoint has done 4 updates, more than the 2 of --steps 1; resume with --steps 2 or more" in err
+    assert ("--steps 1: the checkpoint has done 4 updates, more than the 2 of --steps 1; "
+            "resume with --steps 2 or more") in err
 
 
 def test_envs_command_line_checks_as_train_does(tmp_path, capsys):
@@ -247,7 +259,8 @@ def test_an_unreadable_dataset_is_one_line_naming_it_and_how_to_make_it_again(da
 
 
 def test_an_empty_incomplete_or_foreign_checkpoint_is_one_line(tmp_path, data_dir, capfd):
-    train.main([*TINY, "--steps", "1", "--save-interval", "1", "--data-dir", str(data_dir), "--out", str(tmp_path / "r")])
+    train.main([*TINY, "--steps", "1", "--save-interval", "1", "--data-dir", str(data_dir),
+                "--out", str(tmp_path / "r")])
     (ckpt,) = (tmp_path / "r").glob("*/seed0/ckpt.pt")
     state = torch.load(ckpt, weights_only=True)
     bad = tmp_path / "bad.pt"

@@ -74,9 +74,11 @@ def test_task_table_matches_spec_notes():
     assert envs.TASK_SETS["cn"].env == "grid"
     rows = {n: (t.size, t.sight, t.episode_limit) for n, t in ((n, envs.get_task(n, "grid")) for n in grid.GRID_TASKS)}
     assert rows["cn-2"] == (6, 5, 50) and rows["cn-4"] == (10, 9, 50) and rows["cn-6"] == (15, 14, 50)
-    assert rows["cn-7"] == rows["cn-10"] == (15, 14, 70) and rows["cn-12"] == (18, 17, 70) and rows["cn-15"] == (20, 19, 80)
+    assert (rows["cn-7"] == rows["cn-10"] == (15, 14, 70) and rows["cn-12"] == (18, 17, 70)
+            and rows["cn-15"] == (20, 19, 80))
     t = envs.get_task("cn-4", "grid")
-    assert (t.obs_dim, t.state_dim, t.n_actions, t.d_own, t.d_oa, t.d_en, t.d_state_ally, t.d_state_en) == (16, 16, 5, 2, 2, 2, 2, 2)
+    assert ((t.obs_dim, t.state_dim, t.n_actions, t.d_own, t.d_oa, t.d_en, t.d_state_ally, t.d_state_en)
+            == (16, 16, 5, 2, 2, 2, 2, 2))
     with pytest.raises(ValueError, match="unknown grid task 'cn-13'; valid: cn-2, .*cn-15"):
         envs.get_task("cn-13", "grid")
 
@@ -276,7 +278,8 @@ def test_parallel_env_follows_the_simulator(quality):
         obs, rew, term, trunc, infos = env.step({a: int(act[0, i]) for i, a in enumerate(env.agents)})
         o, s, avail, reward, done, _, won = sim.step(act)
         assert np.array_equal(np.stack(list(obs.values())), o[0]) and np.array_equal(env.state(), s[0])
-        assert rew["agent_0"] == reward[0] and set(term.values()) == {won[0]} and set(trunc.values()) == {done[0] and not won[0]}
+        assert (rew["agent_0"] == reward[0] and set(term.values()) == {won[0]}
+                and set(trunc.values()) == {done[0] and not won[0]})
         if done[0]:
             break
     assert env.agents == [] and (t < 10 if quality == "expert" else t == 49 and not won[0])

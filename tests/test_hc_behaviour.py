@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
 import envs
 from tools import hc_behaviour
 from worlds import mamujoco
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def cli(*args):
@@ -36,7 +37,8 @@ def test_train_then_record_every_source_partition(tmp_path):
     assert any(not torch.equal(a[k], b[k]) for k in a)                      # the actor was trained
     r = cli("record", "--policy", run, "--data-dir", tmp_path / "data", "--episodes", 2, "--episode-steps", 50)
     assert r.returncode == 0, r.stderr[-3000:]
-    files = {n: envs.dataset_path(tmp_path / "data", n, "medium", "mamujoco") for n in envs.TASK_SETS["halfcheetah"].train}
+    files = {n: envs.dataset_path(tmp_path / "data", n, "medium", "mamujoco")
+             for n in envs.TASK_SETS["halfcheetah"].train}
     loaded = {n: envs.load_dataset(p, envs.get_task(n, "mamujoco")) for n, p in files.items()}
     first = loaded["hc-3-3"]
     assert first["state"].shape == (2, 51, 17) and envs.episode_lengths(first).tolist() == [50, 50]
@@ -66,7 +68,8 @@ def test_train_then_record_every_source_partition(tmp_path):
 
 
 def test_medium_is_the_checkpoint_nearest_half_the_best(tmp_path):
-    (tmp_path / "evals.json").write_text(json.dumps([[1, 100.0, "a.pt"], [2, 45.0, "b.pt"], [3, 70.0, "c.pt"], [4, 20.0, "d.pt"]]))
+    (tmp_path / "evals.json").write_text(json.dumps([[1, 100.0, "a.pt"], [2, 45.0, "b.pt"], [3, 70.0, "c.pt"],
+                                                     [4, 20.0, "d.pt"]]))
     path, ret, best = hc_behaviour.medium_checkpoint(tmp_path)
     assert (path.name, ret, best) == ("b.pt", 45.0, 100.0)
 

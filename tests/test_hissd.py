@@ -95,8 +95,9 @@ def permuted(batch: stairs.Batch, cfg, pa, po, pe) -> stairs.Batch:
     a = torch.where(a >= nb, nb + inv[(a - nb).clamp(min=0)], a)
     avail = batch.avail[:, :, pa]
     avail = torch.cat([avail[..., :nb], avail[..., nb:][..., pe]], -1)
-    return batch._replace(own=batch.own[:, :, pa], oa=batch.oa[:, :, pa][:, :, :, po], en=batch.en[:, :, pa][:, :, :, pe],
-                          state_ally=batch.state_ally[:, :, pa], state_en=batch.state_en[:, :, pe], actions=a, avail=avail)
+    return batch._replace(own=batch.own[:, :, pa], oa=batch.oa[:, :, pa][:, :, :, po],
+                          en=batch.en[:, :, pa][:, :, :, pe], state_ally=batch.state_ally[:, :, pa],
+                          state_en=batch.state_en[:, :, pe], actions=a, avail=avail)
 
 
 @settings(max_examples=10)
@@ -133,7 +134,8 @@ def step_loop(agent: hissd.HissdAgent, tok: hissd.Tokens, b: int, i: int) -> tor
     h_plan, h_dec = agent.initial_history(1)
     out = []
     for t in range(tok.own.shape[1]):
-        q, plan, h_dec, _ = agent.step(tok.own[b:b + 1, t, i], tok.oa[b:b + 1, t, i], tok.en[b:b + 1, t, i], h_plan, h_dec)
+        q, plan, h_dec, _ = agent.step(tok.own[b:b + 1, t, i], tok.oa[b:b + 1, t, i], tok.en[b:b + 1, t, i],
+                                       h_plan, h_dec)
         h_plan = plan.h
         out.append(q[0])
     return torch.stack(out)
@@ -182,7 +184,8 @@ def test_skipping_finished_episodes_changes_no_stored_step(episodes, N, Ke, seed
     u, uf = hissd.unroll_policy(agent, tok), hissd.unroll_policy(agent, full)
     close(u.logits[stored], uf.logits[stored])
     assert (u.logits[~stored] == 0).all() and torch.equal(u.idx[stored], uf.idx[stored])
-    close(hissd.unroll_value(learner.nets["value"], tok)[stored], hissd.unroll_value(learner.nets["value"], full)[stored])
+    close(hissd.unroll_value(learner.nets["value"], tok)[stored],
+          hissd.unroll_value(learner.nets["value"], full)[stored])
     (a, e), (af, ef) = (hissd.unroll_predictor(agent.planner.predictor, x.skill, k) for x, k in ((u, tok), (uf, full)))
     real = batch.filled[:, :-1]
     close(a[real], af[real])
@@ -212,7 +215,8 @@ def test_contrastive_loss_is_infonce_with_the_bilinear_score(M, P, D, seed):
     gen = torch.Generator().manual_seed(seed)
     a, p, n, W = randn(gen, M, D), randn(gen, M, D), randn(gen, P, D), randn(gen, D, D)
     score = lambda x, y: float(x @ W @ y)
-    want = sum(-score(a[m], p[m]) + math.log(math.exp(score(a[m], p[m])) + sum(math.exp(score(a[m], n[k])) for k in range(P)))
+    want = sum(-score(a[m], p[m]) + math.log(math.exp(score(a[m], p[m]))
+                                             + sum(math.exp(score(a[m], n[k])) for k in range(P)))
                for m in range(M)) / M
     close(hissd.contrastive_loss(a, p, n, W), torch.tensor(want, dtype=torch.float64))
 
@@ -250,7 +254,8 @@ def test_advantage_weight_is_the_clamped_exponential_of_the_mean_advantage(B, T,
     adv, mask = 0.5 * randn(gen, B, T), torch.rand(B, T, generator=gen) < 0.7
     cells = [float(adv[b, t]) for b in range(B) for t in range(T) if mask[b, t]]
     mean = sum(cells) / len(cells) if cells else 0.0
-    close(hissd.advantage_weight(adv, mask, 10.0, 100.0), torch.tensor(min(math.exp(10 * mean), 100.0), dtype=torch.float64))
+    close(hissd.advantage_weight(adv, mask, 10.0, 100.0),
+          torch.tensor(min(math.exp(10 * mean), 100.0), dtype=torch.float64))
 
 
 @given(M=st.integers(1, 12), n_codes=st.integers(1, 5), C=st.integers(1, 3), seed=seeds)
@@ -296,23 +301,26 @@ def test_value_loss_and_planner_weight_against_per_step_loops(episodes, N, Ke, s
         return float(mixer(v[b, t][None], batch.state_ally[b, t][None], batch.state_en[b, t][None]))
 
     def y(v_next, b, t):
-        return float(batch.reward[b, t]) + cfg.gamma * (1 - float(batch.terminated[b, t])) * mixed(nets["target_mixer"], v_next, b, t + 1)
+        return (float(batch.reward[b, t])
+                + cfg.gamma * (1 - float(batch.terminated[b, t])) * mixed(nets["target_mixer"], v_next, b, t + 1))
 
     with torch.no_grad():
         v, vt = hissd.unroll_value(nets["value"], tok), hissd.unroll_value(nets["target_value"], tok)
         plan = hissd.unroll_planner(agent.planner, tok)
-        vs = hissd.unroll_value(nets["target_value"], tok, agent.planner.by_type(agent.planner.value_ff, plan.skill, N - 1))
+        vs = hissd.unroll_value(nets["target_value"], tok,
+                                agent.planner.by_type(agent.planner.value_ff, plan.skill, N - 1))
         cells = [(b, t) for b in range(B) for t in range(T1 - 1) if m_td[b, t]]
         delta = torch.zeros(B, T1 - 1, dtype=torch.float64)
         adv = torch.zeros(B, T1 - 1, dtype=torch.float64)
         for b, t in cells:
             delta[b, t] = mixed(nets["mixer"], v, b, t) - y(vt, b, t)
             adv[b, t] = y(vs, b, t) - mixed(nets["mixer"], v, b, t)
-        loss, got_mask = hissd.value_loss(nets["value"], nets["mixer"], nets["target_value"], nets["target_mixer"], batch, tok, cfg)
+        loss, got_mask = hissd.value_loss(nets["value"], nets["mixer"], nets["target_value"], nets["target_mixer"],
+                                          batch, tok, cfg)
         assert torch.equal(got_mask, m_td)
         close(loss, hissd.expectile_value_loss(delta, m_td, cfg.expectile))
-        p_loss, info, _ = hissd.planner_loss(agent, nets["mixer"], nets["value"], nets["target_value"], nets["target_mixer"],
-                                             batch, tok, cfg)
+        p_loss, info, _ = hissd.planner_loss(agent, nets["mixer"], nets["value"], nets["target_value"],
+                                             nets["target_mixer"], batch, tok, cfg)
         close(info["weight"], hissd.advantage_weight(adv, m_td, cfg.td_weight, cfg.weight_max))
         ally_tgt, en_tgt = hissd.prediction_targets(batch, cfg)
         for b in range(B):
@@ -386,10 +394,12 @@ def test_each_objective_trains_only_its_parameters(seed):
     tok = hissd.batch_tokens(batch, cfg)
     neg = learner.negatives(baselines.task_key(batch))
     dec, ssl, _ = hissd.skill_losses(learner.policy, batch, tok, neg, gen, cfg)
-    assert trained_groups(learner, dec) == {"planner core", "skill decoder", "act_ff", "task skill core", "act_proj", "controller"}
+    assert trained_groups(learner, dec) == {"planner core", "skill decoder", "act_ff", "task skill core",
+                                            "act_proj", "controller"}
     dec, ssl, _ = hissd.skill_losses(learner.policy, batch, tok, neg, gen, cfg)
     assert trained_groups(learner, ssl) == {"task skill core", "ssl_proj + W"}
-    v_loss, _ = hissd.value_loss(nets["value"], nets["mixer"], nets["target_value"], nets["target_mixer"], batch, tok, cfg)
+    v_loss, _ = hissd.value_loss(nets["value"], nets["mixer"], nets["target_value"], nets["target_mixer"],
+                                 batch, tok, cfg)
     assert trained_groups(learner, v_loss) == {"value", "mixer"}
     p_loss, _, _ = hissd.planner_loss(learner.policy, nets["mixer"], nets["value"], nets["target_value"],
                                       nets["target_mixer"], batch, tok, cfg)
@@ -544,7 +554,8 @@ def test_acting_picks_only_available_actions_and_is_the_unroll(E, N, Ke, entity,
     policy.reset(E)
     taken = []
     for t in range(T):
-        a = torch.as_tensor(policy.act(obs[t].numpy(), None, avail[t].numpy(), t, torch.ones(E, dtype=torch.bool).numpy()))
+        a = torch.as_tensor(policy.act(obs[t].numpy(), None, avail[t].numpy(), t,
+                                       torch.ones(E, dtype=torch.bool).numpy()))
         assert avail[t].gather(-1, a[..., None]).all()
         taken.append(a)
     own, oa, en = task.split_obs(obs.transpose(0, 1))                                # [E, T, N, ...]
@@ -648,7 +659,8 @@ def test_train_cli_resume_across_the_stage_boundary_equals_an_uninterrupted_run(
     assert a["update"] == b["update"] == 3 + 2 * 2
     for key in ("nets", "optimizer", "stored"):
         la, lb = flat(a[key]), flat(b[key])
-        assert len(la) == len(lb) and all(torch.equal(x, y) if torch.is_tensor(x) else x == y for x, y in zip(la, lb)), key
+        assert len(la) == len(lb) and all(torch.equal(x, y) if torch.is_tensor(x) else x == y
+                                          for x, y in zip(la, lb)), key
 
 
 def flat(tree):

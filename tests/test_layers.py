@@ -120,7 +120,8 @@ def test_imports_point_down_and_never_in_a_circle():
 @pytest.mark.parametrize("module, statement, found", [
     ("stairs", "from models import stairs_public", "stairs -> models.stairs_public"),          # paper knows a variant
     ("worlds.datasets", "import train", "worlds.datasets -> train"),                           # worlds reach training
-    ("training.learners", "def f():\n    from tools import pages", "training.learners -> tools.pages"),  # inside a function
+    # inside a function
+    ("training.learners", "def f():\n    from tools import pages", "training.learners -> tools.pages"),
 ])
 def test_the_check_fails_on_a_deliberate_upward_import(module, statement, found):
     assert found in upward_imports(import_graph(extra={module: statement}))

@@ -46,14 +46,16 @@ def random_steps(env, n, seed):
 def test_task_set_and_graph_match_the_paper_and_gymnasium_robotics():
     """Sources (3,3), (2,2,2), (1x6); unseen (6), (2,4), (1,2,3), (1,1,4), (1,1,2,2), (1,1,1,3). The
     hard-coded graph, joint order and actuator order are gymnasium_robotics' HalfCheetah."""
-    assert HC.train == ("hc-3-3", "hc-2-2-2", "hc-1-1-1-1-1-1") and set(HC.eval) == set(PAPER_OBS) and HC.env == "mamujoco"
+    assert (HC.train == ("hc-3-3", "hc-2-2-2", "hc-1-1-1-1-1-1") and set(HC.eval) == set(PAPER_OBS)
+            and HC.env == "mamujoco")
     parts, edges, globals_ = mamujoco_v1.get_parts_and_edges("HalfCheetah", None)
     assert tuple(n.label for n in parts[0]) == mamujoco.HC_CHAIN and [n.act_ids for n in parts[0]] == list(range(6))
     assert {frozenset(n.label for n in e.nodes) for e in edges} == {frozenset(e) for e in mamujoco.HC_EDGES}
-    assert mamujoco.HC_JOINTS == tuple(sorted(mamujoco.HC_CHAIN))               # the paper's order is MaMuJoCo's label order
+    assert mamujoco.HC_JOINTS == tuple(sorted(mamujoco.HC_CHAIN))          # the paper's order is MaMuJoCo's label order
     assert [g.label for g in globals_] == [r for r, _, _ in mamujoco.HC_ROOT]
     assert envs.env_qualities("mamujoco") == ("medium",)
-    chain = lambda sizes: mamujoco.MamujocoTask("chain", [mamujoco.HC_CHAIN[e - n:e] for n, e in zip(sizes, np.cumsum(sizes))])
+    chain = lambda sizes: mamujoco.MamujocoTask("chain", [mamujoco.HC_CHAIN[e - n:e]
+                                                          for n, e in zip(sizes, np.cumsum(sizes))])
     assert chain([2, 4]).obs_sizes == (8, 12) and chain([1, 2, 3]).obs_sizes == (6, 6, 8)   # not the paper's table
 
 
@@ -84,7 +86,8 @@ def test_tokens_are_the_named_joints_of_the_raw_observation(name):
         raw = t.pad_obs(obs, env.possible_agents)
         np.testing.assert_array_equal(t.local_obs(env.state()).astype(np.float32), raw)
         own, other = t.split_obs(raw)
-        assert own.shape == (t.n_agents, *t.own_mask.shape[1:], 2) and other.shape == (t.n_agents, *t.other_mask.shape[1:], 2)
+        assert (own.shape == (t.n_agents, *t.own_mask.shape[1:], 2)
+                and other.shape == (t.n_agents, *t.other_mask.shape[1:], 2))
         for i, (g, nb) in enumerate(zip(t.groups, t.neighbours)):
             for tokens, joints, mask in ((own[i], g, t.own_mask[i]), (other[i], nb, t.other_mask[i])):
                 assert mask.sum() == len(joints) and mask[:len(joints)].all()
@@ -145,7 +148,8 @@ def single_agent_episodes(n_episodes, steps, seed, reset_seeds=None):
     Episode e starts from reset seed reset_seeds[e] (default seed + e)."""
     import gymnasium as gym
     env, rng = gym.make("HalfCheetah-v5"), np.random.default_rng(seed)
-    S, A, R = np.zeros((n_episodes, steps + 1, 17)), np.zeros((n_episodes, steps + 1, 6)), np.zeros((n_episodes, steps + 1))
+    S, A, R = (np.zeros((n_episodes, steps + 1, 17)), np.zeros((n_episodes, steps + 1, 6)),
+               np.zeros((n_episodes, steps + 1)))
     for e in range(n_episodes):
         S[e, 0], _ = env.reset(seed=seed + e if reset_seeds is None else reset_seeds[e])
         for t_ in range(steps):
@@ -167,14 +171,16 @@ def test_recorded_partitions_see_the_same_robot(tmp_path):
         for step in range(9):
             np.testing.assert_allclose(ep["obs"][0, step], t.pad_obs(obs, env.possible_agents), rtol=1e-5, atol=1e-6)
             if step < 8:
-                act = {a: ep["actions"][0, step, i, :len(g)] for i, (a, g) in enumerate(zip(env.possible_agents, t.groups))}
+                act = {a: ep["actions"][0, step, i, :len(g)]
+                       for i, (a, g) in enumerate(zip(env.possible_agents, t.groups))}
                 np.testing.assert_allclose(env.map_local_actions_to_global_action(act), A[0, step], rtol=1e-6)
                 obs, rew, *_ = env.step(act)
                 assert abs(rew[env.possible_agents[0]] - ep["reward"][0, step, 0]) < 1e-4
         env.close()
         assert ep["filled"][0, :, 0].tolist() == [1] * 9 and not ep["terminated"].any()
         path = tmp_path / f"{name}.h5"
-        envs.save_dataset(path, ep, {"task": name, "env": "mamujoco", "partition": mamujoco.partition_tag(t)}, keys=t.data_keys)
+        envs.save_dataset(path, ep, {"task": name, "env": "mamujoco", "partition": mamujoco.partition_tag(t)},
+                          keys=t.data_keys)
         back = envs.load_dataset(path, t)
         assert set(back) == set(envs.CONTINUOUS_KEYS) and back["actions"].dtype == np.float32
         for k in envs.CONTINUOUS_KEYS:
@@ -187,18 +193,23 @@ def _episodes(name):
     return task(name).record(S, A, R, lens)
 
 
-@pytest.mark.parametrize("case", ["unknown joint", "joint twice", "joint missing", "empty agent", "bad name", "unknown task"])
+@pytest.mark.parametrize("case", ["unknown joint", "joint twice", "joint missing", "empty agent", "bad name",
+                                  "unknown task"])
 def test_bad_partitions_name_the_problem(case):
     fn, match = {
-        "unknown joint": (lambda: mamujoco.hc_partition([("bfoot", "bknee"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
+        "unknown joint": (lambda: mamujoco.hc_partition([("bfoot", "bknee"),
+                                                         ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
                           r"unknown HalfCheetah joint 'bknee'; valid: bfoot, bshin, bthigh, ffoot, fshin, fthigh"),
-        "joint twice": (lambda: mamujoco.hc_partition([("bfoot", "bshin"), ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
+        "joint twice": (lambda: mamujoco.hc_partition([("bfoot", "bshin"),
+                                                       ("bshin", "bthigh", "ffoot", "fshin", "fthigh")]),
                         r"joint 'bshin' is in the partition twice \(agents 0 and 1\)"),
         "joint missing": (lambda: mamujoco.hc_partition([("bfoot", "bshin"), ("bthigh", "ffoot")]),
                           r"joints fshin, fthigh belong to no agent"),
-        "empty agent": (lambda: mamujoco.hc_partition([(), mamujoco.HC_JOINTS]), r"agent 0 of the partition has no joint"),
+        "empty agent": (lambda: mamujoco.hc_partition([(), mamujoco.HC_JOINTS]),
+                        r"agent 0 of the partition has no joint"),
         "bad name": (lambda: mamujoco.hc_groups("hc-3-4"), r"'hc-3-4' is not a HalfCheetah partition name"),
-        "unknown task": (lambda: envs.get_task("hc-4-2", "mamujoco"), r"unknown mamujoco task 'hc-4-2'; valid: .*hc-1-1-1-3"),
+        "unknown task": (lambda: envs.get_task("hc-4-2", "mamujoco"),
+                         r"unknown mamujoco task 'hc-4-2'; valid: .*hc-1-1-1-3"),
     }[case]
     with pytest.raises(ValueError, match=match):
         fn()
@@ -227,7 +238,8 @@ def test_bad_datasets_name_the_problem(tmp_path, case):
     loader_task, match = t, None
     if case == "other partition's shapes":
         ep, attrs = _episodes("hc-2-4"), {}
-        match = r"actions has shape \(2, 4, 2, 4\) but task hc-3-3 \(mamujoco\) needs \(2, 4, 2, 3\).*fits hc-2-4 \(mamujoco\)"
+        match = (r"actions has shape \(2, 4, 2, 4\) but task hc-3-3 \(mamujoco\) needs \(2, 4, 2, 3\)"
+                 r".*fits hc-2-4 \(mamujoco\)")
     elif case == "other partition stored":
         attrs["partition"] = "bfoot,bshin|bthigh,ffoot,fshin,fthigh"
         match = r"the file's partition is bfoot,bshin\|bthigh,ffoot,fshin,fthigh, not task hc-3-3's"
@@ -269,7 +281,8 @@ def small_data(tmp_path_factory):
         t = task(name)
         datas.append(t.record(S, A, R, lens))
         envs.save_dataset(envs.dataset_path(data_dir, name, "medium", "mamujoco"), datas[-1],
-                          {"task": name, "env": "mamujoco", "quality": "medium", "partition": mamujoco.partition_tag(t)},
+                          {"task": name, "env": "mamujoco", "quality": "medium",
+                           "partition": mamujoco.partition_tag(t)},
                           keys=t.data_keys)
     return data_dir, R, datas
 
@@ -303,7 +316,8 @@ def test_train_cli_end_to_end(tmp_path, small_data, small_halfcheetah, capsys):
     md = (run / "results.md").read_text()
     assert "| task | return | behaviour policy |" in md and "| hc-6 |" in md
     ckpt = torch.load(run / "seed0" / "ckpt.pt", weights_only=False)
-    assert ckpt["update"] == 2 * len(SMALL.train) and set(ckpt["nets"]) and ckpt["config"]["action_space"] == "continuous"
+    assert (ckpt["update"] == 2 * len(SMALL.train) and set(ckpt["nets"])
+            and ckpt["config"]["action_space"] == "continuous")
     assert (run / "seed0" / "learning_curve.png").is_file() and not (run / "seed0" / "attention.png").exists()
     capsys.readouterr()
     train.main(["--eval-only", str(run / "seed0" / "ckpt.pt"), "--eval-episodes", "1"])
@@ -390,7 +404,8 @@ def test_actor_policy_online_equals_the_offline_unroll(name, obs_norm):
                                    mixer_dim=8, mixer_heads=2, T_H=2)
     nets = stairs_td3bc.build_td3bc(cfg)
     norm = datasets.obs_stats(t, [_episodes("hc-6")]) if obs_norm else None
-    episodes, _ = t.rollout(learners.ActorPolicy(nets["actor"], t, torch.device("cpu"), norm), 3, seed=2, progress=False, n_envs=2)
+    episodes, _ = t.rollout(learners.ActorPolicy(nets["actor"], t, torch.device("cpu"), norm), 3, seed=2,
+                            progress=False, n_envs=2)
     store = datasets.EpisodeStore(t, episodes, torch.device("cpu"), norm)
     b = store.batch(np.arange(3))
     stairs_td3bc.check_joint_batch(b, cfg)
@@ -408,7 +423,8 @@ def test_obs_norm_scales_every_joint_token_and_the_state_by_the_pooled_statistic
     raw tokens scaled by them on real slots and zero on padded ones, its state scaled per feature."""
     import torch
     S, A, R, lens = single_agent_episodes(2, 6, seed=3)
-    qpos = [S[e, :7, mamujoco.HC_QPOS[j]] for e in range(2) for j in mamujoco.HC_JOINTS]      # state: qpos[1:] (8), qvel (9)
+    # state: qpos[1:] (8), qvel (9)
+    qpos = [S[e, :7, mamujoco.HC_QPOS[j]] for e in range(2) for j in mamujoco.HC_JOINTS]
     qvel = [S[e, :7, mamujoco.HC_QPOS[j] + 9] for e in range(2) for j in mamujoco.HC_JOINTS]
     want = np.array([[np.mean(qpos), np.mean(qvel)], [np.std(qpos) + 1e-3, np.std(qvel) + 1e-3]])
     stats = {}
@@ -417,7 +433,9 @@ def test_obs_norm_scales_every_joint_token_and_the_state_by_the_pooled_statistic
         data = t.record(S, A, R, lens)
         stats[name] = norm = datasets.obs_stats(t, [data])
         np.testing.assert_allclose(norm["token"].numpy(), want, rtol=1e-5)
-        np.testing.assert_allclose(norm["state"].numpy(), [S[:, :7].reshape(-1, 17).mean(0), S[:, :7].reshape(-1, 17).std(0) + 1e-3], rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(norm["state"].numpy(),
+                                   [S[:, :7].reshape(-1, 17).mean(0), S[:, :7].reshape(-1, 17).std(0) + 1e-3],
+                                   rtol=1e-4, atol=1e-6)
         raw = datasets.EpisodeStore(t, data, torch.device("cpu")).batch(np.arange(2))
         scaled = datasets.EpisodeStore(t, data, torch.device("cpu"), norm).batch(np.arange(2))
         mean, std = norm["token"]
@@ -425,7 +443,8 @@ def test_obs_norm_scales_every_joint_token_and_the_state_by_the_pooled_statistic
             real = mask[:, None, :, :, None].expand_as(a) & raw.observed[:, :, None, None, None].expand_as(a)
             torch.testing.assert_close(b[real], ((a - mean) / std)[real])
             assert (b[~mask[:, None, :, :, None].expand_as(a)] == 0).all()
-        _, ent = t.split_state(datasets.normalise_state(torch.as_tensor(S[:, :7].reshape(-1, 17), dtype=torch.float32), norm))
+        _, ent = t.split_state(datasets.normalise_state(torch.as_tensor(S[:, :7].reshape(-1, 17), dtype=torch.float32),
+                                                        norm))
         assert ent[:, :6].reshape(-1, 2).mean(0).abs().max() < 1e-4                   # normalised joints: zero mean
     assert all(torch.equal(stats["hc-6"]["token"], s_["token"]) for s_ in stats.values())
 
@@ -437,7 +456,8 @@ def test_obs_norm_is_for_continuous_task_sets_only():
     assert r.returncode == 2 and "--obs-norm" in r.stderr and "halfcheetah" in r.stderr, r.stderr[-2000:]
 
 
-def test_obs_norm_checkpoint_carries_the_statistics_that_eval_only_uses(tmp_path, small_data, small_halfcheetah, capsys):
+def test_obs_norm_checkpoint_carries_the_statistics_that_eval_only_uses(tmp_path, small_data, small_halfcheetah,
+                                                                         capsys):
     """train.main --obs-norm on SMALL: the checkpoint holds obs_stats of the source datasets, and
     --eval-only (which reads no dataset) reproduces the run's own final evaluation with them."""
     import torch

@@ -32,10 +32,10 @@ N_BASE, D_OWN, D_OA, D_EN, D_SA, D_SE = 3, 3, 2, 3, 2, 2
 
 
 def small_config(entity_actions: bool = True, **kw) -> odis.ODISConfig:
-    return odis.ODISConfig(**{**dict(d_own=D_OWN, d_oa=D_OA, d_en=D_EN, n_base_actions=N_BASE, entity_actions=entity_actions,
-                                     d_state_ally=D_SA, d_state_en=D_SE, embed_dim=8, ffn_mult=2, state_attn_dim=4,
-                                     mixer_dim=4, mixer_entity_dim=8, mixer_attn_dim=4, hypernet_dim=8,
-                                     pretrain_steps=1), **kw})
+    return odis.ODISConfig(**{**dict(d_own=D_OWN, d_oa=D_OA, d_en=D_EN, n_base_actions=N_BASE,
+                                     entity_actions=entity_actions, d_state_ally=D_SA, d_state_en=D_SE, embed_dim=8,
+                                     ffn_mult=2, state_attn_dim=4, mixer_dim=4, mixer_entity_dim=8, mixer_attn_dim=4,
+                                     hypernet_dim=8, pretrain_steps=1), **kw})
 
 
 def learner_args(target_interval: int):
@@ -45,7 +45,7 @@ def learner_args(target_interval: int):
 
 def make_agent(cfg, seed=0, dtype=torch.float64):
     torch.manual_seed(seed)
-    return odis.ODISAgent(cfg).to(dtype), odis.make_mixer(cfg).to(dtype)
+    return odis.ODISAgent(cfg).to(dtype), odis.build_mixer(cfg).to(dtype)
 
 
 def make_batch(N: int, Ke: int, lens, entity_actions: bool = True, seed: int = 0, dtype=torch.float64) -> stairs.Batch:
@@ -193,7 +193,8 @@ def test_prior_kl_against_a_loop(B, T, Z, seed):
         for t in range(T):
             if mask[b, t]:
                 for i in range(2):
-                    total += sum(float(y[b, t, i, k]) * (math.log(float(y[b, t, i, k])) - math.log(1 / Z)) for k in range(Z))
+                    total += sum(float(y[b, t, i, k]) * (math.log(float(y[b, t, i, k])) - math.log(1 / Z))
+                                 for k in range(Z))
                     rows += 1
     want = total / max(rows * Z, 1)
     assert float(odis.prior_kl(y, mask)) == pytest.approx(want, rel=1e-9, abs=1e-12)
@@ -252,7 +253,8 @@ def test_policy_loss_against_a_loop(nk, lens, ea, double_q, seed):
     loss, info = odis.policy_loss(agent, mixer, target, target_mixer, b)
     obs = odis.observation_tokens(b, cfg)
     n_next = [min(n + 1, T1) for n in lens]
-    x, x_tgt = slow_steps(agent.obs_encoder, obs, n_next, B, N, T1), slow_steps(target.obs_encoder, obs, n_next, B, N, T1)
+    x, x_tgt = (slow_steps(agent.obs_encoder, obs, n_next, B, N, T1),
+                slow_steps(target.obs_encoder, obs, n_next, B, N, T1))
     labels = agent.skill_logits(b).argmax(-1)
     ally, en = b.state_ally, b.state_en
     mix = lambda m, qs, bb, t: float(m(torch.stack(qs)[None], ally[bb, t][None], en[bb, t][None])[0])
@@ -319,7 +321,8 @@ def test_each_stage_trains_only_its_networks():
     assert {k.split(".")[0] for k in moved} == set(odis.ODISAgent.POLICY_PARTS)
     assert changed(before["mixer"], nets["mixer"])
     assert all(p.grad is None for p in nets["agent"].parts(odis.ODISAgent.SKILL_PARTS))
-    assert not changed(before["target_agent"], nets["target_agent"]) and not changed(before["target_mixer"], nets["target_mixer"])
+    assert (not changed(before["target_agent"], nets["target_agent"])
+            and not changed(before["target_mixer"], nets["target_mixer"]))
     learner.update(b, gen, 2)                                                    # second of the stage: target copy
     for name in ("agent", "mixer"):
         for k, v in nets[name].state_dict().items():
@@ -517,8 +520,8 @@ def test_skill_discovery_fits_the_authors_3m_data():
     cfg = baselines.ODISLearner.config(run_args(task_set="marine_easy"), task)
     assert not cfg.state_last_action
     torch.manual_seed(0)
-    learner = baselines.ODISLearner(dataclasses.replace(cfg, embed_dim=16, pretrain_steps=10, lr=3e-3), learner_args(80),
-                           torch.device("cpu"))
+    learner = baselines.ODISLearner(dataclasses.replace(cfg, embed_dim=16, pretrain_steps=10, lr=3e-3),
+                                    learner_args(80), torch.device("cpu"))
     b, gen = store.batch(np.arange(4)), torch.Generator().manual_seed(0)
     first = float(learner.update(b, gen, 0)[0]["dec"])
     for update in range(1, 10):
@@ -536,7 +539,7 @@ def test_parameter_counts_are_the_authors_up_to_the_qkv_biases(depth):
     is the STAIRS-Former repository's odis.yaml, 1 the original ODIS repository's."""
     D, Z, A0 = 64, 3, 6
     lin = lambda i, o, bias=True: i * o + (o if bias else 0)
-    block = 3 * lin(D, D, False) + lin(D, D) + 2 * 2 * D + lin(D, 4 * D) + lin(4 * D, D)   # attention, 2 LayerNorms, FFN
+    block = 3 * lin(D, D, False) + lin(D, D) + 2 * 2 * D + lin(D, 4 * D) + lin(4 * D, D)  # attention, 2 LayerNorms, FFN
     trunk = lin(16, D) + lin(5, D) + lin(6, D) + depth * block + lin(D, D)             # embeddings, layers, toprobs
     authors = {"skill_encoder": lin(18, D) + lin(4, D) + 2 * lin(D, 8) + lin(D, Z),   # StateEncoder + Encoder
                "decoder": trunk + lin(Z, D) + lin(2 * D, A0), "obs_encoder": trunk, "q_skill": lin(D, Z)}
@@ -566,10 +569,12 @@ def test_label_shares_and_entropy_of_known_labels():
     labels = torch.tensor([[[0, 1], [1, 1], [2, 2]]])                           # [1, 3, N=2]: the last step not real
     shares = odis.label_shares(labels, real, 3)
     assert shares.tolist() == [0.25, 0.75, 0.0]
-    assert float(odis.share_entropy(shares)) == pytest.approx(-(0.25 * math.log(0.25) + 0.75 * math.log(0.75)) / math.log(3))
+    assert float(odis.share_entropy(shares)) == pytest.approx(-(0.25 * math.log(0.25) + 0.75 * math.log(0.75))
+                                                              / math.log(3))
     assert float(odis.share_entropy(torch.tensor([1.0, 0.0, 0.0]))) == 0.0
     assert float(odis.share_entropy(torch.full((4,), 0.25))) == pytest.approx(1.0)
-    q = torch.tensor([[[[1.0, 0, 0], [0, 2, 0]], [[0, 0, 3], [0, 1, 0]], [[0, 0, 0], [9, 0, 0]]]])   # argmax 0 1 / 2 1 / -
+    # argmax 0 1 / 2 1 / -
+    q = torch.tensor([[[[1.0, 0, 0], [0, 2, 0]], [[0, 0, 3], [0, 1, 0]], [[0, 0, 0], [9, 0, 0]]]])
     assert float(odis.greedy_mismatch(q, labels, real)) == 0.25                 # one real row of four (step 1, agent 0)
 
 
@@ -623,7 +628,8 @@ def test_diagnostics_consume_no_randomness_and_leave_the_update_unchanged():
         runs = []
         for diagnose in (True, False):
             torch.manual_seed(0)
-            learner = baselines.ODISLearner(small_config(pretrain_steps=pretrain), learner_args(80), torch.device("cpu"))
+            learner = baselines.ODISLearner(small_config(pretrain_steps=pretrain), learner_args(80),
+                                            torch.device("cpu"))
             learner.DIAGNOSE_EVERY = 20 if diagnose else 10 ** 9
             gen = torch.Generator().manual_seed(1)
             info, gnorm = learner.update(b, gen, 19)

@@ -36,7 +36,8 @@ def tag():
 
 def test_own_world_generates_trains_and_evaluates(tag, tmp_path, capsys):
     data, out = tmp_path / "data", tmp_path / "runs"
-    envs.main(["--world", EXAMPLE, "--task-set", "tag", "--quality", "expert", "--episodes", "12", "--data-dir", str(data)])
+    envs.main(["--world", EXAMPLE, "--task-set", "tag", "--quality", "expert", "--episodes", "12",
+               "--data-dir", str(data)])
     table = capsys.readouterr().out
     ts = envs.TASK_SETS["tag"]
     assert ts.train == ("tag-2v1", "tag-4v2") and set(ts.eval) - set(ts.train) == {"tag-3v2", "tag-5v3"}
@@ -57,7 +58,8 @@ def test_own_world_generates_trains_and_evaluates(tag, tmp_path, capsys):
     results = json.loads((run / "seed0" / "summary.json").read_text())["results"]
     assert set(results) == set(ts.eval)
     assert all(0 <= r["win_rate"] <= 1 and 0 < r["length"] <= 30 for r in results.values())
-    evals = [json.loads(line) for line in (run / "seed0" / "metrics.jsonl").read_text().splitlines() if '"eval"' in line]
+    evals = [json.loads(line) for line in (run / "seed0" / "metrics.jsonl").read_text().splitlines()
+             if '"eval"' in line]
     assert [e["update"] for e in evals] == [4] and set(evals[0]["eval"]) == set(ts.eval)     # 2 steps x 2 tasks
     assert "Unseen tasks" in printed and all(n in printed for n in ts.eval)
 
@@ -65,9 +67,11 @@ def test_own_world_generates_trains_and_evaluates(tag, tmp_path, capsys):
     again = capsys.readouterr().out
     assert all(f"| {n} |" in again for n in ts.eval)
     words = shlex.split(train.resume_command(train.Args(task_set="tag"), Path("c.pt")))   # the world as first loaded:
-    assert words[:3] == ["python", "train.py", "--world"] and Path(words[3]).resolve() == Path(EXAMPLE).resolve()  # a path
+    assert (words[:3] == ["python", "train.py", "--world"]
+            and Path(words[3]).resolve() == Path(EXAMPLE).resolve())                      # a path
     assert words[4:] == ["--task-set", "tag", "--resume", "c.pt"]                         # relative or absolute
-    assert not set(envs.task_names("smax")) & set(ts.eval) and envs.task_names("tag") == ("tag-2v1", "tag-4v2", "tag-3v2", "tag-5v3")
+    assert not set(envs.task_names("smax")) & set(ts.eval) and envs.task_names("tag") == ("tag-2v1", "tag-4v2",
+                                                                                           "tag-3v2", "tag-5v3")
 
 
 def error_line(capsys, argv) -> str:
@@ -82,7 +86,8 @@ def test_bad_world_inputs_are_one_error_line(tag, tmp_path, capsys):
     text = Path(EXAMPLE).read_text()
     (tmp_path / "nothing.py").write_text("x = 1\n")
     (tmp_path / "clash_env.py").write_text(text.replace('register_world("tag"', 'register_world("grid"'))
-    (tmp_path / "clash_set.py").write_text(text.replace('TaskSet("tag"', 'TaskSet("cn"').replace('register_world("tag"', 'register_world("tag2"'))
+    (tmp_path / "clash_set.py").write_text(text.replace('TaskSet("tag"', 'TaskSet("cn"')
+                                           .replace('register_world("tag"', 'register_world("tag2"'))
     (tmp_path / "tag_again.py").write_text(text)
     cases = {str(tmp_path / "missing.py"): "no such file", str(tmp_path): "a folder",
              str(tmp_path / "nothing.py"): "registers no world", "no_such_world_module": "no module named",
@@ -93,7 +98,7 @@ def test_bad_world_inputs_are_one_error_line(tag, tmp_path, capsys):
         line = error_line(capsys, ["--world", spec, "--task-set", "cn"])
         assert line.startswith(f"error: --world {spec}: ") and why in line, line
     assert [k for k in envs.TASK_SETS if k not in envs.BUILTIN_SETS] == ["tag"] and list(envs.WORLDS) == ["tag"]
-    assert envs.env_names() == (*envs.BUILTIN_ENVS, "tag")                                # clash_set's tag2: not half registered
+    assert envs.env_names() == (*envs.BUILTIN_ENVS, "tag")                       # clash_set's tag2: not half registered
     assert not {"nothing", "clash_env", "clash_set", "tag_again"} & set(sys.modules)
 
 

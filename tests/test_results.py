@@ -62,7 +62,8 @@ def test_readme_commands_parse_against_the_command_lines():
     its argument parser (paths and placeholders aside)."""
     text = "\n".join((ROOT / name).read_text().replace("\\\n", " ") for name in GENERATED)
     commands = re.findall(r"`(python (?:train|sweep)\.py[^`]*)`", text)
-    commands += [re.sub(r"\s+#.*$", "", ln.strip()) for ln in text.splitlines() if re.match(r" {4}python (train|sweep)\.py", ln)]
+    commands += [re.sub(r"\s+#.*$", "", ln.strip()) for ln in text.splitlines()
+                 if re.match(r" {4}python (train|sweep)\.py", ln)]
     usable = [c.split() for c in commands if not re.search(r"<|\.\.\.|\[", c)]              # placeholders aside
     train_cmds = [w[2:] for w in usable if w[1] == "train.py"]
     sweep_cmds = [w[2:] for w in usable if w[1] == "sweep.py"]
@@ -101,7 +102,8 @@ def test_claims_read_the_committed_trials():
         (results / "marine-easy-medium-curves" / f"marine_easy-medium-{algo}").glob("seed*/summary.json"))])
     wo_t, base = ratio("wo_temporal"), ratio("stairs")
     sd = lambda v: np.std(v, ddof=1)                                       # every ± is a sample std
-    assert len(wo_t) == 3 and dormant[0]["measured"] == f"{wo_t.mean():.1f} ± {sd(wo_t):.1f} vs {base.mean():.1f} ± {sd(base):.1f}"
+    assert len(wo_t) == 3 and dormant[0]["measured"] == (f"{wo_t.mean():.1f} ± {sd(wo_t):.1f} vs "
+                                                         f"{base.mean():.1f} ± {sd(base):.1f}")
     assert [r["verdict"] for r in rows if not r["experiment"]] == ["not shown"]
     table = pages.claims_table(results, pages.CLAIMS[:1])
     assert table.index("Rule:") < table.index("| claim |")
@@ -121,7 +123,8 @@ def test_the_readme_claims_are_the_full_tables_headline_rows_in_brief():
     named, read = [c for c in cells if c], []
     for c in cells:
         read.append(c or read[-1])                                               # an empty cell: the claim above
-    assert read == [r["claim"] for r in head] and len(named) == len(set(named)), "a claim is not named once over its rows"
+    assert read == [r["claim"] for r in head] and len(named) == len(set(named)), \
+        "a claim is not named once over its rows"
     for r in head:
         assert f"| {r['paper_brief']} | {r['measured']} | {r['difference']} | {r['verdict']} (" in brief, r["claim"]
         for number in r["paper_brief"].split(" vs "):
@@ -214,7 +217,8 @@ def test_paper_numbers_are_the_papers_tables():
     assert got["stairs"]["hc-1-1-1-1-1-1"] == [1006.0, 420.4] and got["updet-bc"]["avg"] == [-6.1]
     table4 = tex[tex.index(r"\label{tab:ablation}"):tex.index(r"\label{tab:ablation}") + 3000]
     seen, unseen = table4.split("{Unseen}")[0], table4.split("{Unseen}")[1]
-    for ts, row in [("marine_hard", "Marine-Hard"), ("marine_easy", "Marine-Easy"), ("stalker_zealot", "Stalker-Zealot")]:
+    for ts, row in [("marine_hard", "Marine-Hard"), ("marine_easy", "Marine-Easy"),
+                    ("stalker_zealot", "Stalker-Zealot")]:
         for part, key in [(seen, "source_avg"), (unseen, "unseen_avg")]:
             line = next(x for x in part.splitlines() if f"& {row} " in x)
             values = [float(v) for v in re.findall(r"\d+\.\d", line)]
@@ -222,7 +226,8 @@ def test_paper_numbers_are_the_papers_tables():
             assert [PAPER["ablation"][ts][a][key] for a in algos] == values, (ts, key)
 
 
-@pytest.mark.parametrize("ts", ["marine_easy", "marine_hard", "stalker_zealot", "terran", "protoss", "zerg", "halfcheetah"])
+@pytest.mark.parametrize("ts", ["marine_easy", "marine_hard", "stalker_zealot", "terran", "protoss", "zerg",
+                                "halfcheetah"])
 def test_paper_tables_cover_our_task_sets(ts):
     """Every method and quality of the paper's table names exactly this project's tasks of the set."""
     for methods in PAPER["per_task"][ts].values():
@@ -254,16 +259,20 @@ def test_paper_column_averages_its_tasks():
 
 def test_public_options_are_one_grid_axis_each_alone(tmp_path):
     ns = sweep.parse_args(["--task-set", "marine_easy", "--quality", "medium", "--algo", "stairs", "--seed", "0", "1",
-                           "--public-option", "none", *stairs_public.PUBLIC_CODE, "--cfg", "lr=0.001", "--out", str(tmp_path)])
+                           "--public-option", "none", *stairs_public.PUBLIC_CODE, "--cfg", "lr=0.001",
+                           "--out", str(tmp_path)])
     trials = sweep.make_trials(ns)
     assert [t.dir.relative_to(tmp_path).as_posix() for t in trials[::2]] == ["marine_easy-medium-stairs/seed0"] + [
         f"marine_easy-medium-stairs+public_{o}/seed0" for o in stairs_public.PUBLIC_CODE]
     sizes = dict(d_own=10, d_oa=13, d_en=13, n_base_actions=5)
     for t, option in zip(trials[::2], ["none", *stairs_public.PUBLIC_CODE]):
-        cfg = stairs_public.make_config("stairs", **sizes, **learners.parse_overrides(t.args.cfg, stairs_public.PublicConfig))
-        assert cfg == stairs_public.make_config("stairs", **sizes, lr=0.001, **stairs_public.PUBLIC_CODE.get(option, {}))
+        cfg = stairs_public.build_config("stairs", **sizes,
+                                         **learners.parse_overrides(t.args.cfg, stairs_public.PublicConfig))
+        assert cfg == stairs_public.build_config("stairs", **sizes, lr=0.001,
+                                                 **stairs_public.PUBLIC_CODE.get(option, {}))
     everything = {k: v for o in stairs_public.PUBLIC_CODE.values() for k, v in o.items()}
-    assert stairs_public.make_config("stairs", True, **sizes) == stairs_public.make_config("stairs", **sizes, **everything)
+    assert stairs_public.build_config("stairs", True, **sizes) == stairs_public.build_config("stairs", **sizes,
+                                                                                            **everything)
 
 
 def test_report_lays_out_ablations_and_public_options_beside_stairs(tmp_path):
@@ -305,7 +314,8 @@ def test_halfcheetah_report_shows_returns_beside_the_papers(tmp_path):
     ts = envs.TASK_SETS["halfcheetah"]
     out = tmp_path / "sweep"
     (out / "halfcheetah").mkdir(parents=True)
-    (out / "halfcheetah" / "behaviour-medium.json").write_text(json.dumps({"reference": {n: 2000.0 + k for k, n in enumerate(ts.train)}}))
+    (out / "halfcheetah" / "behaviour-medium.json").write_text(
+        json.dumps({"reference": {n: 2000.0 + k for k, n in enumerate(ts.train)}}))
     returns = {}
     for algo in ("stairs", "updet-bc"):
         for seed in (0, 1):
@@ -326,7 +336,8 @@ def test_halfcheetah_report_shows_returns_beside_the_papers(tmp_path):
                       "| medium: updet-bc (paper) |")
     row = next(x for x in md.splitlines() if x.startswith("| hc-2-2-2 |")).split(" | ")
     k = ts.eval.index("hc-2-2-2")
-    assert row[1:] == [f"{100.0 * k + 6:.1f} ± 7.1", f"{100.0 * k + 5:.1f} ± 7.1", "2001.0", "1410.6", "-66.4 |"]   # sd of x, x + 10
+    # sd of x, x + 10
+    assert row[1:] == [f"{100.0 * k + 6:.1f} ± 7.1", f"{100.0 * k + 5:.1f} ± 7.1", "2001.0", "1410.6", "-66.4 |"]
     overall = next(x for x in md.splitlines() if x.startswith("| *Overall avg* |")).split(" | ")
     assert overall[1] == f"{np.mean([returns[('stairs', s)][n]['return'] for s in (0, 1) for n in ts.eval]):.1f} ± 7.1"
     assert overall[-1] == "*-6.1* |" and (out / "halfcheetah" / "learning_curve.png").stat().st_size > 0
@@ -342,7 +353,8 @@ def test_late_average_is_the_mean_of_the_last_common_evaluations(values, k, miss
     runs = []
     for s, vals in enumerate(values):
         updates = [u for u in range(0, 60, 10) if not (s == 0 and u == 10 * missing)]
-        runs.append({"evals": [{"update": u, "eval": {"a": {"win_rate": vals[u // 10]}, "b": {"win_rate": 1 - vals[u // 10] / 2},
+        runs.append({"evals": [{"update": u, "eval": {"a": {"win_rate": vals[u // 10]},
+                                                     "b": {"win_rate": 1 - vals[u // 10] / 2},
                                                      "c": {"win_rate": 7.0}}} for u in updates]})
     common = [u for u in range(0, 60, 10) if u != 10 * missing]
     want_updates = common[-k:]
@@ -402,8 +414,10 @@ def test_attention_layers_table_is_every_seeds_attention_json_averaged():
         for layer in files[0]["layers"]:
             for kind in files[0]["all"][layer]:
                 got = rows[(f"{algo} (medium)", layer, kind)]
-                vals = [[100 * f["all"][layer][kind][k] for f in files] for k in ("entropy", "history_mass", "attacked_mass")]
-                fmt = (lambda v: f"{np.mean(v):.1f} ± {np.std(v, ddof=1):.1f}") if len(files) > 1 else (lambda v: f"{v[0]:.1f}")
+                vals = [[100 * f["all"][layer][kind][k] for f in files]
+                        for k in ("entropy", "history_mass", "attacked_mass")]
+                fmt = ((lambda v: f"{np.mean(v):.1f} ± {np.std(v, ddof=1):.1f}") if len(files) > 1
+                       else (lambda v: f"{v[0]:.1f}"))
                 assert got == [str(len(files)), *map(fmt, vals)], (algo, layer, kind)
                 n_rows += 1
         assert n_rows == sum(1 for k in rows if k[0] == f"{algo} (medium)")
@@ -414,7 +428,8 @@ def test_attention_layers_table_is_every_seeds_attention_json_averaged():
 
 def test_report_writes_a_folder_of_trials_that_has_no_task_set_folder(tmp_path):
     """A folder of finished trials alone (no `<task set>/` beside them, as a hand-copied record) gets its
-    tables: training/report.py makes the task-set folder instead of failing halfway with its per-configuration files written."""
+    tables: training/report.py makes the task-set folder instead of failing halfway with its
+    per-configuration files written."""
     src = ROOT / "results" / "option-d-before-fix"
     shutil.copytree(src, tmp_path / "exp")
     assert not (tmp_path / "exp" / "marine_easy").exists()
@@ -432,7 +447,8 @@ def test_values_table_is_the_committed_logs_binned_by_600_updates():
     runs = groups[("marine_easy", "medium", "updet-m")]
     md = report.values_table("marine_easy", {("medium", "updet-m"): runs})
     assert f"records (one every {train.LOG_EVERY} updates) after" in md     # the trainer's logging interval
-    assert report.log_interval({("medium", "updet-m"): [{"training": runs[0]["training"][:1]}]}) == ""   # one record: no gap
+    # one record: no gap
+    assert report.log_interval({("medium", "updet-m"): [{"training": runs[0]["training"][:1]}]}) == ""
     row = next(x for x in md.splitlines() if x.startswith("| updet-m (medium): TD loss |")).strip("| ").split(" | ")[1:]
     want = []
     for k in range(1, 11):
@@ -461,7 +477,8 @@ def test_every_resumed_trial_is_named_with_its_updates_and_threads(tmp_path):
         if attempts is not None:
             (d / "attempts.jsonl").write_text("".join(json.dumps(a) + "\n" for a in attempts))
     start = lambda u, **kw: {"started": "t", "commit": "0" * 40, "from_update": u, **kw}
-    trial("a", [start(0, threads=1), start(120, threads=2), {**start(120, threads=2), "finished": "t", "wall_s": 3600.0}])
+    trial("a", [start(0, threads=1), start(120, threads=2),
+                {**start(120, threads=2), "finished": "t", "wall_s": 3600.0}])
     trial("b", None, resume="X/ckpt.pt")
     trial("c", [start(0), {**start(0), "finished": "t", "wall_s": 1.0}])
     trial("d", None)

@@ -142,7 +142,8 @@ def test_tokens_and_state_agree_with_the_raw_data_for_mixed_types(rollouts, race
     rel = (enemy[..., None, :, 1:3] - ally[..., :, None, 1:3]) * smax.SMAX_MAP_SIZE / sight
     np.testing.assert_allclose(en[..., 1:3][seen], rel[seen], atol=1e-4)
     np.testing.assert_allclose(en[..., 0][seen], np.broadcast_to(enemy[..., None, :, 0], seen.shape)[seen], atol=1e-6)
-    np.testing.assert_array_equal(en[..., 7:13][seen], np.broadcast_to(onehot[..., None, N:, :], en[..., 7:13].shape)[seen])
+    np.testing.assert_array_equal(en[..., 7:13][seen],
+                                  np.broadcast_to(onehot[..., None, N:, :], en[..., 7:13].shape)[seen])
     # other allies, index order skipping self: health and type bits
     others = np.array([[k for k in range(N) if k != i] for i in range(N)])
     seen_a = (np.abs(oa).sum(-1) > 0) & filled[..., None, None]
@@ -153,7 +154,8 @@ def test_tokens_and_state_agree_with_the_raw_data_for_mixed_types(rollouts, race
     attack = (ep["avail_actions"][..., 5:] > 0) & filled[..., None, None]        # [E, T+1, N, K]
     dist = np.linalg.norm(enemy[..., None, :, 1:3] - ally[..., :, None, 1:3], axis=-1) * smax.SMAX_MAP_SIZE
     reach = np.broadcast_to(smax.SMAX_UNITS["range"][kinds[..., :N]][..., None], dist.shape)
-    assert attack.any() and (dist[attack] < reach[attack] + 1e-3).all() and (units[..., N:, 0][..., None, :].repeat(N, -2)[attack] > 0).all()
+    assert (attack.any() and (dist[attack] < reach[attack] + 1e-3).all()
+            and (units[..., N:, 0][..., None, :].repeat(N, -2)[attack] > 0).all())
     assert len(np.unique(reach[attack])) == 2                                    # both ranges of the race in use
 
 
@@ -163,7 +165,8 @@ def test_medium_wins_near_the_paper(rollouts):
     0.044; SMAX_POLICY was tuned on 256 episodes)."""
     for race, (task, _, _) in rollouts.items():
         stats = task.rollout(envs.behaviour_policy(task, "medium", 3), 128, seed=3, progress=False)[1]
-        assert abs(stats["win_rate"] - datasets.paper_datasets()[task.name]["medium"][2]) < 0.15, (race, stats["win_rate"])
+        assert abs(stats["win_rate"] - datasets.paper_datasets()[task.name]["medium"][2]) < 0.15, \
+            (race, stats["win_rate"])
 
 
 def test_kiting_moves_only_stalkers_away_from_zealots(rollouts):
@@ -178,7 +181,8 @@ def test_kiting_moves_only_stalkers_away_from_zealots(rollouts):
         for kite in (True, False):
             policy = smax.SmaxTactics(task, **{**knobs, "kite": kite})
             policy.reset(len(e))
-            acts.append(policy.act(ep["obs"][e, t], ep["state"][e, t], ep["avail_actions"][e, t], 0, np.ones(len(e), bool)))
+            acts.append(policy.act(ep["obs"][e, t], ep["state"][e, t], ep["avail_actions"][e, t], 0,
+                                   np.ones(len(e), bool)))
         differ = acts[0] != acts[1]
         if race != "protoss":
             assert not differ.any()
@@ -190,7 +194,8 @@ def test_kiting_moves_only_stalkers_away_from_zealots(rollouts):
         pos = ep["state"][e, t][:, : 10 * 2 * N].reshape(len(e), 2 * N, 10)[..., 1:3]
         alive = ep["state"][e, t][:, : 10 * 2 * N].reshape(len(e), 2 * N, 10)[..., 0] > 0
         zealot = (kinds[:, N:] == smax.SMAX_TYPES.index("zealot")) & alive[:, N:]
-        d = np.where(zealot[:, None], np.linalg.norm(pos[:, N:, None].swapaxes(1, 2) - pos[:, :N, None], axis=-1), np.inf)
+        d = np.where(zealot[:, None], np.linalg.norm(pos[:, N:, None].swapaxes(1, 2) - pos[:, :N, None], axis=-1),
+                     np.inf)
         rows, cols = np.nonzero(differ)
         nearest = pos[rows, N + d[rows, cols].argmin(-1)] - pos[rows, cols]      # to the nearest zealot
         assert ((smax.MOVES[acts[0][rows, cols]] * nearest).sum(-1) < 0).mean() > 0.9

@@ -360,7 +360,7 @@ def test_entity_outputs_ignore_ffn_his_with_one_layer_one_recursion():
         out = agent(own, oa, en, *histories(agent, gen, 3), 1)
         ffn = agent.layers[0].ffn_his if agent.cfg.dual_ffn else agent.layers[0].ffn_obs
         g_q = torch.autograd.grad(out.q.sum(), list(ffn.parameters()), allow_unused=True, retain_graph=True)
-        w = torch.randn(out.h_L.shape, generator=gen)                 # not .sum(): a LayerNorm output sums to a constant
+        w = torch.randn(out.h_L.shape, generator=gen)                # not .sum(): a LayerNorm output sums to a constant
         g_h = torch.autograd.grad((out.h_L * w).sum(), list(ffn.parameters()), allow_unused=True)
         norm = lambda gs: sum(0.0 if g is None else g.abs().sum().item() for g in gs)
         return norm(g_q), norm(g_h)

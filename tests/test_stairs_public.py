@@ -1,8 +1,8 @@
 """Executable specification of models/stairs_public.py: the public code's variants (a)-(f) and double Q.
 
 The properties of test_stairs.py and test_stairs_loss.py run again here on the public code's
-configurations (`variant` swaps the configuration under test of both: stairs_public's make_config,
-make_agent, make_mixer and stairs_loss with one option, or all of them), followed by the properties
+configurations (`variant` swaps the configuration under test of both: stairs_public's build_config,
+build_agent, build_mixer and objective with one option, or all of them), followed by the properties
 that only the variants have and the checks that the variants build the paper's parameters in the
 same order.
 """
@@ -44,11 +44,11 @@ def variant(option: str, **overrides):
     keys = {**(EVERY if option == "all" else stairs_public.PUBLIC_CODE[option]), **overrides}
     with pytest.MonkeyPatch.context() as mp:
         for module in (paper, paper_loss):
-            mp.setattr(module, "make_config",
-                       lambda algo="stairs", **kw: stairs_public.make_config(algo, **{**SIZES, **SMALL_MT, **keys, **kw}))
-            mp.setattr(module, "build_agent", stairs_public.make_agent)
-            mp.setattr(module, "build_mixer", stairs_public.make_mixer)
-            mp.setattr(module, "stairs_loss", stairs_public.stairs_loss)
+            mp.setattr(module, "make_config", lambda algo="stairs", **kw: stairs_public.build_config(
+                algo, **{**SIZES, **SMALL_MT, **keys, **kw}))
+            mp.setattr(module, "build_agent", stairs_public.build_agent)
+            mp.setattr(module, "build_mixer", stairs_public.build_mixer)
+            mp.setattr(module, "stairs_loss", stairs_public.objective)
         yield
 
 
@@ -67,7 +67,8 @@ def test_token_order_is_irrelevant(R, Ka, Ke, t, option, seed):
     run(paper.test_token_order_is_irrelevant_one_step, option, R=R, Ka=Ka, Ke=Ke, t=t, seed=seed)
 
 
-@given(episodes=episodes_st, N=st.integers(1, 2), Ka=st.integers(0, 3), Ke=st.integers(1, 2), option=options, seed=seeds)
+@given(episodes=episodes_st, N=st.integers(1, 2), Ka=st.integers(0, 3), Ke=st.integers(1, 2),
+       option=options, seed=seeds)
 def test_token_order_is_irrelevant_over_episodes(episodes, N, Ka, Ke, option, seed):
     run(paper.test_token_order_is_irrelevant_whole_episode, option, episodes=episodes, N=N, Ka=Ka, Ke=Ke, seed=seed)
 
@@ -78,7 +79,8 @@ def test_padded_tokens_change_nothing(R, Ka, Ke, Pa, Pe, t, option, seed):
     run(paper.test_padded_tokens_change_nothing_one_step, option, R=R, Ka=Ka, Ke=Ke, Pa=Pa, Pe=Pe, t=t, seed=seed)
 
 
-@given(T=st.integers(1, 7), T_H=st.integers(1, 9), R=st.integers(1, 2), option=st.sampled_from(["c", "all"]), seed=seeds)
+@given(T=st.integers(1, 7), T_H=st.integers(1, 9), R=st.integers(1, 2),
+       option=st.sampled_from(["c", "all"]), seed=seeds)
 def test_history_schedule_with_the_gru_first(T, T_H, R, option, seed):
     """(c): the GRU runs on h_L_{t-1} before the spatial pass and its output is this step's h_H token."""
     run(paper.test_history_schedule, option, T=T, T_H=T_H, R=R, seed=seed)
@@ -152,7 +154,7 @@ def test_mt_qattn_is_monotone_permutation_invariant_and_ignores_padding(M, N, Ke
        algo=st.sampled_from(stairs.ALGOS), train=st.booleans(), entity_actions=st.booleans(), option=options,
        seed=seeds)
 def test_loss_equals_per_step_oracle(episodes, N, Ka, Ke, extra, algo, train, entity_actions, option, seed):
-    """(d), (e), double Q: stairs_public.stairs_loss equals test_stairs_loss.loss_oracle, which reads them from cfg."""
+    """(d), (e), double Q: stairs_public.objective equals test_stairs_loss.loss_oracle, which reads them from cfg."""
     run(paper_loss.test_loss_equals_per_step_oracle, option, episodes=episodes, N=N, Ka=Ka, Ke=Ke, extra=extra,
         algo=algo, train=train, entity_actions=entity_actions, seed=seed)
 
@@ -209,7 +211,8 @@ def test_overlapped_target_pass_gives_the_same_loss_and_gradients(option):
 def test_pair_bias_masks_every_pair_with_a_dropped_token(lead, Ka, Ke, p, n_his, seed):
     """(d): pair (i, j) is masked exactly when token i or token j is dropped; history tokens are
     never dropped; "remove" is the paper's key-only bias."""
-    keep = stairs.token_keep_mask(lead, Ka, Ke, p, generator=torch.Generator().manual_seed(seed)).reshape(-1, 1 + Ka + Ke)
+    keep = stairs.token_keep_mask(lead, Ka, Ke, p,
+                                  generator=torch.Generator().manual_seed(seed)).reshape(-1, 1 + Ka + Ke)
     kept = torch.cat([keep, torch.ones(keep.shape[0], n_his, dtype=torch.bool)], 1)        # [R, L]
     bias = stairs_public.attention_bias(keep, n_his)                                        # [R, 1, L, L]
     assert torch.equal(bias[:, 0] < 0, ~(kept[:, :, None] & kept[:, None, :]))
@@ -224,7 +227,7 @@ def test_dropped_entity_keeps_its_action_with_attn_mask():
         with variant("d"):
             nets = networks("stairs", 0, p_drop=0.9, dropout_mode=mode)
         b = make_batch(nets[0].cfg, [(4, True, False), (3, False, True)], 3, 2, 3, seed=0)
-        losses[mode] = stairs_public.stairs_loss(*nets, b, torch.Generator().manual_seed(0))[1]["reg"]
+        losses[mode] = stairs_public.objective(*nets, b, torch.Generator().manual_seed(0))[1]["reg"]
     assert not torch.allclose(losses["remove"], losses["attn_mask"])
 
 
@@ -249,7 +252,7 @@ def test_public_bc_counts_the_padded_rows(episodes, N, Ke, k, seed):
         def loss_and_grads(batch):
             for net in nets:
                 net.zero_grad(set_to_none=True)
-            loss, info = stairs_public.stairs_loss(*nets, batch, train=False)
+            loss, info = stairs_public.objective(*nets, batch, train=False)
             loss.backward()
             return info, [p.grad.clone() for p in nets[0].parameters() if p.grad is not None]
         (info, g), (info_k, g_k) = loss_and_grads(b), loss_and_grads(pad_time(b, k))
@@ -298,11 +301,11 @@ def test_mt_qattn_layout_matches_the_public_code_count():
     mixing embed 32, two-layer hypernetworks of 64), mt_qattn has the 22,833 parameters measured
     from the public code on the real 3m file; Qatten is the paper's default and --cfg switches."""
     sizes = dict(d_own=16, d_oa=5, d_en=6, n_base_actions=6, d_state_ally=11, d_state_en=3)
-    public = stairs_public.make_config("stairs", True, **sizes)
-    assert public.mixer == "mt_qattn" and isinstance(stairs_public.make_mixer(public), stairs_public.MTQattnMixer)
-    assert stairs.count_parameters(stairs_public.make_mixer(public)) == 22_833
-    assert isinstance(stairs_public.make_mixer(stairs.make_config("stairs", **sizes)), stairs.QattenMixer)
-    assert isinstance(stairs_public.make_mixer(stairs_public.make_config("stairs", True, **sizes, mixer="qatten")),
+    public = stairs_public.build_config("stairs", True, **sizes)
+    assert public.mixer == "mt_qattn" and isinstance(stairs_public.build_mixer(public), stairs_public.MTQattnMixer)
+    assert stairs.count_parameters(stairs_public.build_mixer(public)) == 22_833
+    assert isinstance(stairs_public.build_mixer(stairs.make_config("stairs", **sizes)), stairs.QattenMixer)
+    assert isinstance(stairs_public.build_mixer(stairs_public.build_config("stairs", True, **sizes, mixer="qatten")),
                       stairs.QattenMixer)
 
 
@@ -315,15 +318,15 @@ def test_mt_qattn_layout_matches_the_public_code_count():
 def test_public_code_configuration():
     """public_code=True switches on (a)-(f) and double Q; a key given explicitly wins; each option of
     PUBLIC_CODE alone is the paper's configuration with only its keys changed."""
-    p = stairs_public.make_config(public_code=True, **SIZES)
+    p = stairs_public.build_config(public_code=True, **SIZES)
     assert p.T_H == 5 and p.one_step_grad and p.out_proj and p.gru_before_spatial and p.double_q
     assert p.dropout_mode == "attn_mask" and not p.bc_masked and p.bc_padded and p.mixer == "mt_qattn"
-    assert stairs_public.make_config(public_code=True, **SIZES, mixer="qatten").mixer == "qatten"
-    plain = stairs_public.make_config(**SIZES)
+    assert stairs_public.build_config(public_code=True, **SIZES, mixer="qatten").mixer == "qatten"
+    plain = stairs_public.build_config(**SIZES)
     assert {k: getattr(plain, k) for k in stairs.make_config(**SIZES).__dict__} == stairs.make_config(**SIZES).__dict__
-    assert not any(plain.public_options(part) for part in stairs_public.PARTS)
+    assert not any(plain.changes(part) for part in stairs_public.PARTS)
     for keys in stairs_public.PUBLIC_CODE.values():
-        assert stairs_public.make_config(**SIZES, **keys) == stairs_public.PublicConfig(**{**plain.__dict__, **keys})
+        assert stairs_public.build_config(**SIZES, **keys) == stairs_public.PublicConfig(**{**plain.__dict__, **keys})
 
 
 @pytest.mark.parametrize("option", OPTIONS)
@@ -337,7 +340,7 @@ def test_same_parameters_in_the_same_order_as_the_paper(option):
     torch.manual_seed(0)
     ref = stairs.StairsAgent(cfg).state_dict()
     torch.manual_seed(0)
-    agent = stairs_public.make_agent(pcfg)
+    agent = stairs_public.build_agent(pcfg)
     got = agent.state_dict()
     extra = {"out_proj.weight", "out_proj.bias"} if pcfg.out_proj else set()
     assert set(got) == set(ref) | extra
@@ -345,12 +348,13 @@ def test_same_parameters_in_the_same_order_as_the_paper(option):
         assert all(torch.equal(got[k], ref[k]) for k in ref)
     assert type(agent) is (stairs.StairsAgent if option in ("b", "e", "f", "double_q") else stairs_public.PublicAgent)
     D = pcfg.embed_dim
-    assert stairs.count_parameters(agent) - stairs.count_parameters(stairs.StairsAgent(cfg)) == (D * D + D if pcfg.out_proj else 0)
+    assert (stairs.count_parameters(agent) - stairs.count_parameters(stairs.StairsAgent(cfg))
+            == (D * D + D if pcfg.out_proj else 0))
 
 
 def test_public_agent_without_options_is_the_paper_agent():
     """PublicAgent on the paper's configuration computes the paper agent's Q and histories bit for bit."""
-    cfg = stairs_public.make_config(**SIZES, **SMALL)
+    cfg = stairs_public.build_config(**SIZES, **SMALL)
     torch.manual_seed(0)
     a = stairs.StairsAgent(cfg)
     torch.manual_seed(0)
@@ -363,23 +367,27 @@ def test_public_agent_without_options_is_the_paper_agent():
 
 def _bad():
     tiny = dict(d_own=1, d_oa=1, d_en=1, n_base_actions=1)
-    cfg = lambda **kw: stairs_public.make_config(**SIZES, **SMALL, **kw)
+    cfg = lambda **kw: stairs_public.build_config(**SIZES, **SMALL, **kw)
     nets = networks("stairs", 0)
     b = make_batch(nets[0].cfg, [(3, True, False)], 2, 1, 2, seed=0)
     return {
-        "mt_qattn sizes": (lambda: stairs_public.make_mixer(stairs_public.make_config(**tiny, mixer="mt_qattn")),
+        "mt_qattn sizes": (lambda: stairs_public.build_mixer(stairs_public.build_config(**tiny, mixer="mt_qattn")),
                            r"MTQattnMixer needs d_state_ally >= 1"),
-        "unknown algo": (lambda: stairs_public.make_config("qmix", True, **SIZES), r"unknown algo 'qmix'; valid: stairs"),
+        "unknown algo": (lambda: stairs_public.build_config("qmix", True, **SIZES),
+                         r"unknown algo 'qmix'; valid: stairs"),
         "bc_padded masked": (lambda: cfg(bc_padded=True), r"bc_padded=True .* needs bc_masked=False"),
         "dropout_mode": (lambda: cfg(dropout_mode="drop"), r"dropout_mode must be 'remove' or 'attn_mask'"),
         "mixer name": (lambda: cfg(mixer="qmix"), r"mixer must be one of qatten, mt_qattn, got 'qmix'"),
         # the paper's modules refuse the public code's options instead of ignoring them
         "agent with (a)": (lambda: stairs.StairsAgent(cfg(one_step_grad=True)),
-                           r"StairsAgent is the paper's; one_step_grad=True selects the authors' public code"),
+                           r"StairsAgent is the paper's agent; one_step_grad=True changes it: build it with "
+                           r"models.stairs_public's"),
         "agent with (d)": (lambda: stairs.StairsAgent(cfg(dropout_mode="attn_mask")), r"dropout_mode='attn_mask'"),
-        "mixer (f)": (lambda: stairs.make_mixer(cfg(mixer="mt_qattn")), r"make_mixer is the paper's; mixer='mt_qattn'"),
-        "loss with double Q": (lambda: stairs.stairs_loss(stairs_public.make_agent(cfg(double_q=True)).double(), *nets[1:], b),
-                               r"stairs_loss is the paper's; double_q=True"),
+        "mixer (f)": (lambda: stairs.make_mixer(cfg(mixer="mt_qattn")),
+                      r"make_mixer is the paper's mixer; mixer='mt_qattn'"),
+        "loss with double Q": (lambda: stairs.stairs_loss(stairs_public.build_agent(cfg(double_q=True)).double(),
+                                                          *nets[1:], b),
+                               r"stairs_loss is the paper's loss; double_q=True"),
     }
 
 

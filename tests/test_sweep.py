@@ -46,8 +46,8 @@ def data_dir(tmp_path_factory):
 def cluster():
     """A Ray cluster held by a child process for the whole file; yields its address."""
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import logging, sys, ray; ray.init(address='local', num_cpus=2, include_dashboard=False, "
-         "logging_level=logging.WARNING, object_store_memory=100 * 2**20); "
+        [sys.executable, "-c", "import logging, sys, ray; ray.init(address='local', num_cpus=2, "
+         "include_dashboard=False, logging_level=logging.WARNING, object_store_memory=100 * 2**20); "
          "print(ray.get_runtime_context().gcs_address, flush=True); sys.stdin.read()"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     address = holder.stdout.readline().strip()
@@ -94,7 +94,8 @@ def test_tables_equal_the_trial_files_recomputed_by_hand(swept):
     assert [t for a, t in rows if a == "stairs"] == ["cn-2", "cn-4", "cn-3", "cn-5", "source_avg", "unseen_avg",
                                                      "overall_avg"]
     for algo in ALGOS:
-        per_config = {r["task"]: r for r in json.loads((out / f"cn-expert-{algo}" / "results.json").read_text())["rows"]}
+        per_config = {r["task"]: r
+                      for r in json.loads((out / f"cn-expert-{algo}" / "results.json").read_text())["rows"]}
         for task, (mean, std) in by_hand(out, algo, [0, 1]).items():
             r = rows[(algo, task)]
             assert (r["win_rate_mean"], r["win_rate_std"], r["seeds"]) == pytest.approx((mean, std, 2)), (algo, task)
@@ -128,7 +129,8 @@ def test_report_rebuilds_the_tables_from_the_trial_files(swept, tmp_path):
     (out / "cn-expert-updet-m" / "seed1" / "summary.json").unlink()
     report.report(out)                                  # what a finished sweep prints (training/report.py)
     rows = table(out)
-    assert (rows[("stairs", "cn-2")]["win_rate_mean"], rows[("stairs", "cn-2")]["win_rate_std"]) == pytest.approx((0.5, np.std([0.25, 0.75], ddof=1)))
+    assert ((rows[("stairs", "cn-2")]["win_rate_mean"], rows[("stairs", "cn-2")]["win_rate_std"])
+            == pytest.approx((0.5, np.std([0.25, 0.75], ddof=1))))
     assert rows[("stairs", "source_avg")]["win_rate_mean"] == pytest.approx(np.mean([(0.25 + 1.0) / 2, 0.75 / 2]))
     assert rows[("stairs", "overall_avg")]["win_rate_mean"] == pytest.approx((1.75 / 4 + 1.25 / 4) / 2)
     assert rows[("updet-m", "cn-2")]["seeds"] == 1
@@ -143,7 +145,8 @@ def test_a_second_invocation_runs_nothing(swept, data_dir, capsys):
     out, _ = swept
     trial_files = sorted(out.glob("cn-expert-*/seed*/*"))
     before = {p: p.stat().st_mtime_ns for p in trial_files}
-    sweep.main([*TINY, "--algo", *ALGOS, "--seed", "0", "1", "--steps", "2", "--data-dir", str(data_dir), "--out", str(out)])
+    sweep.main([*TINY, "--algo", *ALGOS, "--seed", "0", "1", "--steps", "2", "--data-dir", str(data_dir),
+                "--out", str(out)])
     stdout = capsys.readouterr().out
     status = json.loads((out / "sweep.json").read_text())
     assert status["ran"] == [] and len(status["skipped"]) == 4

@@ -50,7 +50,8 @@ def joint_batch(counts, episodes, seed, pad=(0, 0), Ke=9):
     T1 = max(n for n, _, _ in episodes) + 1
     Ko, Kx = max(o for o, _ in counts) + pad[0], max(x for _, x in counts) + pad[1]
     own_mask = torch.tensor([[j < o for j in range(Ko)] for o, _ in counts], dtype=torch.bool).expand(B, -1, -1).clone()
-    other_mask = torch.tensor([[j < x for j in range(Kx)] for _, x in counts], dtype=torch.bool).expand(B, -1, -1).clone()
+    other_mask = torch.tensor([[j < x for j in range(Kx)] for _, x in counts],
+                              dtype=torch.bool).expand(B, -1, -1).clone()
     own, other = randn(gen, B, T1, N, Ko, J), randn(gen, B, T1, N, Kx, J)
     own = torch.where(own_mask[:, None, ..., None], own, 100 * own)
     other = torch.where(other_mask[:, None, ..., None], other, 100 * other)
@@ -116,7 +117,8 @@ def test_agent_order_is_irrelevant(counts, episodes, seed):
     u_p = stairs_td3bc.joint_unroll(nets["critic"][0], bp, lens, actions=actions[:, :, perm])[0]
     q, q_p = stairs_td3bc.agent_q(u, b.own_mask), stairs_td3bc.agent_q(u_p, bp.own_mask)
     close(q_p, q[:, :, perm])
-    close(stairs.mix(nets["mixer"][0], q_p, bp.state_ally, bp.state_en), stairs.mix(nets["mixer"][0], q, b.state_ally, b.state_en))
+    close(stairs.mix(nets["mixer"][0], q_p, bp.state_ally, bp.state_en),
+          stairs.mix(nets["mixer"][0], q, b.state_ally, b.state_en))
     for loss in (stairs_td3bc.critic_loss, stairs_td3bc.actor_loss):
         close(loss(nets, bp, train=False)[0], loss(nets, b, train=False)[0])
 
@@ -137,7 +139,8 @@ def test_any_partition_in_one_padded_batch(counts, episodes, pad, seed):
                            own_mask=b.own_mask[:, i:i + 1, :o], other_mask=b.other_mask[:, i:i + 1, :x],
                            actions=b.actions[:, :, i:i + 1, :o])
         close(stairs_td3bc.joint_unroll(nets["actor"], alone, lens)[0][:, :, 0], pi[:, :, i, :o])
-        ua, ua_alt = stairs_td3bc.joint_unroll(nets["critic"][0], alone, lens, actions=alone.actions, alt_actions=-alone.actions)
+        ua, ua_alt = stairs_td3bc.joint_unroll(nets["critic"][0], alone, lens, actions=alone.actions,
+                                               alt_actions=-alone.actions)
         close(ua[:, :, 0], u[:, :, i, :o])
         close(ua_alt[:, :, 0], u_alt[:, :, i, :o])
 
@@ -147,7 +150,8 @@ def test_actions_are_in_range(R, Ko, Kx, scale, seed):
     """The actor's a_j = tanh(Linear(D, 1)(out_j)) is in [-1, 1], one per own joint, for any input scale."""
     nets, gen = make_nets(seed), torch.Generator().manual_seed(seed)
     actor, D = nets["actor"], nets["actor"].cfg.embed_dim
-    own, other, h_L, h_H = scale * randn(gen, R, Ko, J), scale * randn(gen, R, Kx, J), randn(gen, R, D), randn(gen, R, D)
+    own, other, h_L, h_H = (scale * randn(gen, R, Ko, J), scale * randn(gen, R, Kx, J),
+                            randn(gen, R, D), randn(gen, R, D))
     out = actor(own, other, h_L, h_H, 0)
     assert out.q.shape == (R, Ko)
     assert (out.q.abs() <= 1).all()
@@ -214,7 +218,8 @@ def slow_losses(nets, b, seed):
 
     def run(net, bi, steps, actions_of, alt_of=None):
         """Per agent, per step outputs of net (and of alt actions on the same history)."""
-        outs, alts = torch.zeros(steps, N, b.own.shape[-2], dtype=torch.float64), torch.zeros(steps, N, b.own.shape[-2], dtype=torch.float64)
+        outs, alts = (torch.zeros(steps, N, b.own.shape[-2], dtype=torch.float64),
+                      torch.zeros(steps, N, b.own.shape[-2], dtype=torch.float64))
         for i in range(N):
             h_L, h_H = net.initial_history(1)
             for t in range(steps):
@@ -350,8 +355,10 @@ def test_every_configuration_trains(algo):
     for u in range(2):
         info = stairs_td3bc.td3bc_update(nets, opts, b, u, torch.Generator().manual_seed(0))
         actor_step = u % 2 == 1                                               # policy_delay 2
-        assert all(torch.isfinite(v) == (actor_step or k in ("loss", "td", "q_taken", "target", "grad_norm")) for k, v in info.items())
-    sizes = {a: stairs.count_parameters(stairs_td3bc.JointNet(stairs_td3bc.make_td3bc_config(a, **MIX))) for a in stairs_td3bc.TD3BC_ALGOS}
+        assert all(torch.isfinite(v) == (actor_step or k in ("loss", "td", "q_taken", "target", "grad_norm"))
+                   for k, v in info.items())
+    sizes = {a: stairs.count_parameters(stairs_td3bc.JointNet(stairs_td3bc.make_td3bc_config(a, **MIX)))
+             for a in stairs_td3bc.TD3BC_ALGOS}
     assert sizes["updet-bc"] == min(sizes.values())
 
 
@@ -360,7 +367,8 @@ def test_config_defaults():
     noise 0.2 clipped at 0.5, policy delay 2, Polyak 0.005; joint tokens of 2 features, no entities."""
     c = stairs_td3bc.make_td3bc_config(**MIX)
     assert (c.embed_dim, c.n_heads, c.nu, c.T_H, c.p_drop, c.gamma, c.lr) == (64, 1, (2, 1), 3, 0.1, 0.99, 5e-4)
-    assert (c.alpha, c.policy_noise, c.noise_clip, c.policy_delay, c.target_update, c.polyak) == (2.5, 0.2, 0.5, 2, "polyak", 0.005)
+    assert ((c.alpha, c.policy_noise, c.noise_clip, c.policy_delay, c.target_update, c.polyak)
+            == (2.5, 0.2, 0.5, 2, "polyak", 0.005))
     assert (c.action_space, c.d_own, c.d_oa, c.d_en, c.n_base_actions) == ("continuous", 2, 2, 0, 0)
     assert isinstance(stairs_td3bc.build_td3bc(c)["mixer"][0], stairs.QattenMixer)                   # the paper's mixer
 
@@ -381,20 +389,29 @@ def _bad():
                          r"^JointBatch\.other_mask must have shape \[B=1, N=2, Kx=2\]"),
         "observed long": (lambda: stairs_td3bc.critic_loss(nets, b._replace(observed=b.observed.long())),
                           r"^JointBatch\.observed must have dtype torch.bool"),
-        "critic without action": (lambda: nets["critic"][0](b.own[0, 0], b.other[0, 0], *nets["actor"].initial_history(2), 0),
+        "critic without action": (lambda: nets["critic"][0](b.own[0, 0], b.other[0, 0],
+                                                            *nets["actor"].initial_history(2), 0),
                                   r"own must have shape \[\.\.\., K, 3\] .*the last the action"),
-        "unknown algo": (lambda: stairs_td3bc.make_td3bc_config("updet-m", **MIX), r"unknown continuous-control algo 'updet-m'; valid: stairs"),
+        "unknown algo": (lambda: stairs_td3bc.make_td3bc_config("updet-m", **MIX),
+                         r"unknown continuous-control algo 'updet-m'; valid: stairs"),
         "conservative": (lambda: stairs_td3bc.make_td3bc_config(**MIX, regulariser="conservative"), r"TD3\+BC's"),
-        "policy_delay": (lambda: stairs_td3bc.make_td3bc_config(**MIX, policy_delay=0), r"policy_delay must be an integer >= 1"),
-        "target_update": (lambda: stairs_td3bc.make_td3bc_config(**MIX, target_update="soft"), r"target_update must be 'polyak' or 'hard'"),
+        "policy_delay": (lambda: stairs_td3bc.make_td3bc_config(**MIX, policy_delay=0),
+                         r"policy_delay must be an integer >= 1"),
+        "target_update": (lambda: stairs_td3bc.make_td3bc_config(**MIX, target_update="soft"),
+                          r"target_update must be 'polyak' or 'hard'"),
         "public option (d)": (lambda: stairs_td3bc.make_td3bc_config(**MIX, dropout_mode="attn_mask"),
-                              r"the continuous model has no option dropout_mode \(the public code's options are the discrete"),
-        "public option (f)": (lambda: stairs_td3bc.make_td3bc_config(**MIX, mixer="mt_qattn"), r"no option mixer .*valid: d_own"),
-        "JointNet with (a)": (lambda: stairs_td3bc.JointNet(stairs_public.make_config(**PUBLIC_SIZES, one_step_grad=True)),
-                              r"JointNet is the paper's; one_step_grad=True"),
-        "build_td3bc with (c)": (lambda: stairs_td3bc.build_td3bc(stairs_public.make_config(**PUBLIC_SIZES, gru_before_spatial=True)),
+                              r"the continuous model has no option dropout_mode \(the public code's options "
+                              r"are the discrete"),
+        "public option (f)": (lambda: stairs_td3bc.make_td3bc_config(**MIX, mixer="mt_qattn"),
+                              r"no option mixer .*valid: d_own"),
+        "JointNet with (a)": (lambda: stairs_td3bc.JointNet(
+                                  stairs_public.build_config(**PUBLIC_SIZES, one_step_grad=True)),
+                              r"JointNet is the paper's agent; one_step_grad=True"),
+        "build_td3bc with (c)": (lambda: stairs_td3bc.build_td3bc(
+                                     stairs_public.build_config(**PUBLIC_SIZES, gru_before_spatial=True)),
                                  r"the continuous model needs a TD3BCConfig \(make_td3bc_config\), got PublicConfig"),
-        "discrete needs entities": (lambda: stairs.make_config(d_own=1, d_oa=1, d_en=0, n_base_actions=1), r"d_en must be an integer >= 1"),
+        "discrete needs entities": (lambda: stairs.make_config(d_own=1, d_oa=1, d_en=0, n_base_actions=1),
+                                    r"d_en must be an integer >= 1"),
     }
 
 

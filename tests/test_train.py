@@ -23,7 +23,7 @@ import stairs
 import train
 from conftest import ROOT
 from models import stairs_public, stairs_td3bc
-from training import algorithms, learners
+from training import algorithms, checkpoint, learners
 from worlds import datasets
 from worlds.files import RunError
 
@@ -46,7 +46,8 @@ def test_cli_smoke_run_prints_the_paper_table(tmp_path, data_dir):
     rows = json.loads((run / "results.json").read_text())["rows"]
     tasks = [r["task"] for r in rows]
     assert tasks == ["cn-2", "cn-4", "cn-3", "cn-5", "source_avg", "unseen_avg", "overall_avg"]
-    assert datasets.load_dataset(data_dir / "grid" / "cn-4" / "expert" / "part_0.h5")["obs"].shape[2:] == (4, 16)  # cn: grid
+    # cn: grid
+    assert datasets.load_dataset(data_dir / "grid" / "cn-4" / "expert" / "part_0.h5")["obs"].shape[2:] == (4, 16)
     assert all(0.0 <= r["win_rate_mean"] <= 1.0 and r["win_rate_std"] is None for r in rows)   # one seed: no spread
     by = {r["task"]: r["win_rate_mean"] for r in rows}
     assert by["overall_avg"] == pytest.approx(np.mean([by[t] for t in ("cn-2", "cn-3", "cn-4", "cn-5")]))
@@ -59,7 +60,8 @@ def test_cli_smoke_run_prints_the_paper_table(tmp_path, data_dir):
     for f in ("results.md", "results.csv"):
         assert (run / f).stat().st_size > 0
     ckpt = torch.load(seed_dir / "ckpt.pt", weights_only=True)
-    assert {"model", "mixer", "target_model", "target_mixer", "optimizer", "config", "args", "update", "rng"} <= set(ckpt)
+    assert {"model", "mixer", "target_model", "target_mixer", "optimizer",
+            "config", "args", "update", "rng"} <= set(ckpt)
     assert ckpt["update"] == 2 * 2                                                  # 2 steps x 2 training tasks
     summary = json.loads((seed_dir / "summary.json").read_text())
     assert 0.0 <= summary["dormant_ratio"] <= 1.0
@@ -72,7 +74,8 @@ def test_cli_keeps_the_mpe_world(tmp_path, data_dir):
     assert datasets.load_dataset(data_dir / "mpe" / "cn-4" / "expert" / "part_0.h5")["obs"].shape[2:] == (4, 24)
     (run,) = tmp_path.iterdir()
     results = json.loads((run / "results.json").read_text())
-    assert results["args"]["env"] == "mpe" and [r["task"] for r in results["rows"]][:4] == ["cn-2", "cn-4", "cn-3", "cn-5"]
+    assert (results["args"]["env"] == "mpe"
+            and [r["task"] for r in results["rows"]][:4] == ["cn-2", "cn-4", "cn-3", "cn-5"])
 
 
 def final_params(run_root):
@@ -92,7 +95,7 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path, data
     precisions; the resumed checkpoint (read with the safe loader) is cut down to the entries resuming
     reads and its arguments to those of a run saved before --window existed, so a checkpoint of that
     older layout resumes exactly too, as does its config record in the layout of before the public
-    code's and TD3+BC's fields left StairsConfig (`learners.FORMER_FIELDS`). The 2-step parameters
+    code's and TD3+BC's fields left StairsConfig (format 1, `checkpoint.FORMAT_1_FIELDS`). The 2-step parameters
     differ from the 4-step ones, so the comparison can fail."""
     common = [*TINY, "--data-dir", str(data_dir), "--save-interval", "1", "--precision", precision]
     train.main([*common, "--steps", "4", "--out", str(tmp_path / "a")])
@@ -100,7 +103,7 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path, data
     half, path_b = final_params(tmp_path / "b")
     old = {k: v for k, v in torch.load(path_b, weights_only=True).items() if k in RESUMED}
     old["args"] = {k: v for k, v in old["args"].items() if k != "window"}
-    old["config"] = {**learners.FORMER_FIELDS, **old["config"]}
+    old["config"] = {**checkpoint.FORMAT_1_FIELDS, **old["config"]}
     torch.save(old, path_b)
     train.main([*common, "--steps", "4", "--resume", str(path_b)])
     a, _ = final_params(tmp_path / "a")
@@ -203,7 +206,7 @@ def test_public_code_builds_mt_qattn_and_cfg_switches_back():
 
 def test_evaluation_is_deterministic_for_a_seed():
     task = envs.get_task("cn-2", "mpe")
-    cfg = stairs_public.make_config("stairs", **stairs.TaskSizes.of(task))
+    cfg = stairs_public.build_config("stairs", **stairs.TaskSizes.of(task))
     torch.manual_seed(0)
     agent = stairs.StairsAgent(cfg)
     runs = [train.evaluate(agent, "mpe", ["cn-2", "cn-3"], 4, seed=s, device=torch.device("cpu")) for s in (3, 3, 4)]
@@ -224,7 +227,8 @@ def test_evaluation_is_deterministic_for_a_seed():
     (["--task-set", "cn", "--quality", "expert", "--cfg", "mixer=qmix"], "mixer must be one of qatten, mt_qattn"),
     (["--device", "cuda"], "no CUDA device is available"),
     (["--eval-only", "/nonexistent/ckpt.pt"], "--eval-only /nonexistent/ckpt.pt: no such checkpoint file"),
-    (["--task-set", "cn", "--quality", "expert", "--window", "-1"], "--window -1: must be 0 (whole episodes) or a number"),
+    (["--task-set", "cn", "--quality", "expert", "--window", "-1"],
+     "--window -1: must be 0 (whole episodes) or a number"),
 ])
 def test_bad_input_names_the_problem(argv, message, capfd, data_dir):
     if "--device" in argv and torch.cuda.is_available():
@@ -235,16 +239,24 @@ def test_bad_input_names_the_problem(argv, message, capfd, data_dir):
     assert message in capfd.readouterr().err
 
 
-def test_a_config_record_of_the_former_layout_reads_as_todays():
-    """Records written when StairsConfig held every model's fields: the public code's and TD3+BC's at
-    the value every record of the other model had are dropped; at another value the record is refused,
-    naming the field."""
-    pub = dataclasses.asdict(stairs_public.make_config(d_own=3, d_oa=4, d_en=5, n_base_actions=4))
-    assert learners.config_record({**learners.FORMER_FIELDS, **pub}, stairs_public.PublicConfig) == pub
+def test_a_checkpoint_of_format_1_reads_as_todays():
+    """Format 1 (checkpoints without "format", some written when StairsConfig held every model's fields):
+    the public code's and TD3+BC's fields at the value every record of the other model had are dropped,
+    at another value the record is refused, naming the field; a record of today's format that holds one
+    is refused, as is a newer format; a field the record lacks takes its default."""
+    F1 = checkpoint.FORMAT_1_FIELDS
+    migrate = lambda config, kind, **kw: checkpoint.migrate({"config": config, **kw}, kind)
+    pub = dataclasses.asdict(stairs_public.build_config(d_own=3, d_oa=4, d_en=5, n_base_actions=4))
+    assert migrate({**F1, **pub}, stairs_public.PublicConfig) == {"format": checkpoint.FORMAT, "config": pub}
     td = dataclasses.asdict(stairs_td3bc.make_td3bc_config(d_state_ally=3, d_state_en=2))
-    assert learners.config_record({**learners.FORMER_FIELDS, **td}, stairs_td3bc.TD3BCConfig) == td
+    assert migrate({**F1, **td}, stairs_td3bc.TD3BCConfig)["config"] == td
     with pytest.raises(RunError, match=r"alpha=3\.0, which PublicConfig does not have"):
-        learners.config_record({**learners.FORMER_FIELDS, **pub, "alpha": 3.0}, stairs_public.PublicConfig)
+        migrate({**F1, **pub, "alpha": 3.0}, stairs_public.PublicConfig)
+    with pytest.raises(RunError, match=r"alpha=2\.5, .*target_interval=80, which PublicConfig"):
+        migrate({**F1, **pub}, stairs_public.PublicConfig, format=checkpoint.FORMAT)
+    with pytest.raises(RunError, match=rf"format {checkpoint.FORMAT + 1}, newer than this code's {checkpoint.FORMAT}"):
+        migrate(pub, stairs_public.PublicConfig, format=checkpoint.FORMAT + 1)
+    assert migrate({k: v for k, v in pub.items() if k != "double_q"}, stairs_public.PublicConfig)["config"] == pub
 
 
 def test_unwritable_data_dir_and_foreign_checkpoint(tmp_path, capfd, data_dir):
@@ -283,11 +295,11 @@ def test_a_window_batch_is_its_slice_of_the_whole_episode_batch(cn_store, window
     assert win.filled.sum(1).tolist() == w_lens.tolist() and win.filled.shape[1] == w_lens.max() + 1
     for b in range(len(ep)):
         o, n = int(offset[b]), int(w_lens[b])
-        for name in ("own", "oa", "en", "state_ally", "state_en", "avail"):            # the n steps and the bootstrap slot
+        for name in ("own", "oa", "en", "state_ally", "state_en", "avail"):         # the n steps and the bootstrap slot
             assert torch.equal(getattr(win, name)[b, :n + 1], getattr(full, name)[b, o:o + n + 1]), (name, b)
-        for name in ("actions", "reward", "terminated"):                               # the n transitions
+        for name in ("actions", "reward", "terminated"):                            # the n transitions
             assert torch.equal(getattr(win, name)[b, :n], getattr(full, name)[b, o:o + n]), (name, b)
-        assert not win.actions[b, n:].any() and not win.reward[b, n:].any()           # the bootstrap slot is no step
+        assert not win.actions[b, n:].any() and not win.reward[b, n:].any()         # the bootstrap slot is no step
 
 
 def test_window_offsets_are_uniform_over_the_multiples_of_T_H(cn_store):
@@ -308,7 +320,8 @@ def test_window_trains_on_windows_and_old_runs_still_resume(tmp_path, data_dir, 
     whole episodes. A checkpoint's arguments saved before the option existed compare as window 0."""
     seen = []
     real = learners.QLearner.update
-    monkeypatch.setattr(learners.QLearner, "update", lambda self, batch, *a: (seen.append(batch.filled.shape[1]), real(self, batch, *a))[1])
+    monkeypatch.setattr(learners.QLearner, "update",
+                        lambda self, batch, *a: (seen.append(batch.filled.shape[1]), real(self, batch, *a))[1])
     train.main([*TINY, "--steps", "2", "--window", "3", "--data-dir", str(data_dir), "--out", str(tmp_path / "w")])
     assert len(seen) == 4 and max(seen) <= 4
     seen.clear()
@@ -324,7 +337,8 @@ def test_a_run_resumes_under_other_speed_flags_but_not_other_training_flags():
     tests/test_stairs_loss.py), so a checkpoint resumes under other values; --window changes the training."""
     args = dataclasses.asdict(train.Args())
     assert train.comparable({**args, "overlap": True, "threads": 2}) == train.comparable(args)
-    assert train.differing(train.comparable(args), train.comparable({**args, "overlap": True, "window": 3})) == ["window"]
+    assert train.differing(train.comparable(args),
+                           train.comparable({**args, "overlap": True, "window": 3})) == ["window"]
 
 
 # a bad value of every numeric flag (train.LIMITS) and the message naming the flag and its valid range
@@ -340,7 +354,8 @@ BAD_NUMBERS = [
     ("--save-interval", "0", "--save-interval 0: must be an integer >= 1"),
     ("--window", "-1", "--window -1: must be 0 (whole episodes) or a number of steps up to 100,000"),
     ("--eval-interval", "-1", "--eval-interval -1: must be an integer >= 0 (0: evaluate at the end only)"),
-    ("--threads", "-1", f"--threads -1: must be an integer in [0, {train.CORES}] (0: all cores; this machine has {train.CORES})"),
+    ("--threads", "-1",
+     f"--threads -1: must be an integer in [0, {train.CORES}] (0: all cores; this machine has {train.CORES})"),
     ("--grad-clip", "0", "--grad-clip 0.0: must be a finite number > 0"),
     ("--grad-clip", "nan", "--grad-clip nan: must be a finite number > 0"),
 ]
@@ -358,7 +373,8 @@ def test_a_numeric_argument_out_of_range_is_refused_before_any_work(flag, value,
     no run directory (the checks come before any work), also for --eval-only."""
     for extra in ([], ["--eval-only", str(tmp_path / "ckpt.pt")]):
         with pytest.raises(SystemExit) as e:
-            train.main([*TINY, flag, value, "--data-dir", str(tmp_path / "data"), "--out", str(tmp_path / "runs"), *extra])
+            train.main([*TINY, flag, value, "--data-dir", str(tmp_path / "data"),
+                        "--out", str(tmp_path / "runs"), *extra])
         assert e.value.code == 2
         assert capfd.readouterr().err == f"error: {message}\n"
         assert not list(tmp_path.iterdir())
@@ -378,7 +394,8 @@ def test_a_checkpoint_carrying_a_pickled_object_is_refused_unopened(tmp_path, ca
     with pytest.raises(SystemExit) as e:
         train.main(["--eval-only", str(ckpt)])
     err = capfd.readouterr().err
-    assert e.value.code == 2 and err.startswith(f"error: {ckpt}: refused: it holds a pickled object") and "could run code" in err
+    assert (e.value.code == 2 and err.startswith(f"error: {ckpt}: refused: it holds a pickled object")
+            and "could run code" in err)
     assert not marker.exists()
     assert torch.load(ckpt, weights_only=False) and marker.read_text() == "opened"   # the unsafe loader would run it
 

@@ -6,7 +6,8 @@
     python -m tools.bench scaling                      # cost per update against T and against N = Ke
     python -m tools.bench speed --device cuda          # s/update and peak GPU memory
     python -m tools.bench speed --batches halfcheetah --config paper --window 0 50 --batch-size 1 8 32
-    python -m tools.bench speed --batches stalker_zealot --algo stairs updet-m odis hissd --config paper --precision fp32
+    python -m tools.bench speed --batches stalker_zealot --algo stairs updet-m odis hissd --config paper \\
+        --precision fp32
     python -m tools.bench markdown results/bench/*.json  # the README's table from saved rows (speed --json)
     python -m tools.bench gpu --threads 4              # the prepared GPU run (about 8 minutes): results/bench/gpu.json
 
@@ -88,7 +89,7 @@ from models import hissd, odis, stairs_public, stairs_td3bc
 from training import algorithms, baselines, learners
 from training.checkpoint import git_commit
 from worlds import datasets
-from worlds.files import atomic_write
+from worlds.files import RunError, atomic_write
 
 ODIS_3M = Path(__file__).resolve().parents[2] / "shared" / "data" / "odis" / "3m" / "medium" / "part_0.h5"
 AUTHORS_CODE = Path(__file__).resolve().parents[2] / "Stairs-Former"    # github.com/Jiwonjeon9603/Stairs-Former
@@ -106,8 +107,9 @@ def params():
     paper = {"stairs": "220,023", "updet-m": "79,095"}
     for algo, public, sizes in [("stairs", False, MARINE), ("stairs", True, MARINE_PUBLIC),
                                 ("updet-m", False, MARINE), *[(a, False, MARINE) for a in stairs.ALGOS[1:-1]]]:
-        cfg = stairs_public.make_config(algo, public, **sizes)
-        a, m = stairs.count_parameters(stairs_public.make_agent(cfg)), stairs.count_parameters(stairs_public.make_mixer(cfg))
+        cfg = stairs_public.build_config(algo, public, **sizes)
+        a, m = (stairs.count_parameters(stairs_public.build_agent(cfg)),
+                stairs.count_parameters(stairs_public.build_mixer(cfg)))
         label = algo + (f" (public-code options, {cfg.mixer})" if public else "")
         ref = ("agent 197,190 + mixer 22,833" if public else paper.get(algo, ""))
         print(f"{label:<42}{a:>10,}{m:>10,}{a + m:>10,}   {ref}")
@@ -115,7 +117,7 @@ def params():
     # The reference: the authors' odis_agent.py counted by hand (its transformer layers' q/k/v have no
     # bias: 4 x 192 fewer) and their mixer, whose ally state entities also hold the last action (7 x 64 more)
     cfg = odis.ODISConfig(**MARINE, agent_id=True)
-    a, m = stairs.count_parameters(odis.ODISAgent(cfg)), stairs.count_parameters(odis.make_mixer(cfg))
+    a, m = stairs.count_parameters(odis.ODISAgent(cfg)), stairs.count_parameters(odis.build_mixer(cfg))
     label = f"odis (the authors' inputs, {cfg.mixer})"
     print(f"{label:<42}{a:>10,}{m:>10,}{a + m:>10,}   agent 215,324 + mixer 22,833")
     learner = baselines.HissdLearner(hissd.HissdConfig(**MARINE), SimpleNamespace(), torch.device("cpu"))
@@ -215,9 +217,8 @@ class Case:
     batch: object
     first: int = 0                                                           # the trainer's number of update 0
 
-    def update(self, i: int, args: train.Args | None = None) -> dict:
-        """train.py's update number first + i on batch i (with `args` instead of the case's, if given)."""
-        self.learner.args = args or self.args
+    def update(self, i: int) -> dict:
+        """train.py's update number first + i on batch i."""
         info, _ = self.learner.update(self.batch(i), self.gen, self.first + i)
         return info
 
@@ -231,13 +232,32 @@ def make_case(kind: str, args: train.Args, data_dir: str, device, seed: int = 0,
                                args.episodes, odis, n_draws)
     cfg = algorithms.model_config(args, task)
     torch.manual_seed(seed)
-    return Case(args, task, make_learner(cfg, args, device, task), torch.Generator(device=device).manual_seed(seed), batch)
+    return Case(args, task, make_learner(cfg, args, device, task),
+                torch.Generator(device=device).manual_seed(seed), batch)
 
 
-def stages(algo: str) -> list[str]:
-    """The training stages of --algo whose update `speed` times: ["pretrain", "train"] for a method with
-    a pre-training stage by default (odis), else ["train"]."""
-    return ["pretrain", "train"] if algo == "odis" else ["train"]
+def first_task(kind: str) -> envs.Task:
+    """The task of `kind`'s first batches (load_batches): 3m on SMAC's layout, or a task set's first source task."""
+    return (envs.get_task("3m", "smac") if kind == "3m"
+            else envs.get_task(envs.TASK_SETS[kind].train[0], envs.TASK_SETS[kind].env))
+
+
+def refusal(algo: str, config: str, precision: str, overlap: bool, task: envs.Task) -> str:
+    """Why train.py takes no run of these flags on `task` ("" if it takes one): the trainer's own check."""
+    args = train.Args(algo=algo, public_code=config == "public", precision=precision, overlap=overlap)
+    try:
+        algorithms.model_config(args, task)
+    except RunError as e:
+        return str(e)
+    return ""
+
+
+def stages(algo: str, task: envs.Task) -> list[str]:
+    """The training stages of --algo whose update `speed` times: the learner's pre-training stage if it
+    has one by default (odis), then the main one."""
+    args = train.Args(algo=algo)
+    learner = make_learner(algorithms.model_config(args, task), args, torch.device("cpu"), task)
+    return ["pretrain", "train"] if learner.pretrain_updates else ["train"]
 
 
 def cpu_name() -> str:
@@ -260,7 +280,7 @@ def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_u
                       public_code=config == "public", batch_size=batch_size, window=window)
     case = make_case(kind, args, data_dir, device)
     if stage == "train":                                                     # the main stage's updates
-        case.first = getattr(case.learner, "pretrain_updates", 0)
+        case.first = case.learner.pretrain_updates
     warm = 3                                                                 # one batch of each task
     for i in range(warm):
         case.update(i)
@@ -272,12 +292,17 @@ def row(kind: str, config: str, precision: str, threads: int, overlap: bool, n_u
         case.update(i)
     sync(device)
     dt = (time.perf_counter() - t0) / n_updates
-    with FlopCounterMode(display=False) as fc:                              # counts this thread only: no overlap
+    plain = dataclasses.replace(args, overlap=False)                        # FlopCounterMode counts this thread only
+    counted = dataclasses.replace(case, args=plain,
+                                  learner=make_learner(algorithms.model_config(plain, case.task), plain, device,
+                                                       case.task)) if overlap else case
+    with FlopCounterMode(display=False) as fc:
         for i in range(warm, warm + n_updates):
-            case.update(i, dataclasses.replace(args, overlap=False))
+            counted.update(i)
     flops = fc.get_total_flops() / n_updates
-    out = {"batches": kind, "algo": algo, "stage": stage, "config": config, "precision": precision, "threads": threads, "overlap": overlap,
-           "device": device_name, "cpu": cpu_name(), "git_commit": git_commit(), "batch_size": batch_size, "window": window,
+    out = {"batches": kind, "algo": algo, "stage": stage, "config": config, "precision": precision, "threads": threads,
+           "overlap": overlap, "device": device_name, "cpu": cpu_name(), "git_commit": git_commit(),
+           "batch_size": batch_size, "window": window,
            "s_per_update": dt, "gflop_per_update": flops / 1e9, "matmul_peak_gflops": matmul_gflops(precision, device),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     if device.type == "cuda":
@@ -304,14 +329,14 @@ def method(r: dict) -> str:
     return r.get("algo", "stairs") + (" pre-training" if r.get("stage") == "pretrain" else "")
 
 
-HEADER = (f"{'batches':<16}{'method':<20}{'config':<8}{'prec':<6}{'thr':>4}{'ovl':>4}{'B':>4}{'win':>5}{'load':>6}{'s/update':>10}{'upd/s':>8}"
-          f"{'GFLOP/upd':>11}{'% matmul':>10}{'RSS MB':>8}{'GPU MiB':>9}")
+HEADER = (f"{'batches':<16}{'method':<20}{'config':<8}{'prec':<6}{'thr':>4}{'ovl':>4}{'B':>4}{'win':>5}{'load':>6}"
+          f"{'s/update':>10}{'upd/s':>8}{'GFLOP/upd':>11}{'% matmul':>10}{'RSS MB':>8}{'GPU MiB':>9}")
 
 
 def format_row(r: dict) -> str:
     share = 100 * r["gflop_per_update"] / r["s_per_update"] / r["matmul_peak_gflops"]
-    return (f"{r['batches']:<16}{method(r):<20}{r['config']:<8}{r['precision']:<6}{r['threads']:>4}{'yes' if r.get('overlap') else '':>4}"
-            f"{r.get('batch_size', 32):>4}{r.get('window', 0) or '':>5}"
+    return (f"{r['batches']:<16}{method(r):<20}{r['config']:<8}{r['precision']:<6}{r['threads']:>4}"
+            f"{'yes' if r.get('overlap') else '':>4}{r.get('batch_size', 32):>4}{r.get('window', 0) or '':>5}"
             f"{'busy' if r['busy'] else 'idle':>6}"
             f"{r['s_per_update']:>10.3f}{1 / r['s_per_update']:>8.2f}{r['gflop_per_update']:>11.1f}{share:>9.1f}%"
             f"{r['peak_rss_mb']:>8.0f}{r.get('peak_gpu_mib', float('nan')):>9.0f}")
@@ -320,44 +345,42 @@ def format_row(r: dict) -> str:
 def markdown(paths: list[str]):
     """The README's speed table from the JSON files of `speed --json` (the CPU of rows older than its
     record: "not recorded")."""
-    print("| batches | method | episodes per update | configuration | precision | threads | overlap | CPU | machine | s/update "
-          "| updates/s | GFLOP/update | % of matmul peak | peak RSS (GB) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| batches | method | episodes per update | configuration | precision | threads | overlap | CPU | machine "
+          "| s/update | updates/s | GFLOP/update | % of matmul peak | peak RSS (GB) |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for path in paths:
         for r in json.loads(Path(path).read_text()):
             share = 100 * r["gflop_per_update"] / r["s_per_update"] / r["matmul_peak_gflops"]
             episodes = f"{r.get('batch_size', 32)}" + (f" x {r['window']} steps" if r.get("window") else "")
-            print(f"| {r['batches']} | {method(r)} | {episodes} | {r['config']} | {r['precision']} | {r['threads']} | {'yes' if r.get('overlap') else ''} | "
-                  f"{r.get('cpu', 'not recorded')} | {'one core busy' if r['busy'] else 'idle'} | {r['s_per_update']:.3f} | {1 / r['s_per_update']:.2f} | "
-                  f"{r['gflop_per_update']:.1f} | {share:.1f}% | {r['peak_rss_mb'] / 1024:.1f} |")
-
-
-def baseline_skips(algo: str, config: str, precision: str, overlap: bool) -> str:
-    """Why a baseline has no row of this configuration ("" if it has one): the flags its trainer refuses."""
-    if algo not in algorithms.BASELINES:
-        return ""
-    return ("no public-code configuration" if config == "public" else "no --overlap" if overlap else
-            "fp32 only" if algo == "hissd" and precision != "fp32" else "")
+            print(f"| {r['batches']} | {method(r)} | {episodes} | {r['config']} | {r['precision']} | {r['threads']} | "
+                  f"{'yes' if r.get('overlap') else ''} | {r.get('cpu', 'not recorded')} | "
+                  f"{'one core busy' if r['busy'] else 'idle'} | {r['s_per_update']:.3f} | "
+                  f"{1 / r['s_per_update']:.2f} | {r['gflop_per_update']:.1f} | {share:.1f}% | "
+                  f"{r['peak_rss_mb'] / 1024:.1f} |")
 
 
 def speed(a):
     rows = []
     if "halfcheetah" in a.batches and "public" in a.config:
-        raise SystemExit("--batches halfcheetah: the continuous model has no public-code configuration; use --config paper")
+        raise SystemExit("--batches halfcheetah: the continuous model has no public-code configuration; "
+                         "use --config paper")
     if "halfcheetah" in a.batches and set(a.algo) & set(algorithms.BASELINES):
         raise SystemExit(f"--batches halfcheetah: {', '.join(algorithms.BASELINES)} are discrete-action methods; "
                          f"halfcheetah takes {', '.join(stairs_td3bc.TD3BC_ALGOS)}")
-    grid = itertools.product(a.batches, a.algo, a.config, a.precision, a.threads, [False, True] if a.overlap else [False],
+    grid = itertools.product(a.batches, a.algo, a.config, a.precision, a.threads,
+                             [False, True] if a.overlap else [False],
                              a.batch_size, a.window, [False, True] if a.busy else [False])
     specs, skipped = [], []
     for kind, algo, config, precision, threads, overlap, batch_size, window, busy in grid:
-        why = baseline_skips(algo, config, precision, overlap)
+        why = refusal(algo, config, precision, overlap, first_task(kind))
         if why:
             skipped.append(f"{algo} {config} {precision}{' overlap' if overlap else ''}: {why}")
             continue
         specs += [dict(kind=kind, algo=algo, stage=stage, config=config, precision=precision, threads=threads,
                        overlap=overlap, n_updates=a.updates, data_dir=a.data_dir, device_name=a.device,
-                       batch_size=batch_size, window=window, busy=busy) for stage in stages(algo)]
-    print(f"torch {torch.__version__}, {len(specs)} rows, {a.updates} timed updates each, device {a.device}, CPU {cpu_name()}")
+                       batch_size=batch_size, window=window, busy=busy) for stage in stages(algo, first_task(kind))]
+    print(f"torch {torch.__version__}, {len(specs)} rows, {a.updates} timed updates each, device {a.device}, "
+          f"CPU {cpu_name()}")
     for line in sorted(set(skipped)):
         print(f"no row for {line}")
     print(HEADER)
@@ -388,7 +411,8 @@ def scaling(a):
         with FlopCounterMode(display=False) as fc:
             case.update(0)
         L = 2 * N - 1 + 2
-        print(f"{N:>5}{T:>5}{L:>9}{dt:>10.3f}{fc.get_total_flops() / 1e9:>11.1f}{1e3 * dt / (32 * T * N * L / 1e3):>23.2f}")
+        print(f"{N:>5}{T:>5}{L:>9}{dt:>10.3f}{fc.get_total_flops() / 1e9:>11.1f}"
+              f"{1e3 * dt / (32 * T * N * L / 1e3):>23.2f}")
 
 
 
@@ -519,7 +543,8 @@ class AuthorsCase:
     does per task (sample, move to the device, train)."""
 
     def __init__(self, learner, sample_type, data: dict, episodes, device):
-        self.learner, self.sample_type, self.data, self.episodes, self.device = learner, sample_type, data, episodes, device
+        self.learner, self.sample_type, self.data, self.episodes, self.device = \
+            learner, sample_type, data, episodes, device
 
     def update(self, i: int):
         ep = np.sort(self.episodes(i))
@@ -627,7 +652,8 @@ def goals(task_set: str, cases: list[dict], device_name: str) -> list[dict]:
             "limit": GOAL_MS, "unit": "ms", "met": ref["ms_per_update"] <= GOAL_MS, "applies": applies}]
     peak = ref["peak_gpu_gib"]
     out.append({"goal": f"marine_easy update <= {GOAL_GIB:g} GiB on one H100-class GPU", "value": peak,
-                "limit": GOAL_GIB, "unit": "GiB", "met": None if peak is None else peak <= GOAL_GIB, "applies": applies})
+                "limit": GOAL_GIB, "unit": "GiB", "met": None if peak is None else peak <= GOAL_GIB,
+                "applies": applies})
     return out
 
 
@@ -674,8 +700,8 @@ def print_gpu(res: dict):
             print(f"{c['batches']:<12}{c['config']:<8}{c['precision']:<6}  skipped: {c['skipped']}")
             continue
         busy = "" if c["gpu_busy"] is None else f"{100 * c['gpu_busy']:.0f}%"
-        print(f"{c['batches']:<12}{c['config']:<8}{c['precision']:<6}{c['ms_per_update']:>10.1f}{c['updates_per_s']:>8.2f}"
-              f"{gib(c['peak_gpu_gib']):>10}{busy:>10}")
+        print(f"{c['batches']:<12}{c['config']:<8}{c['precision']:<6}{c['ms_per_update']:>10.1f}"
+              f"{c['updates_per_s']:>8.2f}{gib(c['peak_gpu_gib']):>10}{busy:>10}")
     chk, tr = res["loss_check"], res["training"]
     print(f"losses of the first {chk['updates']} updates, {res['device_type']} vs cpu: max relative difference "
           f"{chk['max_rel_diff']:.1e} (tolerance {chk['rtol']:g}): {'match' if chk['match'] else 'MISMATCH'}")
@@ -708,12 +734,14 @@ if __name__ == "__main__":
     p.add_argument("--batch-size", nargs="+", type=int, default=[32], help="episodes per update")
     p.add_argument("--window", nargs="+", type=int, default=[0], help="steps per episode window (0: whole episodes)")
     p.add_argument("--updates", type=int, default=None,
-                   help="timed updates per row (speed: 9, a multiple of 3: 3m / 5m / 10m) or per case and round (gpu: 30)")
+                   help="timed updates per row (speed: 9, a multiple of 3: 3m / 5m / 10m) or per case and round "
+                        "(gpu: 30)")
     p.add_argument("--device", default=None, choices=["cpu", "cuda"], help="speed: cpu by default, gpu: cuda")
     p.add_argument("--data-dir", default="data", help="where the task set's datasets are (generated if missing)")
     p.add_argument("--json", default="", help="also write the rows to this JSON file")
     g = p.add_argument_group("gpu")
-    g.add_argument("--task-set", default="marine_easy", choices=list(envs.TASK_SETS), help="the timed and trained task set")
+    g.add_argument("--task-set", default="marine_easy", choices=list(envs.TASK_SETS),
+                   help="the timed and trained task set")
     g.add_argument("--quality", default="medium", choices=list(envs.QUALITIES), help="its datasets' quality")
     g.add_argument("--episodes", type=int, default=2000, help="trajectories per task when a dataset is generated")
     g.add_argument("--warmup", type=int, default=6, help="untimed updates per case first")

@@ -196,7 +196,8 @@ def temporal_command(ns):
         blocks.append((checkpoint_label(args, agent, ns.layer), ep, token_labels(task, agent.cfg.n_his)))
     plot_temporal(blocks, ns.steps, f"{ns.task}: attention of each agent (queries x keys), episode {ns.episode}, "
                   f"seed {ns.seed}", Path(ns.out))
-    print(f"{ns.out}: " + "; ".join(f"{lab}: {len(ep.attn)} steps, {'won' if ep.won else 'lost'}" for lab, ep, _ in blocks))
+    print(f"{ns.out}: " + "; ".join(f"{lab}: {len(ep.attn)} steps, {'won' if ep.won else 'lost'}"
+                                    for lab, ep, _ in blocks))
 
 
 def average_command(ns):
@@ -209,9 +210,11 @@ def average_command(ns):
         maps = {}
         for k, name in enumerate(tasks):
             task = attention.checked_task(agent, name, env)
-            maps[name] = average_map(agent, task, ns.episodes, ns.seed, k, ns.device, ns.layer), token_labels(task, agent.cfg.n_his)
+            maps[name] = (average_map(agent, task, ns.episodes, ns.seed, k, ns.device, ns.layer),
+                          token_labels(task, agent.cfg.n_his))
         blocks.append((checkpoint_label(args, agent, ns.layer), maps))
-    plot_average(blocks, f"{ts.name}: attention averaged over {ns.episodes} episodes per task, seed {ns.seed}", Path(ns.out))
+    plot_average(blocks, f"{ts.name}: attention averaged over {ns.episodes} episodes per task, seed {ns.seed}",
+                 Path(ns.out))
     print(f"{ns.out}: {len(blocks)} checkpoint(s) x {len(tasks)} tasks")
 
 
@@ -251,7 +254,8 @@ def main(argv=None):
     sub = p.add_subparsers(dest="command", required=True)
     st = sub.add_parser("stats", help="attention.json of each run directory's ckpt.pt (every task of its set)")
     st.add_argument("run_dir", nargs="+", help="run directories (train.py's <run>/seed<k>) with a ckpt.pt")
-    st.add_argument("--episodes", type=int, default=None, help="greedy episodes per task (default: the run's --eval-episodes)")
+    st.add_argument("--episodes", type=int, default=None,
+                    help="greedy episodes per task (default: the run's --eval-episodes)")
     st.add_argument("--seed", type=int, default=None, help="attention_stats' seed (default: the run's seed)")
     add_commands(sub)
     for c in sub.choices.values():

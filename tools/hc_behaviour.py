@@ -42,7 +42,8 @@ TD3 = types.SimpleNamespace(policy_noise=0.2, noise_clip=0.5)   # what stairs_td
 
 
 def mlp(d_in: int, d_out: int, hidden: int = 256) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(d_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, d_out))
+    return nn.Sequential(nn.Linear(d_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                         nn.Linear(hidden, d_out))
 
 
 class Actor(nn.Module):
@@ -122,7 +123,8 @@ def train(out: Path, steps: int, seed: int = 0, start_steps: int = 25_000, eval_
     env, evals = make_env(episode_steps), []
     s, _ = env.reset(seed=seed)
     for t in tqdm(range(steps), desc="TD3 HalfCheetah", disable=not progress):
-        a = rng.uniform(-1, 1, ACT) if t < start_steps else np.clip(nets["actor"].act(s) + rng.normal(0, 0.1, ACT), -1, 1)
+        a = (rng.uniform(-1, 1, ACT) if t < start_steps
+             else np.clip(nets["actor"].act(s) + rng.normal(0, 0.1, ACT), -1, 1))
         s2, r, term, trunc, _ = env.step(a)
         for k, v in (("s", s), ("a", a), ("s2", s2), ("r", r), ("not_done", not term)):
             buf[k][t] = v
@@ -144,7 +146,8 @@ def medium_checkpoint(policy_dir: Path) -> tuple[Path, float, float]:
     """The checkpoint whose evaluation return is closest to half of the run's best: (file, its return, best)."""
     path = policy_dir / "evals.json"
     if not path.is_file():
-        raise RunError(f"{path} does not exist: --policy takes the folder that `python -m tools.hc_behaviour train --out` wrote")
+        raise RunError(f"{path} does not exist: --policy takes the folder that "
+                       "`python -m tools.hc_behaviour train --out` wrote")
     evals = json.loads(path.read_text())
     if not evals:
         raise RunError(f"{path} lists no checkpoint")
@@ -194,7 +197,8 @@ def record(policy_dir: Path, data_dir: Path, n_episodes: int = 100, seed: int = 
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("train", help="train the single-agent TD3 behaviour policy")
     t.add_argument("--out", type=Path, required=True)

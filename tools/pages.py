@@ -91,26 +91,26 @@ def readme(path: Path, reports: dict | None = None) -> int:
 
 # One line per experiment folder under results/: what it is (a sweep folder's tables come from report.report).
 EXPERIMENTS = {
-    "marine-easy-medium-curves": ("STAIRS, UPDeT-m, ODIS, HiSSD and the ablation-table variants on marine_easy, medium data "
-                                  "(the ablations ran on an earlier commit, not recorded; the other trials' commits "
-                                  "are in their attempts.jsonl)"),
+    "marine-easy-medium-curves": ("STAIRS, UPDeT-m, ODIS, HiSSD and the ablation-table variants on marine_easy, medium "
+                                  "data (the ablations ran on an earlier commit, not recorded; the other trials' "
+                                  "commits are in their attempts.jsonl)"),
     "marine-easy-6000": "STAIRS and UPDeT-m on marine_easy, medium data, at five times the budget of the other "
                         "marine_easy trials (2,000 steps = 6,000 updates, an evaluation every 600)",
     "medium-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on marine_hard, medium data (each trial's commits are in "
                            "its attempts.jsonl). Seeds 3 and 4 trained on the datasets another CPU kind generates: "
                            "its 9m_vs_10m file differs slightly from the one seeds 0-2 trained on (each trial's "
-                           "config.json has the properties of its datasets); the other two maps' files are the same. STAIRS seeds 3 and 4 "
-                           "record commit dacd39f with uncommitted changes: their sweep shipped dacd39f's files to its "
-                           "workers when it started, and recorded the commit minutes later, while the results pages' "
-                           "code of the checkout was being edited"),
-    "stalker-zealot-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on stalker_zealot, medium data. The STAIRS and UPDeT-m "
-                                   "trials ran on an earlier commit, not recorded; on a CPU kind whose generator writes "
-                                   "their datasets again, tools/verify.py replays their first records to the last digits, not bit "
-                                   "for bit (results/verify/verify-stalker-zealot.txt). ODIS seed 0 trained on the slightly "
-                                   "different datasets another CPU kind generates (its config.json); the other trials' "
-                                   "commits are in their attempts.jsonl. ODIS seed 1 and HiSSD seed 2 ran their last attempt "
-                                   "(Provenance) with 2 torch threads, their earlier ones with 1 (a config.json records "
-                                   "its last attempt's threads)"),
+                           "config.json has the properties of its datasets); the other two maps' files are the same. "
+                           "STAIRS seeds 3 and 4 record commit dacd39f with uncommitted changes: their sweep shipped "
+                           "dacd39f's files to its workers when it started, and recorded the commit minutes later, "
+                           "while the results pages' code of the checkout was being edited"),
+    "stalker-zealot-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on stalker_zealot, medium data. The STAIRS and "
+                                   "UPDeT-m trials ran on an earlier commit, not recorded; on a CPU kind whose "
+                                   "generator writes their datasets again, tools/verify.py replays their first records "
+                                   "to the last digits, not bit for bit (results/verify/verify-stalker-zealot.txt). "
+                                   "ODIS seed 0 trained on the slightly different datasets another CPU kind generates "
+                                   "(its config.json); the other trials' commits are in their attempts.jsonl. ODIS "
+                                   "seed 1 and HiSSD seed 2 ran their last attempt (Provenance) with 2 torch threads, "
+                                   "their earlier ones with 1 (a config.json records its last attempt's threads)"),
     "smacv2-medium": "STAIRS and UPDeT-m on the SMAC-v2 races (terran, protoss, zerg) on SMAX, medium data",
     "cn-sweep": "STAIRS and UPDeT-m on cooperative navigation (grid world), expert and medium data",
     "public-options": "the public code's options (a)-(f) and double Q, one at a time, beside STAIRS on marine_easy",
@@ -121,16 +121,18 @@ EXPERIMENTS = {
                             "the option's trials in public-options use the corrected layer, which "
                             "tests/test_stairs.py checks against an explicit masked_fill layer"),
     "hc-behaviour": "the HalfCheetah behaviour policy (TD3) and its medium datasets (tools/hc_behaviour.py)",
-    "odis-diagnosis": ("why ODIS's coordination policy barely acts: its skill labels and its decoder's use of the skill "
-                       "after the trials' pre-training and after more, in models/odis.py and in the authors' code on the real "
-                       "3m file (diagnosis.md; the runs in the JSON files, their commands in diagnosis.md)"),
+    "odis-diagnosis": ("why ODIS's coordination policy barely acts: its skill labels and its decoder's use of the "
+                       "skill after the trials' pre-training and after more, in models/odis.py and in the authors' "
+                       "code on the real 3m file (diagnosis.md; the runs in the JSON files, their commands in "
+                       "diagnosis.md)"),
     "bench": "training-speed and parameter-count measurements (tools/bench.py) and the side-by-side driver",
     "attention": "attention figures, an episode replay and attention statistics of marine_easy checkpoints "
                  "(training/attention.py, tools/replay.py; the commands and checkpoints in commands.md)",
     "weights": ("final acting weights of committed trials as safetensors (checkpoint.export_weights: the network, "
                 "its mixer, the run's arguments and configuration; no optimiser, no pickle), named "
                 "<algo>-<task set>-<quality>-seed<k> after the trial of the folder they come from; "
-                "`python train.py --eval-only results/weights/FILE` evaluates one, and training/attention.py and tools/replay.py take one as --ckpt"),
+                "`python train.py --eval-only results/weights/FILE` evaluates one, and training/attention.py and "
+                "tools/replay.py take one as --ckpt"),
     "quick-run": "the README's quick run, from a fresh clone",
     "faults": ("bad input and damaged files fed to train.py and envs.py in fresh processes (probe.py, its output "
                "probes.txt): the exit status and last line of each; none may end in a traceback"),
@@ -156,8 +158,8 @@ MIN_ATTENTION_SEEDS = 2    # an attention claim is a row only where both sides h
 CLAIMS = [
     *[("STAIRS beats UPDeT-m on unseen tasks", exp, ts, "medium", "stairs", "updet-m", "unseen")
       for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("marine-easy-6000", "marine_easy"),
-                      ("medium-comparisons", "marine_hard"), ("stalker-zealot-comparisons", "stalker_zealot"), ("smacv2-medium", "terran"),
-                      ("smacv2-medium", "protoss"), ("smacv2-medium", "zerg")]],
+                      ("medium-comparisons", "marine_hard"), ("stalker-zealot-comparisons", "stalker_zealot"),
+                      ("smacv2-medium", "terran"), ("smacv2-medium", "protoss"), ("smacv2-medium", "zerg")]],
     ("STAIRS beats UPDeT-m on unseen tasks", "cn-sweep", "cn", "expert", "stairs", "updet-m", "unseen"),
     ("STAIRS beats UPDeT-m on unseen tasks", "cn-sweep", "cn", "medium", "stairs", "updet-m", "unseen"),
     ("STAIRS beats UPDeT-m on unseen tasks", "", "marine_hard", "expert", "stairs", "updet-m", "unseen"),
@@ -166,20 +168,21 @@ CLAIMS = [
       for algo, name in (("odis", "ODIS"), ("hissd", "HiSSD")) for which in ("source", "unseen", "all")
       for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("medium-comparisons", "marine_hard"),
                       ("stalker-zealot-comparisons", "stalker_zealot")]],
-    *[("STAIRS beats the behaviour policy of its data on source tasks", exp, ts, "medium", "stairs", "behaviour", "source")
+    *[("STAIRS beats the behaviour policy of its data on source tasks", exp, ts, "medium",
+       "stairs", "behaviour", "source")
       for exp, ts in [("marine-easy-medium-curves", "marine_easy"), ("marine-easy-6000", "marine_easy"),
                       ("medium-comparisons", "marine_hard"), ("stalker-zealot-comparisons", "stalker_zealot")]],
     *[(f"each component matters: STAIRS beats {a}", "marine-easy-medium-curves", "marine_easy", "medium",
        "stairs", a, "unseen") for a in ("wo_temporal", "wo_spatial", "wo_dropout", "wo_st", "wo_std")],
-    ("the temporal module lowers the dormant-neuron ratio (the ratio without it is above)", "marine-easy-medium-curves", "marine_easy", "medium",
-     "wo_temporal", "stairs", "dormant"),
-    ("the spatial module lowers the dormant-neuron ratio (the ratio without it is above)", "marine-easy-medium-curves", "marine_easy", "medium",
-     "wo_spatial", "stairs", "dormant"),
-    ("the temporal module lowers it more than the spatial one (w/o temporal above w/o spatial)", "marine-easy-medium-curves", "marine_easy", "medium",
-     "wo_temporal", "wo_spatial", "dormant"),
+    ("the temporal module lowers the dormant-neuron ratio (the ratio without it is above)",
+     "marine-easy-medium-curves", "marine_easy", "medium", "wo_temporal", "stairs", "dormant"),
+    ("the spatial module lowers the dormant-neuron ratio (the ratio without it is above)",
+     "marine-easy-medium-curves", "marine_easy", "medium", "wo_spatial", "stairs", "dormant"),
+    ("the temporal module lowers it more than the spatial one (w/o temporal above w/o spatial)",
+     "marine-easy-medium-curves", "marine_easy", "medium", "wo_temporal", "wo_spatial", "dormant"),
     *[(ATTENTION_CLAIM, exp, ts, q, "updet-m", "stairs", "attention")
-      for exp, ts, q in [("marine-easy-medium-curves", "marine_easy", "medium"), ("marine-easy-6000", "marine_easy", "medium"),
-                         ("medium-comparisons", "marine_hard", "medium"),
+      for exp, ts, q in [("marine-easy-medium-curves", "marine_easy", "medium"),
+                         ("marine-easy-6000", "marine_easy", "medium"), ("medium-comparisons", "marine_hard", "medium"),
                          ("stalker-zealot-comparisons", "stalker_zealot", "medium"), ("cn-sweep", "cn", "expert"),
                          ("cn-sweep", "cn", "medium")]],
 ]
@@ -213,8 +216,9 @@ def paper_figure(claim: tuple, paper: dict, brief: bool = False) -> str:
         return "figure" if brief else \
             "Marine-Hard, all 12 tasks (figure \"Average dormant neuron ratios of STAIRS vs. ablations\", no numbers)"
     if which == "attention":
-        return "figures" if brief else ("\"Attention Dynamics over Time\": a basic transformer's maps \"nearly uniform\", "
-                                        "STAIRS's \"sharper token-level concentration\" (figures, no numbers)")
+        return "figures" if brief else ("\"Attention Dynamics over Time\": a basic transformer's maps "
+                                        "\"nearly uniform\", STAIRS's \"sharper token-level concentration\" "
+                                        "(figures, no numbers)")
     if ts == "cn":
         return "not transcribed" if brief else f"{name} table (not transcribed)"
     if b.startswith("wo_"):
@@ -264,12 +268,14 @@ def judged_rows(results: Path) -> list[dict]:
             groups[exp] = report.finished(results / exp)
         runs = {k: groups[exp].get((ts_name, q, k)) for k in (a, b)} if exp else {}
         row = {"key": claim, "claim": text, "experiment": exp, "task_set": ts_name, "quality": q, "a": a, "b": b,
-               "tasks": which, "paper": paper_figure(claim, paper), "paper_brief": paper_figure(claim, paper, brief=True)}
+               "tasks": which, "paper": paper_figure(claim, paper),
+               "paper_brief": paper_figure(claim, paper, brief=True)}
         if b == "behaviour" and runs.get(a):
             ref = json.loads((results / exp / ts_name / f"behaviour-{q}.json").read_text())["reference"]
             runs[b] = [] if any(n not in ref for n in task_names(ts, which)) else None
             level = np.array([report.metric(ts)[2] * np.mean([ref[n] for n in task_names(ts, which)])])
-        if which == "attention" and any(len(seed_values(runs.get(k) or [], ts, which)) < MIN_ATTENTION_SEEDS for k in (a, b)):
+        if which == "attention" and any(len(seed_values(runs.get(k) or [], ts, which)) < MIN_ATTENTION_SEEDS
+                                        for k in (a, b)):
             continue                                          # no row without attention.json of enough seeds
         if not exp or len(runs.get(a) or []) < 2 or (b != "behaviour" and len(runs.get(b) or []) < 2):
             rows.append({**row, "measured": "", "verdict": "not shown"})
@@ -277,7 +283,8 @@ def judged_rows(results: Path) -> list[dict]:
         va = seed_values(runs[a], ts, which)
         vb = level if b == "behaviour" else seed_values(runs[b], ts, which)
         d, lo, hi, p, _ = evidence.welch(va, vb)
-        row["updates"] = "/".join(f"{n:,}" for n in sorted({r["steps"] * len(ts.train) for k in (a, b) for r in runs[k] or []}))
+        row["updates"] = "/".join(f"{n:,}" for n in sorted({r["steps"] * len(ts.train)
+                                                            for k in (a, b) for r in runs[k] or []}))
         row.update(measured=f"{evidence.spread(va)} vs {evidence.spread(vb)}",
                    seeds=f"{len(va)}" + ("" if len(vb) == 1 else f" + {len(vb)}"), p=p,
                    difference=f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}]", delta=claim_margin(results, claim, ts))
@@ -330,8 +337,10 @@ def status_line(results: Path) -> str:
     """One sentence: how many of CLAIMS each verdict got, and the largest share of the paper's
     budget that a StarCraft trial behind them used."""
     rows = claim_rows(results)
-    share = max(r["steps"] for exp in dict.fromkeys(r["experiment"] for r in rows if r["experiment"] and r["verdict"] != "not shown")
-                for k, runs in report.finished(results / exp).items() if k[0] != "halfcheetah" for r in runs) / PAPER_STEPS
+    share = max(r["steps"] for exp in dict.fromkeys(r["experiment"] for r in rows
+                                                    if r["experiment"] and r["verdict"] != "not shown")
+                for k, runs in report.finished(results / exp).items() if k[0] != "halfcheetah"
+                for r in runs) / PAPER_STEPS
     return (f"Of the paper's {len(rows)} claims checked here, on this CPU at up to {100 * share:.1f}% of its "
             f"training budget: {verdict_counts(rows)}.")
 
@@ -376,10 +385,10 @@ def claims_brief(results: Path, claims=HEADLINE, link: str = "results/") -> str:
     consecutive rows; the rule, the other rows, the paper's sources and the seeds are in claims_table
     (results/README.md)."""
     every = claim_rows(results)
-    lines = [f"All {len(every)} claim rows: {verdict_counts(every)}. Below, the headline rows (STAIRS against each baseline on the "
-             f"unseen tasks of the three SMAC-like comparisons); figures are A vs B as each claim names them (win "
-             f"rate %, mean ± sample std over seeds); the rule, every row, the paper's sources and the seeds: "
-             f"[results/README.md]({link}README.md#claims).",
+    lines = [f"All {len(every)} claim rows: {verdict_counts(every)}. Below, the headline rows (STAIRS against each "
+             f"baseline on the unseen tasks of the three SMAC-like comparisons); figures are A vs B as each claim "
+             f"names them (win rate %, mean ± sample std over seeds); the rule, every row, the paper's sources and "
+             f"the seeds: [results/README.md]({link}README.md#claims).",
              "", "| claim | ours: task set, data | paper | here | difference [95% CI] | verdict (p, Holm's p) |",
              "|---" * 6 + "|"]
     refs, shown_claim = {}, None                               # refs: the experiments' pages, linked by reference
@@ -387,8 +396,9 @@ def claims_brief(results: Path, claims=HEADLINE, link: str = "results/") -> str:
         claim = "" if r["claim"] == shown_claim else r["claim"]
         shown_claim = r["claim"]
         resolve = f"; resolved at {resolve_text(r)}" if r["verdict"] == "inconclusive" else ""
-        lines.append(f"| {claim} | {where(r, results, link, refs)}{odis_mark(r)} | {r['paper_brief']} | {r['measured']} | "
-                     f"{r.get('difference', '')} | {r['verdict']} ({p_text(r)}, {p_text(r, 'p_holm')}{resolve}) |")
+        lines.append(f"| {claim} | {where(r, results, link, refs)}{odis_mark(r)} | {r['paper_brief']} | "
+                     f"{r['measured']} | {r.get('difference', '')} | {r['verdict']} "
+                     f"({p_text(r)}, {p_text(r, 'p_holm')}{resolve}) |")
     lines += ["", ODIS_NOTE.format(link=link)]
     if refs:
         lines += [""] + [f"[{name}]: {target}" for name, target in refs.items()]
@@ -401,12 +411,14 @@ def aggregates_brief(results: Path, link: str = "results/") -> str:
     lines = ["Interquartile mean over (seed x task) scores (win rate %, each seed's last "
              f"{report.LATE} evaluations) and the probability that STAIRS improves on each method, with "
              "stratified-bootstrap 95% intervals; the tables and plots: each comparison's page.", "",
-             "| task set (page) | method | seeds | source IQM [95% CI] | unseen IQM [95% CI] | P(STAIRS > it), unseen |",
+             "| task set (page) | method | seeds | source IQM [95% CI] | unseen IQM [95% CI] | "
+             "P(STAIRS > it), unseen |",
              "|---" * 6 + "|"]
     for exp, ts_name in COMPARISONS.items():
         groups = report.finished(results / exp)
         ts = envs.TASK_SETS[ts_name]
-        configs = {(q, label): runs for (t, q, label), runs in sorted(groups.items(), key=lambda kv: report.column_order(kv[0][2]))
+        configs = {(q, label): runs
+                   for (t, q, label), runs in sorted(groups.items(), key=lambda kv: report.column_order(kv[0][2]))
                    if t == ts_name and label in ("stairs", "updet-m", "odis", "hissd")}
         for i, r in enumerate(report.aggregate_rows(ts, configs, report.metric(ts))):
             first = f"[{ts_name}, {r['quality']}]({link}{exp}/README.md)" if i == 0 else ""
@@ -456,7 +468,8 @@ def sweep_files(out: Path) -> dict:
     """The sweep's own records of a folder: trials, ran, skipped, resumed and wall_s summed over its
     sweep*.json files (one per invocation that is kept), and ran_names, the trials they ran."""
     recs = [json.loads(f.read_text()) for f in sorted(out.glob("sweep*.json"))]
-    return {"files": [f.name for f in sorted(out.glob("sweep*.json"))], "ran_names": {t for r in recs for t in r["ran"]},
+    return {"files": [f.name for f in sorted(out.glob("sweep*.json"))],
+            "ran_names": {t for r in recs for t in r["ran"]},
             "wall_s": sum(r["wall_s"] for r in recs), "ran": sum(len(r["ran"]) for r in recs),
             "skipped": sum(len(r["skipped"]) for r in recs),
             "resumed": {k: v for r in recs for k, v in r["resumed"].items()}}
@@ -470,7 +483,8 @@ def commands(groups: dict) -> list[str]:
     import train
     defaults = {f: v for f, v in train.field_defaults(train.Args).items()}
     axes = ("task_set", "quality", "algo", "seed", "steps")
-    local = ("data_dir", "out", "resume", "eval_only", *train.SPEED_ONLY, *train.LOGGING_ONLY)   # where, how fast, what logged
+    # where, how fast, what logged
+    local = ("data_dir", "out", "resume", "eval_only", *train.SPEED_ONLY, *train.LOGGING_ONLY)
     public_cfg = {f"{k}={v}" for o in stairs_public.PUBLIC_CODE.values() for k, v in o.items()}
     shared = lambda a: json.dumps({k: [c for c in v if c not in public_cfg] if k == "cfg" else v
                                    for k, v in a.items() if k not in axes + local})
@@ -510,7 +524,8 @@ def commands_table(results: Path, link: str = "results/") -> str:
         cost = (f"{sw['wall_s'] / 3600:.1f} h wall for {sw['ran']} trials ({', '.join(sw['files'])})"
                 + (f"; {len(unrecorded)} more without a sweep record" if unrecorded else "") if sw["files"]
                 else f"{len(groups['_dirs'])} trial{'s' if len(groups['_dirs']) != 1 else ''}; no sweep record kept")
-        lines.append(f"| [{name}]({link}{name}/README.md) | " + "<br>".join(f"`{c}`" for c in commands(groups)) + f" | {cost} |")
+        lines.append(f"| [{name}]({link}{name}/README.md) | "
+                     + "<br>".join(f"`{c}`" for c in commands(groups)) + f" | {cost} |")
     return "\n".join(lines)
 
 
@@ -523,7 +538,8 @@ BUDGET_FROM = [("marine_easy", "marine-easy-medium-curves"), ("marine_hard", "me
 def paper_budget(results: Path, link: str = "results/") -> str:
     """The paper's 30,000 steps (one update per training task each) per STAIRS trial, at the
     training speed the committed STAIRS trials logged (updates/s, range over trials)."""
-    lines = ["| task set | updates per trial | STAIRS updates/s here (committed trials) | hours of training per trial |",
+    lines = ["| task set | updates per trial | STAIRS updates/s here (committed trials) | "
+             "hours of training per trial |",
              "|---|---|---|---|"]
     for ts, exp in BUDGET_FROM:
         groups = report.finished(results / exp)
@@ -543,7 +559,8 @@ def provenance(out: Path, groups: dict) -> list[str]:
         lines += [f"| sweep records | {', '.join(sw['files'])} |",
                   f"| wall time | {sw['wall_s']:.0f} s ({sw['wall_s'] / 3600:.2f} h) over {sw['ran']} trials run"
                   f" ({sw['skipped']} skipped as already finished) |"]
-    lines.append(f"| resumed trials | {', '.join(f'{k} ({v})' for k, v in resumed_trials(out, sw).items()) or 'none'} |")
+    lines.append(f"| resumed trials | "
+                 f"{', '.join(f'{k} ({v})' for k, v in resumed_trials(out, sw).items()) or 'none'} |")
     for f in sorted(out.glob("*.csv")):
         lines.append(f"| per-trial wall times | [{f.name}]({f.name}) |")
     for key in (k for k in groups if k != "_dirs"):
@@ -571,7 +588,8 @@ def resumed_trials(out: Path, sw: dict) -> dict[str, str]:
         elif json.loads((d / "config.json").read_text())["args"].get("resume"):
             unrecorded.add(name)
     text = {k: "from update " + ", ".join(map(str, sorted(v))) for k, v in found.items() if v}
-    text.update({k: "from a checkpoint, update not recorded: config.json's args.resume" for k in unrecorded - set(text)})
+    text.update({k: "from a checkpoint, update not recorded: config.json's args.resume"
+                 for k in unrecorded - set(text)})
     return dict(sorted(text.items()))
 
 
@@ -583,7 +601,8 @@ def attempt_lines(out: Path) -> list[str]:
             for p in trials if (p.parent / "attempts.jsonl").exists()}
     if not logs:
         return ["| code commit | not recorded in the result files |"]
-    lines = [] if len(logs) == len(trials) else ["| code commit of the other trials | not recorded in the result files |"]
+    lines = ([] if len(logs) == len(trials)
+             else ["| code commit of the other trials | not recorded in the result files |"])
     for d, recs in logs.items():
         started = [r for r in recs if "finished" not in r]
         ends = [r["from_update"] for r in started[1:]] + ["end"]
@@ -592,9 +611,11 @@ def attempt_lines(out: Path) -> list[str]:
                             for r, e in zip(started, ends))
         wall = sum(r["wall_s"] for r in recs if "wall_s" in r)
         gaps = ", ".join(f"{a}-{b}" if a < b else f"{a}" for a, b in record_gaps(d / "metrics.jsonl"))
-        lines.append(f"| {d.parent.name}/{d.name} | commits {commits}; {len(started)} attempt{'s' if len(started) != 1 else ''}, the finishing one "
-                     f"{wall / 3600:.2f} h wall" + (f"; no training record at updates {gaps} (lost with a killed run: its "
-                                                   f"evaluations are complete)" if gaps else "") + " |")
+        lines.append(f"| {d.parent.name}/{d.name} | commits {commits}; "
+                     f"{len(started)} attempt{'s' if len(started) != 1 else ''}, the finishing one "
+                     f"{wall / 3600:.2f} h wall"
+                     + (f"; no training record at updates {gaps} (lost with a killed run: its "
+                        f"evaluations are complete)" if gaps else "") + " |")
     return lines
 
 
@@ -633,7 +654,8 @@ def page(out: Path, md: str, results: Path) -> str:
              "files of this folder; do not edit.", "", "## Command", "", *["    " + c for c in commands(groups)], "",
              "## Provenance", "", *provenance(out, groups), "", "## Tables", "", md, ""]
     lines += [f"![{ts} learning curves]({ts}/learning_curve.png)" for ts in sets]
-    lines += [f"![{ts}: IQM with 95% intervals]({ts}/aggregates.png)" for ts in sets if (out / ts / "aggregates.png").exists()]
+    lines += [f"![{ts}: IQM with 95% intervals]({ts}/aggregates.png)" for ts in sets
+              if (out / ts / "aggregates.png").exists()]
     if mine:
         lines += ["", "## Claims tested here", "", claims_table(results, mine, link="../")]
     return "\n".join(lines) + "\n"
@@ -655,9 +677,9 @@ def index(results: Path) -> str:
     """results/README.md: one row per experiment folder (task set, data, budget, seeds, headline, link)."""
     lines = ["# Results", "", "Every experiment folder of this directory, generated by `python -m tools.pages` "
              "from its files (do not edit). Headline: the overall average of each configuration at its last "
-             "evaluation, mean ± std over seeds; the claims these results test are [below](#claims). Every ± of these "
-             "pages and of the README is the sample standard deviation over seeds (ddof = 1); intervals are 95% "
-             "unless a table says otherwise (training/evidence.py).", "",
+             "evaluation, mean ± std over seeds; the claims these results test are [below](#claims). Every ± of "
+             "these pages and of the README is the sample standard deviation over seeds (ddof = 1); intervals are "
+             "95% unless a table says otherwise (training/evidence.py).", "",
              "| experiment | task set | data | budget | seeds | headline | page |", "|---|---|---|---|---|---|---|"]
     for name in EXPERIMENTS:
         out = results / name
@@ -723,7 +745,8 @@ def main(argv=None):
         for path, text in texts.items():
             atomic_write(path, text)
         blocks = {f: readme(f, reports) for f in generated_files(report.ROOT)}
-        print(f"{results}: {len(texts)} pages, " + ", ".join(f"{f.relative_to(report.ROOT)} {n} blocks" for f, n in blocks.items()) + " rebuilt")
+        print(f"{results}: {len(texts)} pages, "
+              + ", ".join(f"{f.relative_to(report.ROOT)} {n} blocks" for f, n in blocks.items()) + " rebuilt")
 
 
 if __name__ == "__main__":

@@ -129,7 +129,8 @@ def draw_frame(ax, side, task, ep: figures.Episode, t: int, last_pos: np.ndarray
         else:
             ax.scatter([x], [y], s=50, marker="x", color="grey", zorder=4)
         name = f"A{u}" if u < N else f"E{u - N}"
-        ax.text(x, y - (0.45 if task.env == "grid" else 1.0), name, ha="center", fontsize=6, color=colour if alive[u] else "grey")
+        ax.text(x, y - (0.45 if task.env == "grid" else 1.0), name, ha="center", fontsize=6,
+                color=colour if alive[u] else "grey")
     ax.set_title(title, fontsize=8)
     side.images[0].set_data(np.ma.masked_invalid(own_rows(task, ep, min(t, T - 1))))
     side.set_title(f"own-token query rows, t={min(t, T - 1)}", fontsize=8)
@@ -148,7 +149,8 @@ def replay(agent, task, seed: int, index: int, out: Path, device="cpu", fps: flo
     figures.colour_bar(plt, fig, "attention weight", cax=cax)
     xlim, ylim = extent(task, ep)
     ax.set(xlim=xlim, ylim=ylim, aspect="equal", xticks=[], yticks=[])
-    side.imshow(np.ma.masked_invalid(own_rows(task, ep, 0)), cmap="viridis", vmin=0, vmax=1, aspect="auto")  # draw_map's scale
+    # draw_map's scale
+    side.imshow(np.ma.masked_invalid(own_rows(task, ep, 0)), cmap="viridis", vmin=0, vmax=1, aspect="auto")
     side.set_xticks(range(len(labels)), labels, rotation=90, fontsize=6)
     side.set_yticks(range(N), [f"agent {i}" for i in range(N)], fontsize=6)
     last_pos = np.zeros((N + K, 2))

@@ -40,7 +40,8 @@ def trial_args(trial: Path, data_dir: str) -> tuple[train.Args, dict, list[dict]
     """(the trial's arguments with today's --data-dir, its datasets' properties, its training records)."""
     for name in ("config.json", "metrics.jsonl"):
         if not (trial / name).is_file():
-            raise RunError(f"{trial}: no {name}; a trial folder holds config.json and metrics.jsonl (e.g. results/*/*/seed0)")
+            raise RunError(f"{trial}: no {name}; a trial folder holds config.json and metrics.jsonl "
+                           "(e.g. results/*/*/seed0)")
     saved = json.loads((trial / "config.json").read_text())
     known = {f.name for f in dataclasses.fields(train.Args)}
     unknown = sorted(set(saved["args"]) - known)
@@ -100,7 +101,8 @@ def replay(trial: Path, n_updates: int, data_dir: str) -> bool:
             print(f"  {name}: recorded {props_then[name]}\n  {' ' * len(name)}  today    {props.get(name)}")
     with tempfile.TemporaryDirectory() as out:
         run = train.start_run(args, args.seed[0], Path(out) / "seed", env, task_set, stores, props, None, device)
-        first_eval = run.learner.pretrain_updates + args.eval_interval * len(run.names) if args.eval_interval else run.total
+        first_eval = (run.learner.pretrain_updates + args.eval_interval * len(run.names) if args.eval_interval
+                      else run.total)
         last = min(n_updates, first_eval, run.total)
         if last < n_updates:
             print(f"replaying {last} updates, not {n_updates}: the trial evaluated after update {last}")
@@ -114,8 +116,10 @@ def replay(trial: Path, n_updates: int, data_dir: str) -> bool:
                 same &= not diff
                 rel, key = largest(diff)
                 worst = max(worst, (rel, key, run.update))
-                print(f"update {run.update:>5} ({name}): " + ("identical" if not diff else "differs in " + ", ".join(
-                    f"{k} (replayed {a}, recorded {b})" for k, (a, b) in diff.items()) + f"; largest relative difference {rel:.1e}"))
+                print(f"update {run.update:>5} ({name}): "
+                      + ("identical" if not diff else "differs in "
+                         + ", ".join(f"{k} (replayed {a}, recorded {b})" for k, (a, b) in diff.items())
+                         + f"; largest relative difference {rel:.1e}"))
     if not wanted:
         first = f"its first is at update {records[0]['update']}" if records else "it has none"
         print(f"metrics.jsonl has no training record up to update {last} ({first})")
@@ -127,7 +131,8 @@ def replay(trial: Path, n_updates: int, data_dir: str) -> bool:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("trial", type=Path, help="a trial folder (config.json, metrics.jsonl), e.g. results/*/*/seed0")
     p.add_argument("--updates", type=int, default=40, help="replay this many updates (default 40: two records)")
     p.add_argument("--data-dir", default="data", help="where today's datasets are (generated there on first use)")

@@ -7,7 +7,7 @@ import dataclasses
 
 import envs
 from models import stairs_td3bc
-from training import baselines, learners
+from training import baselines, checkpoint, learners
 from worlds.files import RunError
 
 BASELINES = {"odis": baselines.ODISLearner, "hissd": baselines.HissdLearner, "bc-t": baselines.BCLearner}
@@ -47,5 +47,6 @@ def saved_config(args, task: envs.Task, saved: dict):
     """The config a checkpoint saved (a dict, as config.json holds it) as its learner's dataclass: the
     config of the saved `args` with the saved values over it (lists back to tuples)."""
     cfg = model_config(args, task)
-    saved = learners.config_record(saved, type(cfg))
-    return dataclasses.replace(cfg, **{k: tuple(v) if isinstance(getattr(cfg, k), tuple) else v for k, v in saved.items()})
+    saved = checkpoint.migrate({"config": saved}, type(cfg))["config"]
+    return dataclasses.replace(cfg, **{k: tuple(v) if isinstance(getattr(cfg, k), tuple) else v
+                                       for k, v in saved.items()})

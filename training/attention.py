@@ -36,7 +36,7 @@ import envs
 import stairs
 from models import stairs_public
 from training import learners
-from training.checkpoint import load_checkpoint
+from training.checkpoint import load_checkpoint, migrate
 from worlds.files import RunError, atomic_write
 
 TOKEN_TYPES = ("own", "ally", "enemy", "LH", "HH")
@@ -223,14 +223,15 @@ def picture(task: envs.Task, steps: list, n_his: int) -> tuple[list[np.ndarray],
 
 def greedy_steps(agent, task: envs.Task, n_episodes: int, seed: int, k: int, device) -> tuple[list, dict, dict]:
     """`n_episodes` greedy episodes of the agent (in one batch of simulators) on task number k of a
-    list, seeded as attention_stats seeds them (torch seed + k, simulator seed 1000 seed + k) ->
+    list, seeded as attention_stats seeds them (torch seed + k, simulator seed learners.evaluation_seed) ->
     (learners.AttnStep per step, the rollout's episodes and stats: envs.Task.rollout)."""
     if task.continuous:
         raise ValueError(f"{task.name} is a continuous task; the attention statistics are of the discrete "
                          f"Q-network's greedy policy (StarCraft, CN)")
     torch.manual_seed(seed + k)
     pol = learners.GreedyPolicy(agent, task, device, record_steps=True)
-    episodes, stats = task.rollout(pol, n_episodes, seed=seed * 1000 + k, progress=False, n_envs=n_episodes)
+    episodes, stats = task.rollout(pol, n_episodes, seed=learners.evaluation_seed(seed, k), progress=False,
+                                   n_envs=n_episodes)
     return pol.steps, episodes, stats
 
 
@@ -275,10 +276,12 @@ def load_agent(path, device="cpu") -> tuple[stairs.StairsAgent, dict, str]:
     what = f"{path} ({args.get('algo')} on {args.get('task_set')})"
     if config.get("action_space", "discrete") != "discrete":
         raise RunError(f"{what}: the continuous actor-critic (stairs_td3bc.JointNet) attends over joint tokens, not "
-                       f"STAIRS's token layout (own, ally, enemy, LH, HH) that the attention statistics and figures read")
+                       f"STAIRS's token layout (own, ally, enemy, LH, HH) that the attention statistics and "
+                       "figures read")
     try:
-        config = learners.config_record(config, stairs_public.PublicConfig)
-        agent = stairs_public.make_agent(stairs_public.PublicConfig(**{**config, "nu": tuple(config.get("nu", ()))})).to(device)
+        config = migrate(ckpt, stairs_public.PublicConfig)["config"]
+        agent = stairs_public.build_agent(
+            stairs_public.PublicConfig(**{**config, "nu": tuple(config.get("nu", ()))})).to(device)
         agent.load_state_dict(ckpt["model"])
     except (TypeError, ValueError, RuntimeError) as e:
         raise RunError(f"{what}: not a Q-network with STAIRS's token layout (own, ally, enemy, LH, HH) "
@@ -294,7 +297,8 @@ def checked_task(agent: stairs.StairsAgent, name: str, env: str) -> envs.Task:
     except ValueError as e:
         raise RunError(f"--task {name}: {e}") from None
     sizes = stairs.TaskSizes.of(task)
-    bad = [f"{k} {sizes[k]} (the model's {getattr(agent.cfg, k)})" for k in TASK_FIELDS if sizes[k] != getattr(agent.cfg, k)]
+    bad = [f"{k} {sizes[k]} (the model's {getattr(agent.cfg, k)})" for k in TASK_FIELDS
+           if sizes[k] != getattr(agent.cfg, k)]
     if bad:
         raise RunError(f"--task {name} ({env}) does not fit the checkpoint's model: {', '.join(bad)}; choose a map "
                        f"of the kind it was trained on")

@@ -1,8 +1,8 @@
 """The trainer side of the paper's two baselines, ODIS (models/odis.py) and HiSSD (models/hissd.py), and of behaviour
 cloning (BC-T, models/bc.py): their learners in training/learners.py's interface (the config from a run's arguments, the
 networks and optimisers, the stages and optimiser steps of `update`, the checkpoint entries) and their
-acting policies (envs.Policy). models/odis.py, models/hissd.py and models/bc.py hold the methods themselves (networks and
-losses) and do no training.
+acting policies (envs.Policy). models/odis.py, models/hissd.py and models/bc.py hold the methods themselves (networks
+and losses) and do no training.
 `args` below is a run's train.Args (only read); bad input raises checkpoint.RunError.
 """
 from __future__ import annotations
@@ -42,7 +42,8 @@ class SkillPolicy:
         cfg, Ke = self.agent.cfg, self.task.n_entities
         own, oa, en = self.task.split_obs(torch.as_tensor(obs, device=self.device))   # [E, N, ...] each
         prev = torch.zeros(E, N, dtype=torch.long, device=self.device) if self.prev is None else self.prev.view(E, N)
-        own, en = odis.observation_features(own, en, prev, torch.full((E,), self.prev is not None, device=self.device), cfg)
+        own, en = odis.observation_features(own, en, prev,
+                                            torch.full((E,), self.prev is not None, device=self.device), cfg)
         own, oa, en = own.flatten(0, 1), oa.flatten(0, 1), en.flatten(0, 1)    # [E, N, ...] -> [R, ...]
         out = self.agent.obs_encoder.step(self.agent.obs_encoder.embed(own, oa, en), Ke, self.h_obs, None, t)
         self.h_obs = out.h_L
@@ -55,7 +56,7 @@ class SkillPolicy:
         return a.view(E, N).cpu().numpy()                                       # [R] -> [E, N]
 
 
-class ODISLearner:
+class ODISLearner(learners.Learner):
     """ODIS in the trainer: updates 0 .. pretrain_updates-1 are stage 1 (odis.skill_loss, Adam on the skill
     encoder and the decoder), later ones stage 2 (odis.policy_loss, a second Adam on the observation
     encoder, Q head and mixer; the stage-1 networks frozen; hard target copies every
@@ -63,15 +64,14 @@ class ODISLearner:
     Every DIAGNOSE_EVERY-th update and the pre-training stage's last add odis.skill_diagnostics of the
     networks before the step to the info (greedy_mismatch in the main stage only), and `summary` gives
     them of the final networks, for summary.json."""
-    metric = learners.WIN_RATE
-    draws_attention = False
     weights = {"model": "agent", "mixer": "mixer", "target_model": "target_agent", "target_mixer": "target_mixer"}
     DIAGNOSE_EVERY = 20     # train.LOG_EVERY: the updates whose records are logged carry odis.skill_diagnostics
 
     @staticmethod
     def config(args, task: envs.Task) -> odis.ODISConfig:
         if args.public_code:
-            raise RunError("--public-code selects STAIRS-Former's public-code variants; ODIS has none (models/odis.py docstring)")
+            raise RunError("--public-code selects STAIRS-Former's public-code variants; ODIS has none "
+                           "(models/odis.py docstring)")
         if args.obs_norm:
             raise RunError("--obs-norm: TD3+BC's normalisation is for the continuous task sets, not --algo odis")
         if args.overlap:
@@ -79,11 +79,12 @@ class ODISLearner:
         # the authors' StarCraft state holds the previous joint action: SMAX's lacks it (added here), the real
         # SMAC's has it (smac folds it into the state entities); their CN world's state has none
         world = {"state_last_action": task.env == "smax"}
-        return odis.ODISConfig(**stairs.TaskSizes.of(task), **{**world, **learners.parse_overrides(args.cfg, odis.ODISConfig)})
+        return odis.ODISConfig(**stairs.TaskSizes.of(task),
+                               **{**world, **learners.parse_overrides(args.cfg, odis.ODISConfig)})
 
     def __init__(self, cfg: odis.ODISConfig, args, device):
         self.cfg, self.args = cfg, args
-        agent, mixer = odis.ODISAgent(cfg).to(device), odis.make_mixer(cfg).to(device)
+        agent, mixer = odis.ODISAgent(cfg).to(device), odis.build_mixer(cfg).to(device)
         self.nets = nn.ModuleDict({"agent": agent, "mixer": mixer, "target_agent": learners.target_copy(agent),
                                    "target_mixer": learners.target_copy(mixer)})
         self.policy, self.pretrain_updates = agent, cfg.pretrain_steps
@@ -103,8 +104,8 @@ class ODISLearner:
             for p in self.params["pretrain"]:                                   # stage 1's networks are frozen
                 p.requires_grad_(False)
                 p.grad = None
-            loss, info = odis.policy_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"], batch,
-                                          self.args.precision)
+            loss, info = odis.policy_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
+                                          batch, self.args.precision)
         gnorm = learners.clipped_step(self.opt[stage], loss, self.params[stage], self.args.grad_clip)
         if stage == "train" and (update - self.pretrain_updates + 1) % self.args.target_interval == 0:
             nets["target_agent"].load_state_dict(nets["agent"].state_dict())
@@ -150,14 +151,11 @@ def task_key(batch: stairs.Batch) -> str:
     return f"{batch.actions.shape[2]},{batch.en.shape[3]}"
 
 
-class HissdLearner:
+class HissdLearner(learners.Learner):
     """HiSSD in the trainer: `update` on one task's batch (models/hissd.py's docstring: stages and steps; it returns
     the skill step's gradient norm, the value and planner steps' are in its diagnostics), greedy acting
     (`HissdPolicy`), checkpoint entries of plain tensors (the contrastive negatives: one stored agent's
     tokens of each task's last batch)."""
-    metric = learners.WIN_RATE
-    draws_attention = False
-
     @staticmethod
     def config(args, task: envs.Task) -> hissd.HissdConfig:
         if args.public_code:
@@ -179,8 +177,8 @@ class HissdLearner:
         self.cfg, self.args = cfg, args
         agent, value = hissd.HissdAgent(cfg).to(device), hissd.ValueNet(cfg).to(device)
         mixer = stairs_public.MTQattnMixer(hissd.layer_config(cfg)).to(device)
-        targets = {"target_task_skill": learners.target_copy(agent.task_skill), "target_value": learners.target_copy(value),
-                   "target_mixer": learners.target_copy(mixer)}
+        targets = {"target_task_skill": learners.target_copy(agent.task_skill),
+                   "target_value": learners.target_copy(value), "target_mixer": learners.target_copy(mixer)}
         self.nets = {"agent": agent, "value": value, "mixer": mixer, **targets}
         self.policy, self.pretrain_updates = agent, cfg.pretrain_steps
         self.params = [*agent.parameters(), *value.parameters(), *mixer.parameters()]
@@ -220,7 +218,8 @@ class HissdLearner:
             return info, gnorm
         self.store(key, tok, batch, gen)
         # (2) value step
-        v_loss, _ = hissd.value_loss(nets["value"], nets["mixer"], nets["target_value"], nets["target_mixer"], batch, tok, cfg)
+        v_loss, _ = hissd.value_loss(nets["value"], nets["mixer"], nets["target_value"], nets["target_mixer"],
+                                     batch, tok, cfg)
         gnorm_v = self.step(self.opt, v_loss)
         # (3) planner step
         p_loss, p_info, plan = hissd.planner_loss(agent, nets["mixer"], nets["value"], nets["target_value"],
@@ -272,7 +271,8 @@ class HissdPolicy:
     @torch.no_grad()
     def act(self, obs, state, avail, t, active):
         E, N = obs.shape[:2]
-        x = torch.as_tensor(obs, device=self.device, dtype=torch.float32).reshape(E * N, -1)  # [E, N, obs] -> [E*N, obs]
+        # [E, N, obs] -> [E*N, obs]
+        x = torch.as_tensor(obs, device=self.device, dtype=torch.float32).reshape(E * N, -1)
         own, oa, en = self.task.split_obs(x)
         own, en = hissd.with_last_action(own, en, self.prev, self.agent.cfg)
         q, plan, self.h_dec, _ = self.agent.step(own, oa, en, self.h_plan, self.h_dec)
@@ -287,21 +287,19 @@ class HissdPolicy:
 # BC-T: behaviour cloning with the entity transformer (models/bc.py), one Adam step per update
 
 
-class BCLearner:
+class BCLearner(learners.Learner):
     """BC-T in the trainer: the policy (UPDeT-m's StairsAgent, bc.agent_config) trained by bc.bc_loss, one
     Adam step clipped to `grad_clip` per update; no mixer (`nets["mixer"]` is an empty module, 0
     parameters, so that config.json's count and the checkpoint's "mixer" entry exist), no target network,
     no pre-training stage; acts greedily over available actions (learners.GreedyPolicy)."""
-    metric = learners.WIN_RATE
-    draws_attention = False
-    pretrain_updates = 0
     weights = {"model": "agent", "mixer": "mixer"}
 
     @staticmethod
     def config(args, task: envs.Task) -> bc.BCConfig:
         algo = f"--algo {args.algo}"
-        refused = {"--public-code": (args.public_code, f"selects STAIRS-Former's public-code variants, which {algo} does "
-                                                        f"not have; its authors' loss is --cfg public_ce=true (models/bc.py docstring)"),
+        refused = {"--public-code": (args.public_code, f"selects STAIRS-Former's public-code variants, which {algo} "
+                                                        "does not have; its authors' loss is --cfg public_ce=true "
+                                                        "(models/bc.py docstring)"),
                    "--obs-norm": (args.obs_norm, f"TD3+BC's normalisation is for the continuous task sets, not {algo}"),
                    "--overlap": (args.overlap, f"the second-thread target pass is STAIRS's (stairs.passes); {algo} has "
                                                f"no target network")}
@@ -312,7 +310,7 @@ class BCLearner:
 
     def __init__(self, cfg: bc.BCConfig, args, device):
         self.cfg, self.args = cfg, args
-        agent = bc.make_agent(cfg).to(device)
+        agent = bc.build_agent(cfg).to(device)
         self.nets = nn.ModuleDict({"agent": agent, "mixer": nn.Module()})
         self.policy, self.params = agent, list(agent.parameters())
         self.opt = torch.optim.Adam(self.params, lr=cfg.lr)

@@ -6,6 +6,7 @@ error type of bad input, which the command lines print as a single `error: ...` 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pickle
@@ -17,12 +18,41 @@ from pathlib import Path
 
 import torch
 
+from models import stairs_public
 from worlds.files import RunError, atomic_write_with, command_line
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
     """torch.save of `state` (tensors, state_dicts and plain values: what `load_checkpoint` reads), atomically."""
     atomic_write_with(path, lambda tmp: torch.save(state, tmp))
+
+
+FORMAT = 2      # the layout of train.py's checkpoints, saved as their "format"; 1: those written before the key
+# Format 1's config records could also hold the fields the public code's options and TD3+BC's had while
+# they lived in StairsConfig (now stairs_public.PublicConfig and stairs_td3bc.TD3BCConfig), each at the
+# value every record of the other model had.
+FORMAT_1_FIELDS = {**stairs_public.PAPER_VALUES, "mixer_entity_dim": 64, "mixer_attn_dim": 8, "hypernet_dim": 64,
+                   "action_space": "discrete", "alpha": 2.5, "policy_noise": 0.2, "noise_clip": 0.5,
+                   "policy_delay": 2, "target_update": "polyak", "polyak": 0.005, "target_interval": 80}
+
+
+def migrate(ckpt: dict, config_type: type) -> dict:
+    """A train.py checkpoint of any format as one of FORMAT: its config record with `config_type`'s
+    fields only (format 1: FORMAT_1_FIELDS at their value dropped) and those it lacks at their defaults
+    (what a run saved before a field existed ran with). A newer format, or a record field that
+    `config_type` lacks otherwise, is a RunError naming it."""
+    version = ckpt.get("format", 1)
+    if version > FORMAT:
+        raise RunError(f"the checkpoint has format {version}, newer than this code's {FORMAT}: it comes from a "
+                       "later version of the project")
+    names = [f.name for f in dataclasses.fields(config_type)]
+    former = FORMAT_1_FIELDS if version == 1 else {}
+    extra = [f"{k}={v!r}" for k, v in ckpt["config"].items() if k not in names and former.get(k, ...) != v]
+    if extra:
+        raise RunError(f"the checkpoint's config has {', '.join(extra)}, which {config_type.__name__} does not have "
+                       f"(its fields: {', '.join(names)})")
+    defaults = {f.name: f.default for f in dataclasses.fields(config_type) if f.default is not dataclasses.MISSING}
+    return {**ckpt, "format": FORMAT, "config": {**defaults, **{k: v for k, v in ckpt["config"].items() if k in names}}}
 
 
 WEIGHTS_FORMAT = "stairs-weights-1"     # the metadata mark of export_weights' files
@@ -39,7 +69,8 @@ def export_weights(ckpt: dict, path) -> int:
     tensors = {f"{part}.{k}": v.detach().cpu().contiguous() for part in ("model", "mixer")
                for k, v in ckpt[part].items()}
     tensors |= {f"obs_norm.{k}": v.detach().cpu().contiguous() for k, v in (ckpt.get("obs_norm") or {}).items()}
-    meta = {"format": WEIGHTS_FORMAT, "args": json.dumps(ckpt["args"]), "config": json.dumps(ckpt["config"], default=list)}
+    meta = {"format": WEIGHTS_FORMAT, "args": json.dumps(ckpt["args"]),
+            "config": json.dumps(ckpt["config"], default=list)}
     atomic_write_with(Path(path), lambda tmp: save_file(tensors, str(tmp), metadata=meta))
     return Path(path).stat().st_size
 
@@ -87,7 +118,8 @@ def load_checkpoint(path, required: tuple[str, ...] = ()) -> dict:
                            f"values (it would call {bad[1]}), which could run code when opened; only checkpoints "
                            f"of tensors, dicts, lists, numbers and strings are read") from None
         detail = re.search(r"WeightsUnpickler error:\s*([^\n]+)", text)
-        raise RunError(f"{path}: not a checkpoint torch can read ({detail[1] if detail else text.splitlines()[0]})") from None
+        raise RunError(f"{path}: not a checkpoint torch can read "
+                       f"({detail[1] if detail else text.splitlines()[0]})") from None
     except RuntimeError as e:                                                        # not a torch file at all
         raise RunError(f"{path}: not a checkpoint torch can read ({str(e).splitlines()[0]})") from None
     except (EOFError, OSError) as e:                                                 # empty, or cut short
@@ -152,7 +184,8 @@ def git_commit() -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description="Export a train.py checkpoint's acting weights as safetensors "
-                                            "(export_weights): python -m training.checkpoint export CKPT OUT.safetensors")
+                                            "(export_weights): python -m training.checkpoint export CKPT "
+                                            "OUT.safetensors")
     sub = p.add_subparsers(dest="cmd", required=True)
     e = sub.add_parser("export", help="write CKPT's acting weights, arguments and configuration to OUT")
     e.add_argument("ckpt")

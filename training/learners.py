@@ -58,6 +58,14 @@ def parse_overrides(items: list[str], config_type: type) -> dict:
 
 
 WIN_RATE, RETURN = ("win_rate", "win rate %", 100.0), ("return", "return", 1.0)   # (results key, label, display scale)
+DORMANT_EPISODES = 64        # episodes of the dormant-neuron ratio (`dormant_ratio`): the first ones of a store
+REFERENCE_SEED = 10_000      # simulator seeds REFERENCE_SEED + k: the behaviour policy's rollouts on unseen task k
+
+
+def evaluation_seed(seed: int, k: int) -> int:
+    """The simulator seed of a run's evaluation on its k-th task (and of the attention statistics, which
+    replay the same greedy episodes): distinct per seed and task for up to 1000 tasks."""
+    return seed * 1000 + k
 
 
 # ----------------------------------------------------------------------------------------------
@@ -116,7 +124,8 @@ class ActorPolicy:
     def act(self, obs, state, avail, t, active):
         E, N = obs.shape[:2]
         x = torch.as_tensor(obs, device=self.device)                              # [E, N, obs_dim]
-        own, other = self.task.split_obs(x if self.norm is None else datasets.normalise_obs(x, self.norm))  # [E, N, Ko | Kx, 2]
+        own, other = self.task.split_obs(x if self.norm is None
+                                         else datasets.normalise_obs(x, self.norm))  # [E, N, Ko | Kx, 2]
         out = self.actor(own.flatten(0, 1), other.flatten(0, 1), self.h_L, self.h_H, t,   # [E*N, K, 2]
                          self.keep.repeat(E, 1))
         self.h_L, self.h_H = out.h_L, out.h_H
@@ -156,7 +165,8 @@ def clipped_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, grad_cl
 def weights_state(learner) -> dict:
     """A learner's checkpoint entries: each network of `learner.weights` ({entry: name in learner.nets})
     and the one optimiser ("optimizer")."""
-    return {key: learner.nets[name].state_dict() for key, name in learner.weights.items()} | {"optimizer": learner.opt.state_dict()}
+    return ({key: learner.nets[name].state_dict() for key, name in learner.weights.items()}
+            | {"optimizer": learner.opt.state_dict()})
 
 
 def load_weights_state(learner, ckpt: dict):
@@ -166,36 +176,66 @@ def load_weights_state(learner, ckpt: dict):
     learner.opt.load_state_dict(ckpt["optimizer"])
 
 
-class QLearner:
+class Learner:
+    """What the training loop, evaluation and checkpoints (train.py) use of a learner, and nothing else;
+    every --algo's learner (training/algorithms.py) is one. Its defaults here; a learner sets
+
+      config(args, task)   (static) its model's config from the command line's arguments (RunError on
+                           a flag it cannot take), and `cfg`, that config, saved with each checkpoint;
+      policy               the acting network (checkpoint entry "model"; evaluation, attention);
+      update(batch, gen, u) one training update -> (detached diagnostics, gradient norm);
+      acting(net, task, device, norm)   (static) the policy evaluation runs;
+      unroll(batch)        the policy's outputs over whole episodes (the dormant-neuron ratio);
+      state_dict() / load_state_dict(ckpt)   its checkpoint entries.
+    """
+    metric = WIN_RATE                        # what evaluation reports (key, label, display scale)
+    draws_attention = False                  # attention.json / .png show this model's token layout
+    pretrain_updates = 0                     # updates of a pre-training stage before the main one
+    window_period = 1                        # --window starts at a multiple of this (no periodic history)
+
+    def parameter_counts(self) -> dict[str, int]:
+        """config.json's parameter counts: the acting network's and the mixer's."""
+        return {"agent": stairs.count_parameters(self.policy), "mixer": stairs.count_parameters(self.nets["mixer"])}
+
+    def summary(self, stores: dict) -> dict:
+        """The learner's own diagnostics of its final networks, for summary.json (none by default)."""
+        return {}
+
+
+class QLearner(Learner):
     """The discrete model (StarCraft, CN): the Q-network StairsAgent and the mixer trained on the
     loss of §4.4 (TD + regulariser), one Adam step clipped to `grad_clip` per update, a hard copy of
     both into their target networks every `target_interval` updates; acts greedily (GreedyPolicy)."""
-    metric = WIN_RATE
-    draws_attention = True                   # attention.png shows this model's token layout
-    pretrain_updates = 0                     # no pre-training stage
+    draws_attention = True
     weights = {"model": "agent", "mixer": "mixer", "target_model": "target_agent", "target_mixer": "target_mixer"}
 
     @staticmethod
     def config(args, task: envs.Task) -> stairs_public.PublicConfig:
         if args.obs_norm:
             raise RunError(f"--obs-norm: TD3+BC's normalisation is for the continuous task sets "
-                           f"({', '.join(n for n, ts in envs.TASK_SETS.items() if ts.env == 'mamujoco')}), not {args.task_set}")
-        return stairs_public.make_config(args.algo, args.public_code, **stairs.TaskSizes.of(task),
+                           f"({', '.join(n for n, ts in envs.TASK_SETS.items() if ts.env == 'mamujoco')}), "
+                           f"not {args.task_set}")
+        return stairs_public.build_config(args.algo, args.public_code, **stairs.TaskSizes.of(task),
                                          **parse_overrides(args.cfg, stairs_public.PublicConfig))
 
     def __init__(self, cfg: stairs_public.PublicConfig, args, device):
         self.cfg, self.args = cfg, args
-        agent, mixer = stairs_public.make_agent(cfg).to(device), stairs_public.make_mixer(cfg).to(device)
-        self.nets = {"agent": agent, "mixer": mixer, "target_agent": target_copy(agent), "target_mixer": target_copy(mixer)}
+        agent, mixer = stairs_public.build_agent(cfg).to(device), stairs_public.build_mixer(cfg).to(device)
+        self.nets = {"agent": agent, "mixer": mixer,
+                     "target_agent": target_copy(agent), "target_mixer": target_copy(mixer)}
         self.policy, self.params = agent, [*agent.parameters(), *mixer.parameters()]
         self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
+
+    @property
+    def window_period(self) -> int:
+        return self.cfg.T_H                  # h_H's update steps (eq. 4): a window starts on one
 
     def update(self, batch: stairs.Batch, gen: torch.Generator, update: int) -> tuple[dict, torch.Tensor]:
         """The loss (§4.4), one clipped Adam step, and the hard target copy every `target_interval`
         updates: with `datasets.EpisodeStore.batch` the whole per-update work of the training loop (what
         tools/bench.py times)."""
         nets = self.nets
-        loss, info = stairs_public.stairs_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
+        loss, info = stairs_public.objective(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
                                         batch, gen, precision=self.args.precision, overlap=self.args.overlap)
         gnorm = clipped_step(self.opt, loss, self.params, self.args.grad_clip)
         if (update + 1) % self.args.target_interval == 0:
@@ -217,20 +257,19 @@ class QLearner:
         load_weights_state(self, ckpt)
 
 
-class TD3BCLearner:
+class TD3BCLearner(Learner):
     """The continuous model (MaMuJoCo): the TD3+BC actor-critic of stairs_td3bc.make_td3bc_config (actor,
     twin critics with a mixer each, their targets; stairs_td3bc.build_td3bc), one stairs_td3bc.td3bc_update per
     update (critics every update, actor and targets on its own schedule, no gradient clipping: the
     critic step's gradient norm is reported); acts with the deterministic actor (ActorPolicy). Its
     checkpoint keeps every network under "nets", the actor also as "model", the mixers as "mixer"."""
     metric = RETURN
-    draws_attention = False
-    pretrain_updates = 0
 
     @staticmethod
     def config(args, task: envs.Task) -> stairs_td3bc.TD3BCConfig:
         if args.public_code:
-            raise RunError("--public-code: the authors' public code has no MaMuJoCo model (models/stairs_td3bc.py docstring)")
+            raise RunError("--public-code: the authors' public code has no MaMuJoCo model "
+                           "(models/stairs_td3bc.py docstring)")
         return stairs_td3bc.make_td3bc_config(args.algo, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en,
                                         **parse_overrides(args.cfg, stairs_td3bc.TD3BCConfig))
 
@@ -238,6 +277,10 @@ class TD3BCLearner:
         self.cfg, self.args = cfg, args
         self.nets = stairs_td3bc.build_td3bc(cfg).to(device)
         self.policy, self.opt = self.nets["actor"], stairs_td3bc.td3bc_optimisers(self.nets)
+
+    @property
+    def window_period(self) -> int:
+        return self.cfg.T_H
 
     def update(self, batch: stairs_td3bc.JointBatch, gen: torch.Generator, update: int) -> tuple[dict, float]:
         info = stairs_td3bc.td3bc_update(self.nets, self.opt, batch, update, gen, precision=self.args.precision)
@@ -260,29 +303,9 @@ class TD3BCLearner:
             o.load_state_dict(ckpt["optimizer"][k])
 
 
-# The baselines of the paper's tables that are methods of their own (not a StairsConfig): --algo ->
-# its learner in training/baselines.py. That module imports this one, so it is loaded when first asked for.
-# The fields a config record held before the public code's options and TD3+BC's moved out of StairsConfig
-# (into stairs_public.PublicConfig and stairs_td3bc.TD3BCConfig), each with the value every record of the
-# other model had: a record that holds one at that value reads as today's config (`config_record`).
-FORMER_FIELDS = {**stairs_public.PAPER_VALUES, "mixer_entity_dim": 64, "mixer_attn_dim": 8, "hypernet_dim": 64,
-                 "action_space": "discrete", "alpha": 2.5, "policy_noise": 0.2, "noise_clip": 0.5, "policy_delay": 2,
-                 "target_update": "polyak", "polyak": 0.005, "target_interval": 80}
-
-
-def config_record(saved: dict, config_type: type) -> dict:
-    """A checkpoint's config record (a dict) with `config_type`'s fields only: FORMER_FIELDS at their
-    value are dropped, any other field that `config_type` lacks is a RunError naming it."""
-    names = [f.name for f in fields(config_type)]
-    extra = [f"{k}={v!r}" for k, v in saved.items() if k not in names and FORMER_FIELDS.get(k, ...) != v]
-    if extra:
-        raise RunError(f"the checkpoint's config has {', '.join(extra)}, which {config_type.__name__} does not have "
-                       f"(its fields: {', '.join(names)})")
-    return {k: v for k, v in saved.items() if k in names}
-
-
 def dormant_ratio(learner: QLearner | TD3BCLearner, store: datasets.EpisodeStore, ep, tau: float = 0.05) -> float:
-    """Fraction of dormant FFN neurons of the acting network (Sokar et al. 2023): s_i = E|h_i| / mean_j E|h_j| <= tau."""
+    """Fraction of dormant FFN neurons of the acting network (Sokar et al. 2023):
+    s_i = E|h_i| / mean_j E|h_j| <= tau."""
     acts = []
     hooks = [m.register_forward_hook(lambda mod, i, o: acts.append((mod, o.detach().abs().flatten(0, -2).mean(0))))
              for m in learner.policy.modules() if isinstance(m, torch.nn.ReLU)]

@@ -38,8 +38,10 @@ def plot_learning_curve(history, task_set, path: Path, metrics: Path, what=learn
     unseen = [n for n in task_set.eval if n not in task_set.train]
     for label, names in (("source avg", task_set.train), ("unseen avg", unseen)):
         if names:
-            ax1.plot(upd, [what[2] * np.mean([h["results"][n][what[0]] for n in names]) for h in history], "o-", label=label)
-    ax1.set(xlabel="update", ylabel=what[1], title="greedy evaluation", **({"ylim": (-2, 102)} if what[0] == "win_rate" else {}))
+            ax1.plot(upd, [what[2] * np.mean([h["results"][n][what[0]] for n in names]) for h in history], "o-",
+                     label=label)
+    ax1.set(xlabel="update", ylabel=what[1], title="greedy evaluation",
+            **({"ylim": (-2, 102)} if what[0] == "win_rate" else {}))
     ax1.legend()
     recs = [json.loads(line) for line in open(metrics) if '"loss"' in line]
     for key, label in (("td", "TD"), ("reg", "regulariser")):           # the terms a record has (a stage may lack one)
@@ -88,7 +90,7 @@ def seed_sd(vals) -> float | None:
 
 
 def write_results(run_dir: Path, md: str, rows: list[dict], extra: dict):
-    run_dir.mkdir(parents=True, exist_ok=True)                              # a folder of trials without its task-set one
+    run_dir.mkdir(parents=True, exist_ok=True)                             # a folder of trials without its task-set one
     atomic_write(run_dir / "results.md", md + "\n")
     table = io.StringIO()
     w = csv.DictWriter(table, fieldnames=list(rows[0]), lineterminator="\r\n")   # csv's own line ends, as before
@@ -130,8 +132,8 @@ def plot_attention(maps: dict[str, tuple[list[np.ndarray], list[str]]], path: Pa
 
 
 def finished(out: Path) -> dict:
-    """{(task set, quality, label): [{seed, steps, summary, evals, updates_per_s, training, attention}]} of every finished
-    trial under out, label being the algorithm or algorithm+public_x (the folder's name after
+    """{(task set, quality, label): [{seed, steps, summary, evals, updates_per_s, training, attention}]} of every
+    finished trial under out, label being the algorithm or algorithm+public_x (the folder's name after
     `<task set>-<quality>-`): evals are the metrics.jsonl evaluation records, training its main stage's
     training records, updates_per_s its training-speed readings (one per logged window), attention its
     attention.json (attention.write_stats) or None."""
@@ -242,9 +244,10 @@ def late_table(ts, configs: dict, what=learners.WIN_RATE) -> str:
             per, updates = late_average(runs, names, key)
             cells.append(cell({f"{key}_mean": per.mean(), f"{key}_std": seed_sd(per), "seeds": len(per)}, what))
         lines.append(f"| {algo} ({q}) | {len(runs)} | {', '.join(map(str, updates))} | " + " | ".join(cells) + " |")
-    return "\n".join([f"### {ts.name}: average {label} over the last {LATE} evaluations (mean ± sample std over seeds)", "",
-                      "| configuration | seeds | updates | " + " | ".join(groups) + " |", "|---" * (len(groups) + 3) + "|",
-                      *lines])
+    return "\n".join([f"### {ts.name}: average {label} over the last {LATE} evaluations "
+                      "(mean ± sample std over seeds)", "",
+                      "| configuration | seeds | updates | " + " | ".join(groups) + " |",
+                      "|---" * (len(groups) + 3) + "|", *lines])
 
 
 def task_scores(runs: list[dict], names: list[str], key: str, scale: float) -> np.ndarray:
@@ -309,7 +312,8 @@ def plot_aggregates(ts, rows: list[dict], path: Path, what=learners.WIN_RATE) ->
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(parts), figsize=(4.2 * len(parts), 0.45 * len(rows) + 1.2), sharey=True, squeeze=False)
+    fig, axes = plt.subplots(1, len(parts), figsize=(4.2 * len(parts), 0.45 * len(rows) + 1.2), sharey=True,
+                             squeeze=False)
     labels = [f"{r['algo']} ({r['quality']}, {r['seeds']} seeds)" for r in rows]
     for ax, part in zip(axes[0], parts):
         est = np.array([r[f"iqm_{part}"] for r in rows])                     # [configs, (iqm, lo, hi)]
@@ -361,15 +365,16 @@ def values_table(ts_name: str, configs: dict) -> str:
         return ""
     ks = range(1, max(max(v, default=0) for v in rows.values()) + 1)
     return "\n".join([f"### {ts_name}: Q_tot and TD loss by block of updates (mean over seeds)", "",
-                      f"Column k: the mean of the training records{log_interval(configs)} after evaluation k - 1, up to "
-                      "evaluation k (the evaluations' updates: the curves), of Q_tot of the data's actions "
+                      f"Column k: the mean of the training records{log_interval(configs)} after evaluation k - 1, "
+                      "up to evaluation k (the evaluations' updates: the curves), of Q_tot of the data's actions "
                       "(`q_taken` in metrics.jsonl) and of the TD term of the loss.", "",
                       "| configuration | " + " | ".join(map(str, ks)) + " |", "|---" * (len(ks) + 1) + "|",
                       *[f"| {label} | " + " | ".join(f"{v[k]:.2f}" if k in v else "" for k in ks) + " |"
                         for label, v in rows.items()]])
 
 
-ATTENTION_COLUMNS = {"entropy": "own-query entropy", "history_mass": "history mass", "attacked_mass": "attacked-enemy mass"}
+ATTENTION_COLUMNS = {"entropy": "own-query entropy", "history_mass": "history mass",
+                     "attacked_mass": "attacked-enemy mass"}
 
 
 def percents(stats: list[dict], key: str) -> np.ndarray:
@@ -384,8 +389,8 @@ def attention_values(runs: list[dict], key: str) -> np.ndarray:
 
 def spread_cells(values: list[np.ndarray]) -> str:
     """Table cells "mean ± std" over seeds of each array of per-seed values (one seed: the value; none: n/a)."""
-    return " | ".join(cell({"v_mean": v.mean(), "v_std": seed_sd(v), "seeds": len(v)}, ("v", "", 1.0)) if len(v) else "n/a"
-                      for v in values)
+    return " | ".join(cell({"v_mean": v.mean(), "v_std": seed_sd(v), "seeds": len(v)}, ("v", "", 1.0))
+                      if len(v) else "n/a" for v in values)
 
 
 def attention_table(ts_name: str, configs: dict) -> str:
@@ -395,14 +400,16 @@ def attention_table(ts_name: str, configs: dict) -> str:
     for (q, algo), runs in configs.items():
         n = sum(r["attention"] is not None for r in runs)
         if n:
-            lines.append(f"| {algo} ({q}) | {n} | " + spread_cells([attention_values(runs, k) for k in ATTENTION_COLUMNS]) + " |")
+            lines.append(f"| {algo} ({q}) | {n} | "
+                         + spread_cells([attention_values(runs, k) for k in ATTENTION_COLUMNS]) + " |")
     if not lines:
         return ""
     return "\n".join([f"### {ts_name}: attention of the final greedy policy (%, mean ± sample std over seeds)", "",
                       "The own token's query in the last Spatial-Former layer application, over every task of the set "
-                      "(attention.json): its entropy normalised by log(number of live keys) (100 = uniform), its weight "
-                      "on the history tokens, and on the enemy the agent attacks (at the steps it attacks).", "",
-                      "| configuration | seeds | " + " | ".join(ATTENTION_COLUMNS.values()) + " |", "|---" * 5 + "|", *lines])
+                      "(attention.json): its entropy normalised by log(number of live keys) (100 = uniform), its "
+                      "weight on the history tokens, and on the enemy the agent attacks (at the steps it attacks).", "",
+                      "| configuration | seeds | " + " | ".join(ATTENTION_COLUMNS.values()) + " |", "|---" * 5 + "|",
+                      *lines])
 
 
 def attention_layers_table(ts_name: str, configs: dict) -> str:
@@ -461,7 +468,8 @@ def report(out: Path) -> str:
         for q, algo in columns:
             runs = groups[(ts_name, q, algo)]
             steps = sorted({r["steps"] for r in runs})
-            title = f"{algo} on {ts_name}, {q} data, {'/'.join(map(str, steps))} steps, seeds {[r['seed'] for r in runs]}"
+            title = (f"{algo} on {ts_name}, {q} data, {'/'.join(map(str, steps))} steps, "
+                     f"seeds {[r['seed'] for r in runs]}")
             md, rows = results_table([r["summary"] for r in runs], ts, refs[q], title, what)
             att = attention_table(ts_name, {(q, algo): runs})
             md += f"\n\n{att}" if att else ""
@@ -474,7 +482,8 @@ def report(out: Path) -> str:
             n_seeds = max(r["seeds"] for a in algos[q] for r in table[(q, a)])
             for algo in algos[q]:
                 header.append(f"{q}: {algo}")
-                cols.append([cell(r, what) + ("" if r["seeds"] == n_seeds else f" (n={r['seeds']})") for r in table[(q, algo)]])
+                cols.append([cell(r, what) + ("" if r["seeds"] == n_seeds else f" (n={r['seeds']})")
+                             for r in table[(q, algo)]])
             header.append(f"{q}: behaviour")
             cols.append(behaviour_column(refs[q], first, what[2]))
             for algo in PAPER_ALGOS:
@@ -552,8 +561,8 @@ def plot_curves(configs: dict, ts, refs: dict, path: Path, what=learners.WIN_RAT
         for ax, names in zip(axes, (ts.train, unseen)):
             if ref and all(n in ref for n in names):
                 ax.axhline(scale * np.mean([ref[n] for n in names]), ls="--", lw=1, color="gray")
-                ax.annotate(f"behaviour ({q})", (0, scale * np.mean([ref[n] for n in names])), xycoords=("axes fraction", "data"),
-                            fontsize=7, color="gray", va="bottom")
+                ax.annotate(f"behaviour ({q})", (0, scale * np.mean([ref[n] for n in names])),
+                            xycoords=("axes fraction", "data"), fontsize=7, color="gray", va="bottom")
     axes[0].set(title=f"{ts.name}: source tasks (avg)", xlabel="update", ylabel=label,
                 **({"ylim": (-2, 102)} if key == "win_rate" else {}))
     axes[1].set(title=f"{ts.name}: unseen tasks (avg)", xlabel="update")

@@ -163,10 +163,12 @@ def _run_batch(task: Task, sim: Simulator, policy: "Policy", seed: int, ids: np.
     won = np.zeros(E, bool)
     t = 0
     while active.any() and t < task.episode_limit:
-        actions = np.asarray(policy.act(obs, state, avail, t, active.copy()), np.float32 if task.continuous else np.int64)
+        actions = np.asarray(policy.act(obs, state, avail, t, active.copy()),
+                             np.float32 if task.continuous else np.int64)
         if task.continuous:
             if not (np.abs(actions[active]) <= 1).all() or (actions * (avail == 0))[active].any():
-                raise RuntimeError(f"{task.name}: policy gave an action outside [-1, 1] or on a padded slot at step {t}")
+                raise RuntimeError(f"{task.name}: policy gave an action outside [-1, 1] or on a padded slot "
+                                   f"at step {t}")
         elif not (np.take_along_axis(avail, actions[..., None], -1)[..., 0][active] > 0).all():
             raise RuntimeError(f"{task.name}: policy chose an unavailable action at step {t}")
         for k, x in (("obs", obs), ("state", state), ("avail_actions", avail), ("actions", actions)):
@@ -246,7 +248,8 @@ class EpsilonPolicy:
 
     def act(self, obs, state, avail, t, active):
         E, N, A = avail.shape
-        actions = self.expert.act(obs, state, avail, t, active) if (self.episode_eps < 1).any() else np.zeros((E, N), int)
+        actions = (self.expert.act(obs, state, avail, t, active) if (self.episode_eps < 1).any()
+                   else np.zeros((E, N), int))
         random = (self.rng.random((E, N, A)) * (avail > 0)).argmax(-1)
         explore = self.rng.random((E, N)) < self.episode_eps[:, None]
         return np.where(explore, random, actions)

@@ -89,7 +89,8 @@ def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
     for k, shape in _data_shapes(task, E, T1).items():
         if data[k].shape != shape:
             fits = [f"{name} ({env})" for env in registry.env_names() for name in registry.task_names(env)
-                    if all(j in data and data[j].shape == s for j, s in _data_shapes(registry.get_task(name, env), E, T1).items())]
+                    if all(j in data and data[j].shape == s
+                           for j, s in _data_shapes(registry.get_task(name, env), E, T1).items())]
             dims = f", per-agent action dims {', '.join(str(len(g)) for g in task.groups)}" if task.continuous else ""
             raise ValueError(f"{path}: {k} has shape {data[k].shape} but task {task.name} ({task.env}) needs "
                              f"{shape} (n_agents={N}, obs_dim={D}, n_actions={A}{dims}, state_dim={task.state_dim}); "
@@ -97,7 +98,8 @@ def load_dataset(path, task: Task | None = None) -> dict[str, np.ndarray]:
     if task.continuous:
         task.check_actions(path, data["actions"], made.get("partition"))
     if made.keys() & {"env", "task"} and (made.get("env"), made.get("task")) != (task.env, task.name):
-        raise ValueError(f"{path}: generated for task {made.get('task')} ({made.get('env')}), not {task.name} ({task.env})")
+        raise ValueError(f"{path}: generated for task {made.get('task')} ({made.get('env')}), "
+                         f"not {task.name} ({task.env})")
     longest = int(episode_lengths(data).max(initial=0))
     if 0 < task.episode_limit < longest:
         raise ValueError(f"{path}: an episode lasts {longest} steps, but task {task.name} ({task.env}) ends "
@@ -119,7 +121,8 @@ def check_values(path, task: Task, data: dict) -> None:
         bad = (a < 0) | (a >= task.n_actions)
         if bad.any():
             where = tuple(int(i) for i in np.argwhere(bad)[0])
-            raise ValueError(f"{path}: actions holds {a[where]} at index {where} (episode {where[0]}, step {where[1]}), "
+            raise ValueError(f"{path}: actions holds {a[where]} at index {where} "
+                             f"(episode {where[0]}, step {where[1]}), "
                              f"not an action of task {task.name} (0 ... {task.n_actions - 1})")
 
 
@@ -165,11 +168,12 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
     ``seed + 1000 * core.QUALITIES.index(quality)`` (distinct episodes per quality).  medium-expert:
     the union of the expert and medium files (2 x n_episodes), as in the paper.
     """
-    path = dataset_path(data_dir, task.name, core.one_of(quality, registry.task_qualities(task), f"quality for {task.name} ({task.env})"), task.env)
+    path = dataset_path(data_dir, task.name, core.one_of(quality, registry.task_qualities(task),
+                                                         f"quality for {task.name} ({task.env})"), task.env)
     if task.continuous and not path.exists():
         raise ValueError(f"{path}: no dataset; {task.env} data come from a trained behaviour policy, not a scripted "
-                         f"one: python -m tools.hc_behaviour train --out runs/hc-td3, then python -m tools.hc_behaviour record "
-                         f"--policy runs/hc-td3 --data-dir {data_dir}")
+                         f"one: python -m tools.hc_behaviour train --out runs/hc-td3, then "
+                         f"python -m tools.hc_behaviour record --policy runs/hc-td3 --data-dir {data_dir}")
     if task.continuous:
         return path
     tag = registry.behaviour_tag(task, quality)
@@ -185,7 +189,8 @@ def ensure_dataset(data_dir, task: Task, quality: str, n_episodes: int = 2000, s
         print(f"{path}: made by another behaviour policy ({made.get('behaviour', 'an older version')}), "
               f"generating it again", file=sys.stderr)
     elif progress:
-        print(f"{path}: not there yet, generating it ({task.env} {task.name}, scripted {quality} policy)", file=sys.stderr)
+        print(f"{path}: not there yet, generating it ({task.env} {task.name}, scripted {quality} policy)",
+              file=sys.stderr)
     start = time.perf_counter()
     if quality == "medium-expert":
         parts = [ensure_dataset(data_dir, task, q, n_episodes, seed, progress) for q in ("expert", "medium")]
@@ -273,7 +278,8 @@ class EpisodeStore:
             obs, state = normalise_obs(obs, norm), normalise_state(state, norm)
         if task.continuous:
             self.own, self.other = task.split_obs(obs)                             # [S, N, Ko | Kx, 2]
-            self.own_mask, self.other_mask = (torch.as_tensor(m, device=device) for m in (task.own_mask, task.other_mask))
+            self.own_mask, self.other_mask = (torch.as_tensor(m, device=device)
+                                              for m in (task.own_mask, task.other_mask))
             self.actions, self.avail = t(data["actions"], torch.float32), None     # [S, N, Ko]
         else:
             self.own, self.oa, self.en = task.split_obs(obs)                       # [S, N, ...]
@@ -295,7 +301,8 @@ class EpisodeStore:
         n_starts = -(-self.len[ep] // period)                                      # ceil(len / T_H) >= 1
         return period * (rng.random(len(ep)) * n_starts).astype(np.int64)
 
-    def batch(self, ep: np.ndarray, offset: np.ndarray | None = None, window: int = 0) -> stairs.Batch | stairs_td3bc.JointBatch:
+    def batch(self, ep: np.ndarray, offset: np.ndarray | None = None,
+              window: int = 0) -> stairs.Batch | stairs_td3bc.JointBatch:
         """Episodes `ep` padded to the longest; with `offset` [B] and `window`, only steps offset[b] ..
         offset[b] + window - 1 of each (and the slot after them for the TD bootstrap), as a batch whose
         step 0 is the window's first step."""

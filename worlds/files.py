@@ -87,7 +87,8 @@ def atomic_write_with(path: Path, write: Callable[[Path], None]) -> None:
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)
-        raise RunError(f"{path}: cannot write it ({e.strerror or e}); the file there before, if any, is intact") from None
+        raise RunError(f"{path}: cannot write it ({e.strerror or e}); "
+                       "the file there before, if any, is intact") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -248,7 +248,8 @@ class GridAssignment:
         vert, horiz = np.where(delta[..., 0] < 0, 1, 2), np.where(delta[..., 1] < 0, 3, 4)
         first = gap[..., 0] >= gap[..., 1]
         main, other = np.where(first, vert, horiz), np.where(first, horiz, vert)
-        aside = np.stack([other, np.where(first, 7 - other, 3 - other)], -1)          # [E, N, 2] sidesteps, goal side first
+        # [E, N, 2] sidesteps, goal side first
+        aside = np.stack([other, np.where(first, 7 - other, 3 - other)], -1)
         walking = gap.sum(-1) > 0
         options = np.stack([np.where(walking, main, 0), np.where(gap.min(-1) > 0, other, 0),
                             *np.moveaxis(np.where(walking[..., None], aside, 0), -1, 0)], -1)   # [E, N, 4], 0 = none

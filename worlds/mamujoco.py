@@ -44,7 +44,8 @@ def hc_partition(groups) -> tuple[tuple[str, ...], ...]:
                 raise ValueError(f"joint {j!r} is in the partition twice (agents {seen[j]} and {i})")
             seen[j] = i
     if missing := [j for j in HC_JOINTS if j not in seen]:
-        raise ValueError(f"joints {', '.join(missing)} belong to no agent; a partition covers all of {', '.join(HC_JOINTS)}")
+        raise ValueError(f"joints {', '.join(missing)} belong to no agent; "
+                         f"a partition covers all of {', '.join(HC_JOINTS)}")
     return tuple(tuple(j for j in HC_JOINTS if j in group) for group in groups)
 
 
@@ -95,8 +96,10 @@ class MamujocoTask(Task):
         self.obs_sizes = tuple(2 * (len(g) + len(nb)) for g, nb in zip(self.groups, self.neighbours))
         self.obs_dim = max(self.obs_sizes)
         Ko, Kx = max(map(len, self.groups)), max(map(len, self.neighbours))
-        self.own_mask = np.array([[k < len(g) for k in range(Ko)] for g in self.groups], bool).reshape(self.n_agents, Ko)
-        self.other_mask = np.array([[k < len(nb) for k in range(Kx)] for nb in self.neighbours], bool).reshape(self.n_agents, Kx)
+        self.own_mask = np.array([[k < len(g) for k in range(Ko)] for g in self.groups],
+                                 bool).reshape(self.n_agents, Ko)
+        self.other_mask = np.array([[k < len(nb) for k in range(Kx)] for nb in self.neighbours],
+                                   bool).reshape(self.n_agents, Kx)
         # obs index of token k's (qpos, qvel): [N, Ko, 2] / [N, Kx, 2]; padded slots read index 0 and are zeroed
         self.own_idx = (2 * np.arange(Ko)[None, :, None] + np.arange(2)) * self.own_mask[..., None]
         n_own = np.array([len(g) for g in self.groups])[:, None, None]
@@ -159,7 +162,8 @@ class MamujocoTask(Task):
         node = {n.label: n for n in parts[0]}
         partition = [tuple(node[j] for j in g) for g in self.groups]
         return mamujoco_v1.parallel_env("HalfCheetah", "custom", agent_obsk=1,
-                                        agent_factorization={"partition": partition, "edges": edges, "globals": globals_},
+                                        agent_factorization={"partition": partition, "edges": edges,
+                                                            "globals": globals_},
                                         local_categories=[["qpos", "qvel"], ["qpos", "qvel"]], global_categories=())
 
     def local_obs(self, state: np.ndarray) -> np.ndarray:
@@ -174,7 +178,8 @@ class MamujocoTask(Task):
 
     def local_actions(self, action: np.ndarray) -> np.ndarray:
         """The robot's action [..., 6] (actuators in ``HC_CHAIN`` order) -> agents' [..., N, Ko], 0 on padded slots."""
-        idx = np.array([[HC_CHAIN.index(g[k]) if k < len(g) else 0 for k in range(self.n_actions)] for g in self.groups])
+        idx = np.array([[HC_CHAIN.index(g[k]) if k < len(g) else 0 for k in range(self.n_actions)]
+                        for g in self.groups])
         return action[..., idx] * self.own_mask
 
     def record(self, states: np.ndarray, actions: np.ndarray, rewards: np.ndarray, lengths: np.ndarray) -> dict:

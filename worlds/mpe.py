@@ -130,7 +130,8 @@ def behaviour_knobs(task: Task, quality: str) -> dict:
 def behaviour_policy(task: Task, quality: str, seed: int) -> core.Policy:
     """:class:`CnExpert`; medium = with ``MEDIUM_EPS`` random actions, medium-replay and random as
     ``envs.behaviour_policy`` says."""
-    return core.with_exploration(CnExpert(task), quality, behaviour_knobs(task, core.knobs_quality(quality)).get("eps", 0.0), seed)
+    return core.with_exploration(CnExpert(task), quality,
+                                 behaviour_knobs(task, core.knobs_quality(quality)).get("eps", 0.0), seed)
 
 
 TASK_CLASS = MpeTask

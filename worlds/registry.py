@@ -164,7 +164,8 @@ def register_world(env: str, module, task_sets) -> None:
         if not isinstance(ts, TaskSet):
             raise ValueError(f"world {env!r}: task set {ts!r} is not an envs.TaskSet")
         if ts.name in TASK_SETS or ts.name in [s.name for s in sets[:k]]:
-            raise ValueError(f"task set {ts.name!r} exists already ({'built in' if ts.name in BUILTIN_SETS else 'registered'}; "
+            raise ValueError(f"task set {ts.name!r} exists already "
+                             f"({'built in' if ts.name in BUILTIN_SETS else 'registered'}; "
                              f"taken: {', '.join(TASK_SETS)}); choose another name")
         if not _SET_NAME.fullmatch(ts.name) or ts.env != env or not ts.train or not set(ts.train) <= set(ts.eval):
             raise ValueError(f"task set {ts.name!r}: needs a name of letters, digits, _ . -, env {env!r} (has "
@@ -189,7 +190,8 @@ def _check_task(task, name: str, env: str) -> None:
         raise ValueError(f"{where} is a {type(task).__name__}, not a subclass of envs.Task")
     if (getattr(task, "name", None), getattr(task, "env", None)) != (name, env) or task.continuous:
         raise ValueError(f"{where}: needs name {name!r}, env {env!r} and discrete actions; has name "
-                         f"{getattr(task, 'name', None)!r}, env {getattr(task, 'env', None)!r}, continuous={task.continuous}")
+                         f"{getattr(task, 'name', None)!r}, env {getattr(task, 'env', None)!r}, "
+                         f"continuous={task.continuous}")
     try:
         N, K, D = task.n_agents, task.n_entities, task.obs_dim
         maps = {"own_idx": (task.own_idx, 1, None), "oa_idx": (task.oa_idx, 2, N - 1), "en_idx": (task.en_idx, 2, K)}
@@ -222,8 +224,8 @@ def load_world(spec: str) -> tuple[str, ...]:
             raise ValueError(("a folder" if path.is_dir() else "no such file") + "; give a world's .py file")
         name, known = path.stem, sys.modules.get(path.stem)
         if known is not None and Path(getattr(known, "__file__", "") or ".").resolve() != path:
-            raise ValueError(f"a module named {name!r} is imported already ({getattr(known, '__file__', None) or 'built in'}); "
-                             "rename the file")
+            raise ValueError(f"a module named {name!r} is imported already "
+                             f"({getattr(known, '__file__', None) or 'built in'}); rename the file")
         module = known or importlib.util.module_from_spec(importlib.util.spec_from_file_location(name, path))
         if known is None:
             sys.modules[name] = module
@@ -283,8 +285,8 @@ def behaviour_policy(task: Task, quality: str, seed: int) -> Policy:
     win rate and return rise over the stream.  "random" is eps = 1 (for tests).  medium-expert is not a
     policy but the union of the expert and medium datasets.  MaMuJoCo has no scripted policy.
     """
-    one_of(quality, ("medium", "medium-replay", "random") if task.race else ("expert", "medium", "medium-replay", "random"),
-           f"behaviour quality for {task.name}")
+    one_of(quality, ("medium", "medium-replay", "random") if task.race
+           else ("expert", "medium", "medium-replay", "random"), f"behaviour quality for {task.name}")
     return simulator(task.env).behaviour_policy(task, quality, seed)
 
 

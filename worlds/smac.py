@@ -24,8 +24,8 @@ SMAC_INSTALL = ("the SMAC adapter needs the real StarCraft II: `pip install pysc
 
 class SmacTask(Task):
     """A map of the real SMAC (StarCraft II), with the observation layout of the ODIS files
-    (the tests decode the ODIS 3m file with it): ``[move 4 | K_e enemies x nf | N-1 allies x nf | own]``, nf = 5 for marines
-    (visible/available, distance, rel x, rel y, health), 8 on stalker-zealot maps (+ shield, 2 type
+    (the tests decode the ODIS 3m file with it): ``[move 4 | K_e enemies x nf | N-1 allies x nf | own]``, nf = 5
+    for marines (visible/available, distance, rel x, rel y, health), 8 on stalker-zealot maps (+ shield, 2 type
     bits), own = health (+ shield, type bits).  Own token = move feats + own feats.  Actions: 0 no-op,
     1 stop, 2-5 moves, 6+j attack enemy j.
 

@@ -201,7 +201,8 @@ def _smax_functions(name: str):
         ended = ~ally_alive | ~enemy_alive
         return view(obs, state) + (reward[env.agents[0]] * SMAX_REWARD_SCALE, dones["__all__"], ended, won), state
 
-    keys = lambda seed, ids, t: jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), i), t))(ids)
+    keys = lambda seed, ids, t: jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), i),
+                                                                      t))(ids)
     return jax, jax.jit(jax.vmap(reset)), jax.jit(jax.vmap(step)), jax.jit(keys)
 
 
@@ -289,7 +290,8 @@ class SmaxTactics:
         frac, pos, cd, kind = u[..., 0], u[..., 1:3], u[..., 3], self.task.unit_kinds(state)
         alive = frac > 0
         hp = frac * SMAX_UNITS["health"][kind]
-        dmg, dps = SMAX_UNITS["attack"][kind[:, :N]], SMAX_UNITS["attack"][kind[:, :N]] / SMAX_UNITS["cooldown"][kind[:, :N]]
+        dmg, dps = (SMAX_UNITS["attack"][kind[:, :N]],
+                    SMAX_UNITS["attack"][kind[:, :N]] / SMAX_UNITS["cooldown"][kind[:, :N]])
         ready = cd[:, :N] < 0.44                                   # fires within this step (8 x 1/16 s)
         in_range = avail[:, :, 5:] > 0                             # [E, N, K]
         dist = np.linalg.norm(pos[:, :N, None] - pos[:, None, N:], axis=-1)
@@ -338,7 +340,8 @@ class SmaxTactics:
         self.prev_frac = frac[:, :N]
         flee = a_alive & (frac[:, :N] < self.retreat_hp) & hit & ~ready & threat.any(2)
         actions = np.where(flee, self._away(pos, dist, threat), actions)
-        if self.kite:                                              # ranged allies step back from slower, shorter-range enemies
+        # ranged allies step back from slower, shorter-range enemies
+        if self.kite:
             range_a, range_e = SMAX_UNITS["range"][kind[:, :N]], SMAX_UNITS["range"][kind[:, N:]]   # [E, N], [E, K]
             speed_a, speed_e = SMAX_UNITS["speed"][kind[:, :N]], SMAX_UNITS["speed"][kind[:, N:]]
             chaser = ((range_e[:, None] < range_a[..., None]) & (speed_e[:, None] <= speed_a[..., None])

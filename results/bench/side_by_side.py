@@ -41,11 +41,13 @@ torch.set_num_threads(threads)
 g = np.random.default_rng(0)
 if kind == "3m":
     task = envs.get_task("3m", env="smac")
-    path = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "odis", "3m", "medium", "part_0.h5")
+    path = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "odis", "3m", "medium",
+                        "part_0.h5")
     store = found("EpisodeStore", "worlds.datasets", "datasets", "train")(
         task, found("load_dataset", "worlds.datasets", "datasets", "envs")(path, task), torch.device("cpu"))
     batches = [store.batch(g.choice(len(store), 32, replace=False)) for _ in range(6)]
-    sizes = stairs.TaskSizes.of(task) if hasattr(stairs, "TaskSizes") else found("task_sizes", "learners", "train")(task)
+    sizes = (stairs.TaskSizes.of(task) if hasattr(stairs, "TaskSizes")
+             else found("task_sizes", "learners", "train")(task))
 else:                                            # 10 agents, 9 + 10 entity tokens, SMAC marine features
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
     synthetic, sizes = found("synthetic", "tools.bench", "bench"), found("MARINE", "tools.bench", "bench")
@@ -73,4 +75,5 @@ n = 12 if kind == "3m" else 3
 t, c = time.perf_counter(), time.process_time()
 for i in range(n):
     update(batches[i % len(batches)])
-print(f"{root:<14} {kind} thr={threads}: wall {(time.perf_counter() - t) / n:.3f} s/update, cpu {(time.process_time() - c) / n:.3f}")
+print(f"{root:<14} {kind} thr={threads}: wall {(time.perf_counter() - t) / n:.3f} s/update, "
+      f"cpu {(time.process_time() - c) / n:.3f}")

@@ -27,7 +27,8 @@ def main():
         r = subprocess.run([sys.executable, cmd, *args], cwd=ROOT, capture_output=True, text=True, timeout=900)
         last = (r.stderr.strip().replace("\r", "\n").splitlines() or [""])[-1]
         results.append("Traceback" in r.stderr)
-        print(f"{'TRACEBACK' if results[-1] else 'no traceback':12} exit {r.returncode:3}  {name}: {last[:150]}", flush=True)
+        print(f"{'TRACEBACK' if results[-1] else 'no traceback':12} exit {r.returncode:3}  {name}: {last[:150]}",
+              flush=True)
 
     run = lambda *extra, data_dir=data: [*tiny, "--data-dir", str(data_dir), "--out", str(work / "runs"), *extra]
     probe("a good run (makes the data and a checkpoint)", run())
@@ -38,11 +39,14 @@ def main():
                         ("--window 10**8", ["--window", "100000000"]), ("--seed 0 0", ["--seed", "0", "0"]),
                         ("--seed -1", ["--seed", "-1"]), ("--grad-clip inf", ["--grad-clip", "inf"]),
                         ("--cfg lam=nan", ["--cfg", "lam=nan"]), ("--cfg gamma=inf", ["--cfg", "gamma=inf"]),
-                        ("--cfg mixer_dim=0", ["--cfg", "mixer_dim=0"]), ("--cfg mixer_heads=0", ["--cfg", "mixer_heads=0"]),
+                        ("--cfg mixer_dim=0", ["--cfg", "mixer_dim=0"]),
+                        ("--cfg mixer_heads=0", ["--cfg", "mixer_heads=0"]),
                         ("--cfg hypernet_dim=0", ["--cfg", "hypernet_dim=0"]), ("--cfg lr=-1", ["--cfg", "lr=-1"]),
                         ("--cfg T_H=0", ["--cfg", "T_H=0"]), ("--cfg d_own=3", ["--cfg", "d_own=3"]),
-                        ("--cfg colour=red", ["--cfg", "colour=red"]), ("--episodes 100 beside a 12-episode cache", ["--episodes", "100"]),
-                        ("--attention-task zz", ["--attention-task", "zz"]), ("--resume a folder", ["--resume", str(work)]),
+                        ("--cfg colour=red", ["--cfg", "colour=red"]),
+                        ("--episodes 100 beside a 12-episode cache", ["--episodes", "100"]),
+                        ("--attention-task zz", ["--attention-task", "zz"]),
+                        ("--resume a folder", ["--resume", str(work)]),
                         ("--resume with a smaller --steps", ["--steps", "1", "--resume", str(ckpt)]),
                         ("--resume with another --algo", ["--algo", "updet-m", "--resume", str(ckpt)]),
                         ("--eval-only a missing file", ["--eval-only", str(work / "none.pt")]),
@@ -80,7 +84,8 @@ def main():
                     h["state"][...] = s
         probe(f"a dataset {damage}", run(data_dir=d))
     for name, args in [("envs.py --episodes 0", ["--episodes", "0"]), ("envs.py --env smax for cn", ["--env", "smax"]),
-                       ("envs.py --seed 2**33", ["--seed", str(2**33)]), ("envs.py --data-dir at a file", ["--data-dir", str(a_file)]),
+                       ("envs.py --seed 2**33", ["--seed", str(2**33)]),
+                       ("envs.py --data-dir at a file", ["--data-dir", str(a_file)]),
                        ("envs.py --quality medium-replay for cn", ["--quality", "medium-replay"])]:
         probe(name, ["--task-set", "cn", "--data-dir", str(work / "envs-data"), *args], "envs.py")
     print(f"{sum(results)} of {len(results)} probes ended in a traceback")

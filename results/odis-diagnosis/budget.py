@@ -46,7 +46,8 @@ def by_action(agent, b, n_base: int) -> dict:
         sel = sel & real
         if sel.any():
             shares = torch.bincount(labels[sel], minlength=agent.cfg.skill_dim).float() / sel.sum()
-            out[name] = {"rows": round(float(sel.sum() / real.sum()), 4), "label_share": [round(float(x), 4) for x in shares]}
+            out[name] = {"rows": round(float(sel.sum() / real.sum()), 4),
+                         "label_share": [round(float(x), 4) for x in shares]}
     return out
 
 
@@ -83,7 +84,8 @@ def main():
             per_task = {}
             for name, b in fixed.items():
                 d = {k: float(v) for k, v in odis.skill_diagnostics(agent, b, policy=False).items()}
-                per_task[name] = {"label_share": [round(d.pop(f"label_share{k}"), 4) for k in range(agent.cfg.skill_dim)],
+                per_task[name] = {"label_share": [round(d.pop(f"label_share{k}"), 4)
+                                                  for k in range(agent.cfg.skill_dim)],
                                   **{k: round(v, 4) for k, v in d.items()}}
                 if a.by_action:
                     per_task[name]["by_action"] = by_action(agent, b, agent.cfg.n_base_actions)

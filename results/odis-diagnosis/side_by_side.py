@@ -20,8 +20,8 @@ their real (step, agent) rows (ours: filled[:, :-1] of stairs.Batch; theirs: the
 filled less the slot after a terminal step: the same rows): the label shares and their entropy /
 log 3; dec_skill_sens, the share of rows where some one-hot skill other than the label gives
 another greedy available action of the decoder than the label's; dec_skill_tv, the mean of max_k TV
-between the decoder's distributions over available actions given skill k and given the label. Measured at updates 0 and at
-every --every updates. Prints one JSON object (and writes it to --out if given).
+between the decoder's distributions over available actions given skill k and given the label. Measured at
+updates 0 and at every --every updates. Prints one JSON object (and writes it to --out if given).
 """
 from __future__ import annotations
 
@@ -94,7 +94,7 @@ def authors(src: str, a) -> dict:
     from learners.multi_task.odis_learner import ODISLearner
 
     cfg = {}
-    for f in ("default.yaml", "envs/sc2_offline.yaml", "algs/odis.yaml"):            # later files override, as their main
+    for f in ("default.yaml", "envs/sc2_offline.yaml", "algs/odis.yaml"):   # later files override, as their main
         with open(os.path.join(src, "config", f)) as fh:
             cfg.update(yaml.safe_load(fh))
     cfg.update(depth=a.depth, device="cpu", use_cuda=False)
@@ -187,8 +187,8 @@ def ours(root: str, a) -> dict:
             break
         learner.update(store.batch(rng.choice(len(store), a.batch_size, replace=False)), gen, u)
     return {"code": "this project's models/odis.py", "depth": a.depth, "agent_id": a.agent_id, "rows": rows,
-            "config": {k: v for k, v in dataclasses.asdict(cfg).items() if k in ("skill_dim", "beta", "gumbel_tau", "lr",
-                                                                             "state_last_action", "embed_dim")},
+            "config": {k: v for k, v in dataclasses.asdict(cfg).items()
+                       if k in ("skill_dim", "beta", "gumbel_tau", "lr", "state_last_action", "embed_dim")},
             "cpu_s_incl_measure": round(time.process_time() - t0, 1)}
 
 
