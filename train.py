@@ -441,7 +441,7 @@ def start_run(args: Args, seed: int, run_dir: Path, env: str, task_set, stores: 
     random.seed(seed), np.random.seed(seed), torch.manual_seed(seed)
     first = next(iter(stores.values())).task
     cfg = algorithms.model_config(args, first)
-    learner = algorithms.learner_type(first, args.algo)(cfg, args, device)
+    learner = algorithms.learner_type(first, args.algo)(cfg, learners.TrainingConfig.of(args), device)
     run = Run(args, seed, run_dir, env, task_set, stores, props, device, learner,
               np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed))
     if resume is not None:
@@ -720,7 +720,7 @@ def evaluate_checkpoint(args: Args, device):
     env = args.env or saved.env or task_set.env
     first = envs.get_task(task_set.train[0], env)
     kind = algorithms.learner_type(first, saved.algo)
-    learner = kind(algorithms.saved_config(saved, first, ckpt["config"]), saved, device)
+    learner = kind(algorithms.saved_config(saved, first, ckpt["config"]), learners.TrainingConfig.of(saved), device)
     learner.policy.load_state_dict(ckpt["model"])
     res = evaluate(learner.policy, env, task_set.eval, args.eval_episodes, args.seed[0], device, ckpt.get("obs_norm"),
                    saved.algo)

@@ -455,7 +455,7 @@ def smax_ckpt(tmp_path_factory):
     args = train.Args(task_set="marine_easy", cfg=["embed_dim=16", "ffn_mult=2"])
     task = envs.get_task("3m", "smax")
     torch.manual_seed(0)
-    learner = learners.QLearner(algorithms.model_config(args, task), args, "cpu")
+    learner = learners.QLearner(algorithms.model_config(args, task), learners.TrainingConfig.of(args), "cpu")
     with torch.no_grad():
         learner.policy.q_entity.bias += 100.0
         learner.policy.q_base.bias[1] += 50.0

@@ -20,7 +20,7 @@ import stairs
 import train
 from conftest import ROOT
 from models import bc
-from training import algorithms, baselines
+from training import algorithms, baselines, learners
 from worlds.files import RunError
 
 torch.set_num_threads(1)
@@ -197,9 +197,8 @@ def test_gradients_reach_every_parameter_of_the_policy():
 # the learner
 
 
-def learner_args(**kw):
-    """What baselines.BCLearner reads of train.Args."""
-    return types.SimpleNamespace(**{**dict(grad_clip=10.0, precision="fp32"), **kw})
+def learner_args(**kw) -> learners.TrainingConfig:
+    return learners.TrainingConfig(**kw)
 
 
 def test_updates_lower_the_loss_and_raise_the_accuracy():

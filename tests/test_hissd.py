@@ -12,7 +12,6 @@ across the stage boundary.
 """
 import math
 import signal
-import types
 
 import pytest
 import torch
@@ -23,13 +22,13 @@ from test_stairs import SIZES, close, episodes_st, make_batch, randn, seeds
 import stairs
 import train
 from models import hissd
-from training import algorithms, baselines
+from training import algorithms, baselines, learners
 
 torch.set_num_threads(1)
 
 SMALL = dict(embed_dim=8, hidden=8, n_codes=6, code_dim=3, attn_dim=4, mixer_dim=4, mixer_entity_dim=4,
              hypernet_dim=4)
-ARGS = types.SimpleNamespace(grad_clip=10.0, target_interval=3, precision="fp32")
+ARGS = learners.TrainingConfig(target_interval=3)
 
 
 def make_config(**overrides) -> hissd.HissdConfig:

@@ -38,9 +38,8 @@ def small_config(entity_actions: bool = True, **kw) -> odis.ODISConfig:
                                      hypernet_dim=8, pretrain_steps=1), **kw})
 
 
-def learner_args(target_interval: int):
-    """What baselines.ODISLearner reads of train.Args."""
-    return types.SimpleNamespace(grad_clip=10.0, target_interval=target_interval, precision="fp32")
+def learner_args(target_interval: int) -> learners.TrainingConfig:
+    return learners.TrainingConfig(target_interval=target_interval)
 
 
 def make_agent(cfg, seed=0, dtype=torch.float64):

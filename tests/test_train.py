@@ -200,7 +200,8 @@ def test_public_code_builds_mt_qattn_and_cfg_switches_back():
     task = envs.get_task("cn-2", "mpe")
     for extra, cls in (([], stairs_public.MTQattnMixer), (["--cfg", "mixer=qatten"], stairs.QattenMixer)):
         args = train.parse_args(["--task-set", "cn", "--public-code", *extra])
-        nets = learners.QLearner(algorithms.model_config(args, task), args, torch.device("cpu")).nets
+        nets = learners.QLearner(algorithms.model_config(args, task), learners.TrainingConfig.of(args),
+                                 torch.device("cpu")).nets
         assert type(nets["mixer"]) is cls and type(nets["target_mixer"]) is cls
 
 

@@ -203,7 +203,7 @@ def make_learner(cfg, args: train.Args, device, task: envs.Task | None = None):
     Adam, the TD3+BC actor-critic with its two optimisers, or a baseline's own; without a task, the
     Q-learner), its weights drawn from the current torch seed."""
     kind = learners.QLearner if task is None else algorithms.learner_type(task, args.algo)
-    return kind(cfg, args, device)
+    return kind(cfg, learners.TrainingConfig.of(args), device)
 
 
 @dataclasses.dataclass

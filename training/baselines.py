@@ -82,8 +82,8 @@ class ODISLearner(learners.Learner):
         return odis.ODISConfig(**stairs.TaskSizes.of(task),
                                **{**world, **learners.parse_overrides(args.cfg, odis.ODISConfig)})
 
-    def __init__(self, cfg: odis.ODISConfig, args, device):
-        self.cfg, self.args = cfg, args
+    def __init__(self, cfg: odis.ODISConfig, training: learners.TrainingConfig, device):
+        self.cfg, self.training = cfg, training
         agent, mixer = odis.ODISAgent(cfg).to(device), odis.build_mixer(cfg).to(device)
         self.nets = nn.ModuleDict({"agent": agent, "mixer": mixer, "target_agent": learners.target_copy(agent),
                                    "target_mixer": learners.target_copy(mixer)})
@@ -99,15 +99,15 @@ class ODISLearner(learners.Learner):
         if (update + 1) % self.DIAGNOSE_EVERY == 0 or update + 1 == self.pretrain_updates:
             diag = odis.skill_diagnostics(nets["agent"], batch, policy=stage == "train")   # before the step, no RNG
         if stage == "pretrain":
-            loss, info = odis.skill_loss(nets["agent"], batch, gen, self.args.precision)
+            loss, info = odis.skill_loss(nets["agent"], batch, gen, self.training.precision)
         else:
             for p in self.params["pretrain"]:                                   # stage 1's networks are frozen
                 p.requires_grad_(False)
                 p.grad = None
             loss, info = odis.policy_loss(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
-                                          batch, self.args.precision)
-        gnorm = learners.clipped_step(self.opt[stage], loss, self.params[stage], self.args.grad_clip)
-        if stage == "train" and (update - self.pretrain_updates + 1) % self.args.target_interval == 0:
+                                          batch, self.training.precision)
+        gnorm = learners.clipped_step(self.opt[stage], loss, self.params[stage], self.training.grad_clip)
+        if stage == "train" and (update - self.pretrain_updates + 1) % self.training.target_interval == 0:
             nets["target_agent"].load_state_dict(nets["agent"].state_dict())
             nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
         return {**info, **diag}, gnorm
@@ -119,7 +119,7 @@ class ODISLearner(learners.Learner):
         out = {}
         for name, store in stores.items():
             d = {k: float(v) for k, v in odis.skill_diagnostics(
-                self.nets["agent"], store.batch(np.arange(min(self.args.batch_size, len(store))))).items()}
+                self.nets["agent"], store.batch(np.arange(min(self.training.batch_size, len(store))))).items()}
             shares = [d.pop(f"label_share{k}") for k in range(self.cfg.skill_dim)]
             out[name] = {"label_share": shares, **d}
         return {"odis_diagnostics": out}
@@ -173,8 +173,8 @@ class HissdLearner(learners.Learner):
                            f"({task.env}) has continuous actions")
         return hissd.HissdConfig(**stairs.TaskSizes.of(task), **learners.parse_overrides(args.cfg, hissd.HissdConfig))
 
-    def __init__(self, cfg: hissd.HissdConfig, args, device):
-        self.cfg, self.args = cfg, args
+    def __init__(self, cfg: hissd.HissdConfig, training: learners.TrainingConfig, device):
+        self.cfg, self.training = cfg, training
         agent, value = hissd.HissdAgent(cfg).to(device), hissd.ValueNet(cfg).to(device)
         mixer = stairs_public.MTQattnMixer(hissd.layer_config(cfg)).to(device)
         targets = {"target_task_skill": learners.target_copy(agent.task_skill),
@@ -187,7 +187,7 @@ class HissdLearner(learners.Learner):
         self.stored: dict[str, dict] = {}                                         # task key -> stored agent tokens
 
     def step(self, opt, loss) -> torch.Tensor:
-        return learners.clipped_step(opt, loss, self.params, self.args.grad_clip)
+        return learners.clipped_step(opt, loss, self.params, self.training.grad_clip)
 
     def negatives(self, key: str) -> torch.Tensor | None:
         """The target task skill's embeddings of the stored agents of every other task, [P, D] (None if none)."""
@@ -226,7 +226,7 @@ class HissdLearner(learners.Learner):
                                             nets["target_mixer"], batch, tok, cfg)
         gnorm_p = self.step(self.opt, p_loss)
         codebook.ema_update(plan.z_e.detach()[real], plan.idx[real])
-        if (update - self.pretrain_updates + 1) % self.args.target_interval == 0:
+        if (update - self.pretrain_updates + 1) % self.training.target_interval == 0:
             nets["target_task_skill"].load_state_dict(agent.task_skill.state_dict())
             nets["target_value"].load_state_dict(nets["value"].state_dict())
             nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
@@ -308,16 +308,16 @@ class BCLearner(learners.Learner):
                 raise RunError(f"{flag}: {why}")
         return bc.BCConfig(**stairs.TaskSizes.of(task), **learners.parse_overrides(args.cfg, bc.BCConfig))
 
-    def __init__(self, cfg: bc.BCConfig, args, device):
-        self.cfg, self.args = cfg, args
+    def __init__(self, cfg: bc.BCConfig, training: learners.TrainingConfig, device):
+        self.cfg, self.training = cfg, training
         agent = bc.build_agent(cfg).to(device)
         self.nets = nn.ModuleDict({"agent": agent, "mixer": nn.Module()})
         self.policy, self.params = agent, list(agent.parameters())
         self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
 
     def update(self, batch: stairs.Batch, gen: torch.Generator, update: int) -> tuple[dict, torch.Tensor]:
-        loss, info = bc.bc_loss(self.policy, batch, self.cfg.public_ce, self.args.precision)
-        return info, learners.clipped_step(self.opt, loss, self.params, self.args.grad_clip)
+        loss, info = bc.bc_loss(self.policy, batch, self.cfg.public_ce, self.training.precision)
+        return info, learners.clipped_step(self.opt, loss, self.params, self.training.grad_clip)
 
     @staticmethod
     def acting(net: stairs.StairsAgent, task: envs.Task, device, norm: dict | None = None) -> learners.GreedyPolicy:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import fields
+from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import numpy as np
@@ -133,18 +133,7 @@ class ActorPolicy:
 
 
 # ----------------------------------------------------------------------------------------------
-# the learners: one interface for the discrete and the continuous model
-#
-# A learner builds its config from a run's arguments (`config(args, task)`: a StairsConfig subclass, or a
-# baseline's own dataclass), its networks and optimisers from that (`Learner(cfg, args, device)`) and
-# has: `policy`, the network that acts in evaluation; `nets`, every network by name (with "mixer");
-# `pretrain_updates`, the updates of a pre-training stage that come before the --steps (0: none);
-# `update(batch, gen, update)` -> (diagnostics with "loss", gradient norm), update number `update`
-# (0-based, counting the pre-training stage: the learner knows its stage from it) on one batch;
-# `acting(net, task, device, norm)`, its policy as an envs.Policy; `unroll(batch)`, the acting
-# network's forward pass over a batch; `state_dict()` / `load_state_dict(ckpt)`, its entries of a
-# checkpoint ("model" is always the acting network's weights: what --eval-only reads).
-# `learner_type` picks it from the task and --algo.
+# the learners: one interface for the discrete and the continuous model and the baselines
 
 
 def target_copy(net: torch.nn.Module) -> torch.nn.Module:
@@ -176,17 +165,38 @@ def load_weights_state(learner, ckpt: dict):
     learner.opt.load_state_dict(ckpt["optimizer"])
 
 
+@dataclass(frozen=True)
+class TrainingConfig:
+    """What a learner's update takes of the run besides its model's config (train.py makes it from its
+    arguments, after checking them)."""
+    precision: str = "fp32"        # the agents' compute precision (stairs.unroll): fp32 or bf16
+    overlap: bool = False          # the target pass on a second thread (stairs.passes); bit-identical
+    grad_clip: float = 10.0        # gradient-norm clip of each optimiser step
+    target_interval: int = 80      # updates between hard copies into the target networks
+    batch_size: int = 32           # episodes per update (ODIS's summary diagnoses one such batch)
+
+    @staticmethod
+    def of(args) -> "TrainingConfig":
+        """These fields read from train.py's arguments."""
+        return TrainingConfig(**{f.name: getattr(args, f.name) for f in fields(TrainingConfig)})
+
+
 class Learner:
     """What the training loop, evaluation and checkpoints (train.py) use of a learner, and nothing else;
-    every --algo's learner (training/algorithms.py) is one. Its defaults here; a learner sets
+    every --algo's learner (`algorithms.learner_type` picks it from the task and --algo) is one. A
+    learner has, besides the defaults here:
 
-      config(args, task)   (static) its model's config from the command line's arguments (RunError on
-                           a flag it cannot take), and `cfg`, that config, saved with each checkpoint;
-      policy               the acting network (checkpoint entry "model"; evaluation, attention);
-      update(batch, gen, u) one training update -> (detached diagnostics, gradient norm);
-      acting(net, task, device, norm)   (static) the policy evaluation runs;
-      unroll(batch)        the policy's outputs over whole episodes (the dormant-neuron ratio);
-      state_dict() / load_state_dict(ckpt)   its checkpoint entries.
+      config(args, task)   (static) its model's config from the command line's arguments (a StairsConfig
+                           subclass or a baseline's own dataclass; RunError on a flag it cannot take);
+      __init__(cfg, training, device)   its networks and optimisers (training: a TrainingConfig);
+      cfg                  that config, saved with each checkpoint;
+      policy               the network that acts in evaluation; nets, every network by name ("mixer" too);
+      update(batch, gen, u)  one update, number u (0-based, counting the pre-training stage: the learner
+                           knows its stage from it) -> (detached diagnostics with "loss", gradient norm);
+      acting(net, task, device, norm)   (static) the policy as an envs.Policy;
+      unroll(batch)        the acting network's outputs over whole episodes (the dormant-neuron ratio);
+      state_dict() / load_state_dict(ckpt)   its checkpoint entries ("model" is always the acting
+                           network's weights: what --eval-only reads).
     """
     metric = WIN_RATE                        # what evaluation reports (key, label, display scale)
     draws_attention = False                  # attention.json / .png show this model's token layout
@@ -218,8 +228,8 @@ class QLearner(Learner):
         return stairs_public.build_config(args.algo, args.public_code, **stairs.TaskSizes.of(task),
                                          **parse_overrides(args.cfg, stairs_public.PublicConfig))
 
-    def __init__(self, cfg: stairs_public.PublicConfig, args, device):
-        self.cfg, self.args = cfg, args
+    def __init__(self, cfg: stairs_public.PublicConfig, training: TrainingConfig, device):
+        self.cfg, self.training = cfg, training
         agent, mixer = stairs_public.build_agent(cfg).to(device), stairs_public.build_mixer(cfg).to(device)
         self.nets = {"agent": agent, "mixer": mixer,
                      "target_agent": target_copy(agent), "target_mixer": target_copy(mixer)}
@@ -236,9 +246,9 @@ class QLearner(Learner):
         tools/bench.py times)."""
         nets = self.nets
         loss, info = stairs_public.objective(nets["agent"], nets["mixer"], nets["target_agent"], nets["target_mixer"],
-                                        batch, gen, precision=self.args.precision, overlap=self.args.overlap)
-        gnorm = clipped_step(self.opt, loss, self.params, self.args.grad_clip)
-        if (update + 1) % self.args.target_interval == 0:
+                                        batch, gen, precision=self.training.precision, overlap=self.training.overlap)
+        gnorm = clipped_step(self.opt, loss, self.params, self.training.grad_clip)
+        if (update + 1) % self.training.target_interval == 0:
             nets["target_agent"].load_state_dict(nets["agent"].state_dict())
             nets["target_mixer"].load_state_dict(nets["mixer"].state_dict())
         return info, gnorm
@@ -273,8 +283,8 @@ class TD3BCLearner(Learner):
         return stairs_td3bc.make_td3bc_config(args.algo, d_state_ally=task.d_state_ally, d_state_en=task.d_state_en,
                                         **parse_overrides(args.cfg, stairs_td3bc.TD3BCConfig))
 
-    def __init__(self, cfg: stairs_td3bc.TD3BCConfig, args, device):
-        self.cfg, self.args = cfg, args
+    def __init__(self, cfg: stairs_td3bc.TD3BCConfig, training: TrainingConfig, device):
+        self.cfg, self.training = cfg, training
         self.nets = stairs_td3bc.build_td3bc(cfg).to(device)
         self.policy, self.opt = self.nets["actor"], stairs_td3bc.td3bc_optimisers(self.nets)
 
@@ -283,7 +293,7 @@ class TD3BCLearner(Learner):
         return self.cfg.T_H
 
     def update(self, batch: stairs_td3bc.JointBatch, gen: torch.Generator, update: int) -> tuple[dict, float]:
-        info = stairs_td3bc.td3bc_update(self.nets, self.opt, batch, update, gen, precision=self.args.precision)
+        info = stairs_td3bc.td3bc_update(self.nets, self.opt, batch, update, gen, precision=self.training.precision)
         return info, info.pop("grad_norm")                   # the critic step's gradient norm (none is clipped)
 
     @staticmethod

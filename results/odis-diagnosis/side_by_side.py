@@ -157,7 +157,7 @@ def ours(root: str, a) -> dict:
 
     import envs
     from models import odis
-    from training import baselines
+    from training import baselines, learners
     from worlds import datasets
 
     task = envs.get_task("3m", "smac")
@@ -167,7 +167,7 @@ def ours(root: str, a) -> dict:
                                  cfg=[f"pretrain_steps={a.updates + 1}", f"depth={a.depth}",
                                       f"agent_id={str(a.agent_id).lower()}"])
     cfg = baselines.ODISLearner.config(args, task)
-    learner = baselines.ODISLearner(cfg, args, torch.device("cpu"))
+    learner = baselines.ODISLearner(cfg, learners.TrainingConfig.of(args), torch.device("cpu"))
     learner.DIAGNOSE_EVERY = 10 ** 9                                          # measured below, on the fixed episodes
     fixed = store.batch(np.arange(a.episodes))
     rng, gen = np.random.default_rng(a.seed), torch.Generator().manual_seed(a.seed)
