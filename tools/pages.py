@@ -92,8 +92,9 @@ def readme(path: Path, reports: dict | None = None) -> int:
 # One line per experiment folder under results/: what it is (a sweep folder's tables come from report.report).
 EXPERIMENTS = {
     "marine-easy-medium-curves": ("STAIRS, UPDeT-m, ODIS, HiSSD and the ablation-table variants on marine_easy, medium "
-                                  "data (the ablations ran on an earlier commit, not recorded; the other trials' "
-                                  "commits are in their attempts.jsonl)"),
+                                  "data (the ablations ran on an earlier commit, not recorded; STAIRS seed 4 ran as a "
+                                  "train.py run with the sweep command's flags at commit d097a49, and train.py alone "
+                                  "writes no attempts.jsonl; the other trials' commits are in their attempts.jsonl)"),
     "marine-easy-6000": "STAIRS and UPDeT-m on marine_easy, medium data, at five times the budget of the other "
                         "marine_easy trials (2,000 steps = 6,000 updates, an evaluation every 600)",
     "medium-comparisons": ("STAIRS, UPDeT-m, ODIS and HiSSD on marine_hard, medium data (each trial's commits are in "
