@@ -61,22 +61,29 @@ def verdict(a, b, family: int = 44) -> str:
     return evidence.judge(a, b, evidence.holm([p] + [1.0] * (family - 1))[0], evidence.DELTA_POINTS)
 
 
-@given(st.integers(0, 2**32 - 1))
-@settings(deadline=None, max_examples=30)
-def test_a_large_true_gap_is_held_at_five_seeds_and_its_mirror_reversed(seed):
-    rng = np.random.default_rng(seed)
-    a, b = rng.normal(60, 3, 5), rng.normal(40, 3, 5)
-    assert verdict(a, b) == "held" and verdict(b, a) == "reversed"
+DRAWS = 400            # fixed draws of the two rate tests below: the rule's power, not any one draw, is tested
 
 
-@given(st.integers(0, 2**32 - 1))
-@settings(deadline=None, max_examples=30)
-def test_one_distribution_is_equivalent_once_the_seeds_suffice_and_inconclusive_before(seed):
-    """Two samples of N(50, 2): never held or reversed; equivalent at 12 seeds a side (the 90% interval's
-    half-width is then about 1.4 points, inside delta = 5); at 3 seeds of N(50, 10) inconclusive."""
-    rng = np.random.default_rng(seed)
-    assert verdict(rng.normal(50, 2, 12), rng.normal(50, 2, 12)) == "equivalent"
-    assert verdict(rng.normal(50, 10, 3), rng.normal(50, 10, 3)) == "inconclusive"
+def shares(make_pair, draws: int = DRAWS) -> dict:
+    """Each verdict's share over `draws` pairs make_pair(rng) of the generator seeded 0, 1, ..."""
+    out = [verdict(*make_pair(np.random.default_rng(seed))) for seed in range(draws)]
+    return {word: out.count(word) / draws for word in set(out)}
+
+
+def test_a_large_true_gap_is_held_at_five_seeds_and_its_mirror_reversed():
+    """N(60, 3) against N(40, 3) at five seeds a side: held in at least 97% of the draws (the rule's
+    power there is above 99%), and the same samples swapped reversed as often."""
+    assert shares(lambda rng: (rng.normal(60, 3, 5), rng.normal(40, 3, 5))).get("held", 0) >= 0.97
+    assert shares(lambda rng: (rng.normal(40, 3, 5), rng.normal(60, 3, 5))).get("reversed", 0) >= 0.97
+
+
+def test_one_distribution_is_equivalent_once_the_seeds_suffice_and_inconclusive_before():
+    """Two samples of N(50, 2) at 12 seeds a side: equivalent in at least 97% of the draws (the 90%
+    interval's half-width is then about 1.4 points, inside delta = 5), held or reversed in at most 1%;
+    at 3 seeds of N(50, 10): inconclusive in at least 97%."""
+    twelve = shares(lambda rng: (rng.normal(50, 2, 12), rng.normal(50, 2, 12)))
+    assert twelve.get("equivalent", 0) >= 0.97 and twelve.get("held", 0) + twelve.get("reversed", 0) <= 0.01
+    assert shares(lambda rng: (rng.normal(50, 10, 3), rng.normal(50, 10, 3))).get("inconclusive", 0) >= 0.97
 
 
 @given(st.floats(1, 30), st.floats(1, 15), st.floats(1, 15), st.booleans())
