@@ -135,6 +135,8 @@ EXPERIMENTS = {
                 "`python train.py --eval-only results/weights/FILE` evaluates one, and training/attention.py and "
                 "tools/replay.py take one as --ckpt"),
     "quick-run": "the README's quick run, from a fresh clone",
+    "install": "an install of one of pyproject.toml's extras into a fresh virtual environment: its time, its size, "
+               "and the README's quick run in it",
     "faults": ("bad input and damaged files fed to train.py and envs.py in fresh processes (probe.py, its output "
                "probes.txt): the exit status and last line of each; none may end in a traceback"),
     "test-times": "the spec tests' and the full suite's times on a fresh clone",
