@@ -127,13 +127,13 @@ EXPERIMENTS = {
                        "code on the real 3m file (diagnosis.md; the runs in the JSON files, their commands in "
                        "diagnosis.md)"),
     "bench": "training-speed and parameter-count measurements (tools/bench.py) and the side-by-side driver",
-    "attention": "attention figures, an episode replay and attention statistics of marine_easy checkpoints "
-                 "(training/attention.py, tools/replay.py; the commands and checkpoints in commands.md)",
+    "attention": "attention figures and an episode replay of the shipped marine_easy weights (results/weights; "
+                 "tools/figures.py, tools/replay.py; the commands that regenerate them in commands.md)",
     "weights": ("final acting weights of committed trials as safetensors (checkpoint.export_weights: the network, "
                 "its mixer, the run's arguments and configuration; no optimiser, no pickle), named "
                 "<algo>-<task set>-<quality>-seed<k> after the trial of the folder they come from; "
-                "`python train.py --eval-only results/weights/FILE` evaluates one, and training/attention.py and "
-                "tools/replay.py take one as --ckpt"),
+                "`python train.py --eval-only results/weights/FILE` evaluates one, and `python -m tools.figures` "
+                "and `python -m tools.replay` take one as --ckpt"),
     "quick-run": "the README's quick run, from a fresh clone",
     "install": "an install of one of pyproject.toml's extras into a fresh virtual environment: its time, its size, "
                "and the README's quick run in it",
