@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import numpy as np
+import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -35,8 +36,8 @@ def test_gpu_small_mode_on_the_cpu_writes_every_number(tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     assert [p.name for p in out.parent.iterdir()] == ["gpu.json"]               # no temporary file left
     res = json.loads(out.read_text())
-    assert (res["complete"] is True and res["device_type"] == "cpu" and res["cuda"] is None and res["torch"]
-            and res["git_commit"])
+    assert res["complete"] is True and res["device_type"] == "cpu" and res["torch"] and res["git_commit"]
+    assert res["cuda"] == torch.version.cuda                 # the build's CUDA version (None for a CPU wheel)
     assert (res["task_set"], res["batch_size"], res["reps"], res["updates"]) == ("cn", 2, 2, 1)
 
     cases = res["cases"]
